@@ -1,0 +1,208 @@
+"""NavWM model configuration: one validated dataclass per component, composed into `NavWMConfig`.
+
+The whole config travels inside every checkpoint as `config.json` (with a `type` tag and a
+`version`), and `NavWM.from_pretrained` rebuilds the model from it. Presets:
+
+    tiny     tests: trains in seconds
+    default  the shipped CPU model: 64x64 frames, 16x16x4 latents, a few million parameters
+    paper    256x256 frames, ~1.5B parameters (builds on the meta device; see bench/params.py)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+from navwm.constants import NUM_SEMANTIC_CLASSES
+from navwm.model.cdit import CDiTConfig
+from navwm.model.mamba import MambaConfig
+from navwm.model.vae import VAEConfig
+
+CONFIG_TYPE = "navwm"
+CONFIG_VERSION = 1
+
+PROPOSAL_HEADS = ("anchor",)
+
+
+@dataclass
+class FrameConfig:
+    """Observation geometry the model was trained for (used to build the camera ray field)."""
+
+    image_size: int = 64
+    hfov_deg: float = 90.0
+    camera_height: float = 0.5  # metres
+    context: int = 4  # M past frames
+    horizon: int = 4  # N future frames
+    spacing: float = 0.25  # default metric_waypoint_spacing, metres per waypoint unit
+
+    def __post_init__(self):
+        if self.image_size <= 0 or self.image_size % 8:
+            raise ValueError(f"image_size must be a positive multiple of 8, got {self.image_size}")
+        if not 0 < self.hfov_deg < 180:
+            raise ValueError(f"hfov_deg must lie in (0, 180), got {self.hfov_deg}")
+        if self.context < 1 or self.horizon < 1:
+            raise ValueError(f"context and horizon must be >= 1, got {self.context}, {self.horizon}")
+        if self.spacing <= 0:
+            raise ValueError(f"spacing must be positive, got {self.spacing}")
+
+
+@dataclass
+class BackboneConfig:
+    """Latent world tokens + frame tokens -> bidirectional Mamba -> attentional pooling (paper 3.2)."""
+
+    d_model: int = 256
+    n_layers: int = 4
+    patch_size: int = 4  # on the VAE latent grid: 16x16 latents / 4 -> 16 tokens per frame
+    num_world_tokens: int = 16
+    num_pool_tokens: int = 16  # H in the paper
+    pool_heads: int = 4
+    mamba: MambaConfig = field(default_factory=lambda: MambaConfig(d_model=256))
+
+    def __post_init__(self):
+        if isinstance(self.mamba, dict):
+            self.mamba = MambaConfig(**self.mamba)
+        if self.mamba.d_model != self.d_model:
+            raise ValueError(f"backbone d_model {self.d_model} != mamba d_model {self.mamba.d_model}")
+        for name in ("n_layers", "patch_size", "num_world_tokens", "num_pool_tokens", "pool_heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"backbone {name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class ReasoningConfig:
+    """Latent world reasoning (paper 3.3): depth (eq. 1) + semantics for frames t+1..t+N."""
+
+    enabled: bool = True
+    channels: int = 64
+    num_upsamples: int = 3  # 4x4 world-token grid -> 32x32 maps
+    semantic_mode: str = "classes"  # "classes" (exact benchmark labels, CE) | "features" (SAM-like, MSE)
+    semantic_channels: int = NUM_SEMANTIC_CLASSES
+    si_lambda: float = 0.5
+    lambda_depth: float = 1.0
+    lambda_sem: float = 1.0
+
+    def __post_init__(self):
+        if self.semantic_mode not in ("classes", "features"):
+            raise ValueError(f"semantic_mode must be 'classes' or 'features', got {self.semantic_mode!r}")
+        if not 0.0 <= self.si_lambda <= 1.0:
+            raise ValueError(f"si_lambda must lie in [0, 1], got {self.si_lambda}")
+
+
+@dataclass
+class TrajectoryConfig:
+    """Multimodal trajectory proposal (paper 3.4)."""
+
+    enabled: bool = True
+    head: str = "anchor"
+    num_anchors: int = 8  # K
+    hidden: int = 256
+    lambda_traj: float = 1.0
+    huber_delta: float = 1.0
+
+    def __post_init__(self):
+        if self.head not in PROPOSAL_HEADS:
+            raise ValueError(f"trajectory head must be one of {PROPOSAL_HEADS}, got {self.head!r}")
+        if self.num_anchors < 1:
+            raise ValueError(f"num_anchors must be >= 1, got {self.num_anchors}")
+
+
+@dataclass
+class WorldModelConfig:
+    """CDiT world model trained by rectified flow matching (paper 3.5, eq. 7)."""
+
+    enabled: bool = True
+    cdit: CDiTConfig = field(default_factory=CDiTConfig)
+    sample_steps: int = 8  # Euler steps at inference
+
+    def __post_init__(self):
+        if isinstance(self.cdit, dict):
+            self.cdit = CDiTConfig(**self.cdit)
+        if self.sample_steps < 1:
+            raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+
+
+@dataclass
+class NavWMConfig:
+    frames: FrameConfig = field(default_factory=FrameConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    reasoning: ReasoningConfig = field(default_factory=ReasoningConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    name: str = "default"
+
+    def __post_init__(self):
+        for f, cls in (("frames", FrameConfig), ("vae", VAEConfig), ("backbone", BackboneConfig), ("reasoning", ReasoningConfig), ("trajectory", TrajectoryConfig), ("world_model", WorldModelConfig)):
+            v = getattr(self, f)
+            if isinstance(v, dict):
+                setattr(self, f, cls(**v))
+        down = self.vae.downsample_factor
+        lat = self.frames.image_size // down
+        if lat % self.backbone.patch_size:
+            raise ValueError(f"latent size {lat} is not divisible by backbone patch_size {self.backbone.patch_size}")
+        cd = self.world_model.cdit
+        if cd.latent_size != lat or cd.latent_channels != self.vae.latent_channels:
+            raise ValueError(
+                f"CDiT expects {cd.latent_channels}x{cd.latent_size}^2 latents but the VAE makes "
+                f"{self.vae.latent_channels}x{lat}^2 at image_size {self.frames.image_size}"
+            )
+        if cd.context_dim != self.backbone.d_model:
+            raise ValueError(f"CDiT context_dim {cd.context_dim} must equal backbone d_model {self.backbone.d_model}")
+        if not (self.trajectory.enabled or self.world_model.enabled or self.reasoning.enabled):
+            raise ValueError("at least one of reasoning / trajectory / world_model must be enabled")
+
+    @property
+    def latent_size(self) -> int:
+        return self.frames.image_size // self.vae.downsample_factor
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": CONFIG_TYPE, "version": CONFIG_VERSION, **dataclasses.asdict(self)}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "NavWMConfig":
+        d = dict(d)
+        if d.pop("type", None) != CONFIG_TYPE:
+            raise ValueError(f"{source}: not a NavWM config (type tag must be {CONFIG_TYPE!r})")
+        version = d.pop("version", None)
+        if version != CONFIG_VERSION:
+            raise ValueError(f"{source}: config version {version} is not supported (expected {CONFIG_VERSION})")
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise ValueError(f"{source}: {e}") from e
+
+
+def preset(name: str, **overrides: Any) -> NavWMConfig:
+    """Named model sizes. `overrides` replace top-level sub-configs (e.g. reasoning=ReasoningConfig(enabled=False))."""
+    if name == "tiny":
+        cfg = NavWMConfig(
+            name="tiny",
+            frames=FrameConfig(image_size=32, context=2, horizon=2),
+            vae=VAEConfig(base_channels=8, channel_mults=(1, 2), latent_channels=4),
+            backbone=BackboneConfig(d_model=32, n_layers=1, patch_size=4, num_world_tokens=4, num_pool_tokens=4, pool_heads=2, mamba=MambaConfig(d_model=32, d_state=8, headdim=16, chunk_size=16)),
+            reasoning=ReasoningConfig(channels=16, num_upsamples=2),
+            trajectory=TrajectoryConfig(num_anchors=4, hidden=32),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32), sample_steps=2),
+        )
+    elif name == "default":
+        cfg = NavWMConfig(name="default")
+    elif name == "paper":
+        cfg = NavWMConfig(
+            name="paper",
+            frames=FrameConfig(image_size=256),
+            vae=VAEConfig(base_channels=128, channel_mults=(1, 2, 4), latent_channels=4),
+            backbone=BackboneConfig(d_model=1024, n_layers=24, patch_size=2, num_world_tokens=64, num_pool_tokens=64, pool_heads=16, mamba=MambaConfig(d_model=1024, d_state=64, headdim=64)),
+            reasoning=ReasoningConfig(channels=256, num_upsamples=4),
+            trajectory=TrajectoryConfig(hidden=1024),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, context_dim=1024, ray_grid=16, time_freq_dim=256)),
+        )
+    else:
+        raise ValueError(f"unknown preset {name!r}; choose from tiny, default, paper")
+    if overrides:
+        cfg = dataclasses.replace(cfg, **overrides)
+    return cfg

@@ -1,0 +1,119 @@
+"""NavWM training objectives (paper sections 3.3-3.6).
+
+    scale_invariant_log_loss   eq. 1, per frame over valid pixels, lambda = 0.5 by default
+    semantic_loss              MSE on feature maps (paper) or cross-entropy on exact class ids
+                               (benchmark scenes, which carry exact labels)
+    anchor_loss / trajectory   eqs. 3-6: matched-anchor CE + Huber offsets, Huber on the matched
+                               candidate's waypoints
+    UncertaintyWeighting       eq. 8, Kendall et al.: sum_k 0.5 exp(-s_k) L_k + 0.5 s_k
+
+Dimension letters: B batch, N horizon frames, K anchors, C classes, h, w map size.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from navwm.constants import IGNORE_CLASS
+
+
+def scale_invariant_log_loss(
+    pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None, lam: float = 0.5
+) -> torch.Tensor:
+    """Scale-invariant log-depth loss (Eigen et al., paper eq. 1), averaged over frames.
+
+    For each frame with P valid pixels and g_p = log pred_p - log target_p:
+        L_si = (1/P) sum g_p^2 - (lam/P^2) (sum g_p)^2
+    pred, target: (..., h, w) positive metres (target <= 0 is treated as invalid);
+    valid: optional (..., h, w) bool. Frames with no valid pixel contribute nothing; the result is
+    the mean over frames that have at least one (0 when none has). With lam = 1 the loss is exactly
+    invariant to a global scale of `pred`.
+    """
+    if pred.shape != target.shape:
+        raise ValueError(f"depth pred {tuple(pred.shape)} and target {tuple(target.shape)} differ")
+    mask = target > 0
+    if valid is not None:
+        mask = mask & valid
+    mask = mask.flatten(-2)  # (F..., P)
+    g = torch.where(mask, torch.log(pred.clamp_min(1e-6)).flatten(-2) - torch.log(target.clamp_min(1e-6)).flatten(-2), 0.0)
+    count = mask.sum(-1).to(pred.dtype)  # (F...,)
+    has = count > 0
+    p = count.clamp_min(1.0)
+    per_frame = (g**2).sum(-1) / p - lam * g.sum(-1) ** 2 / p**2  # (F...,)
+    if not bool(has.any()):
+        return pred.sum() * 0.0
+    return per_frame[has].mean()
+
+
+def semantic_loss(pred: torch.Tensor, target: torch.Tensor, mode: str) -> torch.Tensor:
+    """Semantic world-reasoning loss.
+
+    mode "classes": pred (B, N, C, h, w) logits, target (B, N, h, w) int64 ids, IGNORE_CLASS skipped
+    (cross-entropy, mean over labelled pixels). mode "features": pred and target (B, N, C, h, w)
+    feature maps, MSE (the paper's SAM-feature distillation); target frames that are all-NaN are skipped.
+    """
+    if mode == "classes":
+        b, n, c, h, w = pred.shape
+        tgt = target.reshape(b * n, h, w)
+        if not bool((tgt != IGNORE_CLASS).any()):
+            return pred.sum() * 0.0
+        return F.cross_entropy(pred.reshape(b * n, c, h, w), tgt, ignore_index=IGNORE_CLASS)
+    if mode == "features":
+        ok = torch.isfinite(target)
+        if not bool(ok.any()):
+            return pred.sum() * 0.0
+        return ((pred - torch.nan_to_num(target)) ** 2)[ok].mean()
+    raise ValueError(f"semantic loss mode must be 'classes' or 'features', got {mode!r}")
+
+
+def match_anchors(anchors: torch.Tensor, target_xy: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest anchor to each ground-truth target. anchors (K, 2), target (B, 2) -> (B,)."""
+    return torch.cdist(target_xy, anchors).argmin(dim=-1)
+
+
+def anchor_loss(
+    intent_logits: torch.Tensor, offsets: torch.Tensor, anchors: torch.Tensor, target_xy: torch.Tensor, delta: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eqs. 3-4: L_anchor = -log pi_{k*} + Huber(dx_{k*}, dx_gt) + Huber(dy_{k*}, dy_gt).
+
+    intent_logits (B, K), offsets (B, K, 2), anchors (K, 2), target_xy (B, 2) in spacing units.
+    Returns (loss scalar, k* (B,)).
+    """
+    k_star = match_anchors(anchors, target_xy)  # (B,)
+    ce = F.cross_entropy(intent_logits, k_star)
+    gt_offset = target_xy - anchors[k_star]  # (B, 2)
+    pred_offset = offsets[torch.arange(len(k_star)), k_star]  # (B, 2)
+    huber = F.huber_loss(pred_offset, gt_offset, delta=delta, reduction="none").sum(-1).mean()
+    return ce + huber, k_star
+
+
+def trajectory_loss(
+    pred_traj: torch.Tensor, gt_traj: torch.Tensor, k_star: torch.Tensor, delta: float = 1.0
+) -> torch.Tensor:
+    """Eq. 5: Huber loss on the matched candidate only. pred (B, K, N, D), gt (B, N, D), k* (B,)."""
+    matched = pred_traj[torch.arange(len(k_star)), k_star]  # (B, N, D)
+    return F.huber_loss(matched, gt_traj, delta=delta)
+
+
+class UncertaintyWeighting(nn.Module):
+    """Eq. 8 (Kendall et al. 2018): L = sum_k 0.5 * exp(-s_k) * L_k + 0.5 * s_k, s_k learned log-variances."""
+
+    def __init__(self, tasks: tuple[str, ...]):
+        super().__init__()
+        if len(set(tasks)) != len(tasks) or not tasks:
+            raise ValueError(f"uncertainty weighting needs distinct task names, got {tasks}")
+        self.tasks = tuple(tasks)
+        self.log_vars = nn.Parameter(torch.zeros(len(tasks)))
+
+    def forward(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+        total = self.log_vars.sum() * 0.0
+        for i, name in enumerate(self.tasks):
+            if name in losses:
+                s = self.log_vars[i]
+                total = total + 0.5 * torch.exp(-s) * losses[name] + 0.5 * s
+        return total
+
+    def as_dict(self) -> dict[str, float]:
+        return {f"log_var/{t}": float(v) for t, v in zip(self.tasks, self.log_vars.detach())}

@@ -1,0 +1,322 @@
+"""The NavWM network (paper section 3) and its checkpoint format.
+
+    encode     VAE latents of context, current and goal frames -> patch tokens, prepended with the
+               learnable latent world tokens; goal tokens replaced by a learned "goal masked" token
+               when there is no goal; bidirectional Mamba (3.2); attentional pooling to H (3.2).
+    reason     world tokens -> depth / semantics of frames t+1..t+N (3.3, eq. 1-2)
+    propose    H -> K anchor-based candidate trajectories with intent probabilities (3.4, eq. 3-6)
+    velocity   CDiT flow-matching velocity for a target frame given its relative pose (ray field),
+               the flow time and the context [H ; encoded current-frame tokens] (3.5, eq. 7)
+    imagine    Euler-integrate the flow for every (candidate, future step) in one batch
+    loss       stage 1 (joint, teacher forcing, uncertainty-weighted eq. 8) and stage 2 (CDiT only,
+               conditioned on predicted trajectories)
+
+The bare network maps tensors to tensors in VAE-latent space; `navwm.inference.Predictor` wraps it
+for images. Letters: B batch, M context frames, N horizon, K candidates, C latent channels,
+h = w latent size, T tokens per frame, W world tokens, Q pooled tokens, D width.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from safetensors.torch import load_file, save_file
+
+from navwm.model.cdit import CDiT
+from navwm.model.config import NavWMConfig
+from navwm.model.flow import euler_sample
+from navwm.model.heads import AnchorTrajectoryHead, WorldReasoningHead
+from navwm.model.losses import UncertaintyWeighting, anchor_loss, scale_invariant_log_loss, semantic_loss, trajectory_loss
+from navwm.model.mamba import BiMambaEncoder
+from navwm.model.pooling import AttentionalPooling
+from navwm.model.rays import PinholeIntrinsics, plucker_ray_field
+from navwm.model.vae import KLAutoencoder
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+ANCHORS_NAME = "anchors.json"
+STATS_NAME = "normalization.json"
+
+TASKS = ("visual", "action", "reason")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint folder is missing, malformed or does not match the model config."""
+
+
+@dataclass
+class Encoded:
+    """What `encode` returns and every head reuses (teleoperation reuses it across frames)."""
+
+    world: torch.Tensor  # (B, W, D) encoded latent world tokens
+    pooled: torch.Tensor  # (B, Q, D) H, attentional pooling of all encoded tokens
+    context: torch.Tensor  # (B, Q + T, D) CDiT cross-attention memory: [H ; current-frame tokens]
+    obs_latent: torch.Tensor  # (B, C, h, w) current frame latent
+
+    def select(self, idx: torch.Tensor) -> "Encoded":
+        """Rows `idx` (B',) of every field, e.g. to repeat an observation per candidate."""
+        return Encoded(self.world[idx], self.pooled[idx], self.context[idx], self.obs_latent[idx])
+
+
+class FrameTokenizer(nn.Module):
+    """Latents (B, F, C, h, w) -> tokens (B, F, T, D) with spatial and frame-slot embeddings."""
+
+    def __init__(self, latent_channels: int, latent_size: int, patch: int, d_model: int, num_slots: int):
+        super().__init__()
+        self.proj = nn.Conv2d(latent_channels, d_model, patch, stride=patch)
+        self.tokens_per_frame = (latent_size // patch) ** 2
+        self.pos = nn.Parameter(torch.randn(self.tokens_per_frame, d_model) * 0.02)
+        self.slot = nn.Parameter(torch.randn(num_slots, d_model) * 0.02)
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        b, f = latents.shape[:2]
+        x = self.proj(latents.flatten(0, 1))  # (B*F, D, h/p, w/p)
+        x = x.flatten(2).transpose(1, 2).unflatten(0, (b, f))  # (B, F, T, D)
+        return x + self.pos + self.slot[:f, None]
+
+
+class NavWM(nn.Module):
+    def __init__(self, config: NavWMConfig):
+        super().__init__()
+        self.config = config
+        fc, bc = config.frames, config.backbone
+        c, h = config.vae.latent_channels, config.latent_size
+        self.vae = KLAutoencoder(config.vae)
+        self.vae.requires_grad_(False)  # trained separately (navwm-train-vae); frozen here as in the paper
+        self.tokenizer = FrameTokenizer(c, h, bc.patch_size, bc.d_model, fc.context + 2)
+        self.world_tokens = nn.Parameter(torch.randn(bc.num_world_tokens, bc.d_model) * 0.02)
+        self.goal_mask_token = nn.Parameter(torch.randn(bc.d_model) * 0.02)
+        self.backbone = BiMambaEncoder(bc.mamba, bc.n_layers)
+        self.pool = AttentionalPooling(bc.d_model, bc.num_pool_tokens, bc.pool_heads)
+        rc, tc = config.reasoning, config.trajectory
+        self.reasoning = (
+            WorldReasoningHead(bc.d_model, bc.num_world_tokens, fc.horizon, rc.semantic_channels, rc.channels, rc.num_upsamples)
+            if rc.enabled
+            else None
+        )
+        self.trajectory = (
+            AnchorTrajectoryHead(bc.d_model, bc.num_pool_tokens, tc.num_anchors, fc.horizon, tc.hidden, anchor_scale=float(fc.horizon))
+            if tc.enabled
+            else None
+        )
+        self.world_model = CDiT(config.world_model.cdit) if config.world_model.enabled else None
+        self.uncertainty = UncertaintyWeighting(TASKS)
+        f = fc.image_size / (2.0 * math.tan(math.radians(fc.hfov_deg) / 2.0))
+        self.intrinsics = PinholeIntrinsics(width=fc.image_size, height=fc.image_size, fx=f, fy=f, cx=fc.image_size / 2, cy=fc.image_size / 2)
+
+    # ------------------------------------------------------------------ encoding
+    def encode(self, context: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor | None, goal_mask: torch.Tensor | None = None) -> Encoded:
+        """context (B, M, C, h, w), obs (B, C, h, w), goal (B, C, h, w) or None, goal_mask (B,) bool (True = no goal)."""
+        b = obs.shape[0]
+        if goal is None:
+            goal = torch.zeros_like(obs)
+            goal_mask = torch.ones(b, dtype=torch.bool, device=obs.device)
+        elif goal_mask is None:
+            goal_mask = torch.zeros(b, dtype=torch.bool, device=obs.device)
+        frames = torch.cat([context, obs[:, None], goal[:, None]], 1)  # (B, M+2, C, h, w)
+        tok = self.tokenizer(frames)  # (B, M+2, T, D)
+        masked_goal = self.goal_mask_token + self.tokenizer.pos + self.tokenizer.slot[-1]  # (T, D)
+        goal_tok = torch.where(goal_mask[:, None, None], masked_goal, tok[:, -1])  # (B, T, D)
+        tok = torch.cat([tok[:, :-1], goal_tok[:, None]], 1)  # (B, M+2, T, D)
+        w = self.world_tokens.shape[0]
+        seq = torch.cat([self.world_tokens.expand(b, -1, -1), tok.flatten(1, 2)], 1)  # (B, W + (M+2)T, D)
+        out = self.backbone(seq)  # (B, L, D)
+        pooled = self.pool(out)  # (B, Q, D)
+        t = self.tokenizer.tokens_per_frame
+        m = self.config.frames.context
+        current = out[:, w + m * t : w + (m + 1) * t]  # (B, T, D)
+        return Encoded(world=out[:, :w], pooled=pooled, context=torch.cat([pooled, current], 1), obs_latent=obs)
+
+    # ------------------------------------------------------------------ heads
+    def reason(self, enc: Encoded, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """poses (B, N, 3) spacing units -> depth (B, N, r, r) metres, semantics (B, N, S, r, r)."""
+        if self.reasoning is None:
+            raise RuntimeError("this NavWM was built without world reasoning (reasoning.enabled = false)")
+        return self.reasoning(enc.world, poses)
+
+    def propose(self, enc: Encoded) -> dict[str, torch.Tensor]:
+        """-> intent_logits (B, K), probs (B, K), targets (B, K, 2), waypoints (B, K, N, 3) spacing units."""
+        if self.trajectory is None:
+            raise RuntimeError("this NavWM was built without action prediction (trajectory.enabled = false)")
+        out = self.trajectory(enc.pooled)
+        out["probs"] = out["intent_logits"].softmax(-1)
+        return out
+
+    def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """z (B, C, h, w) at flow time tau (B,), target pose (B, 3) metres/rad in the current frame -> (B, C, h, w)."""
+        if self.world_model is None:
+            raise RuntimeError("this NavWM was built without a world model (world_model.enabled = false)")
+        g = self.config.world_model.cdit.ray_grid
+        rays = plucker_ray_field(rel_pose_m, self.intrinsics, (g, g), camera_height=self.config.frames.camera_height)  # (B, 6, g, g)
+        return self.world_model(z, tau, rays, context)
+
+    @torch.no_grad()
+    def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Imagine the latents of every candidate's future frames in one batch.
+
+        waypoints (B, K, N, 3) spacing units in the current frame; spacing (B,) or float metres.
+        Returns (B, K, N, C, h, w) scaled VAE latents.
+        """
+        b, k, n, _ = waypoints.shape
+        steps = steps or self.config.world_model.sample_steps
+        sp = torch.as_tensor(spacing, dtype=waypoints.dtype, device=waypoints.device).reshape(-1).expand(b)
+        rel = waypoints * torch.stack([sp, sp, torch.ones_like(sp)], -1)[:, None, None]  # (B, K, N, 3) metres
+        idx = torch.arange(b, device=waypoints.device).repeat_interleave(k * n)  # (B*K*N,)
+        ctx = enc.context[idx]  # (B*K*N, S, D)
+        c, h = self.config.vae.latent_channels, self.config.latent_size
+        z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
+        rel = rel.reshape(b * k * n, 3)
+        z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx), z0, steps)
+        return z1.view(b, k, n, c, h, h)
+
+    # ------------------------------------------------------------------ training
+    def forward(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+        """The training loss (so DistributedDataParallel can wrap the model)."""
+        return self.loss(batch, stage)
+
+    def loss(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss for one batch of cached latents (see navwm.train.data for the keys).
+
+        Stage 1: all enabled tasks jointly, the CDiT teacher-forced with ground-truth poses.
+        Stage 2: the CDiT alone (the backbone and trajectory heads are frozen by the trainer),
+        conditioned on the waypoints of the predicted candidate closest to the ground truth, so
+        it learns to render from imperfect, model-made trajectories (exposure bias, paper 3.6).
+        """
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage}")
+        cfg = self.config
+        wp = batch["waypoints"]  # (B, N, 3)
+        b = wp.shape[0]
+        with torch.set_grad_enabled(stage == 1 and torch.is_grad_enabled()):
+            enc = self.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"])
+        losses: dict[str, torch.Tensor] = {}
+        logs: dict[str, float] = {}
+        prop = None
+        if self.trajectory is not None:
+            with torch.set_grad_enabled(stage == 1 and torch.is_grad_enabled()):
+                prop = self.propose(enc)
+            if stage == 1:
+                l_anchor, k_star = anchor_loss(prop["intent_logits"], prop["offsets"], self.trajectory.anchors, wp[:, -1, :2], cfg.trajectory.huber_delta)
+                l_traj = trajectory_loss(prop["raw"], AnchorTrajectoryHead.waypoint_regression_target(wp), k_star, cfg.trajectory.huber_delta)
+                losses["action"] = l_anchor + cfg.trajectory.lambda_traj * l_traj
+                logs.update(anchor=float(l_anchor.detach()), traj=float(l_traj.detach()))
+        if self.reasoning is not None and stage == 1:
+            depth, sem = self.reason(enc, wp)
+            l_reason = wp.new_zeros(())
+            hd, hs = batch["has_depth"], batch["has_semantic"]
+            if bool(hd.any()):
+                l_si = scale_invariant_log_loss(depth[hd], batch["future_depth"][hd], lam=cfg.reasoning.si_lambda)
+                l_reason = l_reason + cfg.reasoning.lambda_depth * l_si
+                logs["depth_si"] = float(l_si.detach())
+            if bool(hs.any()):
+                l_sem = semantic_loss(sem[hs], batch["future_semantic"][hs], cfg.reasoning.semantic_mode)
+                l_reason = l_reason + cfg.reasoning.lambda_sem * l_sem
+                logs["semantic"] = float(l_sem.detach())
+            if bool(hd.any()) or bool(hs.any()):
+                losses["reason"] = l_reason
+        if self.world_model is not None:
+            n_idx = batch["fm_frame"]  # (B,) which future frame each sample learns (one per sample)
+            ar = torch.arange(b, device=wp.device)
+            z1 = batch["future"][ar, n_idx]  # (B, C, h, w)
+            pose = wp[ar, n_idx]  # (B, 3) teacher forcing
+            if stage == 2 and prop is not None:
+                pred = prop["waypoints"].detach()  # (B, K, N, 3)
+                ade = (pred[..., :2] - wp[:, None, :, :2]).norm(dim=-1).mean(-1)  # (B, K)
+                pose = pred[ar, ade.argmin(-1), n_idx]  # (B, 3)
+            sp = batch["spacing"]
+            rel = pose * torch.stack([sp, sp, torch.ones_like(sp)], -1)  # (B, 3) metres
+            z0, tau = batch["fm_noise"], batch["fm_tau"]  # (B, C, h, w), (B,)
+            z_tau = tau[:, None, None, None] * z1 + (1 - tau[:, None, None, None]) * z0
+            ctx = enc.context if stage == 1 else enc.context.detach()
+            v = self.velocity(z_tau, tau, rel, ctx)
+            losses["visual"] = ((v - (z1 - z0)) ** 2).mean()
+        total = self.uncertainty(losses)
+        logs.update({k: float(v.detach()) for k, v in losses.items()})
+        logs.update(self.uncertainty.as_dict())
+        logs["total"] = float(total.detach())
+        return total, logs
+
+    # ------------------------------------------------------------------ checkpoints
+    def set_anchors(self, anchors: np.ndarray | torch.Tensor) -> None:
+        if self.trajectory is None:
+            return
+        a = torch.as_tensor(np.asarray(anchors), dtype=torch.float32)
+        if a.shape != self.trajectory.anchors.shape:
+            raise ValueError(f"anchor codebook must be {tuple(self.trajectory.anchors.shape)}, got {tuple(a.shape)}")
+        self.trajectory.anchors.copy_(a)
+
+    def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
+        """Write `path/` = config.json, model.safetensors, anchors.json, normalization.json (atomically)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        try:
+            (tmp / CONFIG_NAME).write_text(self.config.to_json())
+            state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": "navwm"})
+            anchors = self.trajectory.anchors.tolist() if self.trajectory is not None else None
+            (tmp / ANCHORS_NAME).write_text(json.dumps({"anchors_spacing_units": anchors}, indent=1))
+            stats = {"latent_scaling_factor": self.config.vae.scaling_factor, "metric_waypoint_spacing": self.config.frames.spacing, **(extra or {})}
+            (tmp / STATS_NAME).write_text(json.dumps(stats, indent=1, sort_keys=True))
+            if path.exists():
+                old = path.with_name(f".{path.name}.old-{os.getpid()}")
+                os.replace(path, old)
+                os.replace(tmp, path)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "NavWM":
+        """Rebuild from `config.json` and load `model.safetensors` strictly (nothing is unpickled)."""
+        path = Path(path)
+        if not path.is_dir():
+            raise CheckpointError(f"checkpoint folder {path} does not exist")
+        cfg_file, w_file = path / CONFIG_NAME, path / WEIGHTS_NAME
+        for f in (cfg_file, w_file):
+            if not f.is_file():
+                raise CheckpointError(f"checkpoint {path} lacks {f.name}")
+        try:
+            cfg = NavWMConfig.from_dict(json.loads(cfg_file.read_text()), source=str(cfg_file))
+        except (ValueError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{cfg_file}: {e}") from e
+        model = cls(cfg)
+        try:
+            state = load_file(str(w_file), device=map_location)
+        except Exception as e:  # safetensors raises its own error types for corrupt files
+            raise CheckpointError(f"{w_file}: cannot read weights ({e})") from e
+        own = model.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+        if missing or unexpected or wrong:
+            parts = []
+            if missing:
+                parts.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+            if unexpected:
+                parts.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+            if wrong:
+                parts.append("wrong shapes " + ", ".join(f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in wrong[:5]))
+            raise CheckpointError(f"{w_file} does not match {cfg_file}: " + "; ".join(parts))
+        model.load_state_dict(state, strict=True)
+        return model.eval()
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    """Parameter counts per top-level part (and total)."""
+    out = {name: sum(p.numel() for p in child.parameters()) for name, child in model.named_children()}
+    out["total"] = sum(p.numel() for p in model.parameters())
+    return out

@@ -1,0 +1,112 @@
+"""Console entry points of the training pipeline.
+
+    navwm-train-vae      train the KL autoencoder on the train-split frames of a GNM root
+    navwm-cache-latents  encode every frame of a GNM root once (latents + reasoning targets)
+    navwm-train          NavWM stage 1 or 2; `torchrun --nproc_per_node R -m navwm.train.cli ...`
+                         (or `torchrun ... $(which navwm-train)`) runs the same code on R ranks
+
+Every command resumes from its run folder after a kill and prints progress with tqdm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from navwm.model.config import preset
+from navwm.model.heads import build_anchor_codebook
+from navwm.model.navwm import NavWM
+from navwm.train.data import SyntheticLatentSource
+from navwm.train.trainer import TrainConfig, Trainer
+
+
+def _threads(n: int) -> None:
+    if n > 0:
+        torch.set_num_threads(n)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--steps", type=int, required=True, help="total optimisation steps of this run")
+    p.add_argument("--batch", type=int, default=32, help="global batch size (split over torchrun ranks)")
+    p.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of the warm-up + cosine schedule")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--stop-after", type=int, default=None, help="checkpoint and stop once this many steps are done (resume later)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch default)")
+
+
+def build_source(data: str, cfg, split: str, cache: str | None, seed: int):
+    """`synthetic:N` (tests, benchmarks) or a GNM root with its latent cache."""
+    if data.startswith("synthetic:"):
+        return SyntheticLatentSource(cfg, int(data.split(":", 1)[1]), seed=seed)
+    from navwm.train.latents import LatentNavDataset  # imports the data stack only when needed
+
+    if cache is None:
+        raise SystemExit("navwm-train: --cache is required with a GNM --data root (see navwm-cache-latents)")
+    return LatentNavDataset(data, cache, split=split, config=cfg, seed=seed)
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="navwm-train", description="Train NavWM (stage 1: joint; stage 2: CDiT on predicted trajectories).")
+    p.add_argument("--preset", default="default", choices=("tiny", "default"))
+    p.add_argument("--out", required=True, help="run folder; stage k lives in <out>/stage<k>")
+    p.add_argument("--stage", type=int, default=1, choices=(1, 2))
+    p.add_argument("--data", required=True, help="GNM root (e.g. data/benchmark) or synthetic:N")
+    p.add_argument("--cache", default=None, help="latent cache folder made by navwm-cache-latents")
+    p.add_argument("--vae", default=None, help="VAE checkpoint folder (stage 1; its config and weights go into the model)")
+    p.add_argument("--init", default=None, help="stage 2: NavWM checkpoint to start from (default <out>/stage1/final)")
+    p.add_argument("--num-anchors", type=int, default=None)
+    p.add_argument("--no-reasoning", action="store_true", help="ablation: without latent world reasoning")
+    p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
+    p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
+    _add_common(p)
+    a = p.parse_args(argv)
+    _threads(a.threads)
+    run = Path(a.out) / f"stage{a.stage}"
+    if a.stage == 2:
+        init = Path(a.init) if a.init else Path(a.out) / "stage1" / "final"
+        model = NavWM.from_pretrained(init)
+        model.train()
+    else:
+        over = {}
+        cfg0 = preset(a.preset)
+        if a.no_reasoning:
+            over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=False)
+        if a.no_trajectory or a.num_anchors:
+            over["trajectory"] = dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, num_anchors=a.num_anchors or cfg0.trajectory.num_anchors)
+        if a.no_world_model:
+            over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
+        vae = None
+        if a.vae:
+            from navwm.train.vae import load_vae
+
+            vae = load_vae(a.vae)
+            over["vae"] = vae.config
+        cfg = preset(a.preset, **over)
+        torch.manual_seed(a.seed)  # identical initial weights on every rank
+        model = NavWM(cfg)
+        if vae is not None:
+            model.vae.load_state_dict(vae.state_dict(), strict=True)
+    source = build_source(a.data, model.config, "train", a.cache, a.seed)
+    if a.stage == 1 and model.trajectory is not None and not (run / "last").exists():
+        model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
+    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after)
+    out = Trainer(model, source, tc).fit()
+    if out is not None and int(os.environ.get("RANK", "0")) == 0:
+        print(f"navwm-train: exported {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return train_main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

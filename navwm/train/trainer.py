@@ -1,0 +1,285 @@
+"""The NavWM training loop: one process on a CPU, or many through `torchrun` (DDP), no code change.
+
+    stage 1   all heads jointly, CDiT teacher-forced, goal masking (in the data), eq. 8 weighting
+    stage 2   backbone and trajectory/reasoning heads frozen; CDiT fine-tuned on predicted trajectories
+
+AdamW with the paper's warm-up + cosine schedule (navwm.train.schedule), gradient clipping, EMA
+weights, a tqdm bar and a metrics CSV on rank 0, and resumable checkpoints: `run_dir/last/` holds
+the weights, the EMA, the optimizer state, the step and the RNG state, written to a temporary
+folder and renamed. The final EMA model is exported as a NavWM checkpoint folder (`run_dir/final`).
+
+Data order and all per-sample randomness (goal choice and masking, flow-matching noise, time and
+target frame) are functions of (seed, step, sample index) and never of the rank, so a run on R
+ranks with local batch b takes exactly the optimisation steps of one process with batch R*b.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+from torch import nn
+from tqdm import tqdm
+
+from navwm.model.navwm import NavWM
+from navwm.train.schedule import paper_lr
+
+METRIC_COLUMNS = (
+    "step", "lr", "total", "visual", "action", "reason", "anchor", "traj", "depth_si", "semantic",
+    "log_var/visual", "log_var/action", "log_var/reason", "grad_norm", "samples_per_s",
+)
+
+
+class BatchSource(Protocol):
+    """What the trainer needs from a dataset (navwm.train.data.LatentNavDataset implements it)."""
+
+    def __len__(self) -> int: ...
+
+    def batch(self, indices: np.ndarray, epoch: int) -> dict[str, torch.Tensor]: ...
+
+
+@dataclass
+class TrainConfig:
+    run_dir: str
+    stage: int = 1
+    steps: int = 1000  # total optimisation steps of this stage
+    batch_size: int = 32  # GLOBAL batch, split evenly over ranks
+    lr: float = 5e-4  # peak
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    log_every: int = 10
+    ckpt_every: int = 200
+    seed: int = 0
+    stop_after: int | None = None  # stop (with a checkpoint) once this many steps are done in total
+
+    def __post_init__(self):
+        if self.stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {self.stage}")
+        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+
+
+# --------------------------------------------------------------------------- distributed helpers
+def init_distributed() -> tuple[int, int, torch.device]:
+    """(rank, world_size, device) from torchrun's environment; gloo on CPU, nccl on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
+    else:
+        device = torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return rank, world, device
+
+
+def global_batch_indices(n: int, step: int, batch_size: int, seed: int) -> tuple[np.ndarray, int]:
+    """Sample indices (batch_size,) of global step `step` and its epoch: a fresh permutation per epoch."""
+    per_epoch = max(1, n // batch_size)
+    epoch, offset = divmod(step, per_epoch)
+    perm = np.random.default_rng((seed, epoch)).permutation(n)
+    if n >= batch_size:
+        return perm[offset * batch_size : (offset + 1) * batch_size], epoch
+    return np.resize(perm, batch_size), epoch  # tiny datasets (tests): wrap around
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+# --------------------------------------------------------------------------- checkpoint I/O
+def _atomic_dir(final: Path, write) -> None:
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    try:
+        write(tmp)
+        if final.exists():
+            old = final.with_name(f".{final.name}.old-{os.getpid()}")
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _state(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().cpu().clone() for k, v in model.state_dict().items()}
+
+
+class Trainer:
+    def __init__(self, model: NavWM, source: BatchSource, config: TrainConfig):
+        self.cfg = config
+        self.rank, self.world, self.device = init_distributed()
+        if config.batch_size % self.world:
+            raise ValueError(f"global batch {config.batch_size} is not divisible by {self.world} ranks")
+        self.model = model.to(self.device)
+        self.source = source
+        self.run_dir = Path(config.run_dir)
+        if config.stage == 2:
+            # Paper 3.6: freeze the SSM backbone and the proposal heads; only the CDiT (and its
+            # uncertainty weight) learns, conditioned on predicted trajectories.
+            if model.world_model is None:
+                raise ValueError("stage 2 fine-tunes the world model, but this config has none")
+            for name, p in model.named_parameters():
+                p.requires_grad_(name.startswith("world_model.") or name.startswith("uncertainty."))
+        params = [p for p in model.parameters() if p.requires_grad]
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        self.opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=config.lr, betas=(0.9, 0.99)
+        )
+        self.ddp = (
+            nn.parallel.DistributedDataParallel(model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            if self.world > 1
+            else model
+        )
+        self.ema = _state(model)
+        # Only trained parameters are averaged: a frozen weight must stay bit-identical.
+        self._ema_keys = [n for n, p in model.named_parameters() if p.requires_grad]
+        self.step = 0
+        self.last_logs: dict[str, float] = {}
+        self._resume()
+
+    # ------------------------------------------------------------------ state
+    def _resume(self) -> None:
+        last = self.run_dir / "last"
+        if not (last / "state.pt").is_file():
+            return
+        self.model.load_state_dict(load_file(str(last / "model.safetensors")), strict=True)
+        self.ema = load_file(str(last / "ema.safetensors"))
+        state = torch.load(last / "state.pt", weights_only=True)  # tensors / numbers only
+        self.opt.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+        self._truncate_metrics(self.step)
+
+    def save_last(self) -> None:
+        if self.rank != 0:
+            return
+
+        def write(tmp: Path) -> None:
+            save_file(_state(self.model), str(tmp / "model.safetensors"))
+            save_file({k: v.contiguous() for k, v in self.ema.items()}, str(tmp / "ema.safetensors"))
+            torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
+            (tmp / "config.json").write_text(self.model.config.to_json())
+
+        _atomic_dir(self.run_dir / "last", write)
+
+    def export(self, name: str = "final") -> Path:
+        """The EMA weights as a NavWM checkpoint folder `run_dir/<name>` (rank 0 only)."""
+        out = self.run_dir / name
+        if self.rank != 0:
+            return out
+        live = _state(self.model)
+        self.model.load_state_dict(self.ema, strict=True)
+        try:
+            extra = {"train": asdict(self.cfg), "step": self.step, "git_commit": git_commit(), "final_losses": self.last_logs}
+            self.model.save_pretrained(out, extra=extra)
+        finally:
+            self.model.load_state_dict(live, strict=True)
+        return out
+
+    # ------------------------------------------------------------------ metrics
+    def _metrics_path(self) -> Path:
+        return self.run_dir / f"metrics_stage{self.cfg.stage}.csv"
+
+    def _truncate_metrics(self, step: int) -> None:
+        """A killed run may have logged steps after its last checkpoint; drop them on resume."""
+        p = self._metrics_path()
+        if self.rank != 0 or not p.is_file():
+            return
+        with p.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+        self._write_metrics(rows, mode="w")
+
+    def _write_metrics(self, rows: list[dict], mode: str = "a") -> None:
+        p = self._metrics_path()
+        new = mode == "w" or not p.is_file()
+        with p.open(mode, newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerows(rows)
+
+    # ------------------------------------------------------------------ loop
+    def train_step(self) -> dict[str, float]:
+        cfg = self.cfg
+        lr = paper_lr(self.step, cfg.steps, cfg.lr)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        idx, epoch = global_batch_indices(len(self.source), self.step, cfg.batch_size, cfg.seed)
+        local = cfg.batch_size // self.world
+        idx = idx[self.rank * local : (self.rank + 1) * local]
+        batch = {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in self.source.batch(idx, epoch).items()}
+        self.model.train()
+        loss, logs = self.ddp(batch, stage=cfg.stage)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        self.opt.step()
+        with torch.no_grad():
+            live = self.model.state_dict()
+            for k in self._ema_keys:
+                self.ema[k].mul_(cfg.ema_decay).add_(live[k].detach().cpu(), alpha=1 - cfg.ema_decay)
+        self.step += 1
+        logs.update(lr=lr, grad_norm=float(grad_norm), step=self.step)
+        return logs
+
+    def fit(self) -> Path | None:
+        cfg = self.cfg
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0:
+            (self.run_dir / f"train_stage{cfg.stage}.json").write_text(json.dumps(asdict(cfg), indent=1))
+        end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"stage {cfg.stage}", disable=self.rank != 0, dynamic_ncols=True)
+        pending: list[dict] = []
+        t0, n0 = time.perf_counter(), self.step
+        while self.step < end:
+            logs = self.train_step()
+            if not all(math.isfinite(v) for v in logs.values() if isinstance(v, float)):
+                raise FloatingPointError(f"non-finite loss at step {self.step}: {logs}")
+            self.last_logs = logs
+            bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == end:
+                dt = time.perf_counter() - t0
+                logs["samples_per_s"] = (self.step - n0) * cfg.batch_size / max(dt, 1e-9)
+                t0, n0 = time.perf_counter(), self.step
+                pending.append(logs)
+                bar.set_postfix(loss=f"{logs['total']:.3f}", lr=f"{logs['lr']:.1e}")
+            if self.step % cfg.ckpt_every == 0 or self.step == end:
+                if self.rank == 0 and pending:
+                    self._write_metrics(pending)
+                    pending = []
+                self.save_last()
+        bar.close()
+        if self.world > 1:
+            dist.barrier()
+        if self.step >= cfg.steps:
+            return self.export()
+        return None

@@ -1,0 +1,125 @@
+"""Training and checkpoints of the KL autoencoder that replaces the SD VAE (DESIGN.md section 3).
+
+A VAE checkpoint is a folder: `config.json` (type "navwm-vae", version, the `VAEConfig`) and
+`model.safetensors`. `load_vae` rebuilds and loads strictly. Training reuses the NavWM trainer
+(`navwm.train.trainer.Trainer`): `VAETrainable` adapts the autoencoder to its protocol, and
+`FrameSource` serves random frames of the train split from memory. After training, the latent
+scaling factor is set to 1 / std of the training latents and written into the exported config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from navwm.model.vae import KLAutoencoder, VAEConfig
+
+VAE_TYPE = "navwm-vae"
+VAE_VERSION = 1
+
+
+class VAEConfigFile:
+    """The `config` object the trainer writes beside resumable weights."""
+
+    def __init__(self, cfg: VAEConfig):
+        self.cfg = cfg
+
+    def to_json(self) -> str:
+        return json.dumps({"type": VAE_TYPE, "version": VAE_VERSION, **dataclasses.asdict(self.cfg)}, indent=2, sort_keys=True)
+
+
+def save_vae(vae: KLAutoencoder, path: str | os.PathLike, extra: dict | None = None) -> Path:
+    """Write `path/` = config.json + model.safetensors (+ train_info.json), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        (tmp / "config.json").write_text(VAEConfigFile(vae.config).to_json())
+        save_file({k: v.detach().contiguous().cpu() for k, v in vae.state_dict().items()}, str(tmp / "model.safetensors"))
+        if extra:
+            (tmp / "train_info.json").write_text(json.dumps(extra, indent=1, sort_keys=True, default=str))
+        if path.exists():
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def load_vae(path: str | os.PathLike) -> KLAutoencoder:
+    """Rebuild a `KLAutoencoder` from a VAE checkpoint folder; strict load, clear errors."""
+    path = Path(path)
+    cfg_file, w_file = path / "config.json", path / "model.safetensors"
+    if not cfg_file.is_file() or not w_file.is_file():
+        raise FileNotFoundError(f"VAE checkpoint {path} needs config.json and model.safetensors")
+    d = json.loads(cfg_file.read_text())
+    if d.pop("type", None) != VAE_TYPE or d.pop("version", None) != VAE_VERSION:
+        raise ValueError(f"{cfg_file}: not a {VAE_TYPE} v{VAE_VERSION} config")
+    vae = KLAutoencoder(VAEConfig(**d))
+    state = load_file(str(w_file))
+    try:
+        vae.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"{w_file} does not match {cfg_file}: {e}") from e
+    return vae.eval()
+
+
+class VAETrainable(nn.Module):
+    """Adapts `KLAutoencoder` to the trainer protocol: forward(batch, stage) -> (loss, logs)."""
+
+    def __init__(self, vae: KLAutoencoder):
+        super().__init__()
+        self.vae = vae
+        self.config = VAEConfigFile(vae.config)
+
+    def forward(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+        gen = torch.Generator().manual_seed(int(batch["seed"]))
+        out = self.vae.loss(batch["images"], generator=gen)
+        return out["total"], {"total": float(out["total"]), "recon": float(out["recon"]), "kl": float(out["kl"])}
+
+    def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
+        return save_vae(self.vae, path, extra)
+
+
+class FrameSource:
+    """Frames (F, H, W, 3) uint8 held in memory; batches are random horizontal flips of them."""
+
+    def __init__(self, frames: np.ndarray, seed: int = 0):
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"frames must be (F, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+        self.frames, self.seed = frames, seed
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def batch(self, indices: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        x = torch.from_numpy(self.frames[np.sort(indices)]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+        rng = np.random.default_rng((self.seed, epoch, int(indices[0]) if len(indices) else 0))
+        flip = torch.from_numpy(rng.random(len(x)) < 0.5)
+        x = torch.where(flip[:, None, None, None], x.flip(-1), x)
+        return {"images": x, "seed": torch.tensor(int(rng.integers(2**31)))}
+
+
+@torch.no_grad()
+def calibrate_scaling(vae: KLAutoencoder, frames: np.ndarray, n: int = 2048, seed: int = 0) -> float:
+    """Set and return the scaling factor 1 / std of the posterior-mode latents of up to n frames."""
+    idx = np.random.default_rng(seed).choice(len(frames), min(n, len(frames)), replace=False)
+    x = torch.from_numpy(frames[np.sort(idx)]).permute(0, 3, 1, 2).float() / 255.0
+    vae.set_scaling_factor(1.0)
+    sf = vae.estimate_scaling_factor(x)
+    vae.set_scaling_factor(sf)
+    return sf

@@ -1,0 +1,92 @@
+"""Trainer: schedule, resume after an interruption, and torchrun DDP == one process (tiny preset)."""
+
+import csv
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from navwm.train.cli import train_main
+from navwm.train.schedule import paper_lr
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_paper_schedule_shape():
+    total, peak = 1000, 1e-3
+    assert paper_lr(0, total, peak) == pytest.approx(5e-4)  # starts at peak / 2 (5e-5 -> 1e-4 in the paper)
+    warm = 10  # max(min_warmup, 0.5% of 1000)
+    assert paper_lr(warm, total, peak) == pytest.approx(peak)
+    assert paper_lr(total, total, peak) == pytest.approx(1e-4)  # floor peak / 10
+    lrs = [paper_lr(s, total, peak) for s in range(warm, total)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
+def _losses(run: Path) -> list[tuple[int, float]]:
+    with (run / "stage1" / "metrics_stage1.csv").open() as f:
+        return [(int(r["step"]), float(r["total"])) for r in csv.DictReader(f)]
+
+
+def _args(run, *extra):
+    return ["--preset", "tiny", "--out", str(run), "--data", "synthetic:24", "--steps", "6", "--batch", "4",
+            "--log-every", "1", "--ckpt-every", "3", "--threads", "1", *extra]
+
+
+def test_resume_continues_the_same_loss_curve(tmp_path):
+    train_main(_args(tmp_path / "straight"))
+    train_main(_args(tmp_path / "split", "--stop-after", "3"))  # "killed" after its step-3 checkpoint
+    assert not (tmp_path / "split" / "stage1" / "final").exists()
+    train_main(_args(tmp_path / "split"))  # resumes at step 3
+    a, b = _losses(tmp_path / "straight"), _losses(tmp_path / "split")
+    assert [s for s, _ in b] == list(range(1, 7))
+    for (sa, la), (sb, lb) in zip(a, b):
+        assert sa == sb and la == pytest.approx(lb, rel=1e-5, abs=1e-6)
+    wa = load_file(str(tmp_path / "straight" / "stage1" / "final" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "split" / "stage1" / "final" / "model.safetensors"))
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6)
+
+
+def test_stage2_fine_tunes_only_the_world_model(tmp_path):
+    train_main(_args(tmp_path / "r"))
+    train_main(["--preset", "tiny", "--out", str(tmp_path / "r"), "--stage", "2", "--data", "synthetic:24",
+                "--steps", "2", "--batch", "4", "--threads", "1"])
+    s1 = load_file(str(tmp_path / "r" / "stage1" / "final" / "model.safetensors"))
+    s2 = load_file(str(tmp_path / "r" / "stage2" / "final" / "model.safetensors"))
+    changed = {k.split(".")[0] for k in s1 if not torch.equal(s1[k], s2[k])}
+    assert "world_model" in changed and not changed - {"world_model", "uncertainty"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_torchrun_two_ranks_equal_one_process_on_the_concatenated_batch(tmp_path):
+    common = ["--preset", "tiny", "--data", "synthetic:16", "--steps", "1", "--batch", "8", "--threads", "1", "--lr", "1e-2"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+                    "--master_port", str(_free_port()), "-m", "navwm.train.cli", "--out", str(tmp_path / "ddp"), *common],
+                   check=True, env=env, cwd=ROOT, capture_output=True)
+    train_main(["--out", str(tmp_path / "single"), *common])
+    a = load_file(str(tmp_path / "ddp" / "stage1" / "last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "single" / "stage1" / "last" / "model.safetensors"))
+    # One AdamW step at lr 5e-3 (warm-up start) moves weights by ~5e-3; gradients averaged by DDP
+    # differ from one process only by float rounding, which Adam can amplify for near-zero
+    # gradients, so the tolerance sits well below the step size.
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-3, atol=2e-4)
+    # ... and the step really changed the weights (so the comparison is not vacuous).
+    from navwm.model.config import preset
+    from navwm.model.navwm import NavWM
+    torch.manual_seed(0)
+    init = NavWM(preset("tiny")).state_dict()
+    moved = sum(bool((init[k] - b[k]).abs().max() > 1e-3) for k in b if k.startswith("world_model.") or k.startswith("backbone."))
+    assert moved > 10
