@@ -76,17 +76,18 @@ def test_torchrun_two_ranks_equal_one_process_on_the_concatenated_batch(tmp_path
                     "--master_port", str(_free_port()), "-m", "navwm.train.cli", "--out", str(tmp_path / "ddp"), *common],
                    check=True, env=env, cwd=ROOT, capture_output=True)
     train_main(["--out", str(tmp_path / "single"), *common])
-    a = load_file(str(tmp_path / "ddp" / "stage1" / "last" / "model.safetensors"))
-    b = load_file(str(tmp_path / "single" / "stage1" / "last" / "model.safetensors"))
-    # One AdamW step at lr 5e-3 (warm-up start) moves weights by ~5e-3; gradients averaged by DDP
-    # differ from one process only by float rounding, which Adam can amplify for near-zero
-    # gradients, so the tolerance sits well below the step size.
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-3, atol=2e-4)
-    # ... and the step really changed the weights (so the comparison is not vacuous).
-    from navwm.model.config import preset
-    from navwm.model.navwm import NavWM
-    torch.manual_seed(0)
-    init = NavWM(preset("tiny")).state_dict()
-    moved = sum(bool((init[k] - b[k]).abs().max() > 1e-3) for k in b if k.startswith("world_model.") or k.startswith("backbone."))
-    assert moved > 10
+    # The optimizer's first moment after one step is (1 - beta1) * (clipped, DDP-averaged) gradient:
+    # it must equal the single process's on the concatenated batch up to float rounding. (Adam's
+    # normalised update itself amplifies rounding where a gradient is ~0, so compare gradients.)
+    sa = torch.load(tmp_path / "ddp" / "stage1" / "last" / "state.pt", weights_only=True)["optimizer"]["state"]
+    sb = torch.load(tmp_path / "single" / "stage1" / "last" / "state.pt", weights_only=True)["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and len(sa) > 20
+    big = 0
+    for k in sa:
+        ga, gb = sa[k]["exp_avg"], sb[k]["exp_avg"]
+        torch.testing.assert_close(ga, gb, rtol=1e-4, atol=1e-9)
+        big += bool(gb.abs().max() > 1e-6)
+    assert big > 20  # gradients really flowed, so the comparison is not vacuous
+    wa = load_file(str(tmp_path / "ddp" / "stage1" / "last" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "single" / "stage1" / "last" / "model.safetensors"))
+    assert wa.keys() == wb.keys()

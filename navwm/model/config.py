@@ -113,7 +113,7 @@ class WorldModelConfig:
     """CDiT world model trained by rectified flow matching (paper 3.5, eq. 7)."""
 
     enabled: bool = True
-    cdit: CDiTConfig = field(default_factory=CDiTConfig)
+    cdit: CDiTConfig = field(default_factory=lambda: CDiTConfig(cond_channels=4))
     sample_steps: int = 8  # Euler steps at inference
 
     def __post_init__(self):
@@ -148,6 +148,8 @@ class NavWMConfig:
                 f"CDiT expects {cd.latent_channels}x{cd.latent_size}^2 latents but the VAE makes "
                 f"{self.vae.latent_channels}x{lat}^2 at image_size {self.frames.image_size}"
             )
+        if cd.cond_channels not in (0, self.vae.latent_channels):
+            raise ValueError(f"CDiT cond_channels must be 0 or the latent channels {self.vae.latent_channels}, got {cd.cond_channels}")
         if cd.context_dim != self.backbone.d_model:
             raise ValueError(f"CDiT context_dim {cd.context_dim} must equal backbone d_model {self.backbone.d_model}")
         if not (self.trajectory.enabled or self.world_model.enabled or self.reasoning.enabled):
@@ -187,7 +189,7 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             backbone=BackboneConfig(d_model=32, n_layers=1, patch_size=4, num_world_tokens=4, num_pool_tokens=4, pool_heads=2, mamba=MambaConfig(d_model=32, d_state=8, headdim=16, chunk_size=16)),
             reasoning=ReasoningConfig(channels=16, num_upsamples=2),
             trajectory=TrajectoryConfig(num_anchors=4, hidden=32),
-            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32), sample_steps=2),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32, cond_channels=4), sample_steps=2),
         )
     elif name == "default":
         cfg = NavWMConfig(name="default")
@@ -199,7 +201,7 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             backbone=BackboneConfig(d_model=1024, n_layers=24, patch_size=2, num_world_tokens=64, num_pool_tokens=64, pool_heads=16, mamba=MambaConfig(d_model=1024, d_state=64, headdim=64)),
             reasoning=ReasoningConfig(channels=256, num_upsamples=4),
             trajectory=TrajectoryConfig(hidden=1024),
-            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, context_dim=1024, ray_grid=16, time_freq_dim=256)),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, context_dim=1024, ray_grid=16, time_freq_dim=256, cond_channels=4)),
         )
     else:
         raise ValueError(f"unknown preset {name!r}; choose from tiny, default, paper")

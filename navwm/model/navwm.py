@@ -151,13 +151,15 @@ class NavWM(nn.Module):
         out["probs"] = out["intent_logits"].softmax(-1)
         return out
 
-    def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """z (B, C, h, w) at flow time tau (B,), target pose (B, 3) metres/rad in the current frame -> (B, C, h, w)."""
+    def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor, obs_latent: torch.Tensor) -> torch.Tensor:
+        """z (B, C, h, w) at flow time tau (B,), target pose (B, 3) metres/rad in the current frame,
+        context (B, S, D), current latent (B, C, h, w) -> velocity (B, C, h, w)."""
         if self.world_model is None:
             raise RuntimeError("this NavWM was built without a world model (world_model.enabled = false)")
         g = self.config.world_model.cdit.ray_grid
         rays = plucker_ray_field(rel_pose_m, self.intrinsics, (g, g), camera_height=self.config.frames.camera_height)  # (B, 6, g, g)
-        return self.world_model(z, tau, rays, context)
+        cond = obs_latent if self.config.world_model.cdit.cond_channels else None
+        return self.world_model(z, tau, rays, context, cond=cond)
 
     @torch.no_grad()
     def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -172,10 +174,11 @@ class NavWM(nn.Module):
         rel = waypoints * torch.stack([sp, sp, torch.ones_like(sp)], -1)[:, None, None]  # (B, K, N, 3) metres
         idx = torch.arange(b, device=waypoints.device).repeat_interleave(k * n)  # (B*K*N,)
         ctx = enc.context[idx]  # (B*K*N, S, D)
+        obs = enc.obs_latent[idx]  # (B*K*N, C, h, w)
         c, h = self.config.vae.latent_channels, self.config.latent_size
         z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
         rel = rel.reshape(b * k * n, 3)
-        z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx), z0, steps)
+        z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx, obs), z0, steps)
         return z1.view(b, k, n, c, h, h)
 
     # ------------------------------------------------------------------ training
@@ -237,7 +240,7 @@ class NavWM(nn.Module):
             z0, tau = batch["fm_noise"], batch["fm_tau"]  # (B, C, h, w), (B,)
             z_tau = tau[:, None, None, None] * z1 + (1 - tau[:, None, None, None]) * z0
             ctx = enc.context if stage == 1 else enc.context.detach()
-            v = self.velocity(z_tau, tau, rel, ctx)
+            v = self.velocity(z_tau, tau, rel, ctx, batch["obs"])
             losses["visual"] = ((v - (z1 - z0)) ** 2).mean()
         total = self.uncertainty(losses)
         logs.update({k: float(v.detach()) for k, v in losses.items()})

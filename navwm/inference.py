@@ -1,0 +1,181 @@
+"""Image-level inference API shared by evaluation and the web app (nothing else holds model logic).
+
+    Predictor.from_pretrained(path)          a trained NavWM checkpoint folder
+    Predictor.predict(context, obs, goal)    K candidate trajectories + intent probabilities, and on
+                                             request the imagined frames, depth and semantics of
+                                             every candidate (all K x N frames in one batch)
+    Predictor.teleop(context, obs)           a TeleopSession: imagine(action) renders the next frame
+                                             of a hand-driven robot, reusing the encoded context
+
+Images at this API are uint8 (H, W, 3) RGB arrays (what the GNM reader returns) or float tensors
+in [0, 1] (3, H, W); waypoints are (x, y, yaw) in spacing units in the current robot frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from navwm.geometry import to_local, to_world
+from navwm.model.navwm import Encoded, NavWM
+
+
+@dataclass
+class Prediction:
+    waypoints: np.ndarray  # (K, N, 3) spacing units, current robot frame
+    probs: np.ndarray  # (K,) intent probabilities
+    targets: np.ndarray  # (K, 2) refined anchor targets
+    anchors: np.ndarray  # (K, 2) the codebook
+    spacing: float
+    frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8 imagined RGB
+    latents: torch.Tensor | None = None  # (K, N, C, h, w) imagined latents
+    depth: np.ndarray | None = None  # (K, N, r, r) metres
+    semantic: np.ndarray | None = None  # (K, N, r, r) class ids ("classes") or (K, N, S, r, r) features
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Predictor:
+    def __init__(self, model: NavWM, device: str | torch.device = "cpu"):
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.cfg = model.config
+
+    @classmethod
+    def from_pretrained(cls, path, device: str = "cpu") -> "Predictor":
+        return cls(NavWM.from_pretrained(path, map_location=device), device)
+
+    # ------------------------------------------------------------------ images <-> latents
+    def to_tensor(self, images) -> torch.Tensor:
+        """(F, H, W, 3) uint8 / (H, W, 3) uint8 / float tensors -> (F, 3, S, S) float in [0, 1] at the model size."""
+        s = self.cfg.frames.image_size
+        if isinstance(images, torch.Tensor):
+            x = images.float()
+            x = x[None] if x.ndim == 3 else x
+        else:
+            arr = np.asarray(images)
+            arr = arr[None] if arr.ndim == 3 else arr
+            if arr.ndim != 4 or arr.shape[-1] != 3:
+                raise ValueError(f"images must be (H, W, 3) or (F, H, W, 3) RGB, got shape {arr.shape}")
+            if arr.shape[1:3] != (s, s):
+                arr = np.stack([cv2.resize(a, (s, s), interpolation=cv2.INTER_AREA) for a in arr])
+            x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255.0
+        if x.shape[-2:] != (s, s):
+            x = torch.nn.functional.interpolate(x, size=(s, s), mode="area")
+        return x.to(self.device)
+
+    @torch.no_grad()
+    def encode_images(self, images) -> torch.Tensor:
+        return self.model.vae.encode_scaled(self.to_tensor(images))  # (F, C, h, w)
+
+    @torch.no_grad()
+    def decode_latents(self, z: torch.Tensor) -> np.ndarray:
+        """(..., C, h, w) latents -> (..., S, S, 3) uint8 RGB."""
+        lead = z.shape[:-3]
+        x = self.model.vae.decode_scaled(z.reshape(-1, *z.shape[-3:]))  # (F, 3, S, S)
+        img = (x.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        return img.reshape(*lead, *img.shape[1:])
+
+    @torch.no_grad()
+    def encode(self, context, obs, goal=None) -> Encoded:
+        """context (M, H, W, 3), obs (H, W, 3), goal (H, W, 3) or None -> the encoded state (batch 1)."""
+        m = self.cfg.frames.context
+        ctx = self.encode_images(context)
+        if len(ctx) != m:
+            raise ValueError(f"the model needs {m} context frames, got {len(ctx)}")
+        o = self.encode_images(obs)
+        g = self.encode_images(goal) if goal is not None else None
+        return self.model.encode(ctx[None], o, g, None)
+
+    # ------------------------------------------------------------------ predictions
+    @torch.no_grad()
+    def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
+                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None) -> Prediction:
+        sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
+        t0 = time.perf_counter()
+        enc = encoded if encoded is not None else self.encode(context, obs, goal)
+        t1 = time.perf_counter()
+        prop = self.model.propose(enc)
+        wp = prop["waypoints"]  # (1, K, N, 3)
+        pred = Prediction(
+            waypoints=wp[0].cpu().numpy(), probs=prop["probs"][0].cpu().numpy(), targets=prop["targets"][0].cpu().numpy(),
+            anchors=self.model.trajectory.anchors.cpu().numpy(), spacing=sp,
+        )
+        t2 = time.perf_counter()
+        if imagine and self.model.world_model is not None:
+            gen = torch.Generator(device=self.device).manual_seed(int(seed))
+            lat = self.model.imagine(enc, wp, sp, steps=steps, generator=gen)[0]  # (K, N, C, h, w)
+            pred.latents = lat
+            t3 = time.perf_counter()
+            pred.frames = self.decode_latents(lat)
+            pred.timings_ms["decode"] = 1e3 * (time.perf_counter() - t3)
+            pred.timings_ms["imagine"] = 1e3 * (t3 - t2)
+        if reason and self.model.reasoning is not None:
+            k = wp.shape[1]
+            depth, sem = self.model.reason(enc.select(torch.zeros(k, dtype=torch.long, device=self.device)), wp[0])
+            pred.depth = depth.cpu().numpy()
+            pred.semantic = sem.argmax(2).to(torch.uint8).cpu().numpy() if self.cfg.reasoning.semantic_mode == "classes" else sem.cpu().numpy()
+        pred.timings_ms.update(encode=1e3 * (t1 - t0), propose=1e3 * (t2 - t1), total=1e3 * (time.perf_counter() - t0))
+        return pred
+
+    @torch.no_grad()
+    def imagine_poses(self, enc: Encoded, poses: np.ndarray, spacing: float | None = None, steps: int | None = None, seed: int = 0) -> np.ndarray:
+        """Imagined frames (P, H, W, 3) uint8 at arbitrary poses (P, 3) of the current frame (spacing units)."""
+        sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
+        wp = torch.as_tensor(np.asarray(poses, dtype=np.float32), device=self.device)[None, None]  # (1, 1, P, 3)
+        gen = torch.Generator(device=self.device).manual_seed(int(seed))
+        lat = self.model.imagine(enc, wp, sp, steps=steps, generator=gen)[0, 0]  # (P, C, h, w)
+        return self.decode_latents(lat)
+
+    def teleop(self, context, obs, spacing: float | None = None, steps: int | None = None) -> "TeleopSession":
+        return TeleopSession(self, context, obs, spacing, steps)
+
+
+class TeleopSession:
+    """Drive inside the model's imagination, one action at a time.
+
+    The encoded context of the last *anchor* frame is reused: each action moves the imagined robot
+    and the world model renders the frame at the accumulated pose relative to the anchor, in one
+    sampler call. Once the robot has moved `horizon` steps from its anchor (the range the world model
+    was trained for), the newest imagined frames become the new context and current frame
+    (re-encoding once), as in the paper's imagined rollouts.
+    """
+
+    def __init__(self, predictor: Predictor, context, obs, spacing: float | None, steps: int | None):
+        self.p = predictor
+        self.spacing = float(spacing if spacing is not None else predictor.cfg.frames.spacing)
+        self.steps = steps
+        self.history = [np.asarray(f) for f in context] + [np.asarray(obs)]  # frames seen or imagined, newest last
+        self.pose = np.zeros(3)  # robot pose in the START frame (x, y in spacing units, yaw)
+        self.path = [self.pose.copy()]
+        self._anchor()
+
+    def _anchor(self) -> None:
+        m = self.p.cfg.frames.context
+        frames = self.history[-(m + 1) :]
+        while len(frames) < m + 1:
+            frames = [frames[0]] + frames
+        self.enc = self.p.encode(np.stack(frames[:-1]), frames[-1])
+        self.anchor_pose = self.pose.copy()
+        self.since_anchor = 0
+
+    @torch.no_grad()
+    def imagine(self, action, seed: int = 0) -> np.ndarray:
+        """Apply action (dx, dy, dyaw) in the robot's current frame (spacing units) -> imagined frame (H, W, 3)."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"a teleop action is (dx, dy, dyaw) with finite values, got {action!r}")
+        if self.since_anchor >= self.p.cfg.frames.horizon:
+            self._anchor()
+        xy, yaw = to_world(a[None, :2], np.array([a[2]]), self.pose[:2], float(self.pose[2]))
+        self.pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
+        self.path.append(self.pose.copy())
+        rel_xy, rel_yaw = to_local(self.pose[None, :2], np.array([self.pose[2]]), self.anchor_pose[:2], float(self.anchor_pose[2]))
+        rel = np.array([[rel_xy[0, 0], rel_xy[0, 1], rel_yaw[0]]])
+        frame = self.p.imagine_poses(self.enc, rel, self.spacing, self.steps, seed)[0]
+        self.history.append(frame)
+        self.since_anchor += 1
+        return frame
