@@ -89,7 +89,7 @@ class VAETrainable(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
         gen = torch.Generator().manual_seed(int(batch["seed"]))
         out = self.vae.loss(batch["images"], generator=gen)
-        return out["total"], {"total": float(out["total"]), "recon": float(out["recon"]), "kl": float(out["kl"])}
+        return out["total"], {k: float(v.detach()) for k, v in out.items()}
 
     def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
         return save_vae(self.vae, path, extra)
@@ -123,3 +123,69 @@ def calibrate_scaling(vae: KLAutoencoder, frames: np.ndarray, n: int = 2048, see
     sf = vae.estimate_scaling_factor(x)
     vae.set_scaling_factor(sf)
     return sf
+
+
+def load_split_frames(root: str | os.PathLike, split: str, image_size: int) -> np.ndarray:
+    """Every frame (F, S, S, 3) uint8 of `split` over all datasets of a GNM root that have it."""
+    import cv2
+    from tqdm import tqdm
+
+    from navwm.data.gnm import GNMRoot
+
+    gnm = GNMRoot(root)
+    paths = []
+    for ds in gnm.datasets:
+        if (gnm.splits_dir / ds / split / "traj_names.txt").is_file():
+            for name in gnm.traj_names(ds, split):
+                paths += gnm.load_trajectory(ds, name).frames
+    if not paths:
+        raise ValueError(f"{root}: no trajectory in any '{split}' split")
+    out = np.empty((len(paths), image_size, image_size, 3), np.uint8)
+    for i, p in enumerate(tqdm(paths, desc=f"loading {split} frames", dynamic_ncols=True, mininterval=2)):
+        f = gnm.read_frame(p)
+        out[i] = f if f.shape[:2] == (image_size, image_size) else cv2.resize(f, (image_size, image_size), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """navwm-train-vae: train the KL autoencoder on the train-split frames; resumable."""
+    import argparse
+
+    from navwm.model.config import preset
+    from navwm.train.trainer import TrainConfig, Trainer
+
+    p = argparse.ArgumentParser(prog="navwm-train-vae", description="Train the NavWM KL autoencoder on the frames of a GNM root.")
+    p.add_argument("--data", required=True, help="GNM root (its train splits are used)")
+    p.add_argument("--out", required=True, help="run folder; the exported VAE is <out>/final")
+    p.add_argument("--preset", default="default", help="NavWM preset whose VAE config and image size to train")
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--stop-after", type=int, default=None)
+    p.add_argument("--threads", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    cfg = preset(a.preset)
+    frames = load_split_frames(a.data, "train", cfg.frames.image_size)
+    torch.manual_seed(a.seed)
+    vae = KLAutoencoder(dataclasses.replace(cfg.vae, scaling_factor=1.0))
+    tc = TrainConfig(run_dir=a.out, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, stop_after=a.stop_after, ema_decay=0.99)
+    trainer = Trainer(VAETrainable(vae), FrameSource(frames, seed=a.seed), tc)
+    out = trainer.fit()
+    if out is None:
+        return 0
+    final = load_vae(out)
+    sf = calibrate_scaling(final, frames, seed=a.seed)
+    info = json.loads((out / "train_info.json").read_text()) if (out / "train_info.json").is_file() else {}
+    save_vae(final, out, extra={**info, "scaling_factor": sf, "frames": int(len(frames))})
+    print(f"navwm-train-vae: exported {out} (scaling factor {sf:.4f})")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""Latent cache: encode every frame of a GNM root once, so training never re-encodes images.
+
+`build_latent_cache` writes, per trajectory, `<cache>/<dataset>/<traj>.npz` with
+    latents   (T, C, h, h) float16  scaled VAE posterior modes (navwm.model.vae.encode_scaled)
+    depth     (T, r, r)    float16  metres, 0 = invalid (only when the trajectory has depth)
+    semantic  (T, r, r)    uint8    class ids (only when it has semantics)
+at the world-reasoning resolution r, plus `<cache>/manifest.json` naming the VAE weights it was made
+with (their sha256) so a stale cache is refused. Files are written then renamed; a second run
+skips finished trajectories. `LatentNavDataset` serves training batches (navwm.train.data) from it,
+with exactly the sample plan (t, goal, goal mask) of `navwm.data.dataset.NavSampleDataset`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from navwm.constants import IGNORE_CLASS
+from navwm.data.dataset import NavSampleDataset
+from navwm.data.gnm import GNMRoot, atomic_write_text
+from navwm.geometry import future_waypoints
+from navwm.model.config import NavWMConfig
+from navwm.train.data import collate, flow_matching_draws, reasoning_size
+
+MANIFEST = "manifest.json"
+
+
+class CacheError(RuntimeError):
+    """The latent cache is missing, incomplete or was made with other VAE weights."""
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _resize_label(img: np.ndarray, r: int) -> np.ndarray:
+    return cv2.resize(img, (r, r), interpolation=cv2.INTER_NEAREST) if img.shape[:2] != (r, r) else img
+
+
+@torch.no_grad()
+def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out: str | os.PathLike, reason_size: int,
+                       image_size: int, splits: tuple[str, ...] = ("train", "test"), batch: int = 256) -> Path:
+    """Encode all trajectories of `splits` of every dataset of `root`; returns the cache folder."""
+    from navwm.train.vae import load_vae
+
+    out = Path(out)
+    vae = load_vae(vae_dir)
+    digest = file_digest(Path(vae_dir) / "model.safetensors")
+    manifest = {"vae_sha256": digest, "reason_size": reason_size, "image_size": image_size, "scaling_factor": vae.config.scaling_factor}
+    if (out / MANIFEST).is_file():
+        old = json.loads((out / MANIFEST).read_text())
+        if old != manifest:
+            raise CacheError(f"{out / MANIFEST} was made with other settings ({old}); remove {out} or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
+    gnm = GNMRoot(root)
+    todo = []
+    for ds in gnm.datasets:
+        for split in splits:
+            if (gnm.splits_dir / ds / split / "traj_names.txt").is_file():
+                todo += [(ds, n) for n in gnm.traj_names(ds, split) if not (out / ds / f"{n}.npz").is_file()]
+    for ds, name in tqdm(todo, desc="latent cache", dynamic_ncols=True):
+        tr = gnm.load_trajectory(ds, name)
+        frames = np.stack([gnm.read_frame(p) for p in tr.frames])  # (T, H, W, 3)
+        if frames.shape[1:3] != (image_size, image_size):
+            frames = np.stack([cv2.resize(f, (image_size, image_size), interpolation=cv2.INTER_AREA) for f in frames])
+        x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
+        lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
+        arrays = {"latents": lat}
+        if tr.depth is not None:
+            arrays["depth"] = np.stack([_resize_label(gnm.read_depth(p), reason_size) for p in tr.depth]).astype(np.float16)
+        if tr.semantic is not None:
+            arrays["semantic"] = np.stack([_resize_label(gnm.read_semantic(p), reason_size) for p in tr.semantic]).astype(np.uint8)
+        final = out / ds / f"{name}.npz"
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(f".{name}.tmp-{os.getpid()}.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, final)
+    return out
+
+
+class LatentNavDataset:
+    """Training batches from the latent cache; implements the trainer's `BatchSource`."""
+
+    def __init__(self, root: str | os.PathLike, cache: str | os.PathLike, split: str, config: NavWMConfig, seed: int = 0,
+                 datasets: list[str] | None = None, goal_mask_prob: float = 0.15):
+        fc = config.frames
+        self.cfg = config
+        self.samples = NavSampleDataset(root, split, datasets=datasets, context=fc.context, horizon=fc.horizon,
+                                        goal_mask_prob=goal_mask_prob, seed=seed)
+        if len(self.samples) == 0:
+            raise CacheError(f"{root}: split '{split}' has no sample with {fc.context} context and {fc.horizon} future frames")
+        cache = Path(cache)
+        if not (cache / MANIFEST).is_file():
+            raise CacheError(f"{cache}: no latent cache here (run navwm-cache-latents first)")
+        man = json.loads((cache / MANIFEST).read_text())
+        r = reasoning_size(config)
+        if man["reason_size"] != r or man["image_size"] != fc.image_size:
+            raise CacheError(f"{cache / MANIFEST}: made for reasoning maps {man['reason_size']} / images {man['image_size']}, the model needs {r} / {fc.image_size}")
+        if abs(man["scaling_factor"] - config.vae.scaling_factor) > 1e-6 * max(1.0, abs(config.vae.scaling_factor)):
+            raise CacheError(f"{cache / MANIFEST}: latents scaled by {man['scaling_factor']}, the model's VAE uses {config.vae.scaling_factor}")
+        self.r, self.seed = r, seed
+        self.arrays = []
+        for tr in self.samples.trajectories:
+            f = cache / tr.dataset / f"{tr.name}.npz"
+            if not f.is_file():
+                raise CacheError(f"{f}: trajectory missing from the latent cache (rerun navwm-cache-latents)")
+            with np.load(f, allow_pickle=False) as z:
+                self.arrays.append({k: z[k] for k in z.files})
+            if len(self.arrays[-1]["latents"]) != len(tr):
+                raise CacheError(f"{f}: {len(self.arrays[-1]['latents'])} latents for {len(tr)} poses (stale cache)")
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def item(self, index: int, epoch: int) -> dict[str, np.ndarray]:
+        fc = self.cfg.frames
+        m, n = fc.context, fc.horizon
+        k, t, g, masked = self.samples.plan(index, epoch)
+        tr, arr = self.samples.trajectories[k], self.arrays[k]
+        spacing = self.samples.spacings[self.samples.dataset_of(k)]
+        lat = arr["latents"]
+        c, h = lat.shape[1], lat.shape[2]
+        rng = np.random.default_rng((self.seed, epoch, index, 1))  # separate stream from the plan's
+        frame, tau, noise = flow_matching_draws(rng, n, c, h)
+        has_d, has_s = "depth" in arr, "semantic" in arr
+        return {
+            "context": lat[t - m : t].astype(np.float32),
+            "obs": lat[t].astype(np.float32),
+            "goal": np.zeros((c, h, h), np.float32) if masked else lat[g].astype(np.float32),
+            "goal_mask": np.bool_(masked),
+            "future": lat[t + 1 : t + 1 + n].astype(np.float32),
+            "waypoints": future_waypoints(tr.position, tr.yaw, t, n, spacing).astype(np.float32),
+            "spacing": np.float32(spacing),
+            "future_depth": arr["depth"][t + 1 : t + 1 + n].astype(np.float32) if has_d else np.zeros((n, self.r, self.r), np.float32),
+            "future_semantic": arr["semantic"][t + 1 : t + 1 + n].astype(np.int64) if has_s else np.full((n, self.r, self.r), IGNORE_CLASS, np.int64),
+            "has_depth": np.bool_(has_d), "has_semantic": np.bool_(has_s),
+            "fm_frame": np.int64(frame), "fm_tau": np.float32(tau), "fm_noise": noise,
+        }
+
+    def batch(self, indices: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        return collate([self.item(int(i), epoch) for i in indices])
+
+    def anchor_targets(self) -> np.ndarray:
+        """Ground-truth targets (S, 2): the last future waypoint of every training sample."""
+        n = self.cfg.frames.horizon
+        out = []
+        for i in range(len(self.samples)):
+            k, t = self.samples.location(i)
+            tr = self.samples.trajectories[k]
+            out.append(future_waypoints(tr.position, tr.yaw, t, n, self.samples.spacings[self.samples.dataset_of(k)])[-1, :2])
+        return np.asarray(out, dtype=np.float32)
+
+
+def cache_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="navwm-cache-latents", description="Encode every frame of a GNM root with the VAE once.")
+    p.add_argument("--data", required=True, help="GNM root")
+    p.add_argument("--vae", required=True, help="VAE checkpoint folder")
+    p.add_argument("--out", required=True, help="cache folder")
+    p.add_argument("--preset", default="default", help="model preset whose reasoning-map size and image size the cache serves")
+    p.add_argument("--threads", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    from navwm.model.config import preset
+
+    cfg = preset(a.preset)
+    out = build_latent_cache(a.data, a.vae, a.out, reasoning_size(cfg), cfg.frames.image_size)
+    print(f"navwm-cache-latents: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cache_main())
