@@ -1,0 +1,80 @@
+"""Latent cache and LatentNavDataset on a tiny generated benchmark, trained end to end (tiny preset)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.data import generate as gen
+from navwm.data.dataset import NavSampleDataset
+from navwm.data.spec import parse_spec
+from navwm.model.config import preset
+from navwm.train.cli import train_main
+from navwm.train.data import reasoning_size
+from navwm.train.latents import CacheError, LatentNavDataset, build_latent_cache
+from navwm.train.vae import load_vae, main as vae_main
+
+SPEC = {
+    "version": 1, "global_seed": 3, "image": {"width": 32, "height": 32, "hfov_deg": 90.0}, "driver": {"max_steps": 40},
+    "families": {"office": {"role": "seen", "train_seeds": [0], "test_seeds": [100], "routes_per_scene": 1}},
+}
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    base = tmp_path_factory.mktemp("lat")
+    data = base / "data"
+    gen.generate(parse_spec(SPEC, "test-spec"), data, workers=1, progress=False)
+    assert vae_main(["--data", str(data), "--out", str(base / "vae"), "--preset", "tiny", "--steps", "3", "--batch", "8"]) == 0
+    cfg = preset("tiny")
+    cache = build_latent_cache(data, base / "vae" / "final", base / "cache", reasoning_size(cfg), cfg.frames.image_size)
+    return base, data, cache
+
+
+def test_cache_contents_and_resume(pipeline):
+    base, data, cache = pipeline
+    vae = load_vae(base / "vae" / "final")
+    man = json.loads((cache / "manifest.json").read_text())
+    assert man["scaling_factor"] == pytest.approx(vae.config.scaling_factor) and vae.config.scaling_factor != 1.0
+    files = sorted(cache.rglob("*.npz"))
+    assert files and not list(cache.rglob(".*tmp*"))
+    with np.load(files[0]) as z:
+        assert z["latents"].dtype == np.float16 and z["latents"].shape[1:] == (4, 8, 8)
+        r = reasoning_size(preset("tiny"))
+        assert z["depth"].shape[1:] == (r, r) and z["semantic"].dtype == np.uint8
+    before = {f: f.stat().st_mtime_ns for f in files}
+    cfg = preset("tiny")
+    build_latent_cache(data, base / "vae" / "final", cache, reasoning_size(cfg), cfg.frames.image_size)  # skips finished
+    assert {f: f.stat().st_mtime_ns for f in files} == before
+    with pytest.raises(CacheError, match="other settings"):
+        build_latent_cache(data, base / "vae" / "final", cache, 99, cfg.frames.image_size)
+
+
+def test_latent_dataset_matches_image_dataset_plan(pipeline):
+    base, data, cache = pipeline
+    vae = load_vae(base / "vae" / "final")
+    cfg = preset("tiny", vae=vae.config)
+    ds = LatentNavDataset(data, cache, "train", cfg, seed=5)
+    img = NavSampleDataset(data, "train", context=cfg.frames.context, horizon=cfg.frames.horizon, seed=5)
+    assert len(ds) == len(img) > 0
+    b1, b2 = ds.batch(np.arange(4), epoch=2), ds.batch(np.arange(4), epoch=2)
+    for k in b1:
+        assert torch.equal(b1[k], b2[k]), k
+    item = img[3]
+    lat = ds.item(3, 0)
+    np.testing.assert_allclose(lat["waypoints"], item["waypoints"].numpy(), atol=1e-6)
+    assert bool(lat["goal_mask"]) == bool(item["goal_mask"])
+    # The cached current latent is the VAE encoding of the dataset's current frame.
+    with torch.no_grad():
+        z = vae.encode_scaled(item["obs"][None])[0].numpy()
+    np.testing.assert_allclose(lat["obs"], z, atol=2e-2)
+    with pytest.raises(CacheError, match="scaled by"):
+        LatentNavDataset(data, cache, "train", preset("tiny"))
+
+
+def test_train_on_cached_benchmark(pipeline, tmp_path):
+    base, data, cache = pipeline
+    assert train_main(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data", str(data), "--cache", str(cache),
+                       "--vae", str(base / "vae" / "final"), "--steps", "3", "--batch", "4"]) == 0
+    assert (tmp_path / "run" / "stage1" / "final" / "model.safetensors").is_file()
