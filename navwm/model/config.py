@@ -23,7 +23,9 @@ from navwm.model.vae import VAEConfig
 CONFIG_TYPE = "navwm"
 CONFIG_VERSION = 1
 
-PROPOSAL_HEADS = ("anchor",)
+# Trajectory proposal heads (navwm.model.heads / navwm.model.proposals). "anchor" is the paper's
+# (3.4); the others are the Table 1/4 baselines, trained through the same loop and data.
+PROPOSAL_HEADS = ("anchor", "gmm", "diffusion", "regression")
 
 
 @dataclass
@@ -92,7 +94,24 @@ class ReasoningConfig:
 
 @dataclass
 class TrajectoryConfig:
-    """Multimodal trajectory proposal (paper 3.4)."""
+    """Trajectory proposal (paper 3.4) and the baseline heads it is compared against (Tables 1, 4).
+
+    head         "anchor"      the paper's anchor codebook + intent / control / target-conditioned MLP
+                               (eqs. 3-6); the only head with an anchor codebook
+                 "gmm"         K-component Gaussian mixture over the whole trajectory, NLL-trained
+                               (Table 4 "GMM"); candidates = component means, probs = weights
+                 "diffusion"   NoMaD-like conditional flow-matching denoiser; K candidates sampled
+                               with `diffusion_steps` Euler steps; probs uniform (Table 4 "Diffusion")
+                 "regression"  GNM/ViNT-like single deterministic trajectory, Huber loss; K must be 1
+    num_anchors  K: anchors (anchor), mixture components (gmm), sampled candidates (diffusion), 1
+                 (regression). The name stays for checkpoint compatibility.
+
+    The paper's baselines are this config plus module ablations (see `navwm-train --baseline`):
+    ViNT-like = regression head without world reasoning and world model; NoMaD-like = diffusion
+    head without world reasoning and world model; GMM = gmm head inside the full NavWM, so Table 4
+    can compare it with and without world-model planning. Fields after `huber_delta` were added
+    with the baseline heads; their defaults keep older config.json files loading unchanged.
+    """
 
     enabled: bool = True
     head: str = "anchor"
@@ -100,12 +119,26 @@ class TrajectoryConfig:
     hidden: int = 256
     lambda_traj: float = 1.0
     huber_delta: float = 1.0
+    gmm_min_std: float = 0.05  # std clamp of every mixture dimension (spacing units for x, y)
+    gmm_max_std: float = 10.0
+    diffusion_steps: int = 10  # Euler steps when sampling candidates (NoMaD samples with 10 too)
+    diffusion_layers: int = 3  # FiLM residual blocks of the denoiser
 
     def __post_init__(self):
         if self.head not in PROPOSAL_HEADS:
             raise ValueError(f"trajectory head must be one of {PROPOSAL_HEADS}, got {self.head!r}")
         if self.num_anchors < 1:
             raise ValueError(f"num_anchors must be >= 1, got {self.num_anchors}")
+        if self.head == "regression" and self.num_anchors != 1:
+            raise ValueError(f"the regression head predicts one trajectory: num_anchors must be 1, got {self.num_anchors}")
+        if self.hidden < 1:
+            raise ValueError(f"trajectory hidden must be >= 1, got {self.hidden}")
+        if self.huber_delta <= 0 or self.lambda_traj < 0:
+            raise ValueError(f"need huber_delta > 0 and lambda_traj >= 0, got {self.huber_delta}, {self.lambda_traj}")
+        if not 0 < self.gmm_min_std < self.gmm_max_std:
+            raise ValueError(f"need 0 < gmm_min_std < gmm_max_std, got {self.gmm_min_std}, {self.gmm_max_std}")
+        if self.diffusion_steps < 1 or self.diffusion_layers < 1:
+            raise ValueError(f"diffusion_steps and diffusion_layers must be >= 1, got {self.diffusion_steps}, {self.diffusion_layers}")
 
 
 @dataclass
@@ -201,7 +234,7 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             backbone=BackboneConfig(d_model=1024, n_layers=24, patch_size=2, num_world_tokens=64, num_pool_tokens=64, pool_heads=16, mamba=MambaConfig(d_model=1024, d_state=64, headdim=64)),
             reasoning=ReasoningConfig(channels=256, num_upsamples=4),
             trajectory=TrajectoryConfig(hidden=1024),
-            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, context_dim=1024, ray_grid=16, time_freq_dim=256, cond_channels=4)),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, mlp_ratio=4.0, context_dim=1024, ray_grid=16, time_freq_dim=256, cond_channels=4)),
         )
     else:
         raise ValueError(f"unknown preset {name!r}; choose from tiny, default, paper")
