@@ -1,7 +1,8 @@
 """Image-level inference API shared by evaluation and the web app (nothing else holds model logic).
 
     Predictor.from_pretrained(path)          a trained NavWM checkpoint folder
-    Predictor.predict(context, obs, goal)    K candidate trajectories + intent probabilities, and on
+    Predictor.predict(context, obs, goal)    K candidate trajectories + their probabilities (any
+                                             proposal head: anchor, gmm, diffusion, regression), and on
                                              request the imagined frames, depth and semantics of
                                              every candidate (all K x N frames in one batch)
     Predictor.teleop(context, obs)           a TeleopSession: imagine(action) renders the next frame
@@ -27,9 +28,9 @@ from navwm.model.navwm import Encoded, NavWM
 @dataclass
 class Prediction:
     waypoints: np.ndarray  # (K, N, 3) spacing units, current robot frame
-    probs: np.ndarray  # (K,) intent probabilities
-    targets: np.ndarray  # (K, 2) refined anchor targets
-    anchors: np.ndarray  # (K, 2) the codebook
+    probs: np.ndarray  # (K,) candidate probabilities (intent, mixture weights, or uniform for sampled heads)
+    targets: np.ndarray  # (K, 2) refined anchor targets; the last waypoint for heads without anchors
+    anchors: np.ndarray | None  # (K, 2) the codebook; None for heads without one (gmm, diffusion, regression)
     spacing: float
     frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8 imagined RGB
     latents: torch.Tensor | None = None  # (K, N, C, h, w) imagined latents
@@ -98,11 +99,14 @@ class Predictor:
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
         t1 = time.perf_counter()
-        prop = self.model.propose(enc)
+        # Sampled heads (diffusion) draw their candidates from `seed` too; a generator of their own
+        # leaves the imagination's noise stream exactly as it is for deterministic heads.
+        prop = self.model.propose(enc, generator=torch.Generator(device=self.device).manual_seed(int(seed)))
         wp = prop["waypoints"]  # (1, K, N, 3)
+        anchors = self.model.trajectory.anchors
         pred = Prediction(
             waypoints=wp[0].cpu().numpy(), probs=prop["probs"][0].cpu().numpy(), targets=prop["targets"][0].cpu().numpy(),
-            anchors=self.model.trajectory.anchors.cpu().numpy(), spacing=sp,
+            anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:

@@ -5,13 +5,18 @@
                             FiLM-conditioned on that frame's pose (teacher-forced in training), so
                             every trajectory candidate gets its own depth/semantic forecast; the
                             paper leaves this conditioning implicit.
+    ProposalHead            the contract every trajectory proposal head keeps (this anchor head
+                            and the baselines in navwm.model.proposals): H -> K candidates + probs,
+                            and one `loss` that also names the candidate closest to the ground truth.
     AnchorTrajectoryHead    paper 3.4, eqs. 3-6: anchor codebook A (K, 2), intent head
                             pi = softmax(MLP([H || A])), control head dA = MLP([H || A]), targets
                             A~ = A + dA, and a target-conditioned MLP regressing every candidate's
-                            full waypoint sequence in one shot.
+                            full waypoint sequence in one shot; its `loss` is eqs. 3-6.
     build_anchor_codebook   K-Means over ground-truth targets, then farthest point sampling.
+    waypoint_features       (x, y, yaw) -> (x, y, cos yaw - 1, sin yaw), the wrap-free form every
+                            head regresses; features_to_waypoints inverts it.
 
-Letters: B batch, W world tokens, Q pooled tokens, D model width, K anchors, N horizon,
+Letters: B batch, W world tokens, Q pooled tokens, D model width, K anchors / candidates, N horizon,
 C semantic channels, h, w output map size. Waypoints are (x, y, yaw) in spacing units.
 """
 
@@ -23,6 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
+
+from navwm.model.losses import anchor_loss, closest_candidate, trajectory_loss
 
 
 def build_anchor_codebook(targets: np.ndarray, k: int, seed: int = 0, oversample: int = 4, iters: int = 50) -> np.ndarray:
@@ -116,25 +123,74 @@ class WorldReasoningHead(nn.Module):
         return depth, y[:, :, 1:]
 
 
-class AnchorTrajectoryHead(nn.Module):
-    """Pooled scene features H (B, Q, D) -> K candidate trajectories (paper 3.4).
+def waypoint_features(waypoints: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """(..., N, 3) (x, y, yaw) -> (..., N, 4) (x / scale, y / scale, cos yaw - 1, sin yaw).
 
-    Returns a dict: intent_logits (B, K), offsets (B, K, 2), targets (B, K, 2) = A + dA,
-    waypoints (B, K, N, 3). `anchors` is a buffer (K, 2) in spacing units, saved with the model.
+    cos/sin avoid the yaw wrap at +-pi; the -1 makes "straight ahead" the all-zero feature, so a
+    regressor that outputs zeros (near initialisation) points forward. `scale` brings positions to O(1) where a head needs it.
+    """
+    return torch.stack([waypoints[..., 0] / scale, waypoints[..., 1] / scale, torch.cos(waypoints[..., 2]) - 1.0, torch.sin(waypoints[..., 2])], -1)
+
+
+def features_to_waypoints(feats: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """(..., N, 4) features (see `waypoint_features`) -> (..., N, 3) (x, y, yaw); yaw = atan2(s, c)."""
+    yaw = torch.atan2(feats[..., 3], feats[..., 2] + 1.0)  # (..., N)
+    return torch.stack([feats[..., 0] * scale, feats[..., 1] * scale, yaw], -1)
+
+
+class ProposalHead(nn.Module):
+    """What NavWM needs from a trajectory proposal head (paper 3.4 and the Table 1/4 baselines).
+
+    forward(pooled H (B, Q, D), generator=None, noise=None) -> dict with at least
+        waypoints (B, K, N, 3) spacing units (x, y, yaw), probs (B, K) summing to 1,
+        targets (B, K, 2) each candidate's goal point (refined anchors, or the last waypoint).
+    loss(out, gt (B, N, 3), noise=None, tau=None, generator=None) -> (loss scalar >= 0,
+        logs {name: detached scalar}, matched (B,) the candidate closest to gt, see
+        `closest_candidate`).
+    `generator` / `noise` / `tau` only matter to stochastic heads (`stochastic = True`), which
+    also implement `draws(seeds, device)`: per-sample random inputs from integer seeds, so a
+    training sample gets the same draws on any rank. `anchors` is the (K, 2) codebook buffer of
+    the anchor head and None for every other head.
     """
 
-    def __init__(self, d_model: int, num_pool_tokens: int, num_anchors: int, horizon: int, hidden: int = 256, anchor_scale: float = 1.0):
+    stochastic = False
+
+    def __init__(self, num_candidates: int, horizon: int):
         super().__init__()
-        self.k, self.horizon = num_anchors, horizon
+        self.k, self.horizon = num_candidates, horizon
+        # A None buffer: not in the state dict; the anchor head replaces it with its codebook.
+        self.register_buffer("anchors", None)
+
+    def loss(self, out: dict[str, torch.Tensor], gt: torch.Tensor, noise: torch.Tensor | None = None, tau: torch.Tensor | None = None,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+        raise NotImplementedError(f"{type(self).__name__} does not define its training loss")
+
+    def draws(self, seeds: list[int], device: torch.device | str) -> dict[str, torch.Tensor]:
+        """Per-sample random inputs of a stochastic head (none for deterministic heads)."""
+        return {}
+
+
+class AnchorTrajectoryHead(ProposalHead):
+    """Pooled scene features H (B, Q, D) -> K candidate trajectories (paper 3.4).
+
+    Returns a dict: intent_logits (B, K), probs (B, K) = softmax, offsets (B, K, 2), targets
+    (B, K, 2) = A + dA, waypoints (B, K, N, 3), raw (B, K, N, 4) the regressed features.
+    `anchors` is a buffer (K, 2) in spacing units, saved with the model.
+    """
+
+    def __init__(self, d_model: int, num_pool_tokens: int, num_anchors: int, horizon: int, hidden: int = 256, anchor_scale: float = 1.0,
+                 huber_delta: float = 1.0, lambda_traj: float = 1.0):
+        super().__init__(num_anchors, horizon)
         self.register_buffer("anchors", torch.zeros(num_anchors, 2))
         # Anchors are O(horizon) spacing units; dividing keeps MLP inputs O(1).
         self.anchor_scale = float(anchor_scale)
+        self.huber_delta, self.lambda_traj = float(huber_delta), float(lambda_traj)
         self.summary = nn.Sequential(nn.LayerNorm(num_pool_tokens * d_model), nn.Linear(num_pool_tokens * d_model, hidden), nn.GELU())
         self.intent = _mlp(hidden + 2, hidden, 1)
         self.control = _mlp(hidden + 2, hidden, 2)
         self.traj = _mlp(hidden + 2, hidden, horizon * 4, layers=3)
 
-    def forward(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, pooled: torch.Tensor, generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         b = pooled.shape[0]
         h = self.summary(pooled.flatten(1))  # (B, hidden)
         a = (self.anchors / self.anchor_scale)[None].expand(b, -1, -1)  # (B, K, 2)
@@ -143,11 +199,18 @@ class AnchorTrajectoryHead(nn.Module):
         offsets = self.control(torch.cat([hk, a], -1))  # (B, K, 2) spacing units
         targets = self.anchors[None] + offsets  # (B, K, 2)
         raw = self.traj(torch.cat([hk, targets / self.anchor_scale], -1)).view(b, self.k, self.horizon, 4)  # (B, K, N, 4)
-        yaw = torch.atan2(raw[..., 3], raw[..., 2] + 1.0)  # (B, K, N); +1 makes "straight ahead" the zero-init default
-        waypoints = torch.cat([raw[..., :2], yaw[..., None]], -1)  # (B, K, N, 3)
-        return {"intent_logits": logits, "offsets": offsets, "targets": targets, "waypoints": waypoints, "raw": raw}
+        waypoints = features_to_waypoints(raw)  # (B, K, N, 3)
+        return {"intent_logits": logits, "probs": logits.softmax(-1), "offsets": offsets, "targets": targets, "waypoints": waypoints, "raw": raw}
+
+    def loss(self, out: dict[str, torch.Tensor], gt: torch.Tensor, noise: torch.Tensor | None = None, tau: torch.Tensor | None = None,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+        """Eq. 6: L_action = L_anchor (eqs. 3-4, anchor k* nearest the gt target) + lambda_traj L_traj (eq. 5)."""
+        l_anchor, k_star = anchor_loss(out["intent_logits"], out["offsets"], self.anchors, gt[:, -1, :2], self.huber_delta)
+        l_traj = trajectory_loss(out["raw"], waypoint_features(gt), k_star, self.huber_delta)
+        logs = {"anchor": l_anchor.detach(), "traj": l_traj.detach()}
+        return l_anchor + self.lambda_traj * l_traj, logs, closest_candidate(out["waypoints"].detach(), gt)
 
     @staticmethod
     def waypoint_regression_target(waypoints: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) (x, y, yaw) -> (B, N, 4) (x, y, cos-1, sin) matching `raw`'s parametrisation."""
-        return torch.stack([waypoints[..., 0], waypoints[..., 1], torch.cos(waypoints[..., 2]) - 1.0, torch.sin(waypoints[..., 2])], -1)
+        return waypoint_features(waypoints)

@@ -5,12 +5,19 @@
                                (benchmark scenes, which carry exact labels)
     anchor_loss / trajectory   eqs. 3-6: matched-anchor CE + Huber offsets, Huber on the matched
                                candidate's waypoints
+    closest_candidate          the predicted candidate nearest the ground truth (ADE), which stage 2
+                               conditions the CDiT on (paper 3.6)
+    gmm_nll                    negative log-likelihood under a diagonal Gaussian mixture (the GMM
+                               baseline head of Table 4)
     UncertaintyWeighting       eq. 8, Kendall et al.: sum_k 0.5 exp(-s_k) L_k + 0.5 s_k
 
-Dimension letters: B batch, N horizon frames, K anchors, C classes, h, w map size.
+Dimension letters: B batch, N horizon frames, K anchors / candidates, C classes, h, w map size,
+F flattened trajectory features.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -95,6 +102,35 @@ def trajectory_loss(
     """Eq. 5: Huber loss on the matched candidate only. pred (B, K, N, D), gt (B, N, D), k* (B,)."""
     matched = pred_traj[torch.arange(len(k_star)), k_star]  # (B, N, D)
     return F.huber_loss(matched, gt_traj, delta=delta)
+
+
+def closest_candidate(candidates: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Index (B,) of the candidate with the smallest ADE to the ground truth.
+
+    candidates (B, K, N, 3), gt (B, N, 3) (x, y, yaw) in spacing units; ADE = mean over the N
+    waypoints of the (x, y) Euclidean distance (yaw is ignored). Ties go to the lowest index.
+    """
+    if candidates.ndim != 4 or gt.ndim != 3 or candidates.shape[0] != gt.shape[0] or candidates.shape[2:] != gt.shape[1:]:
+        raise ValueError(f"closest_candidate: candidates (B, K, N, 3) and gt (B, N, 3) expected, got {tuple(candidates.shape)}, {tuple(gt.shape)}")
+    ade = (candidates[..., :2] - gt[:, None, :, :2]).norm(dim=-1).mean(-1)  # (B, K)
+    return ade.argmin(-1)
+
+
+def gmm_nll(logits: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-sample NLL (nats) of `target` under a diagonal Gaussian mixture.
+
+    logits (B, K) mixture logits (weights w = softmax), mean and log_std (B, K, F), target (B, F):
+        NLL = -log sum_k w_k prod_f N(target_f; mean_kf, exp(log_std_kf)^2)
+            = -logsumexp_k [log w_k - sum_f (0.5 z_kf^2 + log_std_kf + 0.5 log 2 pi)],
+        z_kf = (target_f - mean_kf) / exp(log_std_kf).
+    Returns (B,). Clamping the std is the caller's job (it bounds the NLL from below).
+    """
+    if mean.shape != log_std.shape or mean.shape[:2] != logits.shape or target.shape != (mean.shape[0], mean.shape[2]):
+        raise ValueError(f"gmm_nll: logits (B, K), mean/log_std (B, K, F), target (B, F) expected, got "
+                         f"{tuple(logits.shape)}, {tuple(mean.shape)}, {tuple(log_std.shape)}, {tuple(target.shape)}")
+    z = (target[:, None] - mean) * torch.exp(-log_std)  # (B, K, F)
+    log_comp = -(0.5 * z**2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)  # (B, K)
+    return -torch.logsumexp(log_comp + logits.log_softmax(-1), dim=-1)  # (B,)
 
 
 class UncertaintyWeighting(nn.Module):

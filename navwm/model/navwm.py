@@ -4,12 +4,14 @@
                learnable latent world tokens; goal tokens replaced by a learned "goal masked" token
                when there is no goal; bidirectional Mamba (3.2); attentional pooling to H (3.2).
     reason     world tokens -> depth / semantics of frames t+1..t+N (3.3, eq. 1-2)
-    propose    H -> K anchor-based candidate trajectories with intent probabilities (3.4, eq. 3-6)
+    propose    H -> K candidate trajectories with probabilities: the paper's anchor head (3.4, eq. 3-6)
+               or a baseline head (GMM, NoMaD-like diffusion, ViNT-like regression; Tables 1, 4),
+               chosen by `TrajectoryConfig.head` (navwm.model.proposals)
     velocity   CDiT flow-matching velocity for a target frame given its relative pose (ray field),
                the flow time and the context [H ; encoded current-frame tokens] (3.5, eq. 7)
     imagine    Euler-integrate the flow for every (candidate, future step) in one batch
-    loss       stage 1 (joint, teacher forcing, uncertainty-weighted eq. 8) and stage 2 (CDiT only,
-               conditioned on predicted trajectories)
+    loss       stage 1 (joint, teacher forcing, uncertainty-weighted eq. 8; the action term is the
+               proposal head's own loss) and stage 2 (CDiT only, conditioned on predicted trajectories)
 
 The bare network maps tensors to tensors in VAE-latent space; `navwm.inference.Predictor` wraps it
 for images. Letters: B batch, M context frames, N horizon, K candidates, C latent channels,
@@ -18,6 +20,7 @@ h = w latent size, T tokens per frame, W world tokens, Q pooled tokens, D width.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -34,10 +37,11 @@ from safetensors.torch import load_file, save_file
 from navwm.model.cdit import CDiT
 from navwm.model.config import NavWMConfig
 from navwm.model.flow import euler_sample
-from navwm.model.heads import AnchorTrajectoryHead, WorldReasoningHead
-from navwm.model.losses import UncertaintyWeighting, anchor_loss, scale_invariant_log_loss, semantic_loss, trajectory_loss
+from navwm.model.heads import WorldReasoningHead
+from navwm.model.losses import UncertaintyWeighting, closest_candidate, scale_invariant_log_loss, semantic_loss
 from navwm.model.mamba import BiMambaEncoder
 from navwm.model.pooling import AttentionalPooling
+from navwm.model.proposals import build_proposal_head
 from navwm.model.rays import PinholeIntrinsics, plucker_ray_field
 from navwm.model.vae import KLAutoencoder
 
@@ -103,11 +107,7 @@ class NavWM(nn.Module):
             if rc.enabled
             else None
         )
-        self.trajectory = (
-            AnchorTrajectoryHead(bc.d_model, bc.num_pool_tokens, tc.num_anchors, fc.horizon, tc.hidden, anchor_scale=float(fc.horizon))
-            if tc.enabled
-            else None
-        )
+        self.trajectory = build_proposal_head(tc, bc.d_model, bc.num_pool_tokens, fc.horizon) if tc.enabled else None
         self.world_model = CDiT(config.world_model.cdit) if config.world_model.enabled else None
         self.uncertainty = UncertaintyWeighting(TASKS)
         f = fc.image_size / (2.0 * math.tan(math.radians(fc.hfov_deg) / 2.0))
@@ -143,13 +143,13 @@ class NavWM(nn.Module):
             raise RuntimeError("this NavWM was built without world reasoning (reasoning.enabled = false)")
         return self.reasoning(enc.world, poses)
 
-    def propose(self, enc: Encoded) -> dict[str, torch.Tensor]:
-        """-> intent_logits (B, K), probs (B, K), targets (B, K, 2), waypoints (B, K, N, 3) spacing units."""
+    def propose(self, enc: Encoded, generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """-> waypoints (B, K, N, 3) spacing units, probs (B, K), targets (B, K, 2), plus the head's own
+        outputs (anchor head: intent_logits, offsets, raw). `generator` / `noise` feed sampled heads
+        (diffusion); without them a sampled head is seeded 0, so proposals are reproducible."""
         if self.trajectory is None:
             raise RuntimeError("this NavWM was built without action prediction (trajectory.enabled = false)")
-        out = self.trajectory(enc.pooled)
-        out["probs"] = out["intent_logits"].softmax(-1)
-        return out
+        return self.trajectory(enc.pooled, generator=generator, noise=noise)
 
     def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor, obs_latent: torch.Tensor) -> torch.Tensor:
         """z (B, C, h, w) at flow time tau (B,), target pose (B, 3) metres/rad in the current frame,
@@ -189,10 +189,13 @@ class NavWM(nn.Module):
     def loss(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss for one batch of cached latents (see navwm.train.data for the keys).
 
-        Stage 1: all enabled tasks jointly, the CDiT teacher-forced with ground-truth poses.
+        Stage 1: all enabled tasks jointly, the CDiT teacher-forced with ground-truth poses; the
+        "action" term is the proposal head's own loss (anchor eqs. 3-6, GMM NLL, flow matching of
+        the diffusion head, Huber of the regressor).
         Stage 2: the CDiT alone (the backbone and trajectory heads are frozen by the trainer),
-        conditioned on the waypoints of the predicted candidate closest to the ground truth, so
-        it learns to render from imperfect, model-made trajectories (exposure bias, paper 3.6).
+        conditioned on the waypoints of the predicted candidate closest to the ground truth
+        (`closest_candidate`), so it learns to render from imperfect, model-made trajectories
+        (exposure bias, paper 3.6). Without a trajectory head it keeps the ground-truth poses.
         """
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage}")
@@ -203,15 +206,20 @@ class NavWM(nn.Module):
             enc = self.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"])
         losses: dict[str, torch.Tensor] = {}
         logs: dict[str, float] = {}
-        prop = None
+        prop, matched = None, None
         if self.trajectory is not None:
+            head = self.trajectory
+            # Sampled heads get per-sample draws seeded by the sample's own data draws, so DDP
+            # ranks and resumed runs see exactly what one uninterrupted process would.
+            draws = head.draws(sample_seeds(batch), wp.device) if head.stochastic else {}
             with torch.set_grad_enabled(stage == 1 and torch.is_grad_enabled()):
-                prop = self.propose(enc)
+                prop = self.propose(enc, noise=draws.get("sample_noise"))
             if stage == 1:
-                l_anchor, k_star = anchor_loss(prop["intent_logits"], prop["offsets"], self.trajectory.anchors, wp[:, -1, :2], cfg.trajectory.huber_delta)
-                l_traj = trajectory_loss(prop["raw"], AnchorTrajectoryHead.waypoint_regression_target(wp), k_star, cfg.trajectory.huber_delta)
-                losses["action"] = l_anchor + cfg.trajectory.lambda_traj * l_traj
-                logs.update(anchor=float(l_anchor.detach()), traj=float(l_traj.detach()))
+                l_action, head_logs, matched = head.loss(prop, wp, noise=draws.get("train_noise"), tau=draws.get("train_tau"))
+                losses["action"] = l_action
+                logs.update({k: float(v) for k, v in head_logs.items()})
+            else:
+                matched = closest_candidate(prop["waypoints"].detach(), wp)
         if self.reasoning is not None and stage == 1:
             depth, sem = self.reason(enc, wp)
             l_reason = wp.new_zeros(())
@@ -232,9 +240,7 @@ class NavWM(nn.Module):
             z1 = batch["future"][ar, n_idx]  # (B, C, h, w)
             pose = wp[ar, n_idx]  # (B, 3) teacher forcing
             if stage == 2 and prop is not None:
-                pred = prop["waypoints"].detach()  # (B, K, N, 3)
-                ade = (pred[..., :2] - wp[:, None, :, :2]).norm(dim=-1).mean(-1)  # (B, K)
-                pose = pred[ar, ade.argmin(-1), n_idx]  # (B, 3)
+                pose = prop["waypoints"].detach()[ar, matched, n_idx]  # (B, 3) the predicted candidate closest to gt
             sp = batch["spacing"]
             rel = pose * torch.stack([sp, sp, torch.ones_like(sp)], -1)  # (B, 3) metres
             z0, tau = batch["fm_noise"], batch["fm_tau"]  # (B, C, h, w), (B,)
@@ -250,7 +256,9 @@ class NavWM(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def set_anchors(self, anchors: np.ndarray | torch.Tensor) -> None:
-        if self.trajectory is None:
+        """Install the anchor codebook (K, 2) spacing units; a no-op for models without one
+        (no trajectory head, or a baseline head: gmm, diffusion, regression)."""
+        if self.trajectory is None or self.trajectory.anchors is None:
             return
         a = torch.as_tensor(np.asarray(anchors), dtype=torch.float32)
         if a.shape != self.trajectory.anchors.shape:
@@ -266,7 +274,7 @@ class NavWM(nn.Module):
             (tmp / CONFIG_NAME).write_text(self.config.to_json())
             state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": "navwm"})
-            anchors = self.trajectory.anchors.tolist() if self.trajectory is not None else None
+            anchors = self.trajectory.anchors.tolist() if self.trajectory is not None and self.trajectory.anchors is not None else None
             (tmp / ANCHORS_NAME).write_text(json.dumps({"anchors_spacing_units": anchors}, indent=1))
             stats = {"latent_scaling_factor": self.config.vae.scaling_factor, "metric_waypoint_spacing": self.config.frames.spacing, **(extra or {})}
             (tmp / STATS_NAME).write_text(json.dumps(stats, indent=1, sort_keys=True))
@@ -316,6 +324,20 @@ class NavWM(nn.Module):
             raise CheckpointError(f"{w_file} does not match {cfg_file}: " + "; ".join(parts))
         model.load_state_dict(state, strict=True)
         return model.eval()
+
+
+def sample_seeds(batch: dict[str, torch.Tensor]) -> list[int]:
+    """One 63-bit seed per sample (B ints), a hash of the sample's own flow-matching draws.
+
+    The data sources draw `fm_noise` / `fm_tau` from (seed, epoch, index), so the hash is a function
+    of the sample, never of the rank, the batch it lands in or the process's RNG state.
+    """
+    for key in ("fm_noise", "fm_tau"):
+        if key not in batch:
+            raise ValueError(f"a sampled proposal head needs the batch key {key!r} (see navwm.train.data) to seed its draws")
+    noise = batch["fm_noise"].detach().float().cpu().flatten(1).numpy()
+    tau = batch["fm_tau"].detach().float().cpu().numpy()
+    return [int.from_bytes(hashlib.blake2b(n.tobytes() + t.tobytes(), digest_size=8).digest(), "little") >> 1 for n, t in zip(noise, tau)]
 
 
 def count_parameters(model: nn.Module) -> dict[str, int]:

@@ -3,7 +3,10 @@
     navwm-train-vae      train the KL autoencoder on the train-split frames of a GNM root
     navwm-cache-latents  encode every frame of a GNM root once (latents + reasoning targets)
     navwm-train          NavWM stage 1 or 2; `torchrun --nproc_per_node R -m navwm.train.cli ...`
-                         (or `torchrun ... $(which navwm-train)`) runs the same code on R ranks
+                         (or `torchrun ... $(which navwm-train)`) runs the same code on R ranks.
+                         `--head` picks the proposal head; `--baseline` sets a head and the
+                         ablations of the paper's baselines (see BASELINES), so every baseline is
+                         the same model and loop under another config.
 
 Every command resumes from its run folder after a kill and prints progress with tqdm.
 """
@@ -19,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from navwm.model.config import preset
+from navwm.model.config import PROPOSAL_HEADS, preset
 from navwm.model.heads import build_anchor_codebook
 from navwm.model.navwm import NavWM
 from navwm.train.data import SyntheticLatentSource
@@ -53,6 +56,41 @@ def build_source(data: str, cfg, split: str, cache: str | None, seed: int):
     return LatentNavDataset(data, cache, split=split, config=cfg, seed=seed)
 
 
+# The paper's baselines (Tables 1, 2, 4) as configs of the one NavWM:
+#   vint   GNM/ViNT-like: one deterministic trajectory (regression head), no world reasoning, no
+#          world model -- a reactive policy, as ViNT is
+#   nomad  NoMaD-like: sampled diffusion-policy candidates, no world reasoning, no world model
+#          (the paper's NoMaD row; `--head diffusion` alone keeps the world model, for Table 4)
+#   gmm    Table 4's GMM head inside the full NavWM (reasoning + world model), so it can be scored
+#          with and without world-model planning like the anchor head
+BASELINES = {
+    "vint": {"head": "regression", "reasoning": False, "world_model": False},
+    "nomad": {"head": "diffusion", "reasoning": False, "world_model": False},
+    "gmm": {"head": "gmm", "reasoning": True, "world_model": True},
+}
+
+
+def stage1_overrides(a: argparse.Namespace) -> dict:
+    """`preset` overrides (sub-configs) for the stage-1 model from the CLI flags: head, baseline, ablations."""
+    cfg0 = preset(a.preset)
+    head, reasoning, world_model = a.head, not a.no_reasoning, not a.no_world_model
+    if a.baseline:
+        b = BASELINES[a.baseline]
+        if a.head and a.head != b["head"]:
+            raise SystemExit(f"navwm-train: --baseline {a.baseline} uses the {b['head']} head, not --head {a.head}")
+        if a.no_trajectory:
+            raise SystemExit(f"navwm-train: --baseline {a.baseline} is a trajectory baseline; it cannot drop action prediction")
+        head, reasoning, world_model = b["head"], reasoning and b["reasoning"], world_model and b["world_model"]
+    head = head or cfg0.trajectory.head
+    k = a.num_anchors or (1 if head == "regression" else cfg0.trajectory.num_anchors)
+    over = {"trajectory": dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, head=head, num_anchors=k)}
+    if not reasoning:
+        over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=False)
+    if not world_model:
+        over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
+    return over
+
+
 def train_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="navwm-train", description="Train NavWM (stage 1: joint; stage 2: CDiT on predicted trajectories).")
     p.add_argument("--preset", default="default", choices=("tiny", "default"))
@@ -62,7 +100,12 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default=None, help="latent cache folder made by navwm-cache-latents")
     p.add_argument("--vae", default=None, help="VAE checkpoint folder (stage 1; its config and weights go into the model)")
     p.add_argument("--init", default=None, help="stage 2: NavWM checkpoint to start from (default <out>/stage1/final)")
-    p.add_argument("--num-anchors", type=int, default=None)
+    p.add_argument("--num-anchors", type=int, default=None, help="K candidates: anchors / mixture components / diffusion samples (regression: 1)")
+    p.add_argument("--head", default=None, choices=PROPOSAL_HEADS,
+                   help="trajectory proposal head: anchor (the paper's, default), gmm, diffusion (NoMaD-like, sampled), regression (ViNT-like, K=1)")
+    p.add_argument("--baseline", default=None, choices=tuple(BASELINES),
+                   help="a paper baseline = head + ablations: vint = regression head, no world reasoning, no world model; "
+                        "nomad = diffusion head, no world reasoning, no world model; gmm = gmm head in the full NavWM")
     p.add_argument("--no-reasoning", action="store_true", help="ablation: without latent world reasoning")
     p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
     p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
@@ -71,31 +114,33 @@ def train_main(argv: list[str] | None = None) -> int:
     _threads(a.threads)
     run = Path(a.out) / f"stage{a.stage}"
     if a.stage == 2:
+        if a.head or a.baseline:
+            raise SystemExit("navwm-train: --head / --baseline choose the stage-1 model; stage 2 continues the --init checkpoint as it is")
         init = Path(a.init) if a.init else Path(a.out) / "stage1" / "final"
         model = NavWM.from_pretrained(init)
         model.train()
     else:
-        over = {}
-        cfg0 = preset(a.preset)
-        if a.no_reasoning:
-            over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=False)
-        if a.no_trajectory or a.num_anchors:
-            over["trajectory"] = dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, num_anchors=a.num_anchors or cfg0.trajectory.num_anchors)
-        if a.no_world_model:
-            over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
+        try:
+            over = stage1_overrides(a)
+        except ValueError as e:  # e.g. --head regression --num-anchors 4
+            raise SystemExit(f"navwm-train: {e}") from e
         vae = None
         if a.vae:
             from navwm.train.vae import load_vae
 
             vae = load_vae(a.vae)
             over["vae"] = vae.config
-        cfg = preset(a.preset, **over)
+        try:
+            cfg = preset(a.preset, **over)
+        except ValueError as e:  # e.g. every module ablated at once
+            raise SystemExit(f"navwm-train: {e}") from e
         torch.manual_seed(a.seed)  # identical initial weights on every rank
         model = NavWM(cfg)
         if vae is not None:
             model.vae.load_state_dict(vae.state_dict(), strict=True)
     source = build_source(a.data, model.config, "train", a.cache, a.seed)
-    if a.stage == 1 and model.trajectory is not None and not (run / "last").exists():
+    # Only the anchor head has a codebook; the baseline heads need no data-driven initialisation.
+    if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not (run / "last").exists():
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
     tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after)
     out = Trainer(model, source, tc).fit()
