@@ -9,15 +9,6 @@ from navwm.model.cdit import CDiT, CDiTConfig, patchify, sincos_pos_embed_2d, un
 from navwm.model.rays import plucker_ray_field
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny ops run far faster on one thread when the 2 shared cores are busy."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _cfg(patch_size=2, **kw):
     base = dict(latent_channels=4, latent_size=8, patch_size=patch_size, d_model=32, depth=2, num_heads=4,
                 mlp_ratio=2.0, context_dim=24, ray_grid=4, time_freq_dim=32, action_hidden=8)

@@ -10,15 +10,6 @@ from navwm.model.flow import euler_sample, flow_matching_loss, interpolate
 TOL = dict(atol=1e-5, rtol=1e-5)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny ops run far faster on one thread when the 2 shared cores are busy (measured: 14 s vs 0.5 s)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _data(seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     z0 = torch.randn(3, 4, 5, 5, generator=g)

@@ -21,15 +21,6 @@ K = PinholeIntrinsics(width=64.0, height=48.0, fx=40.0, fy=40.0, cx=32.0, cy=24.
 TOL = dict(atol=1e-6, rtol=1e-6)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny ops run far faster on one thread when the 2 shared cores are busy (measured: 14 s vs 0.5 s)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _pose(*rows):
     return torch.tensor(rows, dtype=torch.float64)
 

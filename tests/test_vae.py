@@ -15,15 +15,6 @@ from navwm.model.vae import DiagonalGaussian, DiffusersVAE, KLAutoencoder, VAECo
 TINY = VAEConfig(base_channels=8, channel_mults=(1, 2), num_res_blocks=1)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny ops run far faster on one thread when the 2 shared cores are busy (measured: 14 s vs 0.5 s)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _images(b=2, hw=16, seed=0):
     g = torch.Generator().manual_seed(seed)
     return torch.rand(b, 3, hw, hw, generator=g)

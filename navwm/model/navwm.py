@@ -24,8 +24,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +32,7 @@ import torch
 from torch import nn
 from safetensors.torch import load_file, save_file
 
+from navwm.io import atomic_directory
 from navwm.model.cdit import CDiT
 from navwm.model.config import NavWMConfig
 from navwm.model.flow import euler_sample
@@ -267,10 +266,7 @@ class NavWM(nn.Module):
 
     def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
         """Write `path/` = config.json, model.safetensors, anchors.json, normalization.json (atomically)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-        try:
+        def write(tmp: Path) -> None:
             (tmp / CONFIG_NAME).write_text(self.config.to_json())
             state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": "navwm"})
@@ -278,17 +274,8 @@ class NavWM(nn.Module):
             (tmp / ANCHORS_NAME).write_text(json.dumps({"anchors_spacing_units": anchors}, indent=1))
             stats = {"latent_scaling_factor": self.config.vae.scaling_factor, "metric_waypoint_spacing": self.config.frames.spacing, **(extra or {})}
             (tmp / STATS_NAME).write_text(json.dumps(stats, indent=1, sort_keys=True))
-            if path.exists():
-                old = path.with_name(f".{path.name}.old-{os.getpid()}")
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return path
+
+        return atomic_directory(path, write)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "NavWM":

@@ -19,9 +19,7 @@ import csv
 import json
 import math
 import os
-import shutil
 import subprocess
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +32,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
+from navwm.io import atomic_directory
 from navwm.model.navwm import NavWM
 from navwm.train.schedule import paper_lr
 
@@ -110,23 +109,6 @@ def git_commit() -> str:
 
 
 # --------------------------------------------------------------------------- checkpoint I/O
-def _atomic_dir(final: Path, write) -> None:
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
-    try:
-        write(tmp)
-        if final.exists():
-            old = final.with_name(f".{final.name}.old-{os.getpid()}")
-            os.replace(final, old)
-            os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 def _state(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu().clone() for k, v in model.state_dict().items()}
 
@@ -188,7 +170,7 @@ class Trainer:
             torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
             (tmp / "config.json").write_text(self.model.config.to_json())
 
-        _atomic_dir(self.run_dir / "last", write)
+        atomic_directory(self.run_dir / "last", write)
 
     def export(self, name: str = "final") -> Path:
         """The EMA weights as a NavWM checkpoint folder `run_dir/<name>` (rank 0 only)."""

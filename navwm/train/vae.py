@@ -12,8 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +19,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from navwm.io import atomic_directory
 from navwm.model.vae import KLAutoencoder, VAEConfig
 
 VAE_TYPE = "navwm-vae"
@@ -39,25 +38,13 @@ class VAEConfigFile:
 
 def save_vae(vae: KLAutoencoder, path: str | os.PathLike, extra: dict | None = None) -> Path:
     """Write `path/` = config.json + model.safetensors (+ train_info.json), atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    def write(tmp: Path) -> None:
         (tmp / "config.json").write_text(VAEConfigFile(vae.config).to_json())
         save_file({k: v.detach().contiguous().cpu() for k, v in vae.state_dict().items()}, str(tmp / "model.safetensors"))
         if extra:
             (tmp / "train_info.json").write_text(json.dumps(extra, indent=1, sort_keys=True, default=str))
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return path
+
+    return atomic_directory(path, write)
 
 
 def load_vae(path: str | os.PathLike) -> KLAutoencoder:

@@ -1,0 +1,169 @@
+"""`navwm-app`: the NavWM Explorer web app on viser (issue 6; DESIGN.md section 1).
+
+    navwm-app [--host 127.0.0.1] [--port 8080] [--checkpoint checkpoints/navwm] [--data data/benchmark]
+              [--extra-data <GNM root> ...] [--spec scenes/benchmark.json]
+
+Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` is the benchmark folder
+and it does not exist yet, the benchmark of `--spec` is generated first (navwm-generate, with a
+progress bar). A missing or mismatched checkpoint does not stop the app: the page says why and the
+data views keep working. Each browser tab gets its own `app.session.Session`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import traceback
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DEFAULT_CHECKPOINT = "checkpoints/navwm"
+DEFAULT_DATA = "data/benchmark"
+DEFAULT_SPEC = "scenes/benchmark.json"
+
+
+@dataclass
+class AppConfig:
+    """Where the app serves and what it loads; validated on construction."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    checkpoint: Path = Path(DEFAULT_CHECKPOINT)
+    data: Path = Path(DEFAULT_DATA)
+    extra_data: tuple[Path, ...] = ()
+    spec: Path = Path(DEFAULT_SPEC)
+    generate_missing: bool = True  # generate the benchmark of `spec` into `data` when it is missing
+    device: str = "cpu"
+    data_roots: tuple[Path, ...] = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
+            raise ValueError(f"AppConfig: port {self.port!r} must be an integer in 0..65535 (0 = any free port)")
+        if not self.host:
+            raise ValueError("AppConfig: host must not be empty")
+        self.checkpoint, self.data, self.spec = Path(self.checkpoint), Path(self.data), Path(self.spec)
+        self.extra_data = tuple(Path(p) for p in self.extra_data)
+        self.data_roots = tuple(dict.fromkeys([self.data, *self.extra_data]))
+
+
+def ensure_benchmark(cfg: AppConfig, log=print) -> None:
+    """Generate the shipped benchmark into `cfg.data` when it is missing (progress on stderr)."""
+    if (cfg.data / "data_config.yaml").is_file():
+        return
+    if not cfg.generate_missing:
+        raise FileNotFoundError(f"{cfg.data}: no GNM data (data_config.yaml missing) and --no-generate was given")
+    from navwm.data import generate as gen
+    from navwm.data.spec import load_spec
+
+    log(f"navwm-app: {cfg.data} is missing: generating the benchmark of {cfg.spec} first (this runs once)")
+    spec = load_spec(cfg.spec)
+    gen.generate(spec, cfg.data, workers=max(1, min(4, (os.cpu_count() or 1))), progress=True)
+
+
+class ExplorerApp:
+    """The server plus one `Session` per connected client."""
+
+    def __init__(self, config: AppConfig):
+        import viser
+
+        from app.resources import Resources
+
+        self.config = config
+        self.resources = Resources(config.checkpoint, device=config.device)
+        self.sessions: dict[int, object] = {}
+        self._lock = threading.Lock()
+        self.server = viser.ViserServer(host=config.host, port=config.port, label="NavWM Explorer", verbose=False)
+        self.server.gui.configure_theme(dark_mode=False, show_logo=False, control_width="large", brand_color=(40, 110, 200))
+        self.server.scene.set_up_direction("+z")
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = self.config.host if self.config.host not in ("0.0.0.0", "::") else "localhost"
+        return f"http://{host}:{self.port}"
+
+    def _on_connect(self, client) -> None:
+        from app.session import Session
+
+        try:
+            s = Session(self, client)
+            s.start()
+            with self._lock:  # registered once its first view is up (tests wait on this)
+                self.sessions[client.client_id] = s
+        except Exception:  # never leave a tab silently empty: print why and tell the page
+            traceback.print_exc()
+            client.add_notification("NavWM Explorer failed to start this tab", traceback.format_exc(limit=3), color="red")
+
+    def _on_disconnect(self, client) -> None:
+        with self._lock:
+            s = self.sessions.pop(client.client_id, None)
+        if s is not None:
+            s.close()
+
+    def wait_for_sessions(self, n: int, timeout: float = 30.0) -> list:
+        """Block until `n` clients are connected and their sessions built (tests, bench)."""
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            with self._lock:
+                if len(self.sessions) >= n:
+                    return list(self.sessions.values())
+            time.sleep(0.02)
+        raise TimeoutError(f"only {len(self.sessions)} of {n} clients connected within {timeout} s")
+
+    def stop(self, timeout: float = 5.0) -> None:
+        t0 = time.time()  # let disconnects that are under way finish before the thread pool goes
+        while self.server.get_clients() and time.time() - t0 < timeout:
+            time.sleep(0.05)
+        with self._lock:
+            sessions = list(self.sessions.values())
+            self.sessions.clear()
+        for s in sessions:
+            s.close()
+        self.server.stop()
+
+
+def parse_args(argv: list[str] | None) -> AppConfig:
+    p = argparse.ArgumentParser(prog="navwm-app", description=__doc__.splitlines()[0])
+    p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="NavWM checkpoint folder (save_pretrained)")
+    p.add_argument("--data", default=DEFAULT_DATA, help="GNM root to browse (the benchmark by default)")
+    p.add_argument("--extra-data", action="append", default=[], help="more GNM roots (repeatable), e.g. processed RECON")
+    p.add_argument("--spec", default=DEFAULT_SPEC, help="benchmark spec used when --data must be generated")
+    p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
+    p.add_argument("--device", default="cpu", help="torch device of the model")
+    a = p.parse_args(argv)
+    return AppConfig(host=a.host, port=a.port, checkpoint=a.checkpoint, data=a.data, extra_data=tuple(a.extra_data),
+                     spec=a.spec, generate_missing=not a.no_generate, device=a.device)  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg = parse_args(argv)
+        ensure_benchmark(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"navwm-app: {e}", file=sys.stderr)
+        return 2
+    app = ExplorerApp(cfg)
+    err = app.resources.load_model()
+    if err:
+        print(f"navwm-app: WARNING: {err} (serving the data views only)", file=sys.stderr)
+    print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint}, data {', '.join(map(str, cfg.data_roots))})", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        app.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

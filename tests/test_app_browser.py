@@ -1,0 +1,147 @@
+"""The NavWM Explorer in headless Chromium (issue 6), driven by Playwright.
+
+The page connects, the 3D canvas draws the scene, a click on the GUI's Plan button reaches the
+server and the foresight images change, a hotkey steers the teleop, and two pages keep separate
+state. These tests need the Debian `chromium` package (scripts/setup --test installs it): without
+it they FAIL with that message, they never skip.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.main import AppConfig, ExplorerApp
+from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]  # fmt: skip
+VIEWPORT = {"width": 1100, "height": 700}  # software WebGL: keep the canvas small
+
+
+def wait_until(cond, timeout: float = 60.0, what: str = "condition") -> None:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).is_file() and shutil.which("chromium") is None:
+        pytest.fail(f"{CHROMIUM} not found: install the Debian chromium package (scripts/setup --test does)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("app_browser")
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=make_tiny_benchmark(d / "bench")))
+    yield app
+    app.stop()
+
+
+def open_page(browser, app, n_expected: int):
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(app.url)
+    sessions = app.wait_for_sessions(n_expected, timeout=60)
+    session = max(sessions, key=lambda s: s.client.client_id)  # the newest tab
+    assert session.worker.wait_idle(60)
+    page.get_by_role("tab", name="Observe").wait_for(timeout=30_000)
+    return page, session
+
+
+def canvas_pixels(page) -> np.ndarray:
+    import cv2
+
+    png = page.locator("canvas").first.screenshot()
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def test_page_connects_and_canvas_draws_the_scene(browser, server):
+    page, s = open_page(browser, server, 1)
+    try:
+        assert "/world/mesh" in s.client.scene._handle_from_node_name
+        # The scene fills the left part of the view (the control panel floats on the right).
+        def drawn() -> bool:
+            img = canvas_pixels(page)
+            region = img[150:650, 50:650].reshape(-1, 3).astype(int)
+            non_bg = (np.abs(region - region[0]).sum(1) > 30).mean()
+            return region.std() > 20 and non_bg > 0.2
+
+        wait_until(drawn, 30, "the 3D canvas to show the scene mesh")
+    finally:
+        page.close()
+
+
+def test_plan_click_reaches_server_and_changes_foresight(browser, server):
+    page, s = open_page(browser, server, 1)
+    try:
+        page.get_by_role("tab", name="Plan").click()
+        before_count = s.plan_count
+        before_img = s.foresight_img.image.copy()
+        srcs_before = page.eval_on_selector_all("img", "els => els.map(e => e.src)")
+        # A new seed makes the world model imagine different frames.
+        seed = page.get_by_label("Sampling seed")
+        seed.fill("7")
+        seed.press("Enter")
+        page.get_by_role("button", name="Plan", exact=True).click()
+        wait_until(lambda: s.plan_count >= before_count + 1 and int(s.seed_num.value) == 7 and not s.worker.busy, 60, "the plan to finish")
+        assert s.last_plan_ms["sent"] > 0
+        assert not np.array_equal(before_img, s.foresight_img.image)
+        wait_until(lambda: page.eval_on_selector_all("img", "els => els.map(e => e.src)") != srcs_before, 30,
+                   "the foresight image in the page to change")  # fmt: skip
+    finally:
+        page.close()
+
+
+def test_hotkey_steers_the_teleop(browser, server):
+    page, s = open_page(browser, server, 1)
+    try:
+        page.get_by_role("tab", name="Teleop").click()
+        page.mouse.click(300, 450)  # focus the page, not an input
+        for _ in range(2):
+            page.keyboard.press("i")
+            wait_until(lambda: not s.worker.busy, 30, "the teleop step")
+        wait_until(lambda: s.teleop_steps == 2, 30, "two teleop steps from the I hotkey")
+        assert s.teleop.pose[0] > 1.5 and "/teleop/robot" in s.client.scene._handle_from_node_name
+        page.keyboard.press("r")
+        wait_until(lambda: s.teleop is None, 10, "R to reset the teleop to reality")
+    finally:
+        page.close()
+
+
+def test_two_pages_keep_separate_state(browser, server):
+    p1, s1 = open_page(browser, server, 1)
+    p2, s2 = open_page(browser, server, 2)
+    try:
+        assert s1 is not s2
+        p2.get_by_role("tab", name="Teleop").click()
+        p2.mouse.click(300, 450)
+        p2.keyboard.press("i")
+        wait_until(lambda: s2.teleop_steps == 1, 30, "the second page's teleop step")
+        assert s1.teleop_steps == 0 and s1.teleop is None  # the first page did not move
+        seed1 = int(s1.seed_num.value)
+        p2.get_by_role("tab", name="Plan").click()
+        box = p2.get_by_label("Sampling seed")
+        box.fill(str(seed1 + 5))
+        box.press("Enter")
+        wait_until(lambda: int(s2.seed_num.value) == seed1 + 5, 30, "the second page's seed")
+        assert int(s1.seed_num.value) == seed1  # GUI values are per tab too
+    finally:
+        p1.close()
+        p2.close()
