@@ -163,3 +163,17 @@ def test_paper_preset_builds_on_meta_device():
         model = NavWM(preset("paper"))
     total = count_parameters(model)["total"]
     assert 1.2e9 < total < 1.8e9, total
+
+
+def test_half_precision_export_loads_back_close(tmp_path, tiny):
+    from navwm.train.cli import export_main
+
+    src = tiny.save_pretrained(tmp_path / "full", extra={"final_losses": {"total": 1.0}})
+    assert export_main([str(src), str(tmp_path / "half"), "--half"]) == 0
+    full, half = (tmp_path / "full" / "model.safetensors").stat().st_size, (tmp_path / "half" / "model.safetensors").stat().st_size
+    assert half < 0.6 * full
+    back = NavWM.from_pretrained(tmp_path / "half")
+    for (k, a), b in zip(tiny.state_dict().items(), back.state_dict().values()):
+        assert b.dtype == a.dtype, k
+        torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3)
+    assert json.loads((tmp_path / "half" / "normalization.json").read_text())["final_losses"] == {"total": 1.0}

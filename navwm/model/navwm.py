@@ -264,11 +264,18 @@ class NavWM(nn.Module):
             raise ValueError(f"anchor codebook must be {tuple(self.trajectory.anchors.shape)}, got {tuple(a.shape)}")
         self.trajectory.anchors.copy_(a)
 
-    def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
-        """Write `path/` = config.json, model.safetensors, anchors.json, normalization.json (atomically)."""
+    def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None, dtype: torch.dtype | None = None) -> Path:
+        """Write `path/` = config.json, model.safetensors, anchors.json, normalization.json (atomically).
+
+        `dtype=torch.float16` stores floating weights in half precision (a shipped checkpoint at half
+        the size); `from_pretrained` casts them back into the float32 model.
+        """
+
         def write(tmp: Path) -> None:
             (tmp / CONFIG_NAME).write_text(self.config.to_json())
             state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+            if dtype is not None:
+                state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": "navwm"})
             anchors = self.trajectory.anchors.tolist() if self.trajectory is not None and self.trajectory.anchors is not None else None
             (tmp / ANCHORS_NAME).write_text(json.dumps({"anchors_spacing_units": anchors}, indent=1))

@@ -149,6 +149,30 @@ def train_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def export_main(argv: list[str] | None = None) -> int:
+    """navwm-export: copy a trained checkpoint (e.g. <run>/stage2/final) to a shippable folder."""
+    import json
+    import shutil
+
+    p = argparse.ArgumentParser(prog="navwm-export", description="Write a NavWM checkpoint for shipping (optionally float16 weights).")
+    p.add_argument("src", help="NavWM checkpoint folder")
+    p.add_argument("dst", help="destination folder (e.g. checkpoints/navwm)")
+    p.add_argument("--half", action="store_true", help="store weights in float16 (half the size)")
+    p.add_argument("--metrics", nargs="*", default=[], help="metrics CSVs / loss plots to copy beside the weights")
+    a = p.parse_args(argv)
+    model = NavWM.from_pretrained(a.src)
+    stats = Path(a.src) / "normalization.json"
+    extra = json.loads(stats.read_text()) if stats.is_file() else {}
+    extra = {k: v for k, v in extra.items() if k not in ("latent_scaling_factor", "metric_waypoint_spacing")}
+    extra["exported_from"] = str(a.src)
+    out = model.save_pretrained(a.dst, extra=extra, dtype=torch.float16 if a.half else None)
+    for m in a.metrics:
+        shutil.copy(m, out / Path(m).name)
+    size = sum(f.stat().st_size for f in out.iterdir())
+    print(f"navwm-export: {out} ({size / 2**20:.1f} MiB)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     return train_main(argv)
 
