@@ -1,0 +1,208 @@
+"""The fixed image-goal episode list of the rollouts (paper section 4.3, Table 2; DESIGN.md section 5).
+
+An episode is cut from a test trajectory: start frame s (with `context` recorded frames before it)
+and goal frame g = s + L, L in [min_len, max_len] steps (20-60; the paper's segments average 43).
+Success = ending within 0.5 m of the goal position. Episodes of seen families (their held-out test
+scenes) and of the unseen family are kept apart by `group`.
+
+The list is generated deterministically from a GNM root and committed (navwm/eval/episodes.json),
+so rollout numbers stay comparable across commits:
+
+    python -m navwm.eval.episodes --data data/benchmark --out navwm/eval/episodes.json
+
+Each episode records its start and goal poses; `check_episode` refuses an episode whose data no
+longer match (a regenerated benchmark), naming the trajectory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navwm.data.gnm import GNMRoot, Trajectory, atomic_write_text
+
+EPISODES_VERSION = 1
+GROUPS = ("seen", "unseen")
+DEFAULT_EPISODES = Path(__file__).with_name("episodes.json")
+POSE_TOL = 1e-6
+
+
+class EpisodeError(ValueError):
+    """An episode file is malformed or an episode does not match the data it was cut from."""
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """How episodes are cut (validated)."""
+
+    min_len: int = 20
+    max_len: int = 60
+    context: int = 4  # recorded frames needed before the start (the largest model context served)
+    per_trajectory: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 1 <= self.min_len <= self.max_len:
+            raise ValueError(f"EpisodeSpec needs 1 <= min_len <= max_len, got {self.min_len}, {self.max_len}")
+        if self.context < 0 or self.per_trajectory < 1:
+            raise ValueError(f"EpisodeSpec needs context >= 0 and per_trajectory >= 1, got {self.context}, {self.per_trajectory}")
+
+
+@dataclass(frozen=True)
+class Episode:
+    id: str
+    group: str  # "seen" | "unseen"
+    dataset: str
+    traj: str
+    start: int  # frame index of the first observation
+    goal: int  # frame index of the goal image / position
+    spacing: float  # metric_waypoint_spacing of the dataset, metres
+    start_pose: tuple[float, float, float]  # world (x, y, yaw)
+    goal_pose: tuple[float, float, float]
+    family: str | None = None  # benchmark scene family and seed (None for upstream GNM data)
+    scene_seed: int | None = None
+
+    @property
+    def length(self) -> int:
+        return self.goal - self.start
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "episodes") -> "Episode":
+        try:
+            ep = cls(**{**d, "start_pose": tuple(map(float, d["start_pose"])), "goal_pose": tuple(map(float, d["goal_pose"]))})
+        except (TypeError, KeyError, ValueError) as e:
+            raise EpisodeError(f"{source}: malformed episode {d.get('id', '?') if isinstance(d, dict) else d!r}: {e}") from e
+        if ep.group not in GROUPS or ep.goal <= ep.start or ep.start < 0 or ep.spacing <= 0:
+            raise EpisodeError(f"{source}: episode {ep.id} has group {ep.group!r}, start {ep.start}, goal {ep.goal}, spacing {ep.spacing}")
+        return ep
+
+
+def family_group(dataset: str, traj: Trajectory, unseen: tuple[str, ...] = ()) -> tuple[str, str | None, int | None]:
+    """(group, family, scene seed) of a trajectory: from its meta.json scene when it has one (the
+    family's role in navwm.scenes.FAMILIES), else "unseen" only for datasets listed in `unseen`."""
+    scene = (traj.meta or {}).get("scene")
+    if scene:
+        from navwm.scenes import FAMILIES
+
+        fam = str(scene["family"])
+        role = getattr(FAMILIES.get(fam), "role", "seen")
+        return ("unseen" if role == "unseen" or dataset in unseen else "seen"), fam, int(scene["seed"])
+    return ("unseen" if dataset in unseen else "seen"), None, None
+
+
+def cut_episodes(traj: Trajectory, spacing: float, group: str, spec: EpisodeSpec, family=None, scene_seed=None) -> list[Episode]:
+    """Deterministic episodes of one trajectory (none when it is too short)."""
+    t = len(traj)
+    first, last_start = spec.context, t - 1 - spec.min_len
+    if last_start < first:
+        return []
+    rng = np.random.default_rng([spec.seed, zlib.crc32(f"{traj.dataset}/{traj.name}".encode())])
+    out = []
+    for r in range(spec.per_trajectory):
+        s = int(rng.integers(first, last_start + 1))
+        length = int(rng.integers(spec.min_len, min(spec.max_len, t - 1 - s) + 1))
+        g = s + length
+        pose = lambda i: (float(traj.position[i, 0]), float(traj.position[i, 1]), float(traj.yaw[i]))  # noqa: E731
+        out.append(Episode(f"{traj.dataset}/{traj.name}/{r}", group, traj.dataset, traj.name, s, g, float(spacing), pose(s), pose(g),
+                           family, scene_seed))  # fmt: skip
+    return out
+
+
+def make_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, split: str = "test", unseen: tuple[str, ...] = (),
+                  max_per_group: int | None = None) -> list[Episode]:  # fmt: skip
+    """Episodes of every trajectory of `split` of every dataset of the GNM root, in a fixed order
+    (seen then unseen; datasets sorted, trajectories in split-file order). `max_per_group` keeps an evenly spaced subset."""
+    spec = spec or EpisodeSpec()
+    gnm = GNMRoot(root)
+    eps: list[Episode] = []
+    for ds in gnm.datasets:
+        split_file = gnm.splits_dir / ds / split / "traj_names.txt"
+        if not split_file.is_file():
+            continue
+        sp = gnm.spacing(ds)
+        for name in gnm.traj_names(ds, split):
+            tr = gnm.load_trajectory(ds, name)
+            group, fam, seed = family_group(ds, tr, unseen)
+            eps += cut_episodes(tr, sp, group, spec, fam, seed)
+    eps = [e for g in GROUPS for e in eps if e.group == g]  # seen first, as load_episodes returns them
+    if max_per_group is not None:
+        kept = []
+        for g in GROUPS:
+            mine = [e for e in eps if e.group == g]
+            if len(mine) > max_per_group:
+                mine = [mine[i] for i in np.linspace(0, len(mine) - 1, max_per_group).round().astype(int)]
+            kept += mine
+        eps = kept
+    return eps
+
+
+def save_episodes(path: str | os.PathLike, episodes: list[Episode], spec: EpisodeSpec, source: str = "") -> Path:
+    head = {"version": EPISODES_VERSION, "source": source, "spec": asdict(spec)}
+    # One episode per line: small, diff-friendly, still plain JSON.
+    body = ",\n".join("  " + json.dumps(e.to_dict()) for e in episodes)
+    atomic_write_text(path, json.dumps(head)[:-1] + ', "episodes": [\n' + body + "\n]}\n")
+    return Path(path)
+
+
+def load_episodes(path: str | os.PathLike = DEFAULT_EPISODES, groups: tuple[str, ...] = GROUPS, limit: int | None = None) -> list[Episode]:
+    """Episodes of a file (of `groups`; the first `limit` of each group when given)."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise EpisodeError(f"{path}: cannot read episode list ({e})") from e
+    if not isinstance(obj, dict) or obj.get("version") != EPISODES_VERSION or not isinstance(obj.get("episodes"), list):
+        raise EpisodeError(f"{path}: not an episode list of version {EPISODES_VERSION}")
+    eps = [Episode.from_dict(d, str(path)) for d in obj["episodes"]]
+    out = []
+    for g in groups:
+        mine = [e for e in eps if e.group == g]
+        out += mine[:limit] if limit is not None else mine
+    return out
+
+
+def check_episode(ep: Episode, traj: Trajectory) -> None:
+    """Raise EpisodeError unless the trajectory still has the episode's frames and poses."""
+    if ep.goal >= len(traj):
+        raise EpisodeError(f"episode {ep.id}: goal frame {ep.goal} is past the end of {traj.directory} ({len(traj)} frames)")
+    for i, pose in ((ep.start, ep.start_pose), (ep.goal, ep.goal_pose)):
+        got = np.array([traj.position[i, 0], traj.position[i, 1], traj.yaw[i]])
+        if np.abs(got - np.asarray(pose)).max() > POSE_TOL:
+            raise EpisodeError(f"episode {ep.id}: pose of frame {i} in {traj.directory} is {got.tolist()}, the episode list says "
+                               f"{list(pose)}; the data changed since the list was made (regenerate it)")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m navwm.eval.episodes", description="Cut the fixed rollout episode list from a GNM root.")
+    p.add_argument("--data", default="data/benchmark", help="GNM root")
+    p.add_argument("--out", default=str(DEFAULT_EPISODES))
+    p.add_argument("--min-len", type=int, default=20)
+    p.add_argument("--max-len", type=int, default=60)
+    p.add_argument("--context", type=int, default=4)
+    p.add_argument("--per-trajectory", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--unseen", default="", help="comma-separated datasets without scene meta to count as unseen")
+    p.add_argument("--max-per-group", type=int, default=None)
+    a = p.parse_args(argv)
+    spec = EpisodeSpec(a.min_len, a.max_len, a.context, a.per_trajectory, a.seed)
+    unseen = tuple(s for s in a.unseen.split(",") if s)
+    eps = make_episodes(a.data, spec, unseen=unseen, max_per_group=a.max_per_group)
+    save_episodes(a.out, eps, spec, source=str(a.data))
+    counts = {g: sum(e.group == g for e in eps) for g in GROUPS}
+    mean_len = np.mean([e.length for e in eps]) if eps else float("nan")
+    print(f"episodes: {len(eps)} ({counts}), mean length {mean_len:.1f} steps -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Offline evaluation over the seen test split (paper section 4.2, Tables 1, 3 and 4; Fig. 5 offline).
+
+Two halves, so metrics can be recomputed without the model:
+
+    predict_offline(predictor, root, out_npz, config)   runs the model on a fixed sample subset of
+        the test split and writes everything to one npz:
+            waypoints (S, K, N, 3), probs (S, K)      the K candidates and intent probabilities
+            gt (S, N, 3), spacing (S,)                the recorded future (spacing units), metres/unit
+            scores_<scorer> (S, K)                    every foresight scorer's score of every candidate
+            sampled (S,)                              a candidate drawn by intent probability
+            foresight (S, N, h, w, 3) uint8           imagined frames of the candidate that follows the
+                                                      recorded path (the CDiT conditioned on gt)
+            future (S, N, h, w, 3), obs (S, h, w, 3)  the real future frames and the current frame
+            plus entries / flags (has_trajectory, has_world_model, head, K, ...)
+    score_offline(npz) -> dict                          navigation metrics of the sampled candidate
+        and of the planner-chosen one (for every scorer and every top-k), APD, and foresight PSNR /
+        SSIM per horizon step with the copy-the-current-frame baseline beside them.
+
+Samples: NavSampleDataset over the test split of the seen datasets with the goal always shown
+(goal_mask_prob 0), an evenly spaced subset of `max_samples`. Frames are compared at the model's
+image size, in [0, 1].
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from navwm.eval import metrics
+from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, _as_model_frame, score_candidates
+
+OFFLINE_VERSION = 1
+
+
+@dataclass
+class OfflineConfig:
+    max_samples: int = 64
+    datasets: tuple[str, ...] | None = None  # None: every dataset of the seen families with a test split
+    goal_offset: tuple[int, int] | None = None  # None: (N, 20) as in training
+    steps: int | None = None  # Euler steps (None: checkpoint default)
+    seed: int = 0
+    planner_scorer: str = DEFAULT_SCORER  # the scorer whose choice is "planner-chosen" in the tables
+
+    def __post_init__(self):
+        if self.max_samples < 1:
+            raise ValueError(f"OfflineConfig.max_samples must be >= 1, got {self.max_samples}")
+        if self.planner_scorer not in IMAGINING_SCORERS + ("intent",):
+            raise ValueError(f"OfflineConfig.planner_scorer {self.planner_scorer!r} is not a scorer")
+
+
+def seen_datasets(root) -> list[str]:
+    """Datasets of a GNM root whose test trajectories come from seen families (or have no scene meta)."""
+    from navwm.data.gnm import GNMRoot
+    from navwm.eval.episodes import family_group
+
+    gnm = GNMRoot(root)
+    out = []
+    for ds in gnm.datasets:
+        f = gnm.splits_dir / ds / "test" / "traj_names.txt"
+        if not f.is_file():
+            continue
+        names = gnm.traj_names(ds, "test")
+        if names and family_group(ds, gnm.load_trajectory(ds, names[0]))[0] == "seen":
+            out.append(ds)
+    return out
+
+
+def _u8(x: torch.Tensor) -> np.ndarray:
+    """(..., 3, H, W) float [0, 1] -> (..., H, W, 3) uint8."""
+    return (x.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).movedim(-3, -1).cpu().numpy()
+
+
+@torch.no_grad()
+def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, config: OfflineConfig | None = None) -> Path:
+    """Run the model on the sample subset and write the predictions npz (see the module docstring)."""
+    from navwm.data.dataset import NavSampleDataset
+
+    cfg = config or OfflineConfig()
+    mc = predictor.cfg
+    m, n, size = mc.frames.context, mc.frames.horizon, mc.frames.image_size
+    ds_names = list(cfg.datasets) if cfg.datasets is not None else seen_datasets(root)
+    if not ds_names:
+        raise ValueError(f"{root}: no seen dataset with a test split to evaluate on")
+    ds = NavSampleDataset(root, "test", datasets=ds_names, context=m, horizon=n, goal_offset=cfg.goal_offset,
+                          goal_mask_prob=0.0, image_size=size, seed=cfg.seed)  # fmt: skip
+    if len(ds) == 0:
+        raise ValueError(f"{root}: the test split of {ds_names} has no sample with {m} context and {n} future frames")
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int))
+    has_traj = predictor.model.trajectory is not None
+    has_wm = predictor.model.world_model is not None
+    rng = np.random.default_rng(cfg.seed)
+    rec: dict[str, list] = {k: [] for k in ("gt", "spacing", "future", "obs", "entries")}
+    if has_traj:
+        rec.update(waypoints=[], probs=[], sampled=[])
+        rec.update({f"scores_{s}": [] for s in (IMAGINING_SCORERS if has_wm else ()) + ("intent",)})
+    if has_wm:
+        rec["foresight"] = []
+    for i in idx:
+        item = ds[int(i)]
+        sp = float(item["spacing"])
+        goal_u8 = _u8(item["goal"])
+        enc = predictor.encode(item["context"], item["obs"], item["goal"])
+        rec["gt"].append(item["waypoints"].numpy())
+        rec["spacing"].append(sp)
+        rec["future"].append(_u8(item["future"]))
+        rec["obs"].append(_u8(item["obs"]))
+        d, tn, t = ds.entry(int(i))
+        rec["entries"].append(f"{d}/{tn}/{t}")
+        if has_traj:
+            pred = predictor.predict(None, None, spacing=sp, imagine=has_wm, reason=False, steps=cfg.steps, seed=cfg.seed + int(i), encoded=enc)
+            rec["waypoints"].append(pred.waypoints)
+            rec["probs"].append(pred.probs)
+            rec["sampled"].append(int(rng.choice(len(pred.probs), p=pred.probs / pred.probs.sum())))
+            goal_lat = predictor.encode_images(item["goal"])[0] if has_wm else None
+            goal_frame = _as_model_frame(goal_u8, size)
+            for s in (IMAGINING_SCORERS if has_wm else ()) + ("intent",):
+                rec[f"scores_{s}"].append(score_candidates(s, pred.latents, pred.frames, goal_lat, goal_frame, pred.probs))
+        if has_wm:
+            gt_wp = item["waypoints"].to(predictor.device)[None, None]  # (1, 1, N, 3)
+            gen = torch.Generator(device=predictor.device).manual_seed(cfg.seed + int(i))
+            lat = predictor.model.imagine(enc, gt_wp, sp, steps=cfg.steps, generator=gen)[0, 0]  # (N, C, h, w)
+            rec["foresight"].append(predictor.decode_latents(lat))
+    arrays = {k: np.asarray(v) for k, v in rec.items() if k != "entries"}
+    meta = {"version": OFFLINE_VERSION, "has_trajectory": has_traj, "has_world_model": has_wm,
+            "has_reasoning": predictor.model.reasoning is not None, "head": getattr(mc.trajectory, "head", "anchor"),
+            "num_candidates": int(arrays["waypoints"].shape[1]) if has_traj else 0, "horizon": n, "image_size": size,
+            "planner_scorer": cfg.planner_scorer if has_wm else "intent", "datasets": ds_names, "root": str(root)}  # fmt: skip
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp.npz")
+    np.savez_compressed(tmp, entries=np.asarray(rec["entries"]), meta=np.asarray(json.dumps(meta)), **arrays)
+    os.replace(tmp, out)
+    return out
+
+
+def load_predictions(path: str | os.PathLike) -> tuple[dict, dict[str, np.ndarray]]:
+    """(meta, arrays) of a predictions npz; raises ValueError naming the file when it is not one."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable predictions npz ({e})") from e
+    if "meta" not in arrays:
+        raise ValueError(f"{path}: predictions npz without meta")
+    meta = json.loads(str(arrays.pop("meta")))
+    if meta.get("version") != OFFLINE_VERSION:
+        raise ValueError(f"{path}: predictions version {meta.get('version')} != {OFFLINE_VERSION}")
+    return meta, arrays
+
+
+def nav_metrics(pred: np.ndarray, gt: np.ndarray, spacing: np.ndarray) -> dict[str, float]:
+    """Mean ATE, RPE, AOE, MAOE of chosen trajectories pred (S, N, 3) against gt (S, N, 3)."""
+    return {"ate": float(metrics.ate(pred, gt).mean()), "rpe": float(metrics.rpe(pred, gt).mean()) if gt.shape[1] >= 2 else float("nan"),
+            "aoe": float(metrics.aoe(pred, gt).mean()), "maoe": metrics.maoe(pred, gt, spacing),
+            "maoe_samples": int(metrics.maoe_mask(gt, spacing).sum())}  # fmt: skip
+
+
+def _pick(waypoints: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return waypoints[np.arange(len(idx)), idx]  # (S, N, 3)
+
+
+def planner_choice(scores: np.ndarray, probs: np.ndarray, top_k: int | None = None) -> np.ndarray:
+    """(S,) the candidate the foresight planner picks from saved scores (S, K), among the top_k by probs."""
+    s = scores.astype(np.float64).copy()
+    if top_k is not None and top_k < s.shape[1]:
+        order = np.argsort(-probs, axis=1, kind="stable")
+        mask = np.ones_like(s, bool)
+        np.put_along_axis(mask, order[:, :top_k], False, axis=1)
+        s[mask] = -np.inf
+    return np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1)
+
+
+def score_offline(path: str | os.PathLike) -> dict:
+    """All offline metrics from a predictions npz (no model needed)."""
+    meta, a = load_predictions(path)
+    res: dict = {"meta": meta, "samples": int(len(a["gt"]))}
+    gt, sp = a["gt"], a["spacing"]
+    if meta["has_trajectory"]:
+        wp, probs = a["waypoints"], a["probs"]
+        res["apd"] = float(metrics.apd(wp).mean())
+        res["sampled"] = nav_metrics(_pick(wp, a["sampled"]), gt, sp)
+        res["chosen"] = {}
+        for key in sorted(k for k in a if k.startswith("scores_")):
+            res["chosen"][key.removeprefix("scores_")] = nav_metrics(_pick(wp, planner_choice(a[key], probs)), gt, sp)
+        res["planner"] = res["chosen"][meta["planner_scorer"]]
+        # K sweep (Fig. 5, offline): the planner choosing among the k most probable candidates.
+        key = f"scores_{meta['planner_scorer']}"
+        res["k_sweep"] = {int(k): nav_metrics(_pick(wp, planner_choice(a[key], probs, k)), gt, sp) for k in range(1, wp.shape[1] + 1)}
+        # The best candidate in hindsight bounds what any planner can reach.
+        best = np.argmin(metrics.ate(wp, np.broadcast_to(gt[:, None], wp.shape)), axis=1)
+        res["oracle"] = nav_metrics(_pick(wp, best), gt, sp)
+    if meta["has_world_model"]:
+        fut, fs = a["future"], a["foresight"]
+        copy = np.broadcast_to(a["obs"][:, None], fut.shape)
+        res["foresight"] = {
+            "psnr_per_step": [metrics.finite_mean(metrics.psnr(fs[:, k], fut[:, k])) for k in range(fut.shape[1])],
+            "ssim_per_step": [float(metrics.ssim(fs[:, k], fut[:, k]).mean()) for k in range(fut.shape[1])],
+            "copy_psnr_per_step": [metrics.finite_mean(metrics.psnr(copy[:, k], fut[:, k])) for k in range(fut.shape[1])],
+            "copy_ssim_per_step": [float(metrics.ssim(copy[:, k], fut[:, k]).mean()) for k in range(fut.shape[1])],
+        }
+        f = res["foresight"]
+        f["psnr"] = float(np.mean(f["psnr_per_step"]))
+        f["ssim"] = float(np.mean(f["ssim_per_step"]))
+        f["copy_psnr"] = float(np.mean(f["copy_psnr_per_step"]))
+        f["copy_ssim"] = float(np.mean(f["copy_ssim_per_step"]))
+    return res

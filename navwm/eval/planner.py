@@ -1,0 +1,460 @@
+"""Planners over the NavWM world model (paper section 3.5 "visual foresight"; 4.3-4.4, Table 4, Fig. 5).
+
+    plan        the visual-foresight planner: the model proposes K candidate trajectories, the world
+                model imagines every candidate's N future frames in one batch, a scorer measures how
+                well each candidate's foresight matches the goal image, the best one wins
+    cem_plan    the NWM-style comparison point (Bar et al. 2025, "standalone planning"): sample
+                straight-line action sequences (constant speed and turn rate), imagine their end
+                frames, score them against the goal, refit a Gaussian to the elites, iterate
+    sample / intent policies (`policy_plan`): no world model, a candidate drawn by intent probability
+                or the most probable one (the "raw sampling" rows of Tables 1, 3 and 4)
+
+Scorers (higher is better; SCORERS):
+    latent         -mean((z_N - z_goal)^2): VAE-latent distance of the last imagined frame to the goal
+    latent_intent  -d / median_K(d) + w log p: the latent distance made unitless, plus the intent prior
+    ssim           SSIM (navwm.eval.metrics.ssim) of the last imagined frame to the goal frame
+    psnr           PSNR of the last imagined frame to the goal frame
+    intent         log p: no imagination at all (what a model without a world model can do)
+
+`DEFAULT_SCORER` ("ssim") was chosen by measurement (issue 4 report): on a tiny checkpoint trained
+3000 steps, closed-loop success was 0 for every scorer measured (no signal), so the tie-break was the
+offline ATE of the planner-chosen candidate over 64 seen test samples, where SSIM was best
+(0.373 vs latent 0.387, latent_intent 0.378, psnr 0.388). Re-measure on a real checkpoint with
+`navwm-eval --compare-scorers latent,latent_intent,ssim,psnr`.
+
+Cost: `count_network_evals` hooks the backbone and the CDiT and counts their forward calls and
+the frames they processed (one CDiT "frame evaluation" = one latent frame through the CDiT at one
+Euler step); `PlanResult.cost` carries that and the wall time of the decision.
+
+Letters: K candidates, S CEM samples, N horizon, C latent channels, h latent size, H x W pixels.
+Waypoints are (x, y, yaw) in spacing units in the current robot frame (navwm.geometry).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from navwm.eval import metrics
+from navwm.robot.kinematics import integrate
+
+SCORERS = ("latent", "latent_intent", "ssim", "psnr", "intent")
+IMAGINING_SCORERS = ("latent", "latent_intent", "ssim", "psnr")
+DEFAULT_SCORER = "ssim"
+POLICIES = ("foresight", "cem", "sample", "intent")
+
+
+class PlannerError(ValueError):
+    """A planner was asked for something the checkpoint cannot do (e.g. foresight without a world model)."""
+
+
+@dataclass
+class PlannerConfig:
+    """The visual-foresight planner."""
+
+    scorer: str = DEFAULT_SCORER
+    top_k: int | None = None  # only the k most probable candidates compete (the K sweep, Fig. 5)
+    intent_weight: float = 1.0  # w of latent_intent
+    steps: int | None = None  # Euler steps of the world model (None: the checkpoint's default)
+    seed: int = 0  # noise of the world-model sampler
+
+    def __post_init__(self):
+        if self.scorer not in SCORERS:
+            raise ValueError(f"PlannerConfig.scorer must be one of {SCORERS}, got {self.scorer!r}")
+        if self.top_k is not None and self.top_k < 1:
+            raise ValueError(f"PlannerConfig.top_k must be >= 1 or None, got {self.top_k}")
+        if self.steps is not None and self.steps < 1:
+            raise ValueError(f"PlannerConfig.steps must be >= 1 or None, got {self.steps}")
+        if self.intent_weight < 0:
+            raise ValueError(f"PlannerConfig.intent_weight must be >= 0, got {self.intent_weight}")
+
+
+@dataclass
+class CEMConfig:
+    """The NWM-style cross-entropy-method planner over constant (speed, turn rate) action sequences."""
+
+    samples: int = 32  # S sequences per iteration
+    iterations: int = 3
+    elites: int = 6  # kept per iteration; they also survive into the next population
+    horizon: int | None = None  # steps of constant action (None: the model horizon N)
+    init_speed: float = 1.0  # mean forward step, spacing units per step (1 = a recorded step)
+    init_speed_std: float = 0.5
+    init_turn_std: float = 0.25  # rad per step
+    max_speed: float = 2.0  # spacing units per step; speeds are clipped to [0, max_speed]
+    max_turn: float = 0.6  # rad per step; turn rates are clipped to [-max_turn, max_turn]
+    min_std: float = 0.02  # floor of the refitted stds, so the search never collapses to a point
+    scorer: str = DEFAULT_SCORER
+    steps: int | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.samples < 2 or not 1 <= self.elites < self.samples:
+            raise ValueError(f"CEMConfig needs samples >= 2 and 1 <= elites < samples, got {self.samples}, {self.elites}")
+        if self.iterations < 1:
+            raise ValueError(f"CEMConfig.iterations must be >= 1, got {self.iterations}")
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"CEMConfig.horizon must be >= 1 or None, got {self.horizon}")
+        if self.scorer not in IMAGINING_SCORERS or self.scorer == "latent_intent":
+            raise ValueError(f"CEMConfig.scorer must be one of latent, ssim, psnr (no intent prior for CEM samples), got {self.scorer!r}")
+        if min(self.max_speed, self.max_turn, self.min_std) <= 0 or min(self.init_speed_std, self.init_turn_std) < 0:
+            raise ValueError("CEMConfig: max_speed, max_turn and min_std must be positive and the initial stds >= 0")
+
+
+@dataclass
+class PlanCost:
+    """Network evaluations and wall time of one decision."""
+
+    encoder_calls: int = 0  # backbone forward calls (batch rows summed in encoder_rows)
+    encoder_rows: int = 0
+    cdit_calls: int = 0  # batched CDiT forward calls (one per Euler step per imagine call)
+    cdit_frames: int = 0  # latent frames through the CDiT, summed over calls (frames x Euler steps)
+    frames_imagined: int = 0  # distinct imagined frames
+    wall_ms: float = 0.0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class PlanResult:
+    """One decision of a planner.
+
+    candidates (C, N, 3) are the trajectories that competed (the K proposals, or the CEM samples
+    of its last iteration); `index` is the winner's row; scores (C,) higher is better, -inf for
+    candidates that did not compete (outside top_k).
+    """
+
+    planner: str  # "foresight" | "cem" | "sample" | "intent"
+    scorer: str
+    index: int
+    scores: np.ndarray  # (C,)
+    candidates: np.ndarray  # (C, N, 3) spacing units
+    explanation: str
+    probs: np.ndarray | None = None  # (C,) intent probabilities (proposal-based planners)
+    frames: np.ndarray | None = None  # (C, F, H, W, 3) uint8 imagined frames (F = N, or 1 for CEM end frames)
+    latents: torch.Tensor | None = None  # (C, F, C, h, w)
+    cost: PlanCost = field(default_factory=PlanCost)
+    encoded: object | None = field(default=None, repr=False)  # navwm.model.navwm.Encoded, reused by rollouts
+    prediction: object | None = field(default=None, repr=False)  # navwm.inference.Prediction
+
+    @property
+    def waypoints(self) -> np.ndarray:
+        """(N, 3) the chosen trajectory."""
+        return self.candidates[self.index]
+
+
+# ---------------------------------------------------------------------------------------------
+# Counting network evaluations
+
+
+@contextlib.contextmanager
+def count_network_evals(model) -> Iterator[PlanCost]:
+    """Count backbone / CDiT forward calls of `model` (a NavWM) inside the block; times the block."""
+    cost = PlanCost()
+    hooks = []
+
+    def on_cdit(_m, inputs, _out):
+        cost.cdit_calls += 1
+        cost.cdit_frames += int(inputs[0].shape[0])
+
+    def on_encoder(_m, inputs, _out):
+        cost.encoder_calls += 1
+        cost.encoder_rows += int(inputs[0].shape[0])
+
+    for name, fn in (("world_model", on_cdit), ("backbone", on_encoder)):
+        mod = getattr(model, name, None)
+        if isinstance(mod, nn.Module):
+            hooks.append(mod.register_forward_hook(fn))
+    t0 = time.perf_counter()
+    try:
+        yield cost
+    finally:
+        cost.wall_ms = 1e3 * (time.perf_counter() - t0)
+        for h in hooks:
+            h.remove()
+
+
+# ---------------------------------------------------------------------------------------------
+# Scoring
+
+
+def _as_model_frame(img, size: int) -> np.ndarray:
+    """A goal image (H, W, 3) uint8 or float [0, 1], or (3, H, W) float tensor -> (size, size, 3) uint8."""
+    if isinstance(img, torch.Tensor):
+        a = img.detach().cpu().float()
+        a = a.permute(1, 2, 0) if a.ndim == 3 and a.shape[0] == 3 else a
+        img = (a.clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise ValueError(f"a goal image must be (H, W, 3), got shape {a.shape}")
+    if a.dtype != np.uint8:
+        a = (np.clip(a, 0, 1) * 255.0 + 0.5).astype(np.uint8)
+    if a.shape[:2] != (size, size):
+        a = cv2.resize(a, (size, size), interpolation=cv2.INTER_AREA)
+    return a
+
+
+def score_candidates(scorer: str, latents, frames, goal_latent, goal_frame, probs=None, intent_weight: float = 1.0) -> np.ndarray:
+    """Goal-alignment scores (K,), higher is better.
+
+    latents (K, F, C, h, w) imagined latents (torch or numpy), frames (K, F, H, W, 3) uint8 imagined
+    frames, goal_latent (C, h, w), goal_frame (H, W, 3) uint8, probs (K,) intent probabilities.
+    Only the last imagined frame (index F - 1) is compared with the goal: it is where the candidate
+    ends. Inputs a scorer does not use may be None.
+    """
+    if scorer not in SCORERS:
+        raise ValueError(f"unknown scorer {scorer!r}; choose from {SCORERS}")
+    if scorer in ("intent", "latent_intent"):
+        if probs is None:
+            raise PlannerError(f"scorer {scorer!r} needs intent probabilities")
+        logp = np.log(np.maximum(np.asarray(probs, np.float64), 1e-12))
+        if scorer == "intent":
+            return logp
+    if scorer in ("latent", "latent_intent"):
+        z = torch.as_tensor(latents).float()[:, -1]  # (K, C, h, w)
+        g = torch.as_tensor(goal_latent).float().to(z.device)
+        d = ((z - g) ** 2).flatten(1).mean(1).cpu().double().numpy()  # (K,)
+        if scorer == "latent":
+            return -d
+        return -d / max(float(np.median(d)), 1e-12) + intent_weight * logp
+    last = np.asarray(frames)[:, -1]  # (K, H, W, 3)
+    goal = np.broadcast_to(np.asarray(goal_frame), last.shape)
+    return metrics.ssim(last, goal) if scorer == "ssim" else metrics.psnr(last, goal)
+
+
+def choose(scores: np.ndarray, probs: np.ndarray | None = None, top_k: int | None = None) -> tuple[int, np.ndarray]:
+    """(winner index, masked scores): only the top_k most probable candidates compete."""
+    s = np.asarray(scores, np.float64).copy()
+    if top_k is not None and probs is not None and top_k < len(s):
+        keep = np.argsort(-np.asarray(probs), kind="stable")[:top_k]
+        mask = np.ones(len(s), bool)
+        mask[keep] = False
+        s[mask] = -np.inf
+    s = np.where(np.isnan(s), -np.inf, s)
+    return int(np.argmax(s)), s
+
+
+def explain(planner: str, scorer: str, index: int, scores: np.ndarray, candidates: np.ndarray, spacing: float,
+            probs: np.ndarray | None = None) -> str:  # fmt: skip
+    """Why the winner won: its score against the runner-up, its intent probability, where it goes."""
+    s = np.asarray(scores, np.float64)
+    competing = np.isfinite(s)
+    parts = [f"{planner}: candidate {index} of {int(competing.sum())} competing wins on '{scorer}' with score {s[index]:.4g}"]
+    others = np.where(competing & (np.arange(len(s)) != index))[0]
+    if len(others):
+        ru = int(others[np.argmax(s[others])])
+        parts.append(f"runner-up {ru} scores {s[ru]:.4g} (margin {s[index] - s[ru]:.4g})")
+    if probs is not None:
+        p = np.asarray(probs, np.float64)
+        rank = int((p > p[index]).sum()) + 1
+        parts.append(f"intent probability {p[index]:.3f} (rank {rank} of {len(p)})")
+    end = np.asarray(candidates)[index, -1]
+    dist_m = float(np.hypot(end[0], end[1]) * spacing)
+    bearing = float(np.degrees(np.arctan2(end[1], end[0])))
+    parts.append(f"it ends {dist_m:.2f} m away at bearing {bearing:+.0f} deg, heading {np.degrees(end[2]):+.0f} deg")
+    return "; ".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Proposal-based planners
+
+
+def _spacing(predictor, spacing) -> float:
+    return float(spacing if spacing is not None else predictor.cfg.frames.spacing)
+
+
+def _require(predictor, what: str, planner: str) -> None:
+    model = predictor.model
+    if what == "trajectory" and getattr(model, "trajectory", None) is None:
+        raise PlannerError(f"{planner} needs candidate trajectories but this checkpoint has no action prediction (trajectory.enabled = false); use the CEM planner")
+    if what == "world_model" and getattr(model, "world_model", None) is None:
+        raise PlannerError(f"{planner} needs imagination but this checkpoint has no world model (world_model.enabled = false); use the 'sample' or 'intent' policy")
+
+
+def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None) -> PlanResult:
+    """The visual-foresight planner: one decision for (context (M, H, W, 3), obs, goal) images.
+
+    With scorer "intent" nothing is imagined (the no-world-model fallback). `encoded` reuses an
+    already encoded observation (then the encoder cost is not counted again).
+    """
+    cfg = config or PlannerConfig()
+    _require(predictor, "trajectory", "the foresight planner")
+    imagine = cfg.scorer in IMAGINING_SCORERS
+    if imagine:
+        _require(predictor, "world_model", f"scorer {cfg.scorer!r}")
+    if goal is None:
+        raise PlannerError("image-goal planning needs a goal image")
+    sp = _spacing(predictor, spacing)
+    with count_network_evals(predictor.model) as cost:
+        enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
+        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=imagine, reason=False, steps=cfg.steps, seed=cfg.seed, encoded=enc)
+        goal_latent = predictor.encode_images(goal)[0] if imagine else None  # (C, h, w)
+        goal_frame = _as_model_frame(goal, predictor.cfg.frames.image_size)
+        raw = score_candidates(cfg.scorer, pred.latents, pred.frames, goal_latent, goal_frame, pred.probs, cfg.intent_weight)
+    if pred.frames is not None:
+        cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
+    idx, scores = choose(raw, pred.probs, cfg.top_k)
+    return PlanResult(
+        planner="foresight", scorer=cfg.scorer, index=idx, scores=scores, candidates=pred.waypoints, probs=pred.probs,
+        frames=pred.frames, latents=pred.latents, cost=cost, encoded=enc, prediction=pred,
+        explanation=explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs),
+    )  # fmt: skip
+
+
+def policy_plan(predictor, context, obs, goal, policy: str, spacing: float | None = None, rng: np.random.Generator | None = None,
+                top_k: int | None = None, encoded=None) -> PlanResult:  # fmt: skip
+    """The raw-sampling policies without imagination: "sample" draws a candidate with probability
+    p_k (renormalised over the top_k), "intent" takes the most probable one."""
+    if policy not in ("sample", "intent"):
+        raise ValueError(f"policy_plan: policy must be 'sample' or 'intent', got {policy!r}")
+    _require(predictor, "trajectory", f"policy {policy!r}")
+    sp = _spacing(predictor, spacing)
+    with count_network_evals(predictor.model) as cost:
+        enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
+        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=False, reason=False, encoded=enc)
+    p = np.asarray(pred.probs, np.float64)
+    _, masked = choose(np.log(np.maximum(p, 1e-12)), p, top_k)
+    if policy == "intent":
+        idx = int(np.argmax(masked))
+        why = f"intent: the most probable candidate {idx} (p = {p[idx]:.3f})"
+    else:
+        q = np.where(np.isfinite(masked), p, 0.0)
+        q = q / q.sum() if q.sum() > 0 else np.isfinite(masked) / np.isfinite(masked).sum()
+        idx = int((rng or np.random.default_rng(0)).choice(len(q), p=q))
+        why = f"sample: candidate {idx} drawn with probability {q[idx]:.3f}"
+    return PlanResult(planner=policy, scorer="intent", index=idx, scores=masked, candidates=pred.waypoints, probs=pred.probs,
+                      explanation=why, cost=cost, encoded=enc, prediction=pred)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# CEM
+
+
+def straight_line_waypoints(speed, turn, n: int) -> np.ndarray:
+    """Waypoints (S, n, 3) of n steps of constant forward step `speed` (S,) (spacing units) and
+    turn `turn` (S,) (rad per step) from the origin, integrated as exact unicycle arcs."""
+    v = np.asarray(speed, np.float64).reshape(-1)
+    w = np.asarray(turn, np.float64).reshape(-1)
+    pose = np.zeros((len(v), 3))
+    out = []
+    for _ in range(n):
+        pose = integrate(pose, v, w, 1.0)
+        out.append(pose)
+    return np.stack(out, 1)  # (S, n, 3)
+
+
+@dataclass
+class CEMTrace:
+    """What `cem_optimize` did: per-iteration Gaussian parameters and the last population."""
+
+    means: list[np.ndarray]  # per iteration (2,) (speed, turn) before sampling
+    stds: list[np.ndarray]
+    population: np.ndarray  # (S, 2) the last iteration's (speed, turn)
+    scores: np.ndarray  # (S,)
+    waypoints: np.ndarray  # (S, n, 3)
+    best: int  # row of the best sequence of the last population (best overall, elites survive)
+    evaluated: int  # sequences scored in total
+
+
+def cem_optimize(score_fn: Callable[[np.ndarray], np.ndarray], n: int, config: CEMConfig | None = None) -> CEMTrace:
+    """CEM over (speed, turn) of straight-line action sequences.
+
+    score_fn: waypoints (S', n, 3) -> scores (S',), higher is better. Each iteration draws new
+    sequences from N(mean, std) (clipped to the limits), keeps the previous elites with their
+    scores (so the best sequence found never gets lost and is not re-imagined), and refits mean and
+    std to the `elites` best.
+    """
+    cfg = config or CEMConfig()
+    rng = np.random.default_rng(cfg.seed)
+    mean = np.array([cfg.init_speed, 0.0])
+    std = np.array([cfg.init_speed_std, cfg.init_turn_std])
+    lo, hi = np.array([0.0, -cfg.max_turn]), np.array([cfg.max_speed, cfg.max_turn])
+    means, stds = [], []
+    pop = np.zeros((0, 2))
+    scores = np.zeros(0)
+    evaluated = 0
+    for _ in range(cfg.iterations):
+        means.append(mean.copy())
+        stds.append(std.copy())
+        new = np.clip(mean + std * rng.standard_normal((cfg.samples - len(pop), 2)), lo, hi)  # (S - E, 2)
+        new_scores = np.asarray(score_fn(straight_line_waypoints(new[:, 0], new[:, 1], n)), np.float64)
+        if new_scores.shape != (len(new),):
+            raise ValueError(f"cem_optimize: score_fn returned shape {new_scores.shape} for {len(new)} sequences")
+        evaluated += len(new)
+        pop = np.concatenate([pop, new])
+        scores = np.concatenate([scores, np.where(np.isnan(new_scores), -np.inf, new_scores)])
+        order = np.argsort(-scores, kind="stable")
+        elite = order[: cfg.elites]
+        mean = pop[elite].mean(0)
+        std = np.maximum(pop[elite].std(0), cfg.min_std)
+        last_pop, last_scores = pop, scores
+        pop, scores = pop[elite], scores[elite]
+    return CEMTrace(means, stds, last_pop, last_scores, straight_line_waypoints(last_pop[:, 0], last_pop[:, 1], n),
+                    int(np.argmax(last_scores)), evaluated)  # fmt: skip
+
+
+def cem_plan(predictor, context, obs, goal, spacing: float | None = None, config: CEMConfig | None = None, encoded=None) -> PlanResult:
+    """The NWM-style CEM planner on our world model: one decision.
+
+    Every sampled sequence is scored by imagining only its end frame (its pose after n steps), all
+    sequences of an iteration in one batched world-model call.
+    """
+    cfg = config or CEMConfig()
+    _require(predictor, "world_model", "the CEM planner")
+    if goal is None:
+        raise PlannerError("image-goal planning needs a goal image")
+    sp = _spacing(predictor, spacing)
+    n = cfg.horizon or predictor.cfg.frames.horizon
+    model = predictor.model
+    frames_seen: dict[int, tuple] = {}
+    with count_network_evals(model) as cost:
+        enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
+        goal_latent = predictor.encode_images(goal)[0]
+        goal_frame = _as_model_frame(goal, predictor.cfg.frames.image_size)
+        gen = torch.Generator(device=predictor.device).manual_seed(int(cfg.seed))
+
+        def score_fn(wp: np.ndarray) -> np.ndarray:
+            end = torch.as_tensor(wp[:, -1:, :], dtype=torch.float32, device=predictor.device)[None]  # (1, S', 1, 3)
+            lat = model.imagine(enc, end, sp, steps=cfg.steps, generator=gen)[0]  # (S', 1, C, h, w)
+            img = predictor.decode_latents(lat) if cfg.scorer in ("ssim", "psnr") else None
+            cost.frames_imagined += len(wp)
+            s = score_candidates(cfg.scorer, lat, img, goal_latent, goal_frame)
+            for row, key in enumerate(map(_key, wp[:, -1])):
+                frames_seen[key] = (lat[row], None if img is None else img[row])
+            return s
+
+        trace = cem_optimize(score_fn, n, cfg)
+    keys = [_key(e) for e in trace.waypoints[:, -1]]
+    lat = torch.stack([frames_seen[k][0] for k in keys])  # (S, 1, C, h, w)
+    frames = predictor.decode_latents(lat)  # (S, 1, H, W, 3), decoded once for display (not counted)
+    idx = trace.best
+    v, w = trace.population[idx]
+    why = explain("cem", cfg.scorer, idx, trace.scores, trace.waypoints, sp) + (
+        f"; speed {v:.2f} units/step, turn {np.degrees(w):+.1f} deg/step after {cfg.iterations} iterations, {trace.evaluated} sequences imagined"
+    )
+    return PlanResult(planner="cem", scorer=cfg.scorer, index=idx, scores=trace.scores, candidates=trace.waypoints,
+                      explanation=why, frames=frames, latents=lat, cost=cost, encoded=enc)  # fmt: skip
+
+
+def _key(end_pose: np.ndarray) -> int:
+    # Elites survive between iterations with their imagined frames: identify a sequence by its end pose.
+    return hash(np.asarray(end_pose, np.float64).round(12).tobytes())
+
+
+def make_plan(predictor, context, obs, goal, policy: str, spacing: float | None = None, planner: PlannerConfig | None = None,
+              cem: CEMConfig | None = None, rng: np.random.Generator | None = None, encoded=None) -> PlanResult:  # fmt: skip
+    """One decision of `policy` in POLICIES (what rollouts and the app call)."""
+    if policy == "foresight":
+        return plan(predictor, context, obs, goal, spacing, planner, encoded)
+    if policy == "cem":
+        return cem_plan(predictor, context, obs, goal, spacing, cem, encoded)
+    if policy in ("sample", "intent"):
+        return policy_plan(predictor, context, obs, goal, policy, spacing, rng, planner.top_k if planner else None, encoded)
+    raise ValueError(f"unknown policy {policy!r}; choose from {POLICIES}")

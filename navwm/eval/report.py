@@ -1,0 +1,557 @@
+"""`navwm-eval`: the whole evaluation suite for a set of checkpoints -> one report folder (issue 4).
+
+    navwm-eval --ckpt navwm=checkpoints/navwm --ckpt no_wm=runs/no_wm/stage1/final \\
+               --data data/benchmark --out reports/eval [--max-samples 64 --max-episodes 20 ...]
+
+Stages (each writes files; the tables are built only from those files, so `--rescore` rebuilds the
+report, e.g. with LPIPS weights, without running any model):
+
+    predictions/<ckpt>.npz        offline predictions (navwm.eval.offline)             Table 1, 3, 4, K sweep
+    rollouts/<ckpt>__<run>.json   per-episode rollout results (navwm.eval.rollout)     Table 2, scorers, SR vs K
+    planning_cost.json            one decision of the foresight vs the CEM planner
+    checkpoints.json              name -> path, modules (WR / AP / WM), proposal head, K
+    report.md, results.json, plots/{trajectories,foresight,k_sweep}.png
+
+Tables follow the paper's layout (Tables 1-4, Fig. 5) with rows only for the checkpoints given
+and "–" where a metric does not apply; LPIPS / DreamSim are "n/a" unless --lpips / --dreamsim
+point to local TorchScript weights (navwm.eval.metrics.load_perceptual_metric).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from navwm.eval import metrics
+from navwm.eval.episodes import DEFAULT_EPISODES, GROUPS, load_episodes
+from navwm.eval.metrics import NOT_AVAILABLE, fmt
+from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline, score_offline
+from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, CEMConfig, PlannerConfig, cem_plan, plan
+from navwm.eval.rollout import MODES, RolloutConfig, load_episode_data, run_rollout
+
+DASH = "–"
+CHECK = "✓"
+CROSS = "×"
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+
+
+def _modules(model) -> dict:
+    cfg = model.config
+    return {"wr": model.reasoning is not None, "ap": model.trajectory is not None, "wm": model.world_model is not None,
+            "head": getattr(cfg.trajectory, "head", "anchor"), "k": int(cfg.trajectory.num_anchors) if model.trajectory is not None else 0,
+            "context": cfg.frames.context, "horizon": cfg.frames.horizon, "image_size": cfg.frames.image_size, "preset": cfg.name}  # fmt: skip
+
+
+def _policies_for(mods: dict, wanted: list[str]) -> list[str]:
+    ok = []
+    for p in wanted:
+        if p in ("sample", "intent") and not mods["ap"]:
+            continue
+        if p == "foresight" and not (mods["ap"] and mods["wm"]):
+            continue
+        if p == "cem" and not mods["wm"]:
+            continue
+        ok.append(p)
+    return ok
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
+    os.replace(tmp, path)
+
+
+def run_suite(args) -> Path:
+    """Run every stage for the checkpoints of `args` and write the files listed in the module docstring."""
+    import torch
+
+    from navwm.data.gnm import GNMRoot
+    from navwm.inference import Predictor
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpts = dict(_parse_ckpt(c) for c in args.ckpt)
+    predictors = {name: Predictor.from_pretrained(path) for name, path in ckpts.items()}
+    info = {name: {"path": str(ckpts[name]), **_modules(p.model)} for name, p in predictors.items()}
+    _write_json(out / "checkpoints.json", {"checkpoints": info, "args": {k: v for k, v in vars(args).items() if k != "func"}})
+    t_all = time.perf_counter()
+
+    # Offline evaluation (Tables 1, 3, 4).
+    for name, p in predictors.items():
+        t0 = time.perf_counter()
+        oc = OfflineConfig(max_samples=args.max_samples, steps=args.steps, seed=args.seed, planner_scorer=args.scorer if info[name]["wm"] else "intent")
+        predict_offline(p, args.data, out / "predictions" / f"{name}.npz", oc)
+        print(f"navwm-eval: offline {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+    # Rollouts (Table 2, scorer comparison, SR vs K).
+    gnm = GNMRoot(args.data)
+    episodes = load_episodes(args.episodes, limit=args.max_episodes)
+    ctx = max(i["context"] for i in info.values())
+    modes = [m for m in args.modes.split(",") if m]
+    need_scene = "closed_loop" in modes
+    data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
+    seen = [d for d in data if d.group == "seen"]
+    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed)
+    ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
+                     seed=args.seed, scorer=args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent")  # fmt: skip
+
+    def rollouts(name, kind, mode, policy, eps, planner=pcfg):
+        t0 = time.perf_counter()
+        rc = RolloutConfig(mode=mode, policy=policy, execute=args.execute, budget_factor=args.budget_factor, planner=planner, cem=ccfg, seed=args.seed)
+        res = [run_rollout(d, predictors[name], rc) for d in eps]
+        tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
+        _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
+                                                       "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
+                                                       "top_k": planner.top_k, "execute": args.execute, "episodes": res})  # fmt: skip
+        sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
+        print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
+        return res
+
+    policies = [p for p in args.policies.split(",") if p]
+    for name in predictors:
+        for mode in modes:
+            if mode == "imagined" and not info[name]["wm"]:
+                continue  # nothing to imagine the next observation with
+            for pol in _policies_for(info[name], policies):
+                rollouts(name, "main", mode, pol, data)
+    if args.replay:
+        # The oracle replay needs no model; run it once under the first checkpoint's name.
+        rc = RolloutConfig(mode="replay", policy="intent")
+        res = [run_rollout(d, None, rc) for d in data]
+        _write_json(out / "rollouts" / "replay.json", {"checkpoint": "replay", "kind": "replay", "mode": "replay", "policy": "replay",
+                                                      "scorer": DASH, "top_k": None, "execute": 1, "episodes": res})  # fmt: skip
+    planners_ok = [n for n in predictors if info[n]["ap"] and info[n]["wm"]]
+    main_mode = modes[0] if modes else "closed_loop"
+    scorers = [s for s in args.compare_scorers.split(",") if s]
+    if scorers and planners_ok:
+        name = planners_ok[0]
+        for s in scorers:
+            rollouts(name, "scorer", main_mode, "foresight", seen, replace(pcfg, scorer=s))
+    ks = [int(k) for k in args.k_values.split(",") if k]
+    for name in planners_ok:
+        for k in ks:
+            if k <= info[name]["k"]:
+                rollouts(name, "ksweep", main_mode, "foresight", seen, replace(pcfg, top_k=k))
+
+    # Planning cost of one decision: foresight vs CEM on the same world model.
+    cost = {}
+    if data:
+        d0 = data[0]
+        for name in [n for n in predictors if info[n]["wm"]]:
+            p = predictors[name]
+            m = p.cfg.frames.context
+            c_in, o_in = d0.context[-m:], d0.obs
+            row = {}
+            for label, fn in (("foresight", lambda: plan(p, c_in, o_in, d0.goal_frame, d0.spacing, pcfg)),
+                              ("cem", lambda: cem_plan(p, c_in, o_in, d0.goal_frame, d0.spacing, ccfg))):  # fmt: skip
+                if label == "foresight" and not info[name]["ap"]:
+                    continue
+                fn()  # warm-up (first calls allocate)
+                r = fn()
+                row[label] = r.cost.as_dict()
+            cost[name] = row
+    _write_json(out / "planning_cost.json", {"episode": data[0].id if data else None, "threads": torch.get_num_threads(),
+                                             "cem": {"samples": ccfg.samples, "iterations": ccfg.iterations, "elites": ccfg.elites},
+                                             "costs": cost})  # fmt: skip
+    print(f"navwm-eval: suite ran in {time.perf_counter() - t_all:.1f} s", flush=True)
+    return out
+
+
+def _parse_ckpt(s: str) -> tuple[str, Path]:
+    if "=" not in s:
+        raise SystemExit(f"navwm-eval: --ckpt takes name=path, got {s!r}")
+    name, path = s.split("=", 1)
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise SystemExit(f"navwm-eval: checkpoint name {name!r} must be letters, digits, '-' or '_'")
+    return name, Path(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scoring (from files only)
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + ["---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _perceptual(arrays: dict, meta: dict, fn) -> float | str:
+    if fn is None or not meta["has_world_model"]:
+        return NOT_AVAILABLE if meta["has_world_model"] else DASH
+    fut, fs = arrays["future"], arrays["foresight"]
+    return float(np.mean(fn(fs, fut)))
+
+
+def _load_rollouts(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((out / "rollouts").glob("*.json"))] if (out / "rollouts").is_dir() else []
+
+
+def _group_stats(eps: list[dict], group: str) -> dict:
+    mine = [e for e in eps if e["group"] == group]
+    if not mine:
+        return {"n": 0, "sr": float("nan"), "ate": float("nan"), "rpe": float("nan"), "collisions": float("nan")}
+    return {"n": len(mine), "sr": metrics.success_rate([e["success"] for e in mine]), "ate": metrics.finite_mean([e["ate"] for e in mine]),
+            "rpe": metrics.finite_mean([e["rpe"] for e in mine]), "collisions": float(np.mean([e["collisions"] for e in mine])),
+            "decision_ms": float(np.mean([e["mean_decision_ms"] for e in mine]))}  # fmt: skip
+
+
+def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str | None = None) -> Path:
+    """Read predictions, rollouts and costs under `out`; write report.md, results.json and plots."""
+    out = Path(out)
+    ck_file = out / "checkpoints.json"
+    if not ck_file.is_file():
+        raise SystemExit(f"navwm-eval: {ck_file} not found; run the suite first")
+    ck = json.loads(ck_file.read_text())
+    info, run_args = ck["checkpoints"], ck.get("args", {})
+    lp = metrics.load_perceptual_metric("lpips", lpips)
+    ds = metrics.load_perceptual_metric("dreamsim", dreamsim)
+    off, arrays_of = {}, {}
+    for name in info:
+        f = out / "predictions" / f"{name}.npz"
+        if f.is_file():
+            off[name] = score_offline(f)
+            meta, arr = load_predictions(f)
+            off[name]["lpips"] = _perceptual(arr, meta, lp)
+            off[name]["dreamsim"] = _perceptual(arr, meta, ds)
+            arrays_of[name] = arr
+    order = {n: i for i, n in enumerate(info)}
+    pol_order = {p: i for i, p in enumerate(("replay", "sample", "intent", "foresight", "cem"))}
+    runs = sorted(_load_rollouts(out), key=lambda r: (order.get(r["checkpoint"], -1), pol_order.get(r["policy"], 9), str(r["scorer"]), r["top_k"] or 0))
+    cost = json.loads((out / "planning_cost.json").read_text()) if (out / "planning_cost.json").is_file() else {"costs": {}}
+    md = ["# NavWM evaluation report", ""]
+    md.append(f"Data: `{run_args.get('data', '?')}`; episodes: `{run_args.get('episodes', '?')}` "
+              f"(up to {run_args.get('max_episodes') or 'all'} per group); offline samples: up to {run_args.get('max_samples', '?')} "
+              f"of the seen test split; planner scorer: `{run_args.get('scorer', DEFAULT_SCORER)}`; executed waypoints per decision: "
+              f"{run_args.get('execute', 1)}. ATE / RPE in waypoint-spacing units, AOE / MAOE in degrees, APD in spacing units, "
+              "PSNR in dB; SR = fraction of episodes ending within 0.5 m of the goal.")  # fmt: skip
+    md.append("")
+    md.append("Checkpoints: " + ", ".join(f"`{n}` ({i['preset']}, head {i['head'] if i['ap'] else DASH}, K={i['k'] or DASH}, "
+                                          f"WR {CHECK if i['wr'] else CROSS} AP {CHECK if i['ap'] else CROSS} WM {CHECK if i['wm'] else CROSS})"
+                                          for n, i in info.items()))  # fmt: skip
+    md.append("")
+
+    # Table 1.
+    rows = []
+    copy_row = None
+    for name, r in off.items():
+        f = r.get("foresight")
+        vis = [fmt(f["ssim"]), fmt(f["psnr"]), fmt(r["lpips"]), fmt(r["dreamsim"])] if f else [DASH] * 4
+        if "sampled" in r:
+            s = r["sampled"]
+            rows.append([f"{name} (sampled)", fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"]), *vis])
+            if r["meta"]["has_world_model"]:
+                c = r["planner"]
+                rows.append([f"{name} + WM planner ({r['meta']['planner_scorer']})", fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"]), *vis])
+        else:
+            rows.append([name, DASH, DASH, DASH, DASH, *vis])
+        if f and copy_row is None:
+            copy_row = ["copy current frame", DASH, DASH, DASH, DASH, fmt(f["copy_ssim"]), fmt(f["copy_psnr"]), DASH, DASH]
+    if copy_row:
+        rows.append(copy_row)
+    md += ["## Table 1: offline evaluation (seen test split)", "",
+           _table(["Method", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
+    n_s = {n: r["samples"] for n, r in off.items()}
+    md.append(f"Samples per checkpoint: {n_s}. MAOE keeps samples whose last true waypoint is at least 1 m away "
+              f"({ {n: r['sampled']['maoe_samples'] for n, r in off.items() if 'sampled' in r} }). Foresight: the world model "
+              "conditioned on the recorded future waypoints, compared with the real future frames.")  # fmt: skip
+    md.append("")
+    hz = [(n, r["foresight"]) for n, r in off.items() if r.get("foresight")]
+    if hz:
+        n_steps = len(hz[0][1]["psnr_per_step"])
+        hrows = []
+        for k in range(n_steps):
+            row = [f"t+{k + 1}"]
+            for _, f in hz:
+                row += [fmt(f["psnr_per_step"][k]) if k < len(f["psnr_per_step"]) else DASH, fmt(f["ssim_per_step"][k]) if k < len(f["ssim_per_step"]) else DASH]
+            row += [fmt(hz[0][1]["copy_psnr_per_step"][k]), fmt(hz[0][1]["copy_ssim_per_step"][k])]
+            hrows.append(row)
+        head = ["Horizon"] + [x for n, _ in hz for x in (f"{n} PSNR", f"{n} SSIM")] + ["copy PSNR", "copy SSIM"]
+        md += ["### Foresight per horizon step", "", _table(head, hrows), ""]
+
+    # Table 2.
+    main = [r for r in runs if r["kind"] in ("main", "replay")]
+    for mode in MODES:
+        mine = [r for r in main if r["mode"] == mode]
+        if not mine:
+            continue
+        rows = []
+        for r in mine:
+            label = r["checkpoint"] if r["policy"] == "replay" else f"{r['checkpoint']} + {r['policy']}" + (f" ({r['scorer']})" if r["policy"] in ("foresight", "cem") else "")
+            st = [_group_stats(r["episodes"], g) for g in GROUPS]
+            cells = [label]
+            for s in st:
+                cells += [fmt(s["sr"], 2), fmt(s["ate"]), fmt(s["rpe"])]
+            if mode == "closed_loop":
+                cells += [fmt(metrics.finite_mean([s["collisions"] for s in st if s["n"]]), 2)]
+            cells += [fmt(metrics.finite_mean([s.get("decision_ms", float("nan")) for s in st if s["n"]]), 0)]
+            rows.append(cells)
+        title = {"imagined": "imagined observations (the paper's protocol)", "closed_loop": "closed loop in the simulator",
+                 "replay": "replay of the recorded path (oracle check)"}[mode]  # fmt: skip
+        head = ["Method", "Seen SR ↑", "Seen ATE ↓", "Seen RPE ↓", "Unseen SR ↑", "Unseen ATE ↓", "Unseen RPE ↓"]
+        head += ["collisions / episode"] if mode == "closed_loop" else []
+        head += ["ms / decision"]
+        n_ep = {g: _group_stats(mine[0]["episodes"], g)["n"] for g in GROUPS}
+        md += [f"## Table 2: image-goal rollouts, {title}", "", _table(head, rows), "",
+               f"Episodes: {n_ep['seen']} seen, {n_ep['unseen']} unseen.", ""]  # fmt: skip
+
+    # Table 3.
+    rows = []
+    for name, r in off.items():
+        i = info[name]
+        f = r.get("foresight")
+        s = r.get("sampled")
+        rows.append([name, CHECK if i["wr"] else "", CHECK if i["ap"] else "", CHECK if i["wm"] else "",
+                     fmt(s["ate"]) if s else DASH, fmt(s["rpe"]) if s else DASH,
+                     fmt(f["ssim"]) if f else DASH, fmt(f["psnr"]) if f else DASH, fmt(r["lpips"]), fmt(r["dreamsim"])])  # fmt: skip
+    md += ["## Table 3: module ablations (offline, raw sampling)", "",
+           _table(["Checkpoint", "WR", "AP", "WM", "ATE ↓", "RPE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
+
+    # Table 4.
+    rows = []
+    for name, r in off.items():
+        if "sampled" not in r:
+            continue
+        head = info[name]["head"]
+        s = r["sampled"]
+        rows.append([f"{head} ({name})", CROSS, DASH, fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"])])
+        if r["meta"]["has_world_model"]:
+            c = r["planner"]
+            rows.append(["", CHECK, fmt(r["apd"]), fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"])])
+        else:
+            rows.append(["", CHECK, fmt(r["apd"]), DASH, DASH, DASH, DASH])
+    md += ["## Table 4: proposal heads with and without world-model planning (offline)", "",
+           _table(["Method", "WM planning", "APD ↑", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓"], rows), "",
+           "APD is a property of the candidate set; as in the paper it is listed on the planning row.", ""]  # fmt: skip
+
+    # K sweep.
+    ksw = {n: r["k_sweep"] for n, r in off.items() if "k_sweep" in r and r["meta"]["has_world_model"]}
+    sr_k: dict[str, dict[int, float]] = {}
+    for r in runs:
+        if r["kind"] == "ksweep":
+            sr_k.setdefault(r["checkpoint"], {})[int(r["top_k"])] = _group_stats(r["episodes"], "seen")["sr"]
+    if ksw or sr_k:
+        allk = sorted({k for v in ksw.values() for k in map(int, v)} | {k for v in sr_k.values() for k in v})
+        names = sorted(set(ksw) | set(sr_k))
+        rows = []
+        for k in allk:
+            row = [str(k)]
+            for n in names:
+                row += [fmt(sr_k.get(n, {}).get(k), 2), fmt(ksw.get(n, {}).get(k, ksw.get(n, {}).get(str(k), {})).get("ate") if n in ksw else None)]
+            rows.append(row)
+        head = ["K (top-k by intent)"] + [x for n in names for x in (f"{n} SR (seen rollouts) ↑", f"{n} planner ATE (offline) ↓")]
+        md += ["## Fig. 5: navigation vs candidate count K", "", _table(head, rows), "",
+               "The planner chooses among the k most probable candidates of one checkpoint; SR from rollouts in the first mode, "
+               "ATE from the saved offline scores.", ""]  # fmt: skip
+
+    # Scorers.
+    sc = [r for r in runs if r["kind"] == "scorer"]
+    if sc:
+        rows = []
+        for r in sc:
+            s = _group_stats(r["episodes"], "seen")
+            o = off.get(r["checkpoint"], {}).get("chosen", {}).get(r["scorer"])
+            rows.append([r["scorer"], fmt(s["sr"], 2), fmt(s["ate"]), fmt(s["rpe"]), fmt(o["ate"]) if o else DASH, fmt(s["decision_ms"], 0)])
+        md += [f"## Foresight scorers ({sc[0]['checkpoint']}, {sc[0]['mode']}, seen episodes)", "",
+               _table(["Scorer", "SR ↑", "ATE ↓", "RPE ↓", "offline ATE of chosen ↓", "ms / decision"], rows), ""]  # fmt: skip
+
+    # Planning cost.
+    if cost.get("costs"):
+        rows = []
+        for name, row in cost["costs"].items():
+            for label, c in row.items():
+                rows.append([name, label, str(c["encoder_calls"]), str(c["cdit_calls"]), str(c["cdit_frames"]), str(c["frames_imagined"]), fmt(c["wall_ms"], 1)])
+        cem = cost.get("cem", {})
+        md += ["## Planning cost of one decision", "",
+               _table(["Checkpoint", "Planner", "encoder calls", "CDiT calls", "CDiT frame evals", "imagined frames", "wall ms"], rows), "",
+               f"CEM: {cem.get('samples')} samples x {cem.get('iterations')} iterations, {cem.get('elites')} elites; "
+               f"torch threads {cost.get('threads')}; episode {cost.get('episode')}. A CDiT frame evaluation is one latent "
+               "frame through the CDiT at one Euler step.", ""]  # fmt: skip
+
+    plots = _plots(out, off, arrays_of, runs, sr_k, ksw, run_args)
+    if plots:
+        md += ["## Plots", ""] + [f"![{p.stem}](plots/{p.name})" for p in plots] + [""]
+    (out / "report.md").write_text("\n".join(md))
+    results = {"offline": {n: {k: v for k, v in r.items()} for n, r in off.items()},
+               "rollouts": [{k: v for k, v in r.items() if k != "episodes"} | {g: _group_stats(r["episodes"], g) for g in GROUPS} for r in runs],
+               "planning_cost": cost}  # fmt: skip
+    _write_json(out / "results.json", results)
+    return out / "report.md"
+
+
+def _plots(out: Path, off: dict, arrays_of: dict, runs: list[dict], sr_k: dict, ksw: dict, run_args: dict) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pdir = out / "plots"
+    pdir.mkdir(exist_ok=True)
+    made = []
+
+    # Imagined vs real frames.
+    name = next((n for n, a in arrays_of.items() if "foresight" in a), None)
+    if name:
+        a = arrays_of[name]
+        s_n = min(4, len(a["gt"]))
+        n = a["future"].shape[1]
+        fig, axes = plt.subplots(2 * s_n, n + 1, figsize=(1.6 * (n + 1), 3.2 * s_n), squeeze=False)
+        for i in range(s_n):
+            j = int(np.linspace(0, len(a["gt"]) - 1, s_n).round()[i])
+            axes[2 * i, 0].imshow(a["obs"][j])
+            axes[2 * i, 0].set_title("current", fontsize=7)
+            axes[2 * i + 1, 0].axis("off")
+            for k in range(n):
+                axes[2 * i, k + 1].imshow(a["future"][j, k])
+                axes[2 * i, k + 1].set_title(f"real t+{k + 1}", fontsize=7)
+                axes[2 * i + 1, k + 1].imshow(a["foresight"][j, k])
+                axes[2 * i + 1, k + 1].set_title(f"imagined t+{k + 1}", fontsize=7)
+        for ax in axes.flat:
+            ax.set_xticks([])
+            ax.set_yticks([])
+        fig.suptitle(f"{name}: imagined (conditioned on the recorded path) vs real future frames", fontsize=9)
+        fig.tight_layout()
+        p = pdir / "foresight.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        made.append(p)
+
+    # Trajectories over the occupancy map.
+    main = [r for r in runs if r["kind"] in ("main", "replay")]
+    if main:
+        ep_file = run_args.get("episodes") or str(DEFAULT_EPISODES)
+        try:
+            eps = {e.id: e for e in load_episodes(ep_file)}
+        except Exception:  # a missing episode file only costs the map background
+            eps = {}
+        modes_run = [r["mode"] for r in main if r["mode"] != "replay"]
+        main_mode = "closed_loop" if "closed_loop" in modes_run else (modes_run[0] if modes_run else "replay")
+        ids = []
+        for g in GROUPS:
+            ids += [e["id"] for e in main[0]["episodes"] if e["group"] == g][:2]
+        if ids:
+            fig, axes = plt.subplots(1, len(ids), figsize=(4.2 * len(ids), 4.2), squeeze=False)
+            for ax, eid in zip(axes[0], ids):
+                ep = eps.get(eid)
+                lo = hi = None
+                if ep is not None and ep.family is not None:
+                    from navwm.eval.rollout import scene_and_renderer
+
+                    grid = scene_and_renderer(ep.family, int(ep.scene_seed))[0].occupancy
+                    gy, gx = grid.occupied.shape
+                    ext = [grid.origin[0], grid.origin[0] + gx * grid.resolution, grid.origin[1], grid.origin[1] + gy * grid.resolution]
+                    ax.imshow(grid.occupied, origin="lower", extent=ext, cmap="Greys", alpha=0.6)
+                first = next(e for e in main[0]["episodes"] if e["id"] == eid)
+                gt = np.asarray(first["gt"])
+                ax.plot(gt[:, 0], gt[:, 1], "k--", lw=2, label="recorded")
+                shown = [r for r in main if r["mode"] == main_mode]
+                for r in shown:
+                    e = next((e for e in r["episodes"] if e["id"] == eid), None)
+                    if e is None or r["policy"] == "replay":
+                        continue
+                    pth = np.asarray(e["path"])
+                    ax.plot(pth[:, 0], pth[:, 1], lw=1.2, label=f"{r['checkpoint']} {r['policy']}" + (" (success)" if e["success"] else ""))
+                ax.add_patch(plt.Circle(gt[-1, :2], 0.5, color="r", fill=False, lw=1.5, label="goal, 0.5 m"))
+                ax.plot(*gt[0, :2], "ko", label="start")
+                pts = np.concatenate([gt[:, :2]] + [np.asarray(e["path"])[:, :2] for r in main for e in r["episodes"] if e["id"] == eid])
+                lo, hi = pts.min(0) - 2.0, pts.max(0) + 2.0
+                ax.set_xlim(lo[0], hi[0])
+                ax.set_ylim(lo[1], hi[1])
+                ax.set_aspect("equal")
+                ax.set_title(f"{eid} ({first['group']}, {main_mode})", fontsize=7)
+                ax.legend(fontsize=5, loc="best")
+            fig.tight_layout()
+            p = pdir / "trajectories.png"
+            fig.savefig(p, dpi=90)
+            plt.close(fig)
+            made.append(p)
+
+    # SR (and offline ATE) vs K.
+    if sr_k or ksw:
+        fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+        for n, d in sr_k.items():
+            ks = sorted(d)
+            axes[0].plot(ks, [d[k] for k in ks], "o-", label=n)
+        axes[0].set_xlabel("K (top-k candidates)")
+        axes[0].set_ylabel("SR, seen episodes")
+        axes[0].set_ylim(-0.05, 1.05)
+        for n, d in ksw.items():
+            ks = sorted(map(int, d))
+            axes[1].plot(ks, [d[k]["ate"] if k in d else d[str(k)]["ate"] for k in ks], "o-", label=n)
+        axes[1].set_xlabel("K (top-k candidates)")
+        axes[1].set_ylabel("planner ATE offline")
+        for ax in axes:
+            if ax.lines:
+                ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = pdir / "k_sweep.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        made.append(p)
+    return made
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="navwm-eval", description="Run the NavWM evaluation suite and write a report folder.")
+    p.add_argument("--ckpt", action="append", default=[], help="name=checkpoint folder (repeat)")
+    p.add_argument("--data", default="data/benchmark", help="GNM root")
+    p.add_argument("--episodes", default=str(DEFAULT_EPISODES), help="episode list (navwm.eval.episodes)")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--max-samples", type=int, default=64, help="offline samples of the seen test split")
+    p.add_argument("--max-episodes", type=int, default=None, help="episodes per group (seen / unseen); default all")
+    p.add_argument("--modes", default="imagined,closed_loop", help=f"rollout modes, comma-separated, from {MODES[:2]}")
+    p.add_argument("--policies", default="sample,foresight,cem", help="policies: sample, intent, foresight, cem")
+    p.add_argument("--replay", action="store_true", help="also run the recorded-path replay (oracle check)")
+    p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS, help="foresight scorer of the main runs")
+    p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
+    p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
+    p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
+    p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
+    p.add_argument("--steps", type=int, default=None, help="Euler steps of the world model (default: checkpoint)")
+    p.add_argument("--cem-samples", type=int, default=32)
+    p.add_argument("--cem-iterations", type=int, default=3)
+    p.add_argument("--lpips", default=None, help="LPIPS TorchScript weights (else reported n/a)")
+    p.add_argument("--dreamsim", default=None, help="DreamSim TorchScript weights (else reported n/a)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--rescore", action="store_true", help="only rebuild the report from the files under --out")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for m in (m for m in args.modes.split(",") if m):
+        if m not in MODES[:2]:
+            raise SystemExit(f"navwm-eval: unknown mode {m!r} (choose from {MODES[:2]}; --replay adds the replay)")
+    for s in (s for s in args.compare_scorers.split(",") if s):
+        if s not in IMAGINING_SCORERS:
+            raise SystemExit(f"navwm-eval: unknown scorer {s!r} in --compare-scorers (choose from {IMAGINING_SCORERS})")
+    if not args.rescore:
+        if not args.ckpt:
+            raise SystemExit("navwm-eval: give at least one --ckpt name=path (or --rescore)")
+        run_suite(args)
+    report = build_report(args.out, args.lpips, args.dreamsim)
+    print(f"navwm-eval: report -> {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

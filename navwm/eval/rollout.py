@@ -1,0 +1,314 @@
+"""Image-goal navigation rollouts (paper section 4.3, Table 2; Fig. 5 for the K sweep).
+
+Three modes (MODES):
+
+    imagined     the paper's protocol (after UniWM): the agent only ever sees its own imagined
+                 observations. After each decision the chosen plan's imagined frames of the executed
+                 steps become the newest history, i.e. the next context and current frame. The pose
+                 the agent really reaches is integrated from the executed waypoints, and success is
+                 measured on it.
+    closed_loop  in the simulator: after each executed waypoint the next observation is rendered
+                 from the 3D scene at the new pose (the scene is rebuilt from the trajectory's meta
+                 with `navwm.scenes.build_scene` and rendered with the stored intrinsics). A step
+                 whose straight segment leaves free space (the scene's occupancy grid, inflated by
+                 the robot radius) is a collision: counted and blocked (the robot keeps its place and
+                 takes the new heading), or the episode stops as a failure (`on_collision="stop"`).
+    replay       the recorded path, step by step with the recorded frames: the oracle that checks
+                 the bookkeeping (its SR is 1 and its ATE 0) and what the app shows beside a rollout.
+
+An episode stops at success (within `success_radius` = 0.5 m of the goal position, checked after
+every executed waypoint) or when its step budget, ceil(budget_factor x episode length), is spent.
+
+`execute` waypoints of each plan are executed before replanning. Default 1: the model is
+re-asked at every 4 Hz step (receding horizon), so a bad plan costs one step and the world model
+is only ever trusted one step ahead, where its foresight is best; `execute = N` runs open loop
+through the whole horizon (N times fewer decisions).
+
+Stepping API (what the app drives): `start_rollout(data, predictor, config) -> RolloutState`,
+`step(state)` performs one decision (and its executed waypoints), `summarize(state)` gives the
+metrics; `run_rollout` does all three. Rollout ATE / RPE (navwm.eval.metrics) compare executed
+position i with recorded position start + i (held at the goal past its end), in the start frame,
+in waypoint-spacing units.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from navwm.data.gnm import GNMRoot, read_frame
+from navwm.eval import metrics
+from navwm.eval.episodes import Episode, check_episode
+from navwm.eval.planner import POLICIES, CEMConfig, PlannerConfig, PlanResult, make_plan
+from navwm.geometry import to_local, to_world
+
+MODES = ("imagined", "closed_loop", "replay")
+COLLISION_POLICIES = ("count", "stop")
+
+
+@dataclass
+class RolloutConfig:
+    mode: str = "closed_loop"
+    policy: str = "foresight"  # navwm.eval.planner.POLICIES
+    execute: int = 1  # waypoints executed per decision (1..N)
+    budget_factor: float = 1.5  # step budget = ceil(budget_factor * episode length)
+    success_radius: float = metrics.SUCCESS_RADIUS_M  # metres
+    on_collision: str = "count"
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    cem: CEMConfig = field(default_factory=CEMConfig)
+    seed: int = 0  # policy sampling and world-model noise
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"RolloutConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.policy not in POLICIES:
+            raise ValueError(f"RolloutConfig.policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.execute < 1:
+            raise ValueError(f"RolloutConfig.execute must be >= 1, got {self.execute}")
+        if self.budget_factor < 1.0 or self.success_radius <= 0:
+            raise ValueError(f"RolloutConfig needs budget_factor >= 1 and success_radius > 0, got {self.budget_factor}, {self.success_radius}")
+        if self.on_collision not in COLLISION_POLICIES:
+            raise ValueError(f"RolloutConfig.on_collision must be one of {COLLISION_POLICIES}, got {self.on_collision!r}")
+
+
+@dataclass
+class EpisodeData:
+    """An episode resolved into arrays (from disk by `load_episode_data`, or built by hand)."""
+
+    id: str
+    group: str
+    start_pose: np.ndarray  # (3,) world x, y metres, yaw
+    goal_pose: np.ndarray  # (3,)
+    context: np.ndarray  # (M', H, W, 3) uint8 recorded frames before the start, oldest first
+    obs: np.ndarray  # (H, W, 3) uint8 frame at the start
+    goal_frame: np.ndarray  # (H, W, 3) uint8
+    spacing: float  # metres per waypoint unit
+    gt_poses: np.ndarray  # (L + 1, 3) recorded poses start..goal
+    recorded_frames: np.ndarray | None = None  # (L + 1, H, W, 3) for replay
+    scene: object | None = None  # navwm.scenes.Scene, for closed loop and plots
+    intrinsics: object | None = None  # navwm.render.CameraIntrinsics of the recorded frames
+    camera_height: float | None = None
+
+    @property
+    def length(self) -> int:
+        return len(self.gt_poses) - 1
+
+
+@functools.lru_cache(maxsize=4)
+def scene_and_renderer(family: str, seed: int):
+    """(Scene, Renderer) of a benchmark scene; cached because rebuilding costs ~0.2 s per episode."""
+    from navwm.render import Renderer
+    from navwm.scenes import build_scene
+
+    scene = build_scene(family, seed)
+    return scene, Renderer(scene)
+
+
+def load_episode_data(ep: Episode, gnm: GNMRoot | str | os.PathLike, context: int, with_scene: bool = True,
+                      with_recorded: bool = True) -> EpisodeData:  # fmt: skip
+    """Read an episode's frames and poses (and rebuild its scene) from a GNM root."""
+    gnm = gnm if isinstance(gnm, GNMRoot) else GNMRoot(gnm)
+    tr = gnm.load_trajectory(ep.dataset, ep.traj)
+    check_episode(ep, tr)
+    s, g = ep.start, ep.goal
+    first = max(0, s - context)
+    ctx = [read_frame(tr.frames[i]) for i in range(first, s)]
+    while len(ctx) < context:  # too little history recorded: repeat the oldest frame
+        ctx.insert(0, ctx[0] if ctx else read_frame(tr.frames[s]))
+    poses = np.concatenate([tr.position[s : g + 1], tr.yaw[s : g + 1, None]], 1)  # (L+1, 3)
+    recorded = np.stack([read_frame(tr.frames[i]) for i in range(s, g + 1)]) if with_recorded else None
+    scene = intr = cam_h = None
+    if with_scene:
+        meta = tr.meta or {}
+        if "scene" not in meta or "camera" not in meta:
+            raise ValueError(f"{tr.directory}: meta.json has no scene / camera, so no closed-loop rollout is possible")
+        from navwm.render import CameraIntrinsics
+
+        scene, _ = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+        intr = CameraIntrinsics.from_dict(meta["camera"])
+        cam_h = float(meta.get("camera_height", scene.camera_height))
+    obs = recorded[0] if recorded is not None else read_frame(tr.frames[s])
+    goal = recorded[-1] if recorded is not None else read_frame(tr.frames[g])
+    return EpisodeData(ep.id, ep.group, poses[0].copy(), poses[-1].copy(), np.stack(ctx) if ctx else np.zeros((0, *obs.shape), np.uint8),
+                       obs, goal, ep.spacing, poses, recorded, scene, intr, cam_h)  # fmt: skip
+
+
+@dataclass
+class RolloutState:
+    """Where a rollout stands; `step` advances it by one decision."""
+
+    data: EpisodeData
+    config: RolloutConfig
+    predictor: object | None
+    pose: np.ndarray  # (3,) world pose now
+    history: list[np.ndarray]  # observations the agent has seen (recorded context, then its own), newest last
+    path: list[np.ndarray]  # executed poses, the start first
+    budget: int
+    rng: np.random.Generator
+    renderer: object | None = None
+    steps: int = 0  # executed waypoints
+    decisions: int = 0
+    collisions: int = 0
+    done: bool = False
+    success: bool = False
+    reason: str = ""
+    last_plan: PlanResult | None = None
+    decisions_log: list[dict] = field(default_factory=list)  # per decision: pose, chosen world path, explanation, cost
+    wall_s: float = 0.0
+
+    @property
+    def goal_distance(self) -> float:
+        """Metres from the current position to the goal position."""
+        return float(np.hypot(*(self.pose[:2] - self.data.goal_pose[:2])))
+
+
+def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None) -> RolloutState:
+    cfg = config or RolloutConfig()
+    if cfg.mode != "replay" and predictor is None:
+        raise ValueError(f"a {cfg.mode} rollout needs a predictor")
+    if cfg.mode == "imagined" and getattr(predictor.model, "world_model", None) is None:
+        raise ValueError("an imagined rollout needs a checkpoint with a world model (world_model.enabled = false here)")
+    renderer = None
+    if cfg.mode == "closed_loop":
+        if data.scene is None or data.intrinsics is None:
+            raise ValueError(f"episode {data.id}: closed loop needs the scene and camera intrinsics")
+        from navwm.render import Renderer
+
+        renderer = Renderer(data.scene)
+    if cfg.mode == "replay" and data.recorded_frames is None:
+        raise ValueError(f"episode {data.id}: replay needs the recorded frames")
+    budget = data.length if cfg.mode == "replay" else int(math.ceil(cfg.budget_factor * data.length))
+    st = RolloutState(data=data, config=cfg, predictor=predictor, pose=np.asarray(data.start_pose, np.float64).copy(),
+                      history=[*list(data.context), data.obs], path=[np.asarray(data.start_pose, np.float64).copy()],
+                      budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer)  # fmt: skip
+    _check_success(st)
+    return st
+
+
+def _check_success(st: RolloutState) -> None:
+    if st.goal_distance < st.config.success_radius:
+        st.done, st.success, st.reason = True, True, "success"
+    elif st.steps >= st.budget:
+        st.done, st.reason = True, "budget"
+
+
+def _model_inputs(st: RolloutState) -> tuple[np.ndarray, np.ndarray]:
+    m = st.predictor.cfg.frames.context
+    past = st.history[:-1][-m:] if m else []
+    while len(past) < m:
+        past.insert(0, past[0] if past else st.history[-1])
+    # Recorded / rendered frames and imagined ones may differ in size (imagined frames come at the
+    # model's size): bring all to the model size so they stack.
+    s = st.predictor.cfg.frames.image_size
+    fit = [f if f.shape[:2] == (s, s) else cv2.resize(f, (s, s), interpolation=cv2.INTER_AREA) for f in (*past, st.history[-1])]
+    return np.stack(fit[:-1]), fit[-1]
+
+
+def _render(st: RolloutState, pose: np.ndarray) -> np.ndarray:
+    d = st.data
+    return st.renderer.render(pose[None], d.intrinsics, d.camera_height).rgb[0]
+
+
+def step(state: RolloutState) -> RolloutState:
+    """One decision: plan from what the agent sees, execute `config.execute` waypoints of it."""
+    st, cfg, d = state, state.config, state.data
+    if st.done:
+        return st
+    t0 = time.perf_counter()
+    if cfg.mode == "replay":
+        i = st.steps + 1
+        st.pose = d.gt_poses[i].copy()
+        st.path.append(st.pose.copy())
+        st.history.append(d.recorded_frames[i])
+        st.steps, st.decisions = i, st.decisions + 1
+        _check_success(st)
+        st.wall_s += time.perf_counter() - t0
+        return st
+
+    ctx, obs = _model_inputs(st)
+    p = make_plan(st.predictor, ctx, obs, d.goal_frame, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
+    st.last_plan = p
+    st.decisions += 1
+    k = min(cfg.execute, len(p.waypoints))
+    wp = np.asarray(p.waypoints[:k], np.float64)  # (k, 3) spacing units, current robot frame
+    xy, yaw = to_world(wp[:, :2] * d.spacing, wp[:, 2], st.pose[:2], float(st.pose[2]))  # (k, 2), (k,)
+    full_xy, _ = to_world(np.asarray(p.waypoints, np.float64)[:, :2] * d.spacing, np.asarray(p.waypoints)[:, 2], st.pose[:2], float(st.pose[2]))
+    imagined = None
+    if cfg.mode == "imagined":
+        if p.frames is not None and p.frames.shape[1] >= k and p.planner == "foresight":
+            imagined = p.frames[p.index, :k]  # (k, H, W, 3) what the planner already imagined
+        else:  # CEM imagined only end frames, the raw policies nothing: imagine the executed steps
+            imagined = st.predictor.imagine_poses(p.encoded, wp, d.spacing, steps=cfg.planner.steps, seed=cfg.seed + st.decisions)
+    st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": full_xy.tolist(), "index": p.index,
+                             "explanation": p.explanation, "cost": p.cost.as_dict()})  # fmt: skip
+    for j in range(k):
+        new = np.array([xy[j, 0], xy[j, 1], yaw[j]])
+        if cfg.mode == "closed_loop":
+            from navwm.robot.planner import segment_free
+
+            grid = d.scene.occupancy
+            if not segment_free(grid, st.pose[:2], new[:2], 0.5 * grid.resolution):
+                st.collisions += 1
+                if cfg.on_collision == "stop":
+                    st.steps += 1
+                    st.done, st.reason = True, "collision"
+                    break
+                new = np.array([st.pose[0], st.pose[1], yaw[j]])  # blocked: keep the place, take the heading
+            st.history.append(_render(st, new))
+        else:
+            st.history.append(imagined[j])
+        st.pose = new
+        st.path.append(new.copy())
+        st.steps += 1
+        _check_success(st)
+        if st.done:
+            break
+    st.wall_s += time.perf_counter() - t0
+    return st
+
+
+def rollout_errors(path: np.ndarray, gt_poses: np.ndarray, spacing: float) -> tuple[float, float]:
+    """(ATE, RPE) of executed poses path (T+1, 3) against recorded gt_poses (L+1, 3), both starting
+    at the start pose: position i vs recorded position min(i, L), in the start frame, spacing units."""
+    path, gt = np.asarray(path, np.float64), np.asarray(gt_poses, np.float64)
+    t = len(path) - 1
+    if t < 1:
+        return float("nan"), float("nan")
+    ref = gt[np.minimum(np.arange(1, t + 1), len(gt) - 1)]  # (T, 3)
+    p_loc, _ = to_local(path[1:, :2], path[1:, 2], gt[0, :2], float(gt[0, 2]))
+    g_loc, _ = to_local(ref[:, :2], ref[:, 2], gt[0, :2], float(gt[0, 2]))
+    a = float(metrics.ate(p_loc / spacing, g_loc / spacing))
+    r = float(metrics.rpe(p_loc / spacing, g_loc / spacing)) if t >= 2 else float("nan")
+    return a, r
+
+
+def summarize(st: RolloutState) -> dict:
+    """JSON-ready result of a (finished) rollout."""
+    path = np.stack(st.path)
+    a, r = rollout_errors(path, st.data.gt_poses, st.data.spacing)
+    costs = [dl["cost"] for dl in st.decisions_log]
+    return {
+        "id": st.data.id, "group": st.data.group, "mode": st.config.mode, "policy": st.config.policy,
+        "scorer": st.config.planner.scorer if st.config.policy == "foresight" else (st.config.cem.scorer if st.config.policy == "cem" else "intent"),
+        "top_k": st.config.planner.top_k, "execute": st.config.execute,
+        "success": bool(st.success), "reason": st.reason or ("running" if not st.done else ""),
+        "final_distance_m": st.goal_distance, "steps": st.steps, "decisions": st.decisions, "budget": st.budget,
+        "length": st.data.length, "collisions": st.collisions, "ate": a, "rpe": r,
+        "path": path.tolist(), "gt": np.asarray(st.data.gt_poses).tolist(),
+        "wall_s": st.wall_s, "mean_decision_ms": float(np.mean([c["wall_ms"] for c in costs])) if costs else 0.0,
+        "mean_cdit_frames": float(np.mean([c["cdit_frames"] for c in costs])) if costs else 0.0,
+    }  # fmt: skip
+
+
+def run_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None) -> dict:
+    """Run an episode to its end (success, collision stop or budget) -> `summarize` result."""
+    st = start_rollout(data, predictor, config)
+    while not st.done:
+        step(st)
+    return summarize(st)

@@ -1,0 +1,105 @@
+"""The whole evaluation suite (navwm-eval) on tiny checkpoints and a tiny generated benchmark:
+it finishes, writes the tables, plots and prediction files, and rescoring reproduces the tables
+from the files alone. Also: the episode list is deterministic and checked against the data."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.data import generate as gen
+from navwm.data.spec import parse_spec
+from navwm.eval import episodes as E
+from navwm.eval import report
+from navwm.eval.offline import load_predictions, score_offline
+from navwm.model.config import preset
+from navwm.model.navwm import NavWM
+
+SPEC = {
+    "version": 1,
+    "global_seed": 7,
+    "image": {"width": 32, "height": 32, "hfov_deg": 90.0},
+    "driver": {"max_steps": 40},
+    "families": {
+        "warehouse": {"role": "seen", "train_seeds": [0], "test_seeds": [5], "routes_per_scene": 1},
+        "forest": {"role": "unseen", "train_seeds": [], "test_seeds": [3], "routes_per_scene": 1},
+    },
+}
+ANCHORS = np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    base = tmp_path_factory.mktemp("evalsuite")
+    data = base / "data"
+    gen.generate(parse_spec(SPEC), data, progress=False)
+    spec = E.EpisodeSpec(min_len=8, max_len=16, context=2)
+    eps = E.make_episodes(data, spec)
+    E.save_episodes(base / "episodes.json", eps, spec, source=str(data))
+    cfg = preset("tiny")
+    ck = {}
+    for name, over in {"navwm": {}, "no_wm": {"world_model": dataclasses.replace(cfg.world_model, enabled=False)}}.items():
+        torch.manual_seed(0)
+        m = NavWM(preset("tiny", **over))
+        m.set_anchors(ANCHORS)
+        ck[name] = m.save_pretrained(base / "ckpt" / name)
+    return base, data, eps, ck
+
+
+def test_episode_list_is_deterministic_and_checked(bench, tmp_path):
+    base, data, eps, _ = bench
+    assert {e.group for e in eps} == {"seen", "unseen"}
+    assert all(8 <= e.length <= 16 and e.start >= 2 for e in eps)
+    assert E.make_episodes(data, E.EpisodeSpec(min_len=8, max_len=16, context=2)) == eps  # same data, same list
+    assert E.load_episodes(base / "episodes.json") == eps
+    assert [e.group for e in E.load_episodes(base / "episodes.json", groups=("unseen",))] == ["unseen"] * sum(e.group == "unseen" for e in eps)
+    from navwm.data.gnm import GNMRoot
+
+    ep = eps[0]
+    tr = GNMRoot(data).load_trajectory(ep.dataset, ep.traj)
+    E.check_episode(ep, tr)
+    moved = dataclasses.replace(ep, start_pose=(ep.start_pose[0] + 0.1, *ep.start_pose[1:]))
+    with pytest.raises(E.EpisodeError, match="data changed"):
+        E.check_episode(moved, tr)
+    (tmp_path / "bad.json").write_text(json.dumps({"version": 99, "episodes": []}))
+    with pytest.raises(E.EpisodeError, match="bad.json"):
+        E.load_episodes(tmp_path / "bad.json")
+
+
+def test_whole_suite_writes_the_report(bench):
+    base, data, _, ck = bench
+    out = base / "report"
+    argv = ["--ckpt", f"navwm={ck['navwm']}", "--ckpt", f"no_wm={ck['no_wm']}", "--data", str(data),
+            "--episodes", str(base / "episodes.json"), "--out", str(out), "--max-samples", "3", "--max-episodes", "1",
+            "--modes", "imagined,closed_loop", "--policies", "sample,foresight,cem", "--replay", "--budget-factor", "1.0",
+            "--compare-scorers", "latent,ssim", "--k-values", "1,4", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1"]  # fmt: skip
+    assert report.main(argv) == 0
+    md = (out / "report.md").read_text()
+    for title in ("Table 1: offline", "Table 2: image-goal rollouts, imagined", "Table 2: image-goal rollouts, closed loop",
+                  "Table 3: module ablations", "Table 4: proposal heads", "Fig. 5", "Foresight scorers", "Planning cost"):  # fmt: skip
+        assert title in md, title
+    assert "| navwm (sampled) |" in md and "| no_wm (sampled) |" in md and "copy current frame" in md
+    assert "n/a" in md  # LPIPS / DreamSim without weights
+    assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # nothing to imagine with
+    for p in ("foresight.png", "trajectories.png", "k_sweep.png"):
+        assert (out / "plots" / p).stat().st_size > 1000
+    # The replay oracle reaches every goal without error.
+    rep = json.loads((out / "rollouts" / "replay.json").read_text())
+    assert all(e["success"] and e["ate"] < 1e-9 for e in rep["episodes"])
+    cost = json.loads((out / "planning_cost.json").read_text())["costs"]["navwm"]
+    steps = preset("tiny").world_model.sample_steps
+    assert cost["foresight"]["cdit_frames"] == steps * 4 * 2 and cost["cem"]["cdit_frames"] == steps * 5
+
+    # Scoring reads the files back: rescoring without models gives the same tables.
+    meta, arrays = load_predictions(out / "predictions" / "navwm.npz")
+    assert meta["has_world_model"] and arrays["waypoints"].shape == (3, 4, 2, 3) and arrays["foresight"].shape == (3, 2, 32, 32, 3)
+    s = score_offline(out / "predictions" / "navwm.npz")
+    assert set(s["k_sweep"]) == {1, 2, 3, 4} and len(s["foresight"]["psnr_per_step"]) == 2
+    before = md
+    (out / "report.md").unlink()
+    assert report.main(["--out", str(out), "--rescore"]) == 0
+    assert (out / "report.md").read_text() == before

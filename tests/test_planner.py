@@ -1,0 +1,155 @@
+"""Planners: the foresight planner picks the candidate whose imagined end frame is the goal; CEM
+converges on a toy score; network evaluations are counted exactly."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.eval import planner as P
+from navwm.inference import Prediction, Predictor
+from navwm.model.config import preset
+from navwm.model.navwm import NavWM
+
+K, N, C, H = 4, 2, 4, 8
+SIZE = 32
+
+
+class StubPredictor:
+    """The Predictor surface the planner uses, with scripted proposals and imagination: candidate
+    `winner` imagines the goal itself as its last frame, the others imagine noise."""
+
+    def __init__(self, goal: np.ndarray, winner: int, probs: np.ndarray):
+        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=N, image_size=SIZE, spacing=0.25))
+        self.model = SimpleNamespace(trajectory=object(), world_model=object())
+        self.device = torch.device("cpu")
+        self.goal, self.winner, self.probs = goal, winner, probs
+        rng = np.random.default_rng(1)
+        self.goal_latent = torch.from_numpy(rng.standard_normal((C, H, H))).float()
+        self.latents = torch.from_numpy(rng.standard_normal((K, N, C, H, H))).float()
+        self.latents[winner, -1] = self.goal_latent
+        self.frames = rng.integers(0, 256, (K, N, SIZE, SIZE, 3), dtype=np.uint8)
+        self.frames[winner, -1] = goal
+        self.waypoints = np.stack([np.stack([[i + 1.0, 0.5 * (k - 1.5) * (i + 1), 0.0] for i in range(N)]) for k in range(K)])
+
+    def encode(self, context, obs, goal=None):
+        return "encoded"
+
+    def encode_images(self, images):
+        return self.goal_latent[None]
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+        p = Prediction(waypoints=self.waypoints, probs=self.probs, targets=self.waypoints[:, -1, :2], anchors=self.waypoints[:, -1, :2], spacing=spacing)
+        if imagine:
+            p.latents, p.frames = self.latents, self.frames
+        return p
+
+
+@pytest.fixture()
+def goal():
+    return np.random.default_rng(2).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("scorer", ["latent", "ssim", "psnr"])
+def test_foresight_picks_the_candidate_that_imagines_the_goal(goal, scorer):
+    probs = np.array([0.4, 0.3, 0.2, 0.1])
+    stub = StubPredictor(goal, winner=3, probs=probs)  # the least probable candidate reaches the goal
+    ctx = np.zeros((2, SIZE, SIZE, 3), np.uint8)
+    r = P.plan(stub, ctx, ctx[0], goal, config=P.PlannerConfig(scorer=scorer))
+    assert r.index == 3 and r.planner == "foresight" and r.scorer == scorer
+    assert r.scores.shape == (K,) and np.argmax(r.scores) == 3
+    np.testing.assert_array_equal(r.waypoints, stub.waypoints[3])
+    assert "candidate 3" in r.explanation and "runner-up" in r.explanation and "intent probability 0.100" in r.explanation
+    # Restricted to the two most probable candidates, the goal-imagining one cannot compete.
+    r2 = P.plan(stub, ctx, ctx[0], goal, config=P.PlannerConfig(scorer=scorer, top_k=2))
+    assert r2.index in (0, 1) and np.isneginf(r2.scores[2:]).all()
+
+
+def test_intent_scorer_and_raw_policies(goal):
+    probs = np.array([0.1, 0.6, 0.2, 0.1])
+    stub = StubPredictor(goal, winner=3, probs=probs)
+    ctx = np.zeros((2, SIZE, SIZE, 3), np.uint8)
+    assert P.plan(stub, ctx, ctx[0], goal, config=P.PlannerConfig(scorer="intent")).index == 1
+    assert P.policy_plan(stub, ctx, ctx[0], goal, "intent").index == 1
+    draws = [P.policy_plan(stub, ctx, ctx[0], goal, "sample", rng=np.random.default_rng(s)).index for s in range(200)]
+    freq = np.bincount(draws, minlength=K) / len(draws)
+    torch.testing.assert_close(torch.tensor(freq), torch.tensor(probs), atol=0.08, rtol=0)  # drawn by intent probability
+
+
+def test_cem_converges_on_a_toy_score():
+    n = 4
+    target = P.straight_line_waypoints([1.5], [0.2], n)[0, -1, :2]  # where (speed 1.5, turn 0.2) ends
+
+    def score(wp):
+        return -((wp[:, -1, :2] - target) ** 2).sum(-1)
+
+    cfg = P.CEMConfig(samples=64, iterations=8, elites=8, seed=0)
+    tr = P.cem_optimize(score, n, cfg)
+    torch.testing.assert_close(torch.tensor(tr.means[-1]), torch.tensor([1.5, 0.2], dtype=torch.float64), atol=0.08, rtol=0)
+    assert np.linalg.norm(tr.waypoints[tr.best, -1, :2] - target) < 0.05
+    assert tr.stds[-1].max() < tr.stds[0].max()  # the search narrowed
+    assert tr.evaluated == 64 + 7 * (64 - 8)  # elites survive with their scores and are not re-scored
+    # Straight lines: zero turn rate keeps y = 0 and yaw = 0.
+    wp = P.straight_line_waypoints([1.0], [0.0], 3)[0]
+    torch.testing.assert_close(torch.tensor(wp), torch.tensor([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]], dtype=torch.float64), atol=1e-12, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    m = NavWM(preset("tiny"))
+    m.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
+    return Predictor(m.eval())
+
+
+def test_real_model_with_monkeypatched_imagination_and_eval_counts(tiny, monkeypatch):
+    rng = np.random.default_rng(0)
+    ctx = rng.integers(0, 256, (2, SIZE, SIZE, 3), dtype=np.uint8)
+    obs, goal = ctx[0], rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    steps = tiny.cfg.world_model.sample_steps
+    k, n = tiny.cfg.trajectory.num_anchors, tiny.cfg.frames.horizon
+
+    r = P.plan(tiny, ctx, obs, goal)  # the real, untrained imagination
+    assert r.frames.shape == (k, n, SIZE, SIZE, 3) and r.cost.cdit_calls == steps and r.cost.cdit_frames == steps * k * n
+    assert r.cost.encoder_calls == 1 and r.cost.frames_imagined == k * n and r.cost.wall_ms > 0
+
+    goal_latent = tiny.encode_images(goal)[0]
+    real = tiny.model.imagine
+
+    def imagine(enc, waypoints, spacing, steps=None, generator=None):
+        z = real(enc, waypoints, spacing, steps=steps, generator=generator)  # (1, K, N, C, h, w)
+        z[0, 2, -1] = goal_latent  # candidate 2 ends exactly at the goal
+        return z
+
+    monkeypatch.setattr(tiny.model, "imagine", imagine)
+    r = P.plan(tiny, ctx, obs, goal, config=P.PlannerConfig(scorer="latent"))
+    assert r.index == 2
+    torch.testing.assert_close(torch.tensor(r.scores[2]), torch.tensor(0.0, dtype=torch.float64), atol=1e-12, rtol=0)
+    monkeypatch.undo()
+
+    cfg = P.CEMConfig(samples=6, iterations=2, elites=2)
+    c = P.cem_plan(tiny, ctx, obs, goal, config=cfg)
+    assert c.planner == "cem" and c.candidates.shape == (6, n, 3) and c.frames.shape == (6, 1, SIZE, SIZE, 3)
+    assert c.cost.cdit_calls == cfg.iterations * steps
+    assert c.cost.cdit_frames == steps * (6 + (6 - 2)) and c.cost.frames_imagined == 10
+    assert "cem" in c.explanation and "sequences imagined" in c.explanation
+
+
+def test_planner_errors(tiny):
+    cfg = preset("tiny")
+    import dataclasses
+
+    no_wm = Predictor(NavWM(dataclasses.replace(cfg, world_model=dataclasses.replace(cfg.world_model, enabled=False))))
+    img = np.zeros((SIZE, SIZE, 3), np.uint8)
+    with pytest.raises(P.PlannerError, match="no world model"):
+        P.plan(no_wm, np.stack([img, img]), img, img)
+    with pytest.raises(P.PlannerError, match="no world model"):
+        P.cem_plan(no_wm, np.stack([img, img]), img, img)
+    assert P.plan(no_wm, np.stack([img, img]), img, img, config=P.PlannerConfig(scorer="intent")).scorer == "intent"
+    with pytest.raises(ValueError, match="scorer"):
+        P.PlannerConfig(scorer="clip")
+    with pytest.raises(ValueError, match="elites"):
+        P.CEMConfig(samples=4, elites=4)

@@ -1,0 +1,138 @@
+"""Rollouts: a closed-loop episode driving straight to a goal in an empty walled scene succeeds,
+collisions are counted / stop the episode, imagined and replay modes run on a tiny model."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.eval import rollout as R
+from navwm.inference import Prediction, Predictor
+from navwm.model.config import preset
+from navwm.model.navwm import NavWM
+from navwm.render import CameraIntrinsics, Renderer
+from navwm.scenes import Material, SceneBuilder
+
+SIZE = 32
+SPACING = 0.25
+INTR = CameraIntrinsics.from_fov(SIZE, SIZE, 90.0)
+FLOOR = Material("floor", "checker", (0.6, 0.6, 0.6), (0.3, 0.3, 0.3), 0.5)
+WALL = Material("wall", "brick", (0.7, 0.3, 0.2), (0.8, 0.8, 0.8), 0.25)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A floor from (-2, -3) to (10, 3) closed by four walls, and one wall across x = 6 at y > -1."""
+    b = SceneBuilder("empty-test")
+    b.add_quad((-2.0, -3.0), (10.0, 3.0), 0.0, "floor", FLOOR)
+    for a, c in (((-2, -3), (10, -3)), ((10, -3), (10, 3)), ((10, 3), (-2, 3)), ((-2, 3), (-2, -3))):
+        b.add_wall(a, c, WALL, height=2.5)
+    b.add_wall((6.0, -1.0), (6.0, 3.0), WALL, height=2.5)
+    return b.build()
+
+
+def episode(scene, start, goal, n_ctx=2, intr=INTR) -> R.EpisodeData:
+    """An episode on a straight recorded line from start to goal (poses every SPACING metres)."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    d = goal[:2] - start[:2]
+    steps = int(round(np.linalg.norm(d) / SPACING))
+    yaw = float(np.arctan2(d[1], d[0]))
+    gt = np.array([[*(start[:2] + d * i / steps), yaw] for i in range(steps + 1)])
+    back = np.array([[*(start[:2] - (n_ctx - i) * SPACING * np.array([np.cos(yaw), np.sin(yaw)])), yaw] for i in range(n_ctx)])
+    r = Renderer(scene)
+    frames = r.render(gt, intr).rgb
+    return R.EpisodeData(id="test/ep", group="seen", start_pose=gt[0], goal_pose=gt[-1], context=r.render(back, intr).rgb,
+                         obs=frames[0], goal_frame=frames[-1], spacing=SPACING, gt_poses=gt, recorded_frames=frames,
+                         scene=scene, intrinsics=intr, camera_height=scene.camera_height)  # fmt: skip
+
+
+class StraightStub:
+    """Always proposes straight / left / right, straight being the most probable (no world model)."""
+
+    def __init__(self):
+        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=2, image_size=SIZE, spacing=SPACING))
+        self.model = SimpleNamespace(trajectory=object(), world_model=None)
+        self.device = torch.device("cpu")
+        self.seen: list[np.ndarray] = []
+
+    def encode(self, context, obs, goal=None):
+        assert np.asarray(context).shape == (2, SIZE, SIZE, 3)
+        self.seen.append(np.asarray(obs))
+        return None
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+        wp = np.array([[[1, 0, 0], [2, 0, 0]], [[1, 0.3, 0.3], [1.9, 0.9, 0.6]], [[1, -0.3, -0.3], [1.9, -0.9, -0.6]]], float)
+        return Prediction(waypoints=wp, probs=np.array([0.6, 0.2, 0.2]), targets=wp[:, -1, :2], anchors=wp[:, -1, :2], spacing=spacing)
+
+
+def test_closed_loop_drives_straight_to_the_goal(scene):
+    data = episode(scene, (0.0, 0.0, 0.0), (3.0, 0.0, 0.0))
+    stub = StraightStub()
+    res = R.run_rollout(data, stub, R.RolloutConfig(mode="closed_loop", policy="intent"))
+    assert res["success"] and res["reason"] == "success" and res["collisions"] == 0
+    # 0.25 m per step: x = 2.75 is the first position strictly within 0.5 m of x = 3.
+    assert res["steps"] == 11 and res["decisions"] == 11
+    path = np.asarray(res["path"])
+    torch.testing.assert_close(torch.tensor(path[-1]), torch.tensor([2.75, 0.0, 0.0], dtype=torch.float64), atol=1e-9, rtol=0)
+    torch.testing.assert_close(torch.tensor([res["ate"], res["rpe"]], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), atol=1e-9, rtol=0)
+    # Every observation after the first was rendered at the new pose: it equals the recorded frame there.
+    np.testing.assert_array_equal(stub.seen[5], data.recorded_frames[5])
+
+
+def test_closed_loop_collisions_count_or_stop(scene):
+    # Heading at the wall across x = 6; the goal lies behind it.
+    data = episode(scene, (4.5, 0.0, 0.0), (8.0, 0.0, 0.0))
+    res = R.run_rollout(data, StraightStub(), R.RolloutConfig(mode="closed_loop", policy="intent", on_collision="stop"))
+    assert not res["success"] and res["reason"] == "collision" and res["collisions"] == 1
+    assert np.asarray(res["path"])[-1, 0] < 6.0 - scene.robot_radius  # never inside the inflated wall
+    st = R.start_rollout(data, StraightStub(), R.RolloutConfig(mode="closed_loop", policy="intent", on_collision="count"))
+    while not st.done:  # the stepping API, one decision at a time
+        before = st.decisions
+        R.step(st)
+        assert st.decisions == before + 1
+    assert st.reason == "budget" and st.steps == st.budget == int(np.ceil(1.5 * data.length))
+    assert st.collisions == st.budget - 4  # 4 free steps to x = 5.5, then blocked every step
+
+
+def test_imagined_and_replay_modes_on_a_tiny_model(scene):
+    torch.manual_seed(0)
+    m = NavWM(preset("tiny"))
+    m.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
+    pred = Predictor(m.eval())
+    # Recorded frames at 48 px, imagined ones at the model's 32 px: the history mixes both.
+    data = episode(scene, (0.0, 0.0, 0.0), (2.0, 0.0, 0.0), intr=CameraIntrinsics.from_fov(48, 48, 90.0))
+    n0 = len(data.context) + 1
+    for policy in ("foresight", "cem", "sample"):
+        cfg = R.RolloutConfig(mode="imagined", policy=policy, execute=2, budget_factor=1.0)
+        cfg.cem.samples, cfg.cem.elites, cfg.cem.iterations = 4, 1, 1
+        st = R.start_rollout(data, pred, cfg)
+        R.step(st)
+        assert st.steps == 2 and len(st.path) == 3 and len(st.history) == n0 + 2
+        assert st.history[-1].shape == (SIZE, SIZE, 3) and st.last_plan.planner == policy
+        # The executed poses come from the chosen plan's waypoints, integrated in the world frame.
+        wp = st.last_plan.waypoints[1]
+        torch.testing.assert_close(torch.tensor(st.path[-1][:2]), torch.tensor(wp[:2] * SPACING, dtype=torch.float64), atol=1e-6, rtol=0)
+        while not st.done:
+            R.step(st)
+        res = R.summarize(st)
+        assert res["reason"] in ("success", "budget") and res["steps"] <= st.budget and res["collisions"] == 0
+    # The imagined frames the agent saw are the planner's own imagination of the chosen candidate.
+    st = R.start_rollout(data, pred, R.RolloutConfig(mode="imagined", policy="foresight"))
+    R.step(st)
+    np.testing.assert_array_equal(st.history[-1], st.last_plan.frames[st.last_plan.index, 0])
+
+    rep = R.run_rollout(data, None, R.RolloutConfig(mode="replay"))
+    assert rep["success"] and rep["steps"] == data.length - 1  # within 0.5 m one step before the goal
+    torch.testing.assert_close(torch.tensor([rep["ate"], rep["rpe"]], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), atol=1e-9, rtol=0)
+
+
+def test_rollout_config_validation():
+    with pytest.raises(ValueError, match="mode"):
+        R.RolloutConfig(mode="dream")
+    with pytest.raises(ValueError, match="execute"):
+        R.RolloutConfig(execute=0)
+    with pytest.raises(ValueError, match="on_collision"):
+        R.RolloutConfig(on_collision="bounce")
