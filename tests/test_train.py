@@ -91,3 +91,17 @@ def test_torchrun_two_ranks_equal_one_process_on_the_concatenated_batch(tmp_path
     wa = load_file(str(tmp_path / "ddp" / "stage1" / "last" / "model.safetensors"))
     wb = load_file(str(tmp_path / "single" / "stage1" / "last" / "model.safetensors"))
     assert wa.keys() == wb.keys()
+
+
+def test_ema_warm_up_forgets_the_initialisation(tmp_path):
+    from navwm.model.config import preset
+    from navwm.model.navwm import NavWM
+
+    train_main(_args(tmp_path / "r", "--steps", "20"))  # ema_decay 0.999: without warm-up ~98% init
+    torch.manual_seed(0)
+    init = NavWM(preset("tiny")).state_dict()
+    live = load_file(str(tmp_path / "r" / "stage1" / "last" / "model.safetensors"))
+    ema = load_file(str(tmp_path / "r" / "stage1" / "final" / "model.safetensors"))
+    k = next(k for k in live if k.startswith("world_model.blocks.0.attn") and live[k].ndim == 2)
+    d_live, d_init = (ema[k] - live[k]).norm(), (ema[k] - init[k]).norm()
+    assert d_live < 0.5 * d_init, (float(d_live), float(d_init))

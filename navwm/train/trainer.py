@@ -225,10 +225,13 @@ class Trainer:
         params = [p for p in self.model.parameters() if p.requires_grad]
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         self.opt.step()
+        # EMA with warm-up: early on the average must forget the random initialisation quickly,
+        # or a short run (a few thousand steps at 0.999) would export a blend of init and trained weights.
+        decay = min(cfg.ema_decay, (1.0 + self.step) / (10.0 + self.step))
         with torch.no_grad():
             live = self.model.state_dict()
             for k in self._ema_keys:
-                self.ema[k].mul_(cfg.ema_decay).add_(live[k].detach().cpu(), alpha=1 - cfg.ema_decay)
+                self.ema[k].mul_(decay).add_(live[k].detach().cpu(), alpha=1 - decay)
         self.step += 1
         logs.update(lr=lr, grad_norm=float(grad_norm), step=self.step)
         return logs
