@@ -147,7 +147,7 @@ class WorldModelConfig:
 
     enabled: bool = True
     cdit: CDiTConfig = field(default_factory=lambda: CDiTConfig(cond_channels=4))
-    sample_steps: int = 8  # Euler steps at inference
+    sample_steps: int = 4  # Euler steps at inference (4 matched 8 on foresight PSNR, at half the cost)
 
     def __post_init__(self):
         if isinstance(self.cdit, dict):
