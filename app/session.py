@@ -177,7 +177,12 @@ class Session:
                 self.policy_dd = gui.add_dropdown("Planner", policies, initial_value=policies[0])
                 self.scorer_dd = gui.add_dropdown("Scorer", scorers, initial_value=default)
                 self.k_slider = gui.add_slider("Candidates (top-K)", 1, 8, 1, 8)
-                self.steps_slider = gui.add_slider("Flow steps", 1, 32, 1, 8)
+                # Start from the checkpoint's own Euler step count (what evaluation uses).
+                try:
+                    default_steps = int(self.res.predictor().cfg.world_model.sample_steps)
+                except Exception:  # no usable model: the page already says why
+                    default_steps = 8
+                self.steps_slider = gui.add_slider("Flow steps", 1, 32, 1, default_steps)
                 self.seed_num = gui.add_number("Sampling seed", 0, min=0, max=2**31 - 1, step=1)
                 self.frustums_cb = gui.add_checkbox("Imagined frames in 3D", True)
                 self.auto_cb = gui.add_checkbox("Re-plan on change", True)
