@@ -177,3 +177,31 @@ def test_half_precision_export_loads_back_close(tmp_path, tiny):
         assert b.dtype == a.dtype, k
         torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-3)
     assert json.loads((tmp_path / "half" / "normalization.json").read_text())["final_losses"] == {"total": 1.0}
+
+
+def _intent_ce_after_training(embedding: bool) -> float:
+    """Intent cross-entropy after 300 AdamW steps on features that carry no information (the
+    default preset's head sizes, the default run's anchor codebook and target distribution)."""
+    from navwm.model.heads import AnchorTrajectoryHead
+
+    torch.manual_seed(0)
+    head = AnchorTrajectoryHead(256, 16, 8, 4, hidden=256, anchor_scale=4.0, anchor_embedding=embedding)
+    head.anchors.copy_(torch.tensor([[2.57, -0.15], [5.71, -0.30], [3.62, 1.84], [2.95, -2.29], [4.21, 0.25], [4.18, -1.69], [2.31, 1.88], [4.80, 1.43]]))
+    opt = torch.optim.AdamW(head.parameters(), lr=5e-4)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(300):
+        tgt = torch.randn(32, 2, generator=g) * torch.tensor([0.97, 0.6]) + torch.tensor([3.9, 0.0])
+        out = head(torch.randn(32, 16, 256, generator=g))
+        loss, k = anchor_loss(out["intent_logits"], out["offsets"], head.anchors, tgt)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(torch.nn.functional.cross_entropy(out["intent_logits"].detach(), k))
+
+
+def test_anchor_embedding_lets_the_intent_head_learn_the_prior():
+    """Features that carry no information leave only the prior over anchors to learn. With the
+    anchor reaching the intent MLP as 2 raw coordinates beside 256 scene features, it barely moved
+    (the default run's intent CE stayed at ln K); the per-anchor embedding fixes that."""
+    with_emb, without = _intent_ce_after_training(True), _intent_ce_after_training(False)
+    assert with_emb < 0.75 * without and without > 0.95 * math.log(8), (with_emb, without)

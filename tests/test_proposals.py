@@ -6,6 +6,7 @@ with an exact save/load, the Table 3 ablations, and loading checkpoints written 
 baseline heads existed (tiny sizes, CPU, seconds).
 """
 
+import dataclasses
 import json
 import math
 
@@ -316,7 +317,9 @@ OLD_TRAJECTORY_FIELDS = {"enabled", "head", "num_anchors", "hidden", "lambda_tra
 
 def test_anchor_checkpoints_from_before_the_baseline_heads_still_load(tmp_path):
     torch.manual_seed(0)
-    model = NavWM(preset("tiny"))  # the anchor head, as the lead's running training builds it
+    # The anchor head as the first shipped checkpoint was trained (before the anchor embedding).
+    old_head = dataclasses.replace(preset("tiny").trajectory, anchor_embedding=False)
+    model = NavWM(preset("tiny", trajectory=old_head))
     model.set_anchors(np.arange(8, dtype=np.float32).reshape(4, 2))
     # The anchor head's state-dict keys are exactly those the pre-baseline code wrote.
     assert sorted(k for k in model.state_dict() if k.startswith("trajectory.")) == OLD_ANCHOR_KEYS

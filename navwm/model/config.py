@@ -123,6 +123,11 @@ class TrajectoryConfig:
     gmm_max_std: float = 10.0
     diffusion_steps: int = 10  # Euler steps when sampling candidates (NoMaD samples with 10 too)
     diffusion_layers: int = 3  # FiLM residual blocks of the denoiser
+    # Anchor head: add a learned embedding per anchor to the scene summary. Without it the anchor
+    # reaches the intent MLP only as 2 coordinates beside `hidden` scene features, and the intent
+    # head could not even learn the prior over anchors (measured: CE stayed at ln K). False keeps
+    # checkpoints written before this field loadable; the presets turn it on.
+    anchor_embedding: bool = False
 
     def __post_init__(self):
         if self.head not in PROPOSAL_HEADS:
@@ -221,11 +226,11 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             vae=VAEConfig(base_channels=8, channel_mults=(1, 2), latent_channels=4),
             backbone=BackboneConfig(d_model=32, n_layers=1, patch_size=4, num_world_tokens=4, num_pool_tokens=4, pool_heads=2, mamba=MambaConfig(d_model=32, d_state=8, headdim=16, chunk_size=16)),
             reasoning=ReasoningConfig(channels=16, num_upsamples=2),
-            trajectory=TrajectoryConfig(num_anchors=4, hidden=32),
+            trajectory=TrajectoryConfig(num_anchors=4, hidden=32, anchor_embedding=True),
             world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32, cond_channels=4), sample_steps=2),
         )
     elif name == "default":
-        cfg = NavWMConfig(name="default")
+        cfg = NavWMConfig(name="default", trajectory=TrajectoryConfig(anchor_embedding=True))
     elif name == "paper":
         cfg = NavWMConfig(
             name="paper",
@@ -233,7 +238,7 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             vae=VAEConfig(base_channels=128, channel_mults=(1, 2, 4), latent_channels=4),
             backbone=BackboneConfig(d_model=1024, n_layers=24, patch_size=2, num_world_tokens=64, num_pool_tokens=64, pool_heads=16, mamba=MambaConfig(d_model=1024, d_state=64, headdim=64)),
             reasoning=ReasoningConfig(channels=256, num_upsamples=4),
-            trajectory=TrajectoryConfig(hidden=1024),
+            trajectory=TrajectoryConfig(hidden=1024, anchor_embedding=True),
             world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, mlp_ratio=4.0, context_dim=1024, ray_grid=16, time_freq_dim=256, cond_channels=4)),
         )
     else:

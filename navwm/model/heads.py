@@ -179,9 +179,13 @@ class AnchorTrajectoryHead(ProposalHead):
     """
 
     def __init__(self, d_model: int, num_pool_tokens: int, num_anchors: int, horizon: int, hidden: int = 256, anchor_scale: float = 1.0,
-                 huber_delta: float = 1.0, lambda_traj: float = 1.0):
+                 huber_delta: float = 1.0, lambda_traj: float = 1.0, anchor_embedding: bool = False):
         super().__init__(num_anchors, horizon)
         self.register_buffer("anchors", torch.zeros(num_anchors, 2))
+        # Per-anchor learned embedding added to the scene summary (see TrajectoryConfig.anchor_embedding).
+        self.anchor_embed = nn.Embedding(num_anchors, hidden) if anchor_embedding else None
+        if self.anchor_embed is not None:
+            nn.init.normal_(self.anchor_embed.weight, std=0.5)
         # Anchors are O(horizon) spacing units; dividing keeps MLP inputs O(1).
         self.anchor_scale = float(anchor_scale)
         self.huber_delta, self.lambda_traj = float(huber_delta), float(lambda_traj)
@@ -195,6 +199,8 @@ class AnchorTrajectoryHead(ProposalHead):
         h = self.summary(pooled.flatten(1))  # (B, hidden)
         a = (self.anchors / self.anchor_scale)[None].expand(b, -1, -1)  # (B, K, 2)
         hk = h[:, None].expand(-1, self.k, -1)  # (B, K, hidden)
+        if self.anchor_embed is not None:
+            hk = hk + self.anchor_embed.weight[None]  # (B, K, hidden)
         logits = self.intent(torch.cat([hk, a], -1)).squeeze(-1)  # (B, K)
         offsets = self.control(torch.cat([hk, a], -1))  # (B, K, 2) spacing units
         targets = self.anchors[None] + offsets  # (B, K, 2)

@@ -217,7 +217,7 @@ def build_proposal_head(tc: TrajectoryConfig, d_model: int, num_pool_tokens: int
     """The proposal head `tc.head` names, sized for a backbone of width d_model with Q pooled tokens."""
     if tc.head == "anchor":
         return AnchorTrajectoryHead(d_model, num_pool_tokens, tc.num_anchors, horizon, tc.hidden, anchor_scale=float(horizon),
-                                    huber_delta=tc.huber_delta, lambda_traj=tc.lambda_traj)
+                                    huber_delta=tc.huber_delta, lambda_traj=tc.lambda_traj, anchor_embedding=tc.anchor_embedding)
     if tc.head == "gmm":
         return GMMTrajectoryHead(d_model, num_pool_tokens, tc.num_anchors, horizon, tc.hidden, tc.gmm_min_std, tc.gmm_max_std)
     if tc.head == "diffusion":
