@@ -37,6 +37,10 @@ class AppConfig:
     spec: Path = Path(DEFAULT_SPEC)
     generate_missing: bool = True  # generate the benchmark of `spec` into `data` when it is missing
     device: str = "cpu"
+    # torch CPU threads for the model. 1 by default: the model shares the cores with the websocket
+    # server's threads, and two OpenMP threads fighting them were slower here (teleop 8.7 vs 14.0
+    # frames/s, bench/app.py); 0 leaves torch's default.
+    threads: int = 1
     data_roots: tuple[Path, ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -44,6 +48,8 @@ class AppConfig:
             raise ValueError(f"AppConfig: port {self.port!r} must be an integer in 0..65535 (0 = any free port)")
         if not self.host:
             raise ValueError("AppConfig: host must not be empty")
+        if not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"AppConfig: threads {self.threads!r} must be an integer >= 0")
         self.checkpoint, self.data, self.spec = Path(self.checkpoint), Path(self.data), Path(self.spec)
         self.extra_data = tuple(Path(p) for p in self.extra_data)
         self.data_roots = tuple(dict.fromkeys([self.data, *self.extra_data]))
@@ -72,6 +78,10 @@ class ExplorerApp:
         from app.resources import Resources
 
         self.config = config
+        if config.threads > 0:
+            import torch
+
+            torch.set_num_threads(config.threads)
         self.resources = Resources(config.checkpoint, device=config.device)
         self.sessions: dict[int, object] = {}
         self._lock = threading.Lock()
@@ -140,9 +150,10 @@ def parse_args(argv: list[str] | None) -> AppConfig:
     p.add_argument("--spec", default=DEFAULT_SPEC, help="benchmark spec used when --data must be generated")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
     p.add_argument("--device", default="cpu", help="torch device of the model")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads for the model (default 1; 0 = torch default)")
     a = p.parse_args(argv)
     return AppConfig(host=a.host, port=a.port, checkpoint=a.checkpoint, data=a.data, extra_data=tuple(a.extra_data),
-                     spec=a.spec, generate_missing=not a.no_generate, device=a.device)  # fmt: skip
+                     spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
