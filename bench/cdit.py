@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -29,20 +27,10 @@ from torch.utils.flop_counter import FlopCounterMode
 # Run as a plain script from a checkout: make the repository root importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchutil import median_time  # noqa: E402
 from navwm.model.cdit import CDiT, CDiTConfig  # noqa: E402
 from navwm.model.rays import plucker_ray_field  # noqa: E402
 from navwm.model.vae import KLAutoencoder, VAEConfig  # noqa: E402
-
-
-def _median_time(fn, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -75,17 +63,17 @@ def main(argv: list[str] | None = None) -> None:
         loss.backward()
         opt.step()
 
-    t_train = _median_time(train_step, args.warmup, args.repeats)
+    t_train = median_time(train_step, args.repeats, warmup=args.warmup)
     # FLOPs do not depend on how busy the shared cores are, so print them beside the times.
     with torch.no_grad(), FlopCounterMode(display=False) as fc:
         model(z, tau, rays, ctx)
     gflop_fwd = fc.get_total_flops() / 1e9
 
     with torch.no_grad():
-        t_fwd = _median_time(lambda: model(z, tau, rays, ctx), args.warmup, args.repeats)
-        t_one = _median_time(lambda: model(z[:1], tau[:1], rays[:1], ctx[:1]), args.warmup, args.repeats)
+        t_fwd = median_time(lambda: model(z, tau, rays, ctx), args.repeats, warmup=args.warmup)
+        t_one = median_time(lambda: model(z[:1], tau[:1], rays[:1], ctx[:1]), args.repeats, warmup=args.warmup)
         vae = KLAutoencoder(VAEConfig()).eval()
-        t_dec = _median_time(lambda: vae.decode(z), args.warmup, args.repeats)
+        t_dec = median_time(lambda: vae.decode(z), args.repeats, warmup=args.warmup)
 
     print(f"threads={args.threads} batch={b} tokens={cfg.num_tokens} context_tokens={s}")
     print(f"CDiT params: total {counts['total'] / 1e6:.2f}M (AdaLN {counts['adaln'] / 1e6:.2f}M, "

@@ -11,28 +11,16 @@ random unless a checkpoint is given: speed does not depend on them.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
 
+from benchutil import median_time
 from navwm.inference import Predictor
 from navwm.model.config import preset
 from navwm.model.navwm import NavWM, count_parameters
 from navwm.model.ssm import ssd_scan_chunked, ssd_scan_ref
 from navwm.train.data import SyntheticLatentSource
-
-
-def median_time(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def main() -> None:

@@ -13,9 +13,7 @@ up directly in these numbers; `--threads 1` is steadier on a shared 2-core machi
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -24,6 +22,7 @@ import torch.nn.functional as F
 # Run as a plain script from a checkout: make the repository root importable.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchutil import median_time  # noqa: E402
 from navwm.model.mamba import BiMambaEncoder, MambaConfig  # noqa: E402
 from navwm.model.ssm import ssd_scan_chunked, ssd_scan_ref  # noqa: E402
 
@@ -40,18 +39,6 @@ def scan_inputs(b: int, length: int, h: int, p: int, n: int, seed: int = 0) -> d
     }
 
 
-def time_fwd_bwd(step, repeats: int, warmup: int = 1) -> float:
-    """Median wall time (s) of `step()` over `repeats` runs, after `warmup` untimed runs."""
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def bench_scan(fn, inputs: dict[str, torch.Tensor], repeats: int, warmup: int = 1, **kwargs) -> float:
     leaves = {k: v.clone().requires_grad_(True) for k, v in inputs.items()}
 
@@ -60,7 +47,7 @@ def bench_scan(fn, inputs: dict[str, torch.Tensor], repeats: int, warmup: int = 
             v.grad = None
         fn(**leaves, **kwargs).sum().backward()
 
-    return time_fwd_bwd(step, repeats, warmup)
+    return median_time(step, repeats, warmup)
 
 
 def main() -> None:
@@ -93,7 +80,7 @@ def main() -> None:
         enc.zero_grad(set_to_none=True)
         enc(x).pow(2).mean().backward()
 
-    t_enc = time_fwd_bwd(enc_step, args.repeats)
+    t_enc = median_time(enc_step, args.repeats)
     print(
         f"BiMambaEncoder fwd+bwd: d_model 256, 4 layers, headdim {cfg.headdim}, d_state {cfg.d_state}, "
         f"B=16 L=400, {n_params / 1e6:.2f} M params: {t_enc * 1e3:.1f} ms  (median of {args.repeats})"
