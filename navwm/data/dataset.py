@@ -153,10 +153,7 @@ class NavSampleDataset(Dataset):
     # ------------------------------------------------------------------ loading
 
     def _rgb(self, path: Path) -> np.ndarray:
-        img = cv2.imread(os.fspath(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise GNMFormatError(f"{path}: missing or unreadable image")
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        img = self.gnm.read_frame(path)  # (H, W, 3) uint8 RGB; names a missing file
         if self.cfg.image_size is not None and img.shape[:2] != self.cfg.image_size:
             img = cv2.resize(img, self.cfg.image_size[::-1], interpolation=cv2.INTER_AREA)
         return img.astype(np.float32).transpose(2, 0, 1) / np.float32(255.0)  # (3, H, W)
