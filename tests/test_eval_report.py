@@ -76,15 +76,24 @@ def test_whole_suite_writes_the_report(bench):
     argv = ["--ckpt", f"navwm={ck['navwm']}", "--ckpt", f"no_wm={ck['no_wm']}", "--data", str(data),
             "--episodes", str(base / "episodes.json"), "--out", str(out), "--max-samples", "3", "--max-episodes", "1",
             "--modes", "imagined,closed_loop", "--policies", "sample,foresight,cem", "--replay", "--budget-factor", "1.0",
-            "--compare-scorers", "latent,ssim", "--k-values", "1,4", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1"]  # fmt: skip
+            "--compare-scorers", "latent,ssim", "--k-values", "1,4", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1",
+            "--planner-wm", "navwm"]  # fmt: skip
     assert report.main(argv) == 0
     md = (out / "report.md").read_text()
-    for title in ("Table 1: offline", "Table 2: image-goal rollouts, imagined", "Table 2: image-goal rollouts, closed loop",
+    for title in ("Table 1: offline evaluation (seen", "Table 1: offline evaluation (unseen", "Table 2: image-goal rollouts, imagined", "Table 2: image-goal rollouts, closed loop",
                   "Table 3: module ablations", "Table 4: proposal heads", "Fig. 5", "Foresight scorers", "Planning cost"):  # fmt: skip
         assert title in md, title
     assert "| navwm (sampled) |" in md and "| no_wm (sampled) |" in md and "copy current frame" in md
     assert "n/a" in md  # LPIPS / DreamSim without weights
-    assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # nothing to imagine with
+    assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # no rollout imagines with a lent world model
+    # ... but offline, the lent world model scores no_wm's candidates (Table 4 under one scorer).
+    assert "| no_wm + WM planner (ssim, world model of navwm) |" in md
+    m_no, a_no = load_predictions(out / "predictions" / "no_wm.npz")
+    assert m_no["planned"] and not m_no["has_world_model"] and m_no["planner_world_model"] == "navwm"
+    assert a_no["scores_ssim"].shape == (3, 4) and np.isfinite(a_no["scores_ssim"]).all()
+    assert len(set(a_no["scores_ssim"][0].round(6))) > 1  # the candidates were imagined apart, not scored alike
+    m_un, _ = load_predictions(out / "predictions" / "navwm__unseen.npz")
+    assert m_un["group"] == "unseen" and m_un["datasets"] == ["navwm_forest"]
     for p in ("foresight.png", "trajectories.png", "k_sweep.png"):
         assert (out / "plots" / p).stat().st_size > 1000
     # The replay oracle reaches every goal without error.

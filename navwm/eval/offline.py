@@ -45,19 +45,26 @@ class OfflineConfig:
     steps: int | None = None  # Euler steps (None: checkpoint default)
     seed: int = 0
     planner_scorer: str = DEFAULT_SCORER  # the scorer whose choice is "planner-chosen" in the tables
+    group: str = "seen"  # which families' test split when `datasets` is None: "seen" or "unseen"
+    planner_world_model: str | None = None  # label of the shared world model (see predict_offline's imaginer)
 
     def __post_init__(self):
         if self.max_samples < 1:
             raise ValueError(f"OfflineConfig.max_samples must be >= 1, got {self.max_samples}")
         if self.planner_scorer not in IMAGINING_SCORERS + ("intent",):
             raise ValueError(f"OfflineConfig.planner_scorer {self.planner_scorer!r} is not a scorer")
+        if self.group not in ("seen", "unseen"):
+            raise ValueError(f"OfflineConfig.group must be 'seen' or 'unseen', got {self.group!r}")
 
 
-def seen_datasets(root) -> list[str]:
-    """Datasets of a GNM root whose test trajectories come from seen families (or have no scene meta)."""
+def group_datasets(root, group: str = "seen") -> list[str]:
+    """Datasets of a GNM root whose test trajectories come from `group` families ("seen": also
+    datasets without scene meta, i.e. real robot data; "unseen": the held-out families)."""
     from navwm.data.gnm import GNMRoot
     from navwm.eval.episodes import family_group
 
+    if group not in ("seen", "unseen"):
+        raise ValueError(f"offline group must be 'seen' or 'unseen', got {group!r}")
     gnm = GNMRoot(root)
     out = []
     for ds in gnm.datasets:
@@ -65,9 +72,14 @@ def seen_datasets(root) -> list[str]:
         if not f.is_file():
             continue
         names = gnm.traj_names(ds, "test")
-        if names and family_group(ds, gnm.load_trajectory(ds, names[0]))[0] == "seen":
+        if names and family_group(ds, gnm.load_trajectory(ds, names[0]))[0] == group:
             out.append(ds)
     return out
+
+
+def seen_datasets(root) -> list[str]:
+    """Datasets of a GNM root whose test trajectories come from seen families (or have no scene meta)."""
+    return group_datasets(root, "seen")
 
 
 def _u8(x: torch.Tensor) -> np.ndarray:
@@ -76,16 +88,22 @@ def _u8(x: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, config: OfflineConfig | None = None) -> Path:
-    """Run the model on the sample subset and write the predictions npz (see the module docstring)."""
+def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, config: OfflineConfig | None = None,
+                    imaginer=None) -> Path:
+    """Run the model on the sample subset and write the predictions npz (see the module docstring).
+
+    `imaginer`: another Predictor whose world model imagines and scores the candidates of a
+    `predictor` that has proposals but no world model of its own (Table 4's heads under one shared
+    foresight scorer). It encodes the same context, observation and goal itself.
+    """
     from navwm.data.dataset import NavSampleDataset
 
     cfg = config or OfflineConfig()
     mc = predictor.cfg
     m, n, size = mc.frames.context, mc.frames.horizon, mc.frames.image_size
-    ds_names = list(cfg.datasets) if cfg.datasets is not None else seen_datasets(root)
+    ds_names = list(cfg.datasets) if cfg.datasets is not None else group_datasets(root, cfg.group)
     if not ds_names:
-        raise ValueError(f"{root}: no seen dataset with a test split to evaluate on")
+        raise ValueError(f"{root}: no {cfg.group} dataset with a test split to evaluate on")
     ds = NavSampleDataset(root, "test", datasets=ds_names, context=m, horizon=n, goal_offset=cfg.goal_offset,
                           goal_mask_prob=0.0, image_size=size, seed=cfg.seed)  # fmt: skip
     if len(ds) == 0:
@@ -93,11 +111,23 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int))
     has_traj = predictor.model.trajectory is not None
     has_wm = predictor.model.world_model is not None
+    shared = None  # the predictor that imagines the candidates (self, a shared world model, or none)
+    if has_traj and has_wm:
+        shared = predictor
+    elif has_traj and imaginer is not None:
+        ic = imaginer.cfg
+        if imaginer.model.world_model is None:
+            raise ValueError("predict_offline: the imaginer has no world model")
+        if (ic.frames.context, ic.frames.horizon, ic.frames.image_size) != (m, n, size):
+            raise ValueError(f"predict_offline: the imaginer's frames (context {ic.frames.context}, horizon {ic.frames.horizon}, "
+                             f"size {ic.frames.image_size}) differ from the model's ({m}, {n}, {size})")  # fmt: skip
+        shared = imaginer
+    plans = shared is not None
     rng = np.random.default_rng(cfg.seed)
     rec: dict[str, list] = {k: [] for k in ("gt", "spacing", "future", "obs", "entries")}
     if has_traj:
         rec.update(waypoints=[], probs=[], sampled=[])
-        rec.update({f"scores_{s}": [] for s in (IMAGINING_SCORERS if has_wm else ()) + ("intent",)})
+        rec.update({f"scores_{s}": [] for s in (IMAGINING_SCORERS if plans else ()) + ("intent",)})
     if has_wm:
         rec["foresight"] = []
     for i in idx:
@@ -116,10 +146,17 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
             rec["waypoints"].append(pred.waypoints)
             rec["probs"].append(pred.probs)
             rec["sampled"].append(int(rng.choice(len(pred.probs), p=pred.probs / pred.probs.sum())))
-            goal_lat = predictor.encode_images(item["goal"])[0] if has_wm else None
+            latents, frames = pred.latents, pred.frames
+            if plans and shared is not predictor:
+                enc_s = shared.encode(item["context"], item["obs"], item["goal"])
+                wp = torch.as_tensor(pred.waypoints, dtype=torch.float32, device=shared.device)[None]
+                gen = torch.Generator(device=shared.device).manual_seed(cfg.seed + int(i))
+                latents = shared.model.imagine(enc_s, wp, sp, steps=cfg.steps, generator=gen)[0]
+                frames = shared.decode_latents(latents)
+            goal_lat = shared.encode_images(item["goal"])[0] if plans else None
             goal_frame = _as_model_frame(goal_u8, size)
-            for s in (IMAGINING_SCORERS if has_wm else ()) + ("intent",):
-                rec[f"scores_{s}"].append(score_candidates(s, pred.latents, pred.frames, goal_lat, goal_frame, pred.probs))
+            for s in (IMAGINING_SCORERS if plans else ()) + ("intent",):
+                rec[f"scores_{s}"].append(score_candidates(s, latents, frames, goal_lat, goal_frame, pred.probs))
         if has_wm:
             gt_wp = item["waypoints"].to(predictor.device)[None, None]  # (1, 1, N, 3)
             gen = torch.Generator(device=predictor.device).manual_seed(cfg.seed + int(i))
@@ -129,7 +166,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     meta = {"version": OFFLINE_VERSION, "has_trajectory": has_traj, "has_world_model": has_wm,
             "has_reasoning": predictor.model.reasoning is not None, "head": getattr(mc.trajectory, "head", "anchor"),
             "num_candidates": int(arrays["waypoints"].shape[1]) if has_traj else 0, "horizon": n, "image_size": size,
-            "planner_scorer": cfg.planner_scorer if has_wm else "intent", "datasets": ds_names, "root": str(root)}  # fmt: skip
+            "planner_scorer": cfg.planner_scorer if plans else "intent", "datasets": ds_names, "root": str(root),
+            "group": cfg.group, "planned": plans, "planner_world_model": None if shared is predictor else cfg.planner_world_model}  # fmt: skip
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp.npz")

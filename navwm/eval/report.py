@@ -6,11 +6,17 @@
 Stages (each writes files; the tables are built only from those files, so `--rescore` rebuilds the
 report, e.g. with LPIPS weights, without running any model):
 
-    predictions/<ckpt>.npz        offline predictions (navwm.eval.offline)             Table 1, 3, 4, K sweep
+    predictions/<ckpt>.npz        offline predictions, seen test split (navwm.eval.offline)  Table 1, 3, 4, K sweep
+    predictions/<ckpt>__unseen.npz  the same on the unseen families' test split         Table 1, 3, 4 (unseen)
     rollouts/<ckpt>__<run>.json   per-episode rollout results (navwm.eval.rollout)     Table 2, scorers, SR vs K
     planning_cost.json            one decision of the foresight vs the CEM planner
-    checkpoints.json              name -> path, modules (WR / AP / WM), proposal head, K
+    checkpoints.json              name -> path, modules (WR / AP / WM), proposal head, K (merged, so
+                                  several navwm-eval processes can fill one folder in parallel)
     report.md, results.json, plots/{trajectories,foresight,k_sweep}.png
+
+`--planner-wm NAME[=PATH]` lends one checkpoint's world model to the checkpoints that propose
+candidates but have none (the GMM / diffusion heads, ViNT- / NoMaD-like baselines): their candidates
+are imagined and scored by it offline, so Table 4 compares heads under one foresight scorer.
 
 Tables follow the paper's layout (Tables 1-4, Fig. 5) with rows only for the checkpoints given
 and "–" where a metric does not apply; LPIPS / DreamSim are "n/a" unless --lpips / --dreamsim
@@ -87,15 +93,31 @@ def run_suite(args) -> Path:
     ckpts = dict(_parse_ckpt(c) for c in args.ckpt)
     predictors = {name: Predictor.from_pretrained(path) for name, path in ckpts.items()}
     info = {name: {"path": str(ckpts[name]), **_modules(p.model)} for name, p in predictors.items()}
-    _write_json(out / "checkpoints.json", {"checkpoints": info, "args": {k: v for k, v in vars(args).items() if k != "func"}})
+    imaginer, wm_name = None, None
+    if args.planner_wm:
+        wm_name, wm_path = args.planner_wm.split("=", 1) if "=" in args.planner_wm else (args.planner_wm, None)
+        if wm_path is None and wm_name not in ckpts:
+            raise SystemExit(f"navwm-eval: --planner-wm {wm_name!r} is not one of the --ckpt names {sorted(ckpts)} (or give NAME=PATH)")
+        imaginer = predictors[wm_name] if wm_path is None else Predictor.from_pretrained(wm_path)
+        if imaginer.model.world_model is None:
+            raise SystemExit(f"navwm-eval: --planner-wm {args.planner_wm!r} has no world model")
+    for name in info:
+        info[name]["planner_wm"] = wm_name if (imaginer is not None and info[name]["ap"] and not info[name]["wm"]) else None
+    ck_file = out / "checkpoints.json"
+    merged = json.loads(ck_file.read_text())["checkpoints"] if ck_file.is_file() else {}
+    _write_json(ck_file, {"checkpoints": merged | info, "args": {k: v for k, v in vars(args).items() if k != "func"}})
     t_all = time.perf_counter()
 
-    # Offline evaluation (Tables 1, 3, 4).
+    # Offline evaluation (Tables 1, 3, 4), per family group.
+    groups = [g for g in args.offline_groups.split(",") if g]
     for name, p in predictors.items():
-        t0 = time.perf_counter()
-        oc = OfflineConfig(max_samples=args.max_samples, steps=args.steps, seed=args.seed, planner_scorer=args.scorer if info[name]["wm"] else "intent")
-        predict_offline(p, args.data, out / "predictions" / f"{name}.npz", oc)
-        print(f"navwm-eval: offline {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+        for group in groups:
+            t0 = time.perf_counter()
+            planned = info[name]["wm"] or info[name]["planner_wm"] is not None
+            oc = OfflineConfig(max_samples=args.max_samples, steps=args.steps, seed=args.seed, planner_scorer=args.scorer if planned else "intent",
+                               group=group, planner_world_model=info[name]["planner_wm"])  # fmt: skip
+            predict_offline(p, args.data, out / "predictions" / _pred_name(name, group), oc, imaginer=imaginer if info[name]["planner_wm"] else None)
+            print(f"navwm-eval: offline {name} ({group}): {time.perf_counter() - t0:.1f} s", flush=True)
 
     # Rollouts (Table 2, scorer comparison, SR vs K).
     gnm = GNMRoot(args.data)
@@ -171,6 +193,23 @@ def run_suite(args) -> Path:
     return out
 
 
+GROUP_TITLE = {"seen": "seen test split", "unseen": "unseen families' test split"}
+
+
+def _planned(r: dict) -> bool:
+    """Offline results with foresight scores (own world model or a lent one)."""
+    return bool(r["meta"].get("planned", r["meta"]["has_world_model"]))
+
+
+def _planner_label(r: dict) -> str:
+    wm = r["meta"].get("planner_world_model")
+    return f"WM planner ({r['meta']['planner_scorer']}{', world model of ' + wm if wm else ''})"
+
+
+def _pred_name(name: str, group: str) -> str:
+    return f"{name}.npz" if group == "seen" else f"{name}__{group}.npz"
+
+
 def _parse_ckpt(s: str) -> tuple[str, Path]:
     if "=" not in s:
         raise SystemExit(f"navwm-eval: --ckpt takes name=path, got {s!r}")
@@ -220,15 +259,18 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
     info, run_args = ck["checkpoints"], ck.get("args", {})
     lp = metrics.load_perceptual_metric("lpips", lpips)
     ds = metrics.load_perceptual_metric("dreamsim", dreamsim)
-    off, arrays_of = {}, {}
+    off_g: dict[str, dict] = {g: {} for g in GROUPS}
+    arrays_of = {}
     for name in info:
-        f = out / "predictions" / f"{name}.npz"
-        if f.is_file():
-            off[name] = score_offline(f)
-            meta, arr = load_predictions(f)
-            off[name]["lpips"] = _perceptual(arr, meta, lp)
-            off[name]["dreamsim"] = _perceptual(arr, meta, ds)
-            arrays_of[name] = arr
+        for group in GROUPS:
+            f = out / "predictions" / _pred_name(name, group)
+            if f.is_file():
+                r = off_g[group][name] = score_offline(f)
+                meta, arr = load_predictions(f)
+                r["lpips"] = _perceptual(arr, meta, lp)
+                r["dreamsim"] = _perceptual(arr, meta, ds)
+                if group == "seen":
+                    arrays_of[name] = arr
     order = {n: i for i, n in enumerate(info)}
     pol_order = {p: i for i, p in enumerate(("replay", "sample", "intent", "foresight", "cem"))}
     runs = sorted(_load_rollouts(out), key=lambda r: (order.get(r["checkpoint"], -1), pol_order.get(r["policy"], 9), str(r["scorer"]), r["top_k"] or 0))
@@ -236,7 +278,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
     md = ["# NavWM evaluation report", ""]
     md.append(f"Data: `{run_args.get('data', '?')}`; episodes: `{run_args.get('episodes', '?')}` "
               f"(up to {run_args.get('max_episodes') or 'all'} per group); offline samples: up to {run_args.get('max_samples', '?')} "
-              f"of the seen test split; planner scorer: `{run_args.get('scorer', DEFAULT_SCORER)}`; executed waypoints per decision: "
+              f"per family group's test split; planner scorer: `{run_args.get('scorer', DEFAULT_SCORER)}`; executed waypoints per decision: "
               f"{run_args.get('execute', 1)}. ATE / RPE in waypoint-spacing units, AOE / MAOE in degrees, APD in spacing units, "
               "PSNR in dB; SR = fraction of episodes ending within 0.5 m of the goal.")  # fmt: skip
     md.append("")
@@ -246,42 +288,46 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
     md.append("")
 
     # Table 1.
-    rows = []
-    copy_row = None
-    for name, r in off.items():
-        f = r.get("foresight")
-        vis = [fmt(f["ssim"]), fmt(f["psnr"]), fmt(r["lpips"]), fmt(r["dreamsim"])] if f else [DASH] * 4
-        if "sampled" in r:
-            s = r["sampled"]
-            rows.append([f"{name} (sampled)", fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"]), *vis])
-            if r["meta"]["has_world_model"]:
-                c = r["planner"]
-                rows.append([f"{name} + WM planner ({r['meta']['planner_scorer']})", fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"]), *vis])
-        else:
-            rows.append([name, DASH, DASH, DASH, DASH, *vis])
-        if f and copy_row is None:
-            copy_row = ["copy current frame", DASH, DASH, DASH, DASH, fmt(f["copy_ssim"]), fmt(f["copy_psnr"]), DASH, DASH]
-    if copy_row:
-        rows.append(copy_row)
-    md += ["## Table 1: offline evaluation (seen test split)", "",
-           _table(["Method", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
-    n_s = {n: r["samples"] for n, r in off.items()}
-    md.append(f"Samples per checkpoint: {n_s}. MAOE keeps samples whose last true waypoint is at least 1 m away "
-              f"({ {n: r['sampled']['maoe_samples'] for n, r in off.items() if 'sampled' in r} }). Foresight: the world model "
-              "conditioned on the recorded future waypoints, compared with the real future frames.")  # fmt: skip
-    md.append("")
-    hz = [(n, r["foresight"]) for n, r in off.items() if r.get("foresight")]
-    if hz:
-        n_steps = len(hz[0][1]["psnr_per_step"])
-        hrows = []
-        for k in range(n_steps):
-            row = [f"t+{k + 1}"]
-            for _, f in hz:
-                row += [fmt(f["psnr_per_step"][k]) if k < len(f["psnr_per_step"]) else DASH, fmt(f["ssim_per_step"][k]) if k < len(f["ssim_per_step"]) else DASH]
-            row += [fmt(hz[0][1]["copy_psnr_per_step"][k]), fmt(hz[0][1]["copy_ssim_per_step"][k])]
-            hrows.append(row)
-        head = ["Horizon"] + [x for n, _ in hz for x in (f"{n} PSNR", f"{n} SSIM")] + ["copy PSNR", "copy SSIM"]
-        md += ["### Foresight per horizon step", "", _table(head, hrows), ""]
+    for group in GROUPS:
+        off = off_g[group]
+        if not off:
+            continue
+        rows = []
+        copy_row = None
+        for name, r in off.items():
+            f = r.get("foresight")
+            vis = [fmt(f["ssim"]), fmt(f["psnr"]), fmt(r["lpips"]), fmt(r["dreamsim"])] if f else [DASH] * 4
+            if "sampled" in r:
+                s = r["sampled"]
+                rows.append([f"{name} (sampled)", fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"]), *vis])
+                if _planned(r):
+                    c = r["planner"]
+                    rows.append([f"{name} + {_planner_label(r)}", fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"]), *vis])
+            else:
+                rows.append([name, DASH, DASH, DASH, DASH, *vis])
+            if f and copy_row is None:
+                copy_row = ["copy current frame", DASH, DASH, DASH, DASH, fmt(f["copy_ssim"]), fmt(f["copy_psnr"]), DASH, DASH]
+        if copy_row:
+            rows.append(copy_row)
+        md += [f"## Table 1: offline evaluation ({GROUP_TITLE[group]})", "",
+               _table(["Method", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
+        n_s = {n: r["samples"] for n, r in off.items()}
+        md.append(f"Samples per checkpoint: {n_s}. MAOE keeps samples whose last true waypoint is at least 1 m away "
+                  f"({ {n: r['sampled']['maoe_samples'] for n, r in off.items() if 'sampled' in r} }). Foresight: the world model "
+                  "conditioned on the recorded future waypoints, compared with the real future frames.")  # fmt: skip
+        md.append("")
+        hz = [(n, r["foresight"]) for n, r in off.items() if r.get("foresight")]
+        if hz:
+            n_steps = len(hz[0][1]["psnr_per_step"])
+            hrows = []
+            for k in range(n_steps):
+                row = [f"t+{k + 1}"]
+                for _, f in hz:
+                    row += [fmt(f["psnr_per_step"][k]) if k < len(f["psnr_per_step"]) else DASH, fmt(f["ssim_per_step"][k]) if k < len(f["ssim_per_step"]) else DASH]
+                row += [fmt(hz[0][1]["copy_psnr_per_step"][k]), fmt(hz[0][1]["copy_ssim_per_step"][k])]
+                hrows.append(row)
+            head = ["Horizon"] + [x for n, _ in hz for x in (f"{n} PSNR", f"{n} SSIM")] + ["copy PSNR", "copy SSIM"]
+            md += [f"### Foresight per horizon step ({GROUP_TITLE[group]})", "", _table(head, hrows), ""]
 
     # Table 2.
     main = [r for r in runs if r["kind"] in ("main", "replay")]
@@ -309,35 +355,42 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
         md += [f"## Table 2: image-goal rollouts, {title}", "", _table(head, rows), "",
                f"Episodes: {n_ep['seen']} seen, {n_ep['unseen']} unseen.", ""]  # fmt: skip
 
-    # Table 3.
-    rows = []
-    for name, r in off.items():
-        i = info[name]
-        f = r.get("foresight")
-        s = r.get("sampled")
-        rows.append([name, CHECK if i["wr"] else "", CHECK if i["ap"] else "", CHECK if i["wm"] else "",
-                     fmt(s["ate"]) if s else DASH, fmt(s["rpe"]) if s else DASH,
-                     fmt(f["ssim"]) if f else DASH, fmt(f["psnr"]) if f else DASH, fmt(r["lpips"]), fmt(r["dreamsim"])])  # fmt: skip
-    md += ["## Table 3: module ablations (offline, raw sampling)", "",
-           _table(["Checkpoint", "WR", "AP", "WM", "ATE ↓", "RPE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
-
-    # Table 4.
-    rows = []
-    for name, r in off.items():
-        if "sampled" not in r:
+    # Tables 3 and 4.
+    for group in GROUPS:
+        off = off_g[group]
+        if not off:
             continue
-        head = info[name]["head"]
-        s = r["sampled"]
-        rows.append([f"{head} ({name})", CROSS, DASH, fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"])])
-        if r["meta"]["has_world_model"]:
-            c = r["planner"]
-            rows.append(["", CHECK, fmt(r["apd"]), fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"])])
-        else:
-            rows.append(["", CHECK, fmt(r["apd"]), DASH, DASH, DASH, DASH])
-    md += ["## Table 4: proposal heads with and without world-model planning (offline)", "",
-           _table(["Method", "WM planning", "APD ↑", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓"], rows), "",
-           "APD is a property of the candidate set; as in the paper it is listed on the planning row.", ""]  # fmt: skip
+        rows = []
+        for name, r in off.items():
+            i = info[name]
+            f = r.get("foresight")
+            s = r.get("sampled")
+            rows.append([name, CHECK if i["wr"] else "", CHECK if i["ap"] else "", CHECK if i["wm"] else "",
+                         fmt(s["ate"]) if s else DASH, fmt(s["rpe"]) if s else DASH,
+                         fmt(f["ssim"]) if f else DASH, fmt(f["psnr"]) if f else DASH, fmt(r["lpips"]), fmt(r["dreamsim"])])  # fmt: skip
+        md += [f"## Table 3: module ablations (offline, raw sampling, {GROUP_TITLE[group]})", "",
+               _table(["Checkpoint", "WR", "AP", "WM", "ATE ↓", "RPE ↓", "SSIM ↑", "PSNR ↑", "LPIPS ↓", "DreamSim ↓"], rows), ""]  # fmt: skip
 
+        # Table 4.
+        rows = []
+        for name, r in off.items():
+            if "sampled" not in r:
+                continue
+            head = info[name]["head"]
+            s = r["sampled"]
+            rows.append([f"{head} ({name})", CROSS, DASH, fmt(s["ate"]), fmt(s["rpe"]), fmt(s["aoe"]), fmt(s["maoe"])])
+            if _planned(r):
+                c = r["planner"]
+                wm = r["meta"].get("planner_world_model")
+                rows.append(["", CHECK + (f" ({wm})" if wm else ""), fmt(r["apd"]), fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"])])
+            else:
+                rows.append(["", CHECK, fmt(r["apd"]), DASH, DASH, DASH, DASH])
+        md += [f"## Table 4: proposal heads with and without world-model planning (offline, {GROUP_TITLE[group]})", "",
+               _table(["Method", "WM planning", "APD ↑", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓"], rows), "",
+               "APD is a property of the candidate set; as in the paper it is listed on the planning row. "
+               "A checkpoint name in the planning column: that checkpoint's world model imagined and scored these candidates.", ""]  # fmt: skip
+
+    off = off_g["seen"]
     # K sweep.
     ksw = {n: r["k_sweep"] for n, r in off.items() if "k_sweep" in r and r["meta"]["has_world_model"]}
     sr_k: dict[str, dict[int, float]] = {}
@@ -387,6 +440,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
         md += ["## Plots", ""] + [f"![{p.stem}](plots/{p.name})" for p in plots] + [""]
     (out / "report.md").write_text("\n".join(md))
     results = {"offline": {n: {k: v for k, v in r.items()} for n, r in off.items()},
+               "offline_unseen": {n: {k: v for k, v in r.items()} for n, r in off_g["unseen"].items()},
                "rollouts": [{k: v for k, v in r.items() if k != "episodes"} | {g: _group_stats(r["episodes"], g) for g in GROUPS} for r in runs],
                "planning_cost": cost}  # fmt: skip
     _write_json(out / "results.json", results)
@@ -515,7 +569,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default="data/benchmark", help="GNM root")
     p.add_argument("--episodes", default=str(DEFAULT_EPISODES), help="episode list (navwm.eval.episodes)")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--max-samples", type=int, default=64, help="offline samples of the seen test split")
+    p.add_argument("--max-samples", type=int, default=64, help="offline samples per family group's test split")
+    p.add_argument("--offline-groups", default="seen,unseen", help="family groups of the offline evaluation (seen, unseen)")
+    p.add_argument("--planner-wm", default=None, help="NAME or NAME=PATH: the world model that imagines and scores (offline) the "
+                                                        "candidates of checkpoints without one")
     p.add_argument("--max-episodes", type=int, default=None, help="episodes per group (seen / unseen); default all")
     p.add_argument("--modes", default="imagined,closed_loop", help=f"rollout modes, comma-separated, from {MODES[:2]}")
     p.add_argument("--policies", default="sample,foresight,cem", help="policies: sample, intent, foresight, cem")
@@ -538,6 +595,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    for g in (g for g in args.offline_groups.split(",") if g):
+        if g not in GROUPS:
+            raise SystemExit(f"navwm-eval: unknown offline group {g!r} (choose from {GROUPS})")
     for m in (m for m in args.modes.split(",") if m):
         if m not in MODES[:2]:
             raise SystemExit(f"navwm-eval: unknown mode {m!r} (choose from {MODES[:2]}; --replay adds the replay)")

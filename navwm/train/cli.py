@@ -42,6 +42,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=int, default=200)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--stop-after", type=int, default=None, help="checkpoint and stop once this many steps are done (resume later)")
+    p.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="also export the EMA weights as <run>/step<n> at these steps (equal-budget ablations)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch default)")
 
 
@@ -142,7 +143,7 @@ def train_main(argv: list[str] | None = None) -> int:
     # Only the anchor head has a codebook; the baseline heads need no data-driven initialisation.
     if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not (run / "last").exists():
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
-    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after)
+    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at))
     out = Trainer(model, source, tc).fit()
     if out is not None and int(os.environ.get("RANK", "0")) == 0:
         print(f"navwm-train: exported {out}")

@@ -64,10 +64,14 @@ class TrainConfig:
     ckpt_every: int = 200
     seed: int = 0
     stop_after: int | None = None  # stop (with a checkpoint) once this many steps are done in total
+    snapshot_at: tuple[int, ...] = ()  # also export the EMA weights as run_dir/step<n> at these steps
 
     def __post_init__(self):
         if self.stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {self.stage}")
+        self.snapshot_at = tuple(int(n) for n in self.snapshot_at)
+        if any(n < 1 or n > self.steps for n in self.snapshot_at):
+            raise ValueError(f"snapshot_at steps must lie in [1, steps={self.steps}], got {self.snapshot_at}")
         for name in ("steps", "batch_size", "log_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -262,6 +266,8 @@ class Trainer:
                     self._write_metrics(pending)
                     pending = []
                 self.save_last()
+            if self.step in cfg.snapshot_at:
+                self.export(f"step{self.step}")
         bar.close()
         if self.world > 1:
             dist.barrier()
