@@ -105,3 +105,16 @@ def test_ema_warm_up_forgets_the_initialisation(tmp_path):
     k = next(k for k in live if k.startswith("world_model.blocks.0.attn") and live[k].ndim == 2)
     d_live, d_init = (ema[k] - live[k]).norm(), (ema[k] - init[k]).norm()
     assert d_live < 0.5 * d_init, (float(d_live), float(d_init))
+
+
+def test_snapshot_exports_the_ema_weights_of_that_step(tmp_path):
+    """--snapshot-at n writes <run>/step<n>: the same weights a run stopped at n would export."""
+    train_main(_args(tmp_path / "snap", "--snapshot-at", "3", "--stop-after", "3"))
+    snap = tmp_path / "snap" / "stage1" / "step3"
+    assert (snap / "model.safetensors").is_file() and not (tmp_path / "snap" / "stage1" / "final").exists()
+    train_main(_args(tmp_path / "snap"))  # resumes to the end; the snapshot stays what it was at step 3
+    ema3 = load_file(str(tmp_path / "snap" / "stage1" / "step3" / "model.safetensors"))
+    final = load_file(str(tmp_path / "snap" / "stage1" / "final" / "model.safetensors"))
+    assert any(not torch.equal(ema3[k], final[k]) for k in final)
+    with pytest.raises(ValueError, match="snapshot_at"):
+        train_main(_args(tmp_path / "bad", "--snapshot-at", "7"))
