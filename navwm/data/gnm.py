@@ -7,6 +7,8 @@ Layout (what NoMaD, NWM and UniWM read; our benchmark adds folders those loaders
     <root>/<dataset>/<traj>/depth/{i}.png            ours: uint16 millimetres, 0 = invalid
     <root>/<dataset>/<traj>/semantic/{i}.png         ours: uint8 class ids (navwm.constants)
     <root>/<dataset>/<traj>/meta.json                ours: scene {family, seed}, camera, version
+    <root>/<dataset>/<traj>/semantic_features/{i}.npy  ours: float16 (C, r, r) pseudo-label features
+    <root>/<dataset>/<traj>/labels.json              ours: what navwm-label wrote (navwm.data.labels)
     <splits>/<dataset>/{train,test}/traj_names.txt   one trajectory name per line
     <root>/data_config.yaml                          <dataset>: {metric_waypoint_spacing: m/frame}
 
@@ -40,6 +42,7 @@ DATA_SPLITS_DIR = "data_splits"
 DATA_CONFIG_FILE = "data_config.yaml"
 TRAJ_DATA_FILE = "traj_data.pkl"
 META_FILE = "meta.json"
+SEMANTIC_FEATURES_DIR = "semantic_features"  # navwm-label's SAM feature maps (navwm.data.labels)
 JPEG_QUALITY = 95
 _DEPTH_MAX_MM = np.iinfo(np.uint16).max
 
@@ -179,6 +182,18 @@ def read_semantic(path: str | os.PathLike) -> np.ndarray:
     return img
 
 
+def read_semantic_features(path: str | os.PathLike) -> np.ndarray:
+    """A semantic feature map (C, r, r) float32 from a float16 .npy (navwm-label); no pickles."""
+    path = os.fspath(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise GNMFormatError(f"{path}: missing or unreadable semantic feature map ({e})") from e
+    if arr.dtype != np.float16 or arr.ndim != 3 or arr.shape[1] != arr.shape[2]:
+        raise GNMFormatError(f"{path}: semantic features must be float16 (C, r, r), got {arr.dtype} {arr.shape}")
+    return arr.astype(np.float32)
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """One trajectory of a GNM root: poses and the paths of its per-frame files."""
@@ -192,6 +207,7 @@ class Trajectory:
     depth: tuple[Path, ...] | None  # T depth PNG paths, None for upstream folders
     semantic: tuple[Path, ...] | None  # T semantic PNG paths, None for upstream folders
     meta: dict | None  # meta.json content, None for upstream folders
+    semantic_features: tuple[Path, ...] | None = None  # T feature-map paths (navwm-label), else None
 
     def __len__(self) -> int:
         return len(self.position)
@@ -224,7 +240,8 @@ def load_trajectory_dir(directory: str | os.PathLike, dataset: str = "", name: s
             raise GNMFormatError(f"{d / META_FILE}: unreadable meta.json ({e})") from e
     return Trajectory(dataset=dataset, name=name if name is not None else d.name, directory=d,
                       position=traj.position, yaw=traj.yaw, frames=frames,
-                      depth=optional("depth", "png"), semantic=optional("semantic", "png"), meta=meta)  # fmt: skip
+                      depth=optional("depth", "png"), semantic=optional("semantic", "png"), meta=meta,
+                      semantic_features=optional(SEMANTIC_FEATURES_DIR, "npy"))  # fmt: skip
 
 
 def read_data_config(path: str | os.PathLike) -> dict[str, dict]:
@@ -310,6 +327,7 @@ class GNMRoot:
     read_frame = staticmethod(read_frame)
     read_depth = staticmethod(read_depth)
     read_semantic = staticmethod(read_semantic)
+    read_semantic_features = staticmethod(read_semantic_features)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -59,7 +59,8 @@ def semantic_loss(pred: torch.Tensor, target: torch.Tensor, mode: str) -> torch.
 
     mode "classes": pred (B, N, C, h, w) logits, target (B, N, h, w) int64 ids, IGNORE_CLASS skipped
     (cross-entropy, mean over labelled pixels). mode "features": pred and target (B, N, C, h, w)
-    feature maps, MSE (the paper's SAM-feature distillation); target frames that are all-NaN are skipped.
+    feature maps, MSE over the finite target entries (the paper's SAM-feature distillation; NaN
+    marks a missing value). Samples without labels are left out by the caller (`has_semantic`).
     """
     if mode == "classes":
         b, n, c, h, w = pred.shape
@@ -68,6 +69,9 @@ def semantic_loss(pred: torch.Tensor, target: torch.Tensor, mode: str) -> torch.
             return pred.sum() * 0.0
         return F.cross_entropy(pred.reshape(b * n, c, h, w), tgt, ignore_index=IGNORE_CLASS)
     if mode == "features":
+        if pred.shape != target.shape:  # broadcasting would silently train on the wrong target
+            raise ValueError(f"semantic features: pred {tuple(pred.shape)} and target {tuple(target.shape)} differ "
+                             "(is reasoning.semantic_channels the labels' channel count?)")  # fmt: skip
         ok = torch.isfinite(target)
         if not bool(ok.any()):
             return pred.sum() * 0.0

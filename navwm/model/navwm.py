@@ -206,6 +206,7 @@ class NavWM(nn.Module):
         losses: dict[str, torch.Tensor] = {}
         logs: dict[str, float] = {}
         prop, matched = None, None
+        unused = None
         if self.trajectory is not None:
             head = self.trajectory
             # Sampled heads get per-sample draws seeded by the sample's own data draws, so DDP
@@ -233,6 +234,11 @@ class NavWM(nn.Module):
                 logs["semantic"] = float(l_sem.detach())
             if bool(hd.any()) or bool(hs.any()):
                 losses["reason"] = l_reason
+            else:
+                # No sample of this batch has labels (e.g. an unlabelled robot dataset): no loss, so
+                # a zero gradient for the head, but the head stays in the graph so that DDP ranks
+                # with and without labelled samples reduce the same parameters.
+                unused = (depth.sum() + sem.sum()) * 0.0
         if self.world_model is not None:
             n_idx = batch["fm_frame"]  # (B,) which future frame each sample learns (one per sample)
             ar = torch.arange(b, device=wp.device)
@@ -248,6 +254,8 @@ class NavWM(nn.Module):
             v = self.velocity(z_tau, tau, rel, ctx, batch["obs"])
             losses["visual"] = ((v - (z1 - z0)) ** 2).mean()
         total = self.uncertainty(losses)
+        if unused is not None:
+            total = total + unused
         logs.update({k: float(v.detach()) for k, v in losses.items()})
         logs.update(self.uncertainty.as_dict())
         logs["total"] = float(total.detach())

@@ -6,7 +6,10 @@
                          (or `torchrun ... $(which navwm-train)`) runs the same code on R ranks.
                          `--head` picks the proposal head; `--baseline` sets a head and the
                          ablations of the paper's baselines (see BASELINES), so every baseline is
-                         the same model and loop under another config.
+                         the same model and loop under another config. `--mixture FILE` trains
+                         on a weighted mixture of GNM roots (navwm.train.mixture) instead of --data;
+                         `--semantic-mode features` makes the semantic target navwm-label's
+                         feature maps (MSE) instead of the benchmark's class ids.
 
 Every command resumes from its run folder after a kill and prints progress with tqdm.
 """
@@ -22,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from navwm.constants import NUM_SEMANTIC_CLASSES
+from navwm.data.labels import DEFAULT_FEATURE_CHANNELS
 from navwm.model.config import PROPOSAL_HEADS, preset
 from navwm.model.heads import build_anchor_codebook
 from navwm.model.navwm import NavWM
@@ -46,8 +51,24 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch default)")
 
 
-def build_source(data: str, cfg, split: str, cache: str | None, seed: int):
-    """`synthetic:N` (tests, benchmarks) or a GNM root with its latent cache."""
+def build_source(data: str | None, cfg, split: str, cache: str | None, seed: int, mixture: str | None = None):
+    """`synthetic:N` (tests, benchmarks), a GNM root with its latent cache, or a mixture file."""
+    if mixture is not None:
+        if data is not None or cache is not None:
+            raise SystemExit("navwm-train: --mixture names its roots and caches itself; drop --data / --cache")
+        from navwm.train.mixture import MixtureError, build_mixture_source
+
+        try:
+            source = build_mixture_source(mixture, cfg, seed=seed)
+        except MixtureError as e:
+            raise SystemExit(f"navwm-train: {e}") from e
+        if int(os.environ.get("RANK", "0")) == 0:
+            for row in source.describe():
+                print(f"navwm-train: mixture member {row['member']}: {row['samples']} samples, {row['per_epoch']} per epoch "
+                      f"(weight {row['weight']}), spacing {row['datasets']}")  # fmt: skip
+        return source
+    if data is None:
+        raise SystemExit("navwm-train: give --data (a GNM root or synthetic:N) or --mixture FILE")
     if data.startswith("synthetic:"):
         return SyntheticLatentSource(cfg, int(data.split(":", 1)[1]), seed=seed)
     from navwm.train.latents import LatentNavDataset  # imports the data stack only when needed
@@ -85,8 +106,18 @@ def stage1_overrides(a: argparse.Namespace) -> dict:
     head = head or cfg0.trajectory.head
     k = a.num_anchors or (1 if head == "regression" else cfg0.trajectory.num_anchors)
     over = {"trajectory": dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, head=head, num_anchors=k)}
-    if not reasoning:
-        over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=False)
+    mode = getattr(a, "semantic_mode", None) or cfg0.reasoning.semantic_mode
+    channels = getattr(a, "semantic_channels", None)
+    if channels is not None and mode != "features":
+        raise SystemExit("navwm-train: --semantic-channels goes with --semantic-mode features (class mode has one channel per class)")
+    if mode == "features":
+        channels = channels or DEFAULT_FEATURE_CHANNELS
+    elif mode == cfg0.reasoning.semantic_mode:
+        channels = cfg0.reasoning.semantic_channels
+    else:  # classes on a features preset (none ships one): one channel per benchmark class
+        channels = NUM_SEMANTIC_CLASSES
+    if not reasoning or mode != cfg0.reasoning.semantic_mode or channels != cfg0.reasoning.semantic_channels:
+        over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=reasoning, semantic_mode=mode, semantic_channels=channels)
     if not world_model:
         over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
     return over
@@ -97,7 +128,8 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="default", choices=("tiny", "default"))
     p.add_argument("--out", required=True, help="run folder; stage k lives in <out>/stage<k>")
     p.add_argument("--stage", type=int, default=1, choices=(1, 2))
-    p.add_argument("--data", required=True, help="GNM root (e.g. data/benchmark) or synthetic:N")
+    p.add_argument("--data", default=None, help="GNM root (e.g. data/benchmark) or synthetic:N (or --mixture)")
+    p.add_argument("--mixture", default=None, help="mixture file (YAML / JSON) of GNM roots, weights and roles, instead of --data")
     p.add_argument("--cache", default=None, help="latent cache folder made by navwm-cache-latents")
     p.add_argument("--vae", default=None, help="VAE checkpoint folder (stage 1; its config and weights go into the model)")
     p.add_argument("--init", default=None, help="stage 2: NavWM checkpoint to start from (default <out>/stage1/final)")
@@ -108,6 +140,11 @@ def train_main(argv: list[str] | None = None) -> int:
                    help="a paper baseline = head + ablations: vint = regression head, no world reasoning, no world model; "
                         "nomad = diffusion head, no world reasoning, no world model; gmm = gmm head in the full NavWM")
     p.add_argument("--no-reasoning", action="store_true", help="ablation: without latent world reasoning")
+    p.add_argument("--semantic-mode", default=None, choices=("classes", "features"),
+                   help="semantic target of world reasoning: classes (exact benchmark ids, CE; the presets') or features "
+                        "(navwm-label's SAM feature maps, MSE; trajectories without them are masked)")
+    p.add_argument("--semantic-channels", type=int, default=None,
+                   help=f"with --semantic-mode features: channels of the feature maps (navwm-label --channels; default {DEFAULT_FEATURE_CHANNELS})")
     p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
     p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
     _add_common(p)
@@ -139,7 +176,7 @@ def train_main(argv: list[str] | None = None) -> int:
         model = NavWM(cfg)
         if vae is not None:
             model.vae.load_state_dict(vae.state_dict(), strict=True)
-    source = build_source(a.data, model.config, "train", a.cache, a.seed)
+    source = build_source(a.data, model.config, "train", a.cache, a.seed, mixture=a.mixture)
     # Only the anchor head has a codebook; the baseline heads need no data-driven initialisation.
     if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not (run / "last").exists():
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))

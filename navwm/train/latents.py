@@ -4,10 +4,20 @@
     latents   (T, C, h, h) float16  scaled VAE posterior modes (navwm.model.vae.encode_scaled)
     depth     (T, r, r)    float16  metres, 0 = invalid (only when the trajectory has depth)
     semantic  (T, r, r)    uint8    class ids (only when it has semantics)
+    features  (T, C, r, r) float16  semantic feature pseudo-labels (only when navwm-label wrote
+                                    semantic_features/; navwm.data.labels), with
+    labels_settings ()     str      the settings id of the labels they came from
 at the world-reasoning resolution r, plus `<cache>/manifest.json` naming the VAE weights it was made
 with (their sha256) so a stale cache is refused. Files are written then renamed; a second run
-skips finished trajectories. `LatentNavDataset` serves training batches (navwm.train.data) from it,
-with exactly the sample plan (t, goal, goal mask) of `navwm.data.dataset.NavSampleDataset`.
+skips finished trajectories, except those that gained labels since (or were relabelled), which are
+encoded again. `LatentNavDataset` serves training batches (navwm.train.data) from it, with exactly
+the sample plan (t, goal, goal mask) of `navwm.data.dataset.NavSampleDataset`.
+
+The model config decides the semantic target: `reasoning.semantic_mode == "classes"` trains on the
+exact class ids (benchmark scenes), "features" on the feature maps (MSE, real robot data, as in
+the paper). A trajectory without the target of the model's mode, or without depth, has
+`has_semantic` / `has_depth` False and contributes no such loss (NavWM.loss masks it); nothing is
+faked for it.
 """
 
 from __future__ import annotations
@@ -26,7 +36,8 @@ from tqdm import tqdm
 
 from navwm.constants import IGNORE_CLASS
 from navwm.data.dataset import NavSampleDataset
-from navwm.data.gnm import GNMRoot, atomic_write_text
+from navwm.data.gnm import SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text
+from navwm.data.labels import MARKER_FILE
 from navwm.geometry import future_waypoints
 from navwm.model.config import NavWMConfig
 from navwm.train.data import collate, flow_matching_draws, reasoning_size
@@ -50,6 +61,38 @@ def _resize_label(img: np.ndarray, r: int) -> np.ndarray:
     return cv2.resize(img, (r, r), interpolation=cv2.INTER_NEAREST) if img.shape[:2] != (r, r) else img
 
 
+def _resize_features(f: np.ndarray, r: int) -> np.ndarray:
+    """(C, s, s) -> (C, r, r): area average when shrinking (as the labeller pooled), bilinear when growing."""
+    if f.shape[1:] == (r, r):
+        return f
+    x = torch.from_numpy(np.ascontiguousarray(f, dtype=np.float32))[None]
+    y = torch.nn.functional.adaptive_avg_pool2d(x, r) if f.shape[1] > r else torch.nn.functional.interpolate(x, size=(r, r), mode="bilinear", align_corners=False)
+    return y[0].numpy()
+
+
+def _labels_settings(traj_dir: Path) -> str:
+    """Settings id of the trajectory's navwm-label labels ("" when unknown)."""
+    try:
+        return str(json.loads((traj_dir / MARKER_FILE).read_text()).get("settings", ""))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return ""
+
+
+def _cache_is_current(npz: Path, traj_dir: Path) -> bool:
+    """The cached file exists and holds every label the trajectory has now (labels added or
+    relabelled since it was written make it stale)."""
+    if not npz.is_file():
+        return False
+    want = {"latents"} | {k for k, sub in (("depth", "depth"), ("semantic", "semantic"), ("features", SEMANTIC_FEATURES_DIR)) if (traj_dir / sub).is_dir()}
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            if not want <= set(z.files):
+                return False
+            return "features" not in want or str(z["labels_settings"]) == _labels_settings(traj_dir)
+    except (OSError, ValueError, KeyError):
+        return False
+
+
 @torch.no_grad()
 def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out: str | os.PathLike, reason_size: int,
                        image_size: int, splits: tuple[str, ...] = ("train", "test"), batch: int = 256) -> Path:
@@ -71,7 +114,7 @@ def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out:
     for ds in gnm.datasets:
         for split in splits:
             if (gnm.splits_dir / ds / split / "traj_names.txt").is_file():
-                todo += [(ds, n) for n in gnm.traj_names(ds, split) if not (out / ds / f"{n}.npz").is_file()]
+                todo += [(ds, n) for n in gnm.traj_names(ds, split) if not _cache_is_current(out / ds / f"{n}.npz", gnm.traj_dir(ds, n))]
     for ds, name in tqdm(todo, desc="latent cache", dynamic_ncols=True):
         tr = gnm.load_trajectory(ds, name)
         frames = np.stack([gnm.read_frame(p) for p in tr.frames])  # (T, H, W, 3)
@@ -84,6 +127,9 @@ def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out:
             arrays["depth"] = np.stack([_resize_label(gnm.read_depth(p), reason_size) for p in tr.depth]).astype(np.float16)
         if tr.semantic is not None:
             arrays["semantic"] = np.stack([_resize_label(gnm.read_semantic(p), reason_size) for p in tr.semantic]).astype(np.uint8)
+        if tr.semantic_features is not None:
+            arrays["features"] = np.stack([_resize_features(gnm.read_semantic_features(p), reason_size) for p in tr.semantic_features]).astype(np.float16)
+            arrays["labels_settings"] = np.array(_labels_settings(tr.directory))
         final = out / ds / f"{name}.npz"
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = final.with_name(f".{name}.tmp-{os.getpid()}.npz")
@@ -112,6 +158,8 @@ class LatentNavDataset:
             raise CacheError(f"{cache / MANIFEST}: made for reasoning maps {man['reason_size']} / images {man['image_size']}, the model needs {r} / {fc.image_size}")
         if abs(man["scaling_factor"] - config.vae.scaling_factor) > 1e-6 * max(1.0, abs(config.vae.scaling_factor)):
             raise CacheError(f"{cache / MANIFEST}: latents scaled by {man['scaling_factor']}, the model's VAE uses {config.vae.scaling_factor}")
+        rc = config.reasoning
+        self.semantic_key = "semantic" if rc.semantic_mode == "classes" else "features"
         self.r, self.seed = r, seed
         self.arrays = []
         for tr in self.samples.trajectories:
@@ -122,6 +170,10 @@ class LatentNavDataset:
                 self.arrays.append({k: z[k] for k in z.files})
             if len(self.arrays[-1]["latents"]) != len(tr):
                 raise CacheError(f"{f}: {len(self.arrays[-1]['latents'])} latents for {len(tr)} poses (stale cache)")
+            feats = self.arrays[-1].get("features")
+            if self.semantic_key == "features" and feats is not None and feats.shape[1] != rc.semantic_channels:
+                raise CacheError(f"{f}: {feats.shape[1]} semantic feature channels, the model's reasoning.semantic_channels is "
+                                 f"{rc.semantic_channels} (label with navwm-label --channels {rc.semantic_channels})")  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -136,7 +188,11 @@ class LatentNavDataset:
         c, h = lat.shape[1], lat.shape[2]
         rng = np.random.default_rng((self.seed, epoch, index, 1))  # separate stream from the plan's
         frame, tau, noise = flow_matching_draws(rng, n, c, h)
-        has_d, has_s = "depth" in arr, "semantic" in arr
+        has_d, has_s = "depth" in arr, self.semantic_key in arr
+        if self.semantic_key == "semantic":
+            sem = arr["semantic"][t + 1 : t + 1 + n].astype(np.int64) if has_s else np.full((n, self.r, self.r), IGNORE_CLASS, np.int64)
+        else:  # (N, C, r, r) feature maps; zeros where absent are masked by has_semantic, never trained on
+            sem = arr["features"][t + 1 : t + 1 + n].astype(np.float32) if has_s else np.zeros((n, self.cfg.reasoning.semantic_channels, self.r, self.r), np.float32)
         return {
             "context": lat[t - m : t].astype(np.float32),
             "obs": lat[t].astype(np.float32),
@@ -146,7 +202,7 @@ class LatentNavDataset:
             "waypoints": future_waypoints(tr.position, tr.yaw, t, n, spacing).astype(np.float32),
             "spacing": np.float32(spacing),
             "future_depth": arr["depth"][t + 1 : t + 1 + n].astype(np.float32) if has_d else np.zeros((n, self.r, self.r), np.float32),
-            "future_semantic": arr["semantic"][t + 1 : t + 1 + n].astype(np.int64) if has_s else np.full((n, self.r, self.r), IGNORE_CLASS, np.int64),
+            "future_semantic": sem,
             "has_depth": np.bool_(has_d), "has_semantic": np.bool_(has_s),
             "fm_frame": np.int64(frame), "fm_tau": np.float32(tau), "fm_noise": noise,
         }
