@@ -3,10 +3,14 @@
     navwm-app [--host 127.0.0.1] [--port 8080] [--checkpoint checkpoints/navwm] [--data data/benchmark]
               [--extra-data <GNM root> ...] [--spec scenes/benchmark.json]
 
-Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` is the benchmark folder
-and it does not exist yet, the benchmark of `--spec` is generated first (navwm-generate, with a
-progress bar). A missing or mismatched checkpoint does not stop the app: the page says why and the
-data views keep working. Each browser tab gets its own `app.session.Session`.
+Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` does not exist yet (or
+is empty, or holds a benchmark whose generation was interrupted), the benchmark of `--spec` is
+generated into it first (navwm-generate, with a progress bar); a folder of real robot data is never
+written to. `--data` / `--extra-data` take GNM roots, the benchmark or real robot data processed by
+the upstream GNM scripts (RECON, SCAND, ...: frames + traj_data.pkl, no scene, depth or semantics;
+a single dataset folder `.../recon` works too); they are checked before the server starts. A missing
+or mismatched checkpoint, or a baseline one, does not stop the app: the page says what is off and
+why. Each browser tab gets its own `app.session.Session`.
 """
 
 from __future__ import annotations
@@ -55,10 +59,45 @@ class AppConfig:
         self.data_roots = tuple(dict.fromkeys([self.data, *self.extra_data]))
 
 
+def _first_trajectories(folder: Path, limit: int = 8) -> list[Path]:
+    """Up to `limit` trajectory folders of a GNM root (`<folder>/<dataset>/<traj>/traj_data.pkl`) or
+    of a dataset folder (`<folder>/<traj>/traj_data.pkl`), found without listing a whole large root."""
+    from navwm.data.gnm import TRAJ_DATA_FILE
+
+    out: list[Path] = []
+    for d in sorted(folder.iterdir()):
+        if not d.is_dir() or d.name.startswith("."):
+            continue
+        if (d / TRAJ_DATA_FILE).is_file():
+            out.append(d)
+        else:
+            for t in sorted(d.iterdir()):
+                if t.is_dir() and (t / TRAJ_DATA_FILE).is_file():
+                    out.append(t)
+                    break
+        if len(out) >= limit:
+            break
+    return out
+
+
 def ensure_benchmark(cfg: AppConfig, log=print) -> None:
-    """Generate the shipped benchmark into `cfg.data` when it is missing (progress on stderr)."""
+    """Generate the shipped benchmark into `cfg.data` when it is missing (progress on stderr).
+
+    Nothing is generated into a folder that holds real robot data (trajectories without the
+    benchmark's meta.json) or anything else that is not a GNM root: such a `--data` is used as it is.
+    """
+    from navwm.data.gnm import META_FILE
+
     if (cfg.data / "data_config.yaml").is_file():
         return
+    if cfg.data.is_dir() and any(cfg.data.iterdir()):
+        trajs = _first_trajectories(cfg.data)
+        if trajs and not any((t / META_FILE).is_file() for t in trajs):
+            return  # real robot data (upstream GNM processing writes no data_config.yaml into the root)
+        if not trajs:
+            raise FileNotFoundError(f"{cfg.data}: not a GNM folder (no data_config.yaml and no <dataset>/<traj>/traj_data.pkl); "
+                                    "refusing to generate the benchmark into a folder that holds other files")  # fmt: skip
+        # else: benchmark trajectories without data_config.yaml: an interrupted generation, resumed below
     if not cfg.generate_missing:
         raise FileNotFoundError(f"{cfg.data}: no GNM data (data_config.yaml missing) and --no-generate was given")
     from navwm.data import generate as gen
@@ -140,13 +179,28 @@ class ExplorerApp:
         self.server.stop()
 
 
+def check_data_roots(cfg: AppConfig) -> None:
+    """Every data folder must hold GNM data (after `ensure_benchmark`); raises ValueError naming it."""
+    from app.resources import resolve_data_folder
+    from navwm.data.gnm import GNMFormatError
+
+    for root in cfg.data_roots:
+        try:
+            resolve_data_folder(root)
+        except GNMFormatError as e:
+            flag = "--data" if root == cfg.data else "--extra-data"
+            raise ValueError(f"{flag} {root}: {e}") from e
+
+
 def parse_args(argv: list[str] | None) -> AppConfig:
     p = argparse.ArgumentParser(prog="navwm-app", description=__doc__.splitlines()[0])
     p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="NavWM checkpoint folder (save_pretrained)")
     p.add_argument("--data", default=DEFAULT_DATA, help="GNM root to browse (the benchmark by default)")
-    p.add_argument("--extra-data", action="append", default=[], help="more GNM roots (repeatable), e.g. processed RECON")
+    p.add_argument("--extra-data", action="append", default=[],
+                   help="more GNM roots or dataset folders (repeatable), e.g. RECON processed by the upstream GNM scripts: "
+                        "shown without a scene mesh, simulator-only features off")  # fmt: skip
     p.add_argument("--spec", default=DEFAULT_SPEC, help="benchmark spec used when --data must be generated")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
     p.add_argument("--device", default="cpu", help="torch device of the model")
@@ -160,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = parse_args(argv)
         ensure_benchmark(cfg)
+        check_data_roots(cfg)
     except (ValueError, FileNotFoundError) as e:
         print(f"navwm-app: {e}", file=sys.stderr)
         return 2

@@ -3,11 +3,22 @@
     Resources.predictor()        the NavWM `Predictor` from `--checkpoint`, loaded once; a missing or
                                  mismatched checkpoint becomes `ModelUnavailable` with the reason,
                                  and the app keeps serving the data views
-    Resources.root(path)         a `GNMRoot` per data folder (benchmark or any GNM folder)
+    Resources.root(path)         a `GNMRoot` per data folder (benchmark or any GNM folder); a folder
+                                 that holds trajectories directly (`recon/<traj>/traj_data.pkl`) is
+                                 opened as the one dataset of its parent (`resolve_data_folder`)
+    Resources.datasets(path)     the datasets shown for that folder
+    Resources.spacing(path, ds)  metres per waypoint unit: the folder's data_config.yaml, else the
+                                 published spacing of a known upstream dataset (UPSTREAM_SPACINGS)
     Resources.trajectory(...)    a loaded `Trajectory` (poses + file paths), cached
-    Resources.frame/depth/semantic(path)   decoded images, LRU-cached
+    Resources.frame/depth/semantic/semantic_features(path)   decoded images / feature maps, LRU-cached
     Resources.world(family, seed)          a benchmark scene: `Scene`, `Renderer` (for goal clicks,
                                  closed-loop frames and the "real" teleop view) and the display mesh
+    Capabilities.of(predictor)   what a checkpoint can do (anchor codebook, world model, reasoning,
+                                 proposals), so the app switches off what a baseline lacks
+
+Real robot data (RECON, SCAND, ... processed by the upstream GNM scripts) has frames and poses but
+no scene reference, depth or semantics: `scene_ref` is None for it and the app draws a ground plane
+instead of the scene mesh (app/session.py says which simulator-only features are off and why).
 
 Torch inference is serialised by `model_lock`: tabs share one model and two concurrent forward
 passes on 2 CPU cores would only slow each other down.
@@ -25,14 +36,64 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from navwm.data.gnm import GNMFormatError, GNMRoot, Trajectory, read_depth, read_frame, read_semantic
+from navwm.data.gnm import (TRAJ_DATA_FILE, GNMFormatError, GNMRoot, Trajectory, read_depth, read_frame, read_semantic,
+                            read_semantic_features)  # fmt: skip
 from navwm.render import CameraIntrinsics, Renderer
 from navwm.scenes import build_scene, display_mesh
 from navwm.scenes.scene import Scene
 
 
+# metric_waypoint_spacing (metres per frame at 4 Hz) of the upstream datasets (DESIGN.md section 2),
+# used when a folder has no data_config.yaml entry for them; any other dataset needs one.
+UPSTREAM_SPACINGS = {"recon": 0.25, "scand": 0.38, "go_stanford": 0.12, "sacson": 0.255, "tartan_drive": 0.72}
+
+
 class ModelUnavailable(RuntimeError):
     """No usable NavWM checkpoint; the message says which folder and why."""
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a loaded checkpoint can do; baselines (navwm-train --baseline / --head / --no-*) lack parts.
+
+    proposals     a trajectory head (candidate trajectories + probabilities)
+    anchors       an anchor codebook (only the paper's anchor head has one)
+    world_model   the CDiT: imagined frames, foresight scorers other than "intent", CEM, imagined
+                  rollouts and teleop
+    reasoning     the depth / semantics head; `semantic_mode` "classes" or "features"
+    """
+
+    head: str
+    proposals: bool
+    anchors: bool
+    world_model: bool
+    reasoning: bool
+    semantic_mode: str
+
+    @classmethod
+    def of(cls, predictor) -> "Capabilities":
+        m, c = predictor.model, predictor.cfg
+        traj = getattr(m, "trajectory", None)
+        return cls(head=c.trajectory.head if traj is not None else "none", proposals=traj is not None,
+                   anchors=traj is not None and getattr(traj, "anchors", None) is not None,
+                   world_model=getattr(m, "world_model", None) is not None, reasoning=getattr(m, "reasoning", None) is not None,
+                   semantic_mode=c.reasoning.semantic_mode)  # fmt: skip
+
+    def missing(self) -> list[str]:
+        """One line per switched-off feature, saying why (empty for a full NavWM)."""
+        out = []
+        if not self.proposals:
+            out.append("**no trajectory head** (trajectory.enabled = false): no candidate proposals; "
+                       "only the CEM planner" + ("" if self.world_model else " — which needs a world model too, so no planning at all"))  # fmt: skip
+        elif not self.anchors:
+            out.append(f"**{self.head} head, no anchor codebook**: candidates come from the {self.head} head, no anchors are drawn")
+        if not self.world_model:
+            out.append("**no world model** (world_model.enabled = false): no imagined frames, so the foresight "
+                       "planner falls back to the intent scorer (the head's own proposals ranked by probability), "
+                       "and CEM, imagined rollouts and teleop are off")  # fmt: skip
+        if not self.reasoning:
+            out.append("**no world-reasoning head**: no predicted depth / semantics")
+        return out
 
 
 @dataclass
@@ -66,7 +127,8 @@ class Resources:
         self._lock = threading.Lock()
         self._predictor = None
         self._model_error: str | None = None
-        self._roots: dict[str, GNMRoot] = {}
+        self._caps: Capabilities | None = None
+        self._roots: dict[str, tuple[GNMRoot, list[str]]] = {}
         self._trajs: dict[tuple[str, str, str], Trajectory] = {}
         self._worlds: OrderedDict[tuple[str, int], World] = OrderedDict()
         self._world_locks: dict[tuple[str, int], threading.Lock] = {}
@@ -103,13 +165,45 @@ class Resources:
             raise ModelUnavailable(err)
         return self._predictor
 
+    def capabilities(self) -> Capabilities | None:
+        """What the checkpoint can do; None when there is no usable checkpoint."""
+        if self.load_model() is not None:
+            return None
+        with self._lock:
+            if self._caps is None:
+                self._caps = Capabilities.of(self._predictor)
+            return self._caps
+
     # ------------------------------------------------------------------ data
-    def root(self, path: str | os.PathLike) -> GNMRoot:
+    def _folder(self, path: str | os.PathLike) -> tuple[GNMRoot, list[str]]:
         key = str(Path(path).resolve())
         with self._lock:
-            if key not in self._roots:
-                self._roots[key] = GNMRoot(path)  # raises GNMFormatError naming the folder
-            return self._roots[key]
+            hit = self._roots.get(key)
+        if hit is None:
+            hit = resolve_data_folder(path)  # raises GNMFormatError naming the folder
+            with self._lock:
+                self._roots[key] = hit
+        return hit
+
+    def root(self, path: str | os.PathLike) -> GNMRoot:
+        return self._folder(path)[0]
+
+    def datasets(self, path: str | os.PathLike) -> list[str]:
+        return list(self._folder(path)[1])
+
+    def spacing(self, path: str | os.PathLike, dataset: str) -> tuple[float, str]:
+        """(metres per waypoint unit, note): the data config, else UPSTREAM_SPACINGS, else the model's."""
+        root = self.root(path)
+        try:
+            return root.spacing(dataset), ""
+        except GNMFormatError as e:
+            known = UPSTREAM_SPACINGS.get(dataset.lower())
+            if known is not None:
+                return known, (f"{root.root}: no data_config.yaml entry for '{dataset}': using its published "
+                               f"metric_waypoint_spacing {known} m")  # fmt: skip
+            err = self.load_model()
+            sp = self._predictor.cfg.frames.spacing if err is None else 0.25
+            return sp, f"{e}; using {sp} m per waypoint unit"
 
     def trajectory(self, root_path: str | os.PathLike, dataset: str, name: str) -> Trajectory:
         key = (str(Path(root_path).resolve()), dataset, name)
@@ -117,7 +211,10 @@ class Resources:
             hit = self._trajs.get(key)
         if hit is not None:
             return hit
-        tr = self.root(root_path).load_trajectory(dataset, name)
+        root, datasets = self._folder(root_path)
+        if dataset not in datasets:
+            raise GNMFormatError(f"{root_path}: no dataset '{dataset}' (found: {datasets})")
+        tr = root.load_trajectory(dataset, name)
         with self._lock:
             self._trajs[key] = tr
         return tr
@@ -136,6 +233,11 @@ class Resources:
     @functools.lru_cache(maxsize=1024)
     def semantic(path: Path) -> np.ndarray:
         return read_semantic(path)
+
+    @staticmethod
+    @functools.lru_cache(maxsize=1024)
+    def semantic_features(path: Path) -> np.ndarray:
+        return read_semantic_features(path)  # (C, r, r) float32, navwm-label's pseudo-labels
 
     # ------------------------------------------------------------------ scenes
     def world(self, family: str, seed: int) -> World:
@@ -157,6 +259,32 @@ class Resources:
                 while len(self._worlds) > self._max_worlds:
                     self._worlds.popitem(last=False)
             return w
+
+
+def _has_trajectories(folder: Path) -> bool:
+    try:
+        return any(t.is_dir() and (t / TRAJ_DATA_FILE).is_file() for t in folder.iterdir())
+    except OSError:
+        return False
+
+
+def resolve_data_folder(path: str | os.PathLike) -> tuple[GNMRoot, list[str]]:
+    """(GNMRoot, datasets) of a data folder given to the app (--data, --extra-data, "Open folder").
+
+    `path` is a GNM root (`<path>/<dataset>/<traj>/traj_data.pkl`, the benchmark and upstream
+    processed roots) or one dataset folder of upstream processing (`<path>/<traj>/traj_data.pkl`,
+    e.g. `.../recon`), which is opened as the dataset `<path>.name` of the root `<path>.parent`.
+    Raises GNMFormatError naming the folder when neither layout is there.
+    """
+    p = Path(path).expanduser()
+    root = GNMRoot(p)  # raises for a missing folder
+    datasets = root.datasets
+    if datasets:
+        return root, datasets
+    if _has_trajectories(p):
+        return GNMRoot(p.parent), [p.name]
+    raise GNMFormatError(f"{p}: no GNM data: expected <root>/<dataset>/<traj>/{TRAJ_DATA_FILE} "
+                         f"(or a dataset folder <dataset>/<traj>/{TRAJ_DATA_FILE}) and no data_config.yaml lists a dataset")  # fmt: skip
 
 
 def scene_ref(traj: Trajectory) -> tuple[str, int] | None:
@@ -183,4 +311,5 @@ def intrinsics_of(traj: Trajectory, hfov_deg: float = 90.0) -> CameraIntrinsics:
     return CameraIntrinsics.from_fov(w, h, hfov_deg)
 
 
-__all__ = ["GNMFormatError", "ModelUnavailable", "Resources", "World", "intrinsics_of", "scene_ref", "web_mesh"]
+__all__ = ["UPSTREAM_SPACINGS", "Capabilities", "GNMFormatError", "ModelUnavailable", "Resources", "World", "intrinsics_of",
+           "resolve_data_folder", "scene_ref", "web_mesh"]

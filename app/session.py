@@ -10,6 +10,16 @@ and rollout code that evaluation uses and draws what comes back.
 Frames: world z-up metres (the benchmark scene's frame, or the trajectory's odometry frame for
 upstream GNM folders); model waypoints are in spacing units in the current robot frame and go to
 the world with `navwm.geometry.to_world`. Letters: K candidates, N horizon, M context frames.
+
+What is on depends on the selected trajectory and the checkpoint (`_apply_availability`):
+  - real robot data (no scene reference in meta.json, e.g. RECON / SCAND processed upstream): a
+    ground plane at z = 0 under the recorded path instead of the scene mesh; closed-loop rollouts and
+    floor-click goals are not offered (both render new views from the scene), and the real depth /
+    semantics rows appear only when the folder has labels (navwm-label). A notice at the top says so.
+    Mixed roots switch per trajectory.
+  - baseline checkpoints (`app.resources.Capabilities`): without a world model the planner ranks the
+    head's own proposals by intent (no imagination), and CEM, imagined rollouts and teleop are off;
+    heads without an anchor codebook draw no anchors; a notice says what is missing and why.
 """
 
 from __future__ import annotations
@@ -51,6 +61,7 @@ TELEOP_ACTIONS = {
 }
 TELEOP_HOTKEYS = {"forward": "I", "left": "J", "back": "K", "right": "L", "stay": "space"}
 RESET_HOTKEY = "R"
+GROUND_RGB = (150, 140, 122)  # the ground plane drawn under real robot data (no scene mesh)
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 
 
@@ -90,7 +101,7 @@ class PlanView:
     planner: str  # "foresight" | "cem" | "sample" | "intent" | "none" (goal-free / planner unavailable)
     candidates: np.ndarray  # (C, N, 3) spacing units, robot frame at t
     probs: np.ndarray | None  # (C,) intent probabilities (None for CEM samples)
-    anchors: np.ndarray  # (K, 2) the anchor codebook, spacing units
+    anchors: np.ndarray | None  # (K, 2) the anchor codebook, spacing units; None for heads without one
     world_xy: np.ndarray  # (C, N, 2) candidate positions in the world
     world_yaw: np.ndarray  # (C, N)
     frames: np.ndarray | None = None  # (C, F, H, W, 3) imagined frames
@@ -136,6 +147,7 @@ class Session:
         self.plan_count = 0
         self.last_plan_ms: dict[str, float] = {}
         self._scene_key: tuple | None = None
+        self._noted: set[str] = set()  # data notes already shown (e.g. a spacing fallback)
         self._camera_set = False
         self._aim: np.ndarray | None = None
         self.closed = False
@@ -147,6 +159,10 @@ class Session:
     def _build_gui(self) -> None:
         gui = self.client.gui
         self.status = gui.add_markdown("**NavWM Explorer** — starting…")
+        # Why features are off: the selected data (no scene / labels) and the checkpoint (a baseline).
+        self.data_notice = gui.add_markdown("", visible=False)
+        self.model_notice = gui.add_markdown("", visible=False)
+        caps = self.res.capabilities()
         tabs = gui.add_tab_group()
         with tabs.add_tab("Observe", viser.Icon.EYE):
             with gui.add_folder("Observation"):
@@ -169,8 +185,7 @@ class Session:
         with tabs.add_tab("Plan", viser.Icon.ROUTE):
             with gui.add_folder("Foresight planner"):
                 try:
-                    pl = backends.planner()
-                    policies, scorers, default = tuple(pl.POLICIES), tuple(pl.SCORERS), pl.DEFAULT_SCORER
+                    policies, scorers, default = planner_options(backends.planner(), caps)
                 except FeatureUnavailable as e:
                     policies, scorers, default = ("unavailable",), ("unavailable",), "unavailable"
                     gui.add_markdown(f"**planner unavailable**: {e}")
@@ -216,7 +231,8 @@ class Session:
             for name in ("forward", "left", "right", "back", "stay"):
                 self.tele_btns[name] = gui.add_button(f"{name} ({TELEOP_HOTKEYS[name]})")
             self.tele_reset = gui.add_button(f"Reset to reality ({RESET_HOTKEY})", icon=viser.Icon.REFRESH, color="red")
-            self.tele_md = gui.add_markdown("_not driving_")
+            self.tele_md = gui.add_markdown("_not driving_" if caps is None or caps.world_model else
+                                            "_teleop is off: this checkpoint has no world model to imagine frames with_")
             self.tele_img = gui.add_image(views.blank_tile(text="press I"), label="imagined | real scene")
 
         # --- callbacks (each one only reads controls and submits work)
@@ -257,6 +273,7 @@ class Session:
         plan_cmd = gui.add_command("Plan", hotkey="P", description="re-plan from the current observation")
         plan_cmd.on_trigger(lambda _: self.request_plan(time.perf_counter(), force=True))
         self.commands["plan"] = plan_cmd
+        self._apply_model_caps(caps, policies)
 
     def _register_scene_events(self) -> None:
         self.client.camera.on_update(lambda _: self._aim_camera() if self._aim is not None else None)
@@ -309,9 +326,10 @@ class Session:
             if self.res.model_error:
                 self.say("Browse the data; predictions need a checkpoint.", "warn")
             else:
-                c = self.res.predictor().cfg
-                self.say(f"ready · checkpoint `{self.res.checkpoint}` ({c.name}: K={c.trajectory.num_anchors} candidates, "
-                         f"N={c.frames.horizon} steps, {c.frames.image_size} px)")  # fmt: skip
+                c, caps = self.res.predictor().cfg, self.res.capabilities()
+                head = f"{caps.head} head: K={c.trajectory.num_anchors} candidates" if caps.proposals else "no trajectory head"
+                self.say(f"ready · checkpoint `{self.res.checkpoint}` ({c.name}, {head}, N={c.frames.horizon} steps, "
+                         f"{c.frames.image_size} px)" + (" · baseline: the notice below says what is off" if caps.missing() else ""))  # fmt: skip
 
     def _root(self):
         return self.res.root(self.root_dd.value)
@@ -321,16 +339,13 @@ class Session:
         if not path:
             raise ValueError("type the path of a GNM folder first")
         p = Path(path).expanduser()
-        root = self.res.root(p)  # raises GNMFormatError naming the folder
-        if not root.datasets:
-            raise GNMFormatError(f"{p}: no datasets (no data_config.yaml and no folder with traj_data.pkl)")
+        self.res.datasets(p)  # raises GNMFormatError naming the folder when it holds no GNM data
         opts = tuple(dict.fromkeys((*self.root_dd.options, str(p))))
         self._set(self.root_dd, options=opts, value=str(p))
         self._on_root()
 
     def _on_root(self) -> None:
-        root = self._root()
-        ds = root.datasets or ["-"]
+        ds = self.res.datasets(self.root_dd.value) or ["-"]
         self._set(self.dataset_dd, options=tuple(ds), value=ds[0])
         self._on_dataset()
 
@@ -344,7 +359,7 @@ class Session:
                 names += root.traj_names(dataset, s)
             except GNMFormatError:
                 pass
-        if not names and split != "all":  # folders without split files: list the dataset folder
+        if not names:  # folders without split files (upstream roots): list the dataset folder
             d = root.root / dataset
             names = sorted(p.name for p in d.iterdir() if (p / "traj_data.pkl").is_file()) if d.is_dir() else []
         return names
@@ -381,15 +396,7 @@ class Session:
             return 4
 
     def _spacing(self, dataset: str) -> tuple[float, str]:
-        root = self._root()
-        try:
-            return root.spacing(dataset), ""
-        except GNMFormatError as e:
-            try:
-                sp = self.res.predictor().cfg.frames.spacing
-            except ModelUnavailable:
-                sp = 0.25
-            return sp, f"{e}; using {sp} m per waypoint unit"
+        return self.res.spacing(self.root_dd.value, dataset)
 
     def _observation(self) -> Observation:
         tr = self._load_traj(self.traj_dd.value)
@@ -418,8 +425,72 @@ class Session:
         self.obs_img.image = views.grid([tiles], [f"{o.traj.name} t={o.t}"])
         self._draw_world(o)
         self._draw_robot(o)
-        if o.note:
+        self._apply_availability(o)
+        if o.note and o.note not in self._noted:  # once per tab, not at every timestep
+            self._noted.add(o.note)
             self.say(o.note, "warn")
+
+    # ================================================================== what is on, and why
+    def _apply_model_caps(self, caps, policies: tuple[str, ...]) -> None:
+        """Switch off the controls a baseline checkpoint cannot serve and say why (once per tab)."""
+        if caps is None:  # no checkpoint at all: the status line says why, the data views stay on
+            return
+        lines = caps.missing()
+        if lines:
+            self.model_notice.content = (f"**This is a baseline / ablation checkpoint** (`{self.res.checkpoint}`), so some features are off:\n\n"
+                                         + "\n".join(f"- {ln}" for ln in lines))  # fmt: skip
+            self.model_notice.visible = True
+        wm = caps.world_model
+        self.steps_slider.disabled = not wm
+        self.frustums_cb.disabled = not wm
+        self.scorer_dd.disabled = len(self.scorer_dd.options) == 1
+        if policies == ("unavailable",):
+            self.plan_btn.disabled = True
+            self.commands["plan"].disabled = True
+        for btn in self.tele_btns.values():
+            btn.disabled = not wm
+        for name, cmd in self.commands.items():
+            if name != "plan":
+                cmd.disabled = not wm
+
+    def rollout_modes(self, o: Observation) -> tuple[str, ...]:
+        """Rollout modes offered for observation `o` (labels of ROLLOUT_MODES)."""
+        caps = self.res.capabilities()
+        modes = []
+        for label, mode in ROLLOUT_MODES.items():
+            if mode == "closed_loop" and o.world is None:
+                continue  # the next view is rendered from the scene: real robot data has none
+            if mode == "imagined" and caps is not None and not caps.world_model:
+                continue  # the next view is imagined by the world model
+            if mode == "closed_loop" and caps is not None and not (caps.proposals or caps.world_model):
+                continue
+            modes.append(label)
+        return tuple(modes)
+
+    def goal_modes(self, o: Observation) -> tuple[str, ...]:
+        """Goal modes offered for `o`: a floor click needs the scene to render the goal view."""
+        return tuple(m for m in GOAL_MODES if m != "floor click" or o.world is not None)
+
+    def _apply_availability(self, o: Observation) -> None:
+        """Offer only the goal / rollout modes this trajectory (and checkpoint) supports, and show
+        the data notice explaining what is off for real robot data (mixed roots: per trajectory)."""
+        self._set(self.goal_dd, options=self.goal_modes(o))
+        self._set(self.ro_mode, options=self.rollout_modes(o))
+        if o.world is not None:
+            self.data_notice.visible = False
+            self.data_notice.content = ""
+            return
+        tr = o.traj
+        labels = missing_labels(tr)
+        no_labels = (f"; **ground-truth {' and '.join(labels)}** (this folder has no {' / '.join(labels)} labels: "
+                     "`navwm-label` writes them)" if labels else "")  # fmt: skip
+        self.data_notice.content = (
+            f"**Real robot data: no 3D scene.** `{tr.dataset}/{tr.name}` has no scene reference (no benchmark meta.json), "
+            f"so its recorded path is drawn on a ground plane at z = 0. Off here: **closed-loop rollout** and "
+            f"**floor-click goals** (both render new views from the scene){no_labels}. Frames, plans, imagined frames, "
+            f"predicted depth / semantics, imagined and replay rollouts and teleop work."
+        )
+        self.data_notice.visible = True
 
     # ================================================================== story 2: goal
     def _on_goal_traj(self) -> None:
@@ -513,6 +584,11 @@ class Session:
             if self.res.model_error is not None:
                 self.say(f"cannot plan: {self.res.model_error}", "error")
                 return None
+            caps = self.res.capabilities()
+            if not caps.proposals and (not caps.world_model or self.goal is None or self.goal.image is None):
+                self.say("cannot plan: this checkpoint has no trajectory head" + (", and CEM needs a goal image" if caps.world_model
+                         else " and no world model"), "warn" if force else "info")  # fmt: skip
+                return None
             obs, goal, settings = self.obs, self.goal, self._plan_settings()
         return self.worker.submit("plan", lambda ticket: self._plan_job(ticket, t_click, obs, goal, settings))
 
@@ -520,6 +596,7 @@ class Session:
         """One decision through `navwm.eval.planner.make_plan` (or, without a goal / planner, the
         model's goal-free proposals), plus the reasoning heads' depth and semantics of the proposals."""
         p = self.res.predictor()
+        caps = self.res.capabilities()
         goal_img = goal.image if goal is not None else None
         view_kw: dict = {}
         res = None
@@ -537,14 +614,20 @@ class Session:
                 res = pl.make_plan(p, obs.context, obs.obs, goal_img, policy, obs.spacing, cfg, cem, rng=np.random.default_rng(seed))
             except pl.PlannerError as e:
                 why_not = f"{policy} planner cannot run on this checkpoint: {e}"
+        if res is None and not caps.proposals:
+            raise ValueError(f"nothing to show: {why_not}; this checkpoint has no trajectory head, so there are no goal-free proposals")
         enc = res.encoded if res is not None else None
         # The reasoning heads (depth, semantics) and, when the planner did not imagine the proposals, the imagination.
         # Foresight brings its own imagined frames; the raw policies imagined nothing, so their proposals
-        # are imagined here for display only; CEM samples are not proposals (no reasoning maps for them).
-        imagine = res is None or res.planner in ("sample", "intent") or (res.planner == "foresight" and res.frames is None)
-        pred = p.predict(obs.context, obs.obs, goal_img, spacing=obs.spacing, imagine=imagine,
-                         reason=res is None or res.planner != "cem", steps=steps, seed=seed, encoded=enc)  # fmt: skip
-        timings = dict(pred.timings_ms)
+        # are imagined here for display only (when there is a world model); CEM samples are not proposals
+        # (no reasoning maps for them), so CEM needs no proposal pass at all.
+        pred = None
+        if res is None or res.planner != "cem":
+            imagine = caps.world_model and (res is None or res.planner in ("sample", "intent") or res.frames is None)
+            pred = p.predict(obs.context, obs.obs, goal_img, spacing=obs.spacing, imagine=imagine, reason=caps.reasoning,
+                             steps=steps, seed=seed, encoded=enc)  # fmt: skip
+        timings = dict(pred.timings_ms) if pred is not None else {}
+        anchors = pred.anchors if pred is not None else (p.model.trajectory.anchors.cpu().numpy() if caps.anchors else None)
         if res is None:
             view_kw = dict(planner="none", candidates=pred.waypoints, probs=pred.probs, frames=pred.frames,
                            depth=pred.depth, semantic=pred.semantic, explanation=why_not)  # fmt: skip
@@ -563,7 +646,7 @@ class Session:
         cand = view_kw.pop("candidates")
         c, n = cand.shape[:2]
         xy, yaw = to_world((cand[..., :2] * obs.spacing).reshape(-1, 2), cand[..., 2].reshape(-1), obs.pose[:2], float(obs.pose[2]))
-        view = PlanView(obs=obs, goal=goal, candidates=cand, anchors=pred.anchors, world_xy=xy.reshape(c, n, 2),
+        view = PlanView(obs=obs, goal=goal, candidates=cand, anchors=anchors, world_xy=xy.reshape(c, n, 2),
                         world_yaw=yaw.reshape(c, n), timings=timings, **view_kw)  # fmt: skip
         if obs.world is not None and view.planner != "cem":  # what the real scene shows at every candidate pose
             poses = np.concatenate([view.world_xy.reshape(-1, 2), view.world_yaw.reshape(-1, 1)], axis=1)
@@ -572,8 +655,10 @@ class Session:
         return view
 
     def _plan_job(self, ticket: Ticket, t_click: float, obs: Observation, goal: Goal, settings: dict) -> None:
-        note = self.client.add_notification("Planning", f"{settings['policy']}: imagining the candidates "
-                                            f"({settings['steps']} flow steps)…", loading=True, with_close_button=False)  # fmt: skip
+        caps = self.res.capabilities()
+        what = (f"imagining the candidates ({settings['steps']} flow steps)" if caps is None or caps.world_model
+                else "ranking the proposals by intent (no world model)")  # fmt: skip
+        note = self.client.add_notification("Planning", f"{settings['policy']}: {what}…", loading=True, with_close_button=False)
         try:
             t0 = time.perf_counter()
             with self.res.model_lock:
@@ -596,11 +681,15 @@ class Session:
                 frames = 0 if view.frames is None else int(np.prod(view.frames.shape[:2]))
                 imag = view.timings.get("planner_imagine", view.timings.get("imagine", 0.0))
                 per_frame = imag / max(frames, 1)
-                self.latency_md.content = (
-                    f"**{view.timings['sent']:.0f} ms** click → all {frames} imagined frames sent · "
-                    f"planner {view.timings.get('planner_wall', 0):.0f} ms · imagine {imag:.0f} ms = "
-                    f"**{per_frame:.1f} ms / imagined frame** · reasoning + sim {view.timings['compute'] - view.timings.get('planner_wall', 0):.0f} ms"
-                )
+                if not frames:
+                    self.latency_md.content = (f"**{view.timings['sent']:.0f} ms** click → plan sent · nothing imagined "
+                                               f"({view.planner} on the '{view.scorer or 'intent'}' scorer, no world model)")  # fmt: skip
+                else:
+                    self.latency_md.content = (
+                        f"**{view.timings['sent']:.0f} ms** click → all {frames} imagined frames sent · "
+                        f"planner {view.timings.get('planner_wall', 0):.0f} ms · imagine {imag:.0f} ms = "
+                        f"**{per_frame:.1f} ms / imagined frame** · reasoning + sim {view.timings['compute'] - view.timings.get('planner_wall', 0):.0f} ms"
+                    )
         finally:
             note.remove()
 
@@ -632,7 +721,7 @@ class Session:
         scene.remove_by_name("/plan")
         scene.add_frame("/plan", show_axes=False)
         k_int = intrinsics_of(o.traj)
-        cam_h = o.world.scene.camera_height if o.world else 0.5
+        cam_h = self._camera_height(o)
         for k in shown:
             chosen = k == view.chosen
             col = (255, 80, 40) if chosen else tuple(int(c) for c in colors[k])
@@ -650,10 +739,12 @@ class Session:
                         scale=0.18, image=view.frames[k, j], color=col, wxyz=views.camera_wxyz(view.world_yaw[k, jj]),
                         position=(x, y, cam_h),
                     )  # fmt: skip
-        # Anchor codebook: the K anchor targets (spacing units, robot frame) as points in the world.
-        a_xy, _ = to_world(view.anchors * o.spacing, np.zeros(len(view.anchors)), o.pose[:2], float(o.pose[2]))
-        scene.add_point_cloud("/plan/anchors", np.concatenate([a_xy, np.full((len(a_xy), 1), PATH_Z)], 1).astype(np.float32),
-                              colors=(240, 240, 240), point_size=0.12, point_shape="diamond")  # fmt: skip
+        # Anchor codebook: the K anchor targets (spacing units, robot frame) as points in the world
+        # (only the anchor head has one; gmm / diffusion / regression baselines draw none).
+        if view.anchors is not None:
+            a_xy, _ = to_world(view.anchors * o.spacing, np.zeros(len(view.anchors)), o.pose[:2], float(o.pose[2]))
+            scene.add_point_cloud("/plan/anchors", np.concatenate([a_xy, np.full((len(a_xy), 1), PATH_Z)], 1).astype(np.float32),
+                                  colors=(240, 240, 240), point_size=0.12, point_shape="diamond")  # fmt: skip
         # Every shown candidate's imagined frames go to the page as one image (rows ordered as ranked).
         if view.frames is not None:
             if view.frames.shape[1] == 1:  # CEM end frames: 8 per row
@@ -686,7 +777,7 @@ class Session:
         if view.frames is not None:
             rows.append(list(view.frames[k]))
             labels.append(f"imagined c{k}")
-        real_depth = real_sem = None
+        real_depth = real_sem = real_feat = None
         if have_future:
             rows.append([self.res.frame(tr.frames[t + j]) for j in range(1, n + 1)])
             labels.append("recorded t+1..")
@@ -694,6 +785,8 @@ class Session:
                 real_depth = [self.res.depth(tr.depth[t + j]) for j in range(1, n + 1)]
             if tr.semantic is not None:
                 real_sem = [self.res.semantic(tr.semantic[t + j]) for j in range(1, n + 1)]
+            if tr.semantic_features is not None:  # navwm-label's SAM features (real robot data)
+                real_feat = np.stack([self.res.semantic_features(tr.semantic_features[t + j]) for j in range(1, n + 1)])
         if view.sim_frames is not None:
             rows.append(list(view.sim_frames[k]))
             labels.append(f"scene at c{k} poses")
@@ -712,6 +805,18 @@ class Session:
         if real_sem is not None:
             rows.append([views.colorize_semantic(s) for s in real_sem])
             labels.append("real semantics")
+        feat = view.semantic[k] if view.semantic is not None and view.semantic.ndim == 5 else None  # (N, S, r, r)
+        # A real-data checkpoint predicts SAM-like features, not classes; predicted and labelled maps of
+        # the same shape share one PCA projection so their colours compare.
+        if feat is not None and real_feat is not None and feat.shape[1:] == real_feat.shape[1:]:
+            both = views.colorize_features(np.concatenate([feat, real_feat]))
+            rows += [list(both[: len(feat)]), list(both[len(feat) :])]
+            labels += ["pred features (PCA)", "real features (PCA)"]
+        else:
+            for maps, name in ((feat, "pred features (PCA)"), (real_feat, "real features (PCA)")):
+                if maps is not None:
+                    rows.append(list(views.colorize_features(maps)))
+                    labels.append(name)
         self.cand_img.image = views.grid(rows, labels) if rows else views.blank_tile(text="nothing")
         lines = [f"**{self._label(view, k)}**" + (" · **chosen by the planner**" if k == view.chosen else "")]
         if have_future:
@@ -721,15 +826,19 @@ class Session:
                          + ("follows the recorded path" if err < 1.0 else "leaves the recorded path (recorded frames shown for reference)"))  # fmt: skip
         else:
             lines.append(f"the recorded path ends before t+{n}: no real future frames")
-        missing = [x for x, q in (("depth", tr.depth), ("semantics", tr.semantic)) if q is None]
+        missing = missing_labels(tr)
         if missing:
             lines.append(f"this dataset has no {' and no '.join(missing)} (upstream GNM data): the real {' / '.join(missing)} rows are left out")
         if view.depth is None:
             lines.append("predicted depth / semantics: n/a (" + ("CEM samples are not model proposals" if view.planner == "cem"
                                                                  else "this checkpoint has no reasoning head") + ")")  # fmt: skip
         self.cand_md.content = "\n\n".join(lines)
-        present = None if sem is None else np.concatenate([sem.ravel(), *(s.ravel() for s in (real_sem or []))])
-        self.legend.content = views.semantic_legend_html(present)
+        if sem is None and real_sem is None and (feat is not None or real_feat is not None):
+            self.legend.content = ('<div style="font-size:11px">semantic features (SAM-like, no classes): '
+                                   "colours are their first three principal components</div>")  # fmt: skip
+        else:
+            present = None if sem is None else np.concatenate([sem.ravel(), *(s.ravel() for s in (real_sem or []))])
+            self.legend.content = views.semantic_legend_html(present)
         pts = np.concatenate([o.pose[None, :2], view.world_xy[k]], 0)
         self.client.scene.add_spline_catmull_rom("/plan/inspected", np.concatenate([pts, np.full((len(pts), 1), PATH_Z + 0.02)], 1),
                                                  color=(255, 255, 255), thickness=0.025)  # fmt: skip
@@ -737,15 +846,22 @@ class Session:
     # ================================================================== 3D helpers
     def _draw_world(self, o: Observation) -> None:
         scene = self.client.scene
-        key = (o.traj.dataset, scene_ref(o.traj)) if o.world is not None else ("gnm", self.root_dd.value)
+        # Benchmark trajectories share their scene's mesh; real robot data gets a ground plane per
+        # trajectory (each one is in its own odometry frame, so the plane is fitted to its path).
+        if o.world is not None:
+            key = ("scene", o.traj.dataset, scene_ref(o.traj))
+        else:
+            key = ("plane", self.root_dd.value, o.traj.dataset, o.traj.name)
         if key != self._scene_key:
             scene.remove_by_name("/world")
             if o.world is not None:
                 scene.add_mesh_trimesh("/world/mesh", o.world.mesh)
             else:
-                lo, hi = o.traj.position.min(0) - 5, o.traj.position.max(0) + 5
-                c, size = (lo + hi) / 2, float(max(hi - lo))
-                scene.add_grid("/world/grid", width=size, height=size, position=(c[0], c[1], 0.0), cell_size=1.0)
+                verts, faces, centre, size = ground_plane(o.traj.position)
+                scene.add_mesh_simple("/world/ground", verts, faces, color=GROUND_RGB, side="double", flat_shading=True,
+                                      cast_shadow=False, receive_shadow=False)  # fmt: skip
+                scene.add_grid("/world/grid", width=size, height=size, position=(centre[0], centre[1], 0.002), cell_size=1.0,
+                               section_size=10.0, cell_color=(170, 166, 156), section_color=(120, 116, 108), shadow_opacity=0.0)  # fmt: skip
             self._scene_key = key
             self._camera_set = False
         # Recorded path of the trajectory: past (grey) and future (green).
@@ -794,9 +910,18 @@ class Session:
         cam.position = (x - 4.0 * np.cos(yaw), y - 4.0 * np.sin(yaw), 12.0)  # high: walls and shelves do not block
         self._camera_set = True
 
+    def _camera_height(self, o: Observation) -> float:
+        """Metres above the floor of the robot camera: the scene's, else the checkpoint's training value."""
+        if o.world is not None:
+            return float(o.world.scene.camera_height)
+        try:
+            return float(self.res.predictor().cfg.frames.camera_height)
+        except ModelUnavailable:
+            return 0.5
+
     def _frustum(self, name: str, o: Observation, pose: np.ndarray, image: np.ndarray, color, scale: float = 0.35) -> None:
         k = intrinsics_of(o.traj)
-        h = o.world.scene.camera_height if o.world is not None else 0.5
+        h = self._camera_height(o)
         self.client.scene.add_camera_frustum(name, fov=np.deg2rad(k.vfov_deg), aspect=k.width / k.height, scale=scale,
                                              image=np.ascontiguousarray(image), color=color, wxyz=views.camera_wxyz(pose[2]),
                                              position=(pose[0], pose[1], h))  # fmt: skip
@@ -837,6 +962,9 @@ class Session:
             return None
         if self.res.model_error is not None:
             self.say(f"cannot drive: {self.res.model_error}", "error")
+            return None
+        if not self.res.capabilities().world_model:
+            self.say("cannot drive: teleop imagines every frame and this checkpoint has no world model (world_model.enabled = false)", "warn")
             return None
         return self.worker.submit("teleop", lambda ticket: self._teleop_job(ticket, action, time.perf_counter()))
 
@@ -905,6 +1033,12 @@ class Session:
         if mode != "replay" and self.res.model_error is not None:
             self.say(f"cannot roll out: {self.res.model_error}", "error")
             return None
+        with self.lock:
+            if self.obs is not None and self.ro_mode.value not in self.rollout_modes(self.obs):
+                why = ("it renders each new view from the 3D scene and this trajectory has none (real robot data)" if mode == "closed_loop"
+                       else "this checkpoint cannot serve it (see the notice at the top)")  # fmt: skip
+                self.say(f"no {self.ro_mode.value} rollout here: {why}", "warn")
+                return None
         self.playing = command == "play"
         return self.worker.submit("rollout", lambda ticket: self._rollout_job(ticket))
 
@@ -1025,6 +1159,46 @@ class Session:
         self.closed = True
         self.playing = False
         self.worker.close()
+
+
+def missing_labels(tr: Trajectory) -> list[str]:
+    """Which ground-truth label kinds a trajectory lacks: "depth", "semantics" (class ids or
+    navwm-label feature maps both count as semantics)."""
+    out = []
+    if tr.depth is None:
+        out.append("depth")
+    if tr.semantic is None and tr.semantic_features is None:
+        out.append("semantics")
+    return out
+
+
+def planner_options(pl, caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
+    """(policies, scorers, default scorer) the checkpoint supports (`caps`: app.resources.Capabilities,
+    None without a checkpoint: everything is listed and planning says why it cannot run)."""
+    policies, scorers = tuple(pl.POLICIES), tuple(pl.SCORERS)
+    if caps is not None:
+        if not caps.world_model:  # nothing can be imagined: the proposals ranked by their own probabilities
+            policies = tuple(p for p in policies if p != "cem")
+            scorers = ("intent",)
+        if not caps.proposals:  # no candidates to rank: only CEM's sampled action sequences
+            policies = tuple(p for p in policies if p == "cem")
+            scorers = tuple(sc for sc in scorers if sc in ("latent", "ssim", "psnr"))
+        if not policies or not scorers:
+            return ("unavailable",), ("unavailable",), "unavailable"
+    return policies, scorers, pl.DEFAULT_SCORER if pl.DEFAULT_SCORER in scorers else scorers[0]
+
+
+def ground_plane(position: np.ndarray, margin: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """A square ground quad at z = 0 under a recorded path (T, 2) metres, `margin` metres (at least
+    20 % of the path's extent) beyond it -> vertices (4, 3) float32, faces (2, 3), centre (2,), side."""
+    pos = np.asarray(position, np.float64)
+    lo, hi = pos.min(0), pos.max(0)
+    extent = float(max(hi - lo))
+    size = extent + 2.0 * max(margin, 0.2 * extent)
+    c = (lo + hi) / 2.0
+    h = size / 2.0
+    verts = np.array([[c[0] - h, c[1] - h, 0.0], [c[0] + h, c[1] - h, 0.0], [c[0] + h, c[1] + h, 0.0], [c[0] - h, c[1] + h, 0.0]], np.float32)
+    return verts, np.array([[0, 1, 2], [0, 2, 3]], np.uint32), c, size
 
 
 def local_pose(world_pose: np.ndarray, origin: np.ndarray, spacing: float) -> np.ndarray:

@@ -4,8 +4,10 @@
 subprotocol), so `on_client_connect` builds a real `Session`; it reads and counts the messages the
 server sends and discards them. Tests then drive that session's GUI handles from Python.
 
-`make_tiny_checkpoint` / `make_tiny_benchmark` build an untrained tiny NavWM and a one-scene
-benchmark in seconds, for tests and benches that must not depend on a trained checkpoint.
+`make_tiny_checkpoint` / `make_tiny_benchmark` build an untrained tiny NavWM (or a baseline of it:
+another proposal head, no world model, no reasoning) and a one-scene benchmark in seconds, for tests
+and benches that must not depend on a trained checkpoint; `make_upstream_folder` writes benchmark
+frames and poses as real robot data looks after upstream GNM processing (no scene, depth, semantics).
 """
 
 from __future__ import annotations
@@ -104,16 +106,56 @@ def make_tiny_benchmark(out: str | Path, spec: dict | None = None) -> Path:
     return out
 
 
-def make_tiny_checkpoint(out: str | Path, seed: int = 0) -> Path:
-    """An untrained tiny NavWM with a spread-out anchor codebook, saved with save_pretrained."""
+def make_tiny_checkpoint(out: str | Path, seed: int = 0, head: str | None = None, world_model: bool = True,
+                         reasoning: bool = True, trajectory: bool = True, semantic_features: int = 0) -> Path:  # fmt: skip
+    """An untrained tiny NavWM saved with save_pretrained; the anchor head gets a spread-out codebook.
+
+    `head` ("anchor", "gmm", "diffusion", "regression"), `world_model`, `reasoning` and `trajectory`
+    build the baselines as `navwm-train --head / --baseline / --no-*` do (e.g. ViNT-like:
+    head="regression", world_model=False, reasoning=False). `semantic_features` > 0 makes the
+    reasoning head predict that many feature channels (`semantic_mode="features"`, the real-data
+    SAM targets) instead of class logits.
+    """
+    import dataclasses
+
     import torch
 
     from navwm.model.config import preset
     from navwm.model.navwm import NavWM
 
+    cfg = preset("tiny")
+    tc = cfg.trajectory
+    if head is not None:
+        tc = dataclasses.replace(tc, head=head, num_anchors=1 if head == "regression" else tc.num_anchors)
+    cfg = dataclasses.replace(
+        cfg, trajectory=dataclasses.replace(tc, enabled=trajectory),
+        world_model=dataclasses.replace(cfg.world_model, enabled=world_model),
+        reasoning=dataclasses.replace(cfg.reasoning, enabled=reasoning, **(
+            dict(semantic_mode="features", semantic_channels=semantic_features) if semantic_features else {})),
+    )  # fmt: skip
     torch.manual_seed(seed)
-    model = NavWM(preset("tiny"))
-    k = model.trajectory.anchors.shape[0]
-    ang = np.linspace(-0.8, 0.8, k)
-    model.set_anchors(np.stack([4.0 * np.cos(ang), 4.0 * np.sin(ang)], 1))  # (K, 2) fan ahead, spacing units
+    model = NavWM(cfg)
+    if model.trajectory is not None and model.trajectory.anchors is not None:
+        k = model.trajectory.anchors.shape[0]
+        ang = np.linspace(-0.8, 0.8, k)
+        model.set_anchors(np.stack([4.0 * np.cos(ang), 4.0 * np.sin(ang)], 1))  # (K, 2) fan ahead, spacing units
     return model.save_pretrained(out)
+
+
+def make_upstream_folder(out: str | Path, bench: str | Path, dataset: str = "recon", limit: int | None = None,
+                         offset: tuple[float, float] = (0.0, 0.0)) -> Path:  # fmt: skip
+    """Write the test trajectories of a benchmark root as upstream GNM processing leaves real robot
+    data: `<out>/<dataset>/<traj>/{i}.jpg + traj_data.pkl`, through the GNM writer, with no meta.json,
+    depth, semantics, data_config.yaml or split files. Poses are shifted by `offset` metres (a robot's
+    odometry frame has nothing to do with the scene's). Returns `out`."""
+    from navwm.data.gnm import GNMRoot, read_frame, write_trajectory
+
+    src = GNMRoot(bench)
+    names = [(ds, n) for ds in src.datasets for n in src.traj_names(ds, "test")][:limit]
+    if not names:
+        raise ValueError(f"make_upstream_folder: {bench} has no test trajectories")
+    for ds, n in names:
+        tr = src.load_trajectory(ds, n)
+        rgb = np.stack([read_frame(f) for f in tr.frames])
+        write_trajectory(out, dataset, f"{ds}_{n}", rgb, tr.position + np.asarray(offset, np.float64), tr.yaw)
+    return Path(out)

@@ -1,6 +1,7 @@
 """Pure helpers that turn model outputs and data into what the page shows (no viser, no model).
 
-Colour maps for depth and semantics (`navwm.constants.SEMANTIC_PALETTE`), image grids with labels,
+Colour maps for depth and semantics (`navwm.constants.SEMANTIC_PALETTE`; semantic feature maps of
+real-data checkpoints by a joint PCA to RGB), image grids with labels,
 intent-probability colours, the planner score chart (plotly), camera orientations for frustums, and
 the rollout export (GIF / MP4 through OpenCV, JSON of poses, candidates and scores).
 
@@ -80,6 +81,32 @@ def colorize_semantic(classes: np.ndarray) -> np.ndarray:
     if c.ndim != 2:
         raise ValueError(f"colorize_semantic: expected (h, w) class ids, got shape {c.shape}")
     return _PALETTE[np.clip(c, 0, 255).astype(np.uint8)]
+
+
+def colorize_features(maps: np.ndarray) -> np.ndarray:
+    """(F, S, h, w) semantic feature maps (SAM-like, `semantic_mode="features"`) -> (F, h, w, 3) uint8.
+
+    The first three principal components over every pixel of all F maps become R, G, B, so equal
+    colours mean similar features across the whole panel (predicted and real maps passed together
+    share one projection). Each component's sign is fixed (its largest loading positive) and it is
+    stretched between its 2nd and 98th percentile. Fewer than 3 channels leave the rest black.
+    """
+    a = np.asarray(maps, np.float64)
+    if a.ndim != 4:
+        raise ValueError(f"colorize_features: expected (F, S, h, w) feature maps, got shape {a.shape}")
+    f, c, h, w = a.shape
+    x = a.transpose(0, 2, 3, 1).reshape(-1, c)  # (F*h*w, S)
+    x = np.where(np.isfinite(x), x, 0.0)
+    x = x - x.mean(0)
+    _, _, vt = np.linalg.svd(x, full_matrices=False)  # rows of vt: principal directions (S,)
+    comps = vt[: min(3, len(vt))]
+    comps = comps * np.sign(comps[np.arange(len(comps)), np.abs(comps).argmax(1)])[:, None]
+    y = x @ comps.T  # (F*h*w, <=3)
+    out = np.zeros((len(x), 3))
+    for i in range(y.shape[1]):
+        lo, hi = np.percentile(y[:, i], [2, 98])
+        out[:, i] = np.clip((y[:, i] - lo) / max(hi - lo, 1e-12), 0, 1)
+    return (out * 255.0 + 0.5).astype(np.uint8).reshape(f, h, w, 3)
 
 
 def semantic_legend_html(present: np.ndarray | None = None) -> str:

@@ -4,20 +4,22 @@ numbers asserted. Tiny untrained checkpoint + one-scene benchmark, so this runs 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from app import views
-from app.main import AppConfig, ExplorerApp, parse_args
-from app.testing import HeadlessClient, free_port, make_tiny_benchmark, make_tiny_checkpoint
+from app.main import AppConfig, ExplorerApp, check_data_roots, ensure_benchmark, main, parse_args
+from app.resources import UPSTREAM_SPACINGS, resolve_data_folder
+from app.testing import HeadlessClient, free_port, make_tiny_benchmark, make_tiny_checkpoint, make_upstream_folder
 from app.worker import LatestWorker
+from navwm.data.gnm import GNMRoot, read_frame, write_splits, write_trajectory
 from navwm.render.camera import camera_axes
 
 WAIT = 60.0
@@ -85,6 +87,17 @@ def test_colour_maps_and_video():
     assert len(views.encode_video(frames, "mp4")) > 100
     with pytest.raises(ValueError, match="no frames"):
         views.encode_video([], "gif")
+
+
+def test_feature_maps_to_colours():
+    f = np.zeros((2, 5, 4, 4))
+    f[:, :, :, 2:] = np.arange(5.0)[None, :, None, None]  # right half: one feature vector, left half: zero
+    rgb = views.colorize_features(f)
+    assert rgb.shape == (2, 4, 4, 3) and rgb.dtype == np.uint8
+    left, right = rgb[:, :, :2].reshape(-1, 3), rgb[:, :, 2:].reshape(-1, 3)
+    assert (left == left[0]).all() and (right == right[0]).all() and not (left[0] == right[0]).all()
+    with pytest.raises(ValueError, match="feature maps"):
+        views.colorize_features(np.zeros((4, 4, 3)))
 
 
 def test_worker_newer_request_supersedes_older():
@@ -282,29 +295,213 @@ def test_missing_and_mismatched_checkpoint_keep_the_app_running(assets, tmp_path
             app.stop()
 
 
-def test_upstream_gnm_folder_without_depth_semantics_or_scene(tab, assets, tmp_path):
-    src = assets["bench"] / "navwm_warehouse"
-    name = sorted(p.name for p in src.iterdir() if (p / "traj_data.pkl").is_file())[0]
-    dst = tmp_path / "upstream" / "recon" / name
-    dst.mkdir(parents=True)
-    for f in src.joinpath(name).iterdir():
-        if f.is_file() and f.name != "meta.json":  # JPEGs + traj_data.pkl only, as upstream processing writes
-            shutil.copy(f, dst / f.name)
-    (tmp_path / "upstream" / "data_config.yaml").write_text("recon:\n  metric_waypoint_spacing: 0.25\n")
-    s = tab
-    s.root_text.value = str(tmp_path / "nowhere")
-    press(s.root_btn)
-    assert "does not exist" in s.messages[-1]
-    s.root_text.value = str(tmp_path / "upstream")
-    press(s.root_btn)
-    settle(s)
-    assert s.obs.world is None and s.obs.traj.depth is None and s.obs.spacing == 0.25
-    assert "/world/grid" in nodes(s) and "/world/mesh" not in nodes(s)
-    assert "no depth and no semantics" in s.cand_md.content
-    s.goal_dd.value = "floor click"
-    s._guard(lambda: s.on_scene_click(np.zeros(3), np.array([0.0, 0.0, -1.0])))
-    assert "benchmark scene" in s.messages[-1]
-    s.ro_mode.value = "closed loop (simulator)"
-    press(s.ro_step_btn)
-    settle(s)
-    assert "benchmark scene" in s.messages[-1] or "goal" in s.messages[-1]
+# ---------------------------------------------------------------------------------------------- real robot data
+# Upstream GNM processing (RECON, SCAND, ...) leaves frames + traj_data.pkl only: no meta.json (so no
+# scene), no depth / semantic labels, often no data_config.yaml or split files in the root.
+
+
+def failures(session) -> list[str]:
+    """Messages of jobs that raised (the worker turns an exception into "<lane> failed: ...")."""
+    return [m for m in session.messages if " failed: " in m]
+
+
+@contextlib.contextmanager
+def open_app(ckpt, data, extra=()):
+    """A fresh server on a free port with one connected headless tab -> (app, session)."""
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=data, extra_data=tuple(extra)))
+    client = HeadlessClient(app.url)
+    try:
+        (s,) = app.wait_for_sessions(1)
+        settle(s)
+        yield app, s
+    finally:
+        client.close()
+        app.stop()
+
+
+@pytest.fixture(scope="module")
+def real(assets):
+    """An upstream-style root written by the GNM writer, and a mixed root (one benchmark dataset with
+    one real-robot trajectory added beside its scene trajectories)."""
+    d = assets["dir"]
+    up = make_upstream_folder(d / "upstream", assets["bench"], "scand", offset=(120.0, -40.0))
+    mixed = d / "mixed"
+    shutil.copytree(assets["bench"], mixed)
+    gnm = GNMRoot(mixed)
+    ds = gnm.datasets[0]
+    src = gnm.load_trajectory(ds, gnm.traj_names(ds, "test")[0])
+    write_trajectory(mixed, ds, "robot_0", np.stack([read_frame(f) for f in src.frames]), src.position, src.yaw)
+    write_splits(mixed, ds, gnm.traj_names(ds, "train"), gnm.traj_names(ds, "test") + ["robot_0"])
+    return {"up": up, "mixed": mixed, "mixed_ds": ds}
+
+
+def test_cli_accepts_real_robot_roots_and_never_writes_into_them(real, assets, tmp_path):
+    up = real["up"]
+    before = sorted(p.relative_to(up) for p in up.rglob("*"))
+    cfg = parse_args(["--data", str(up), "--extra-data", str(up / "scand"), "--extra-data", str(assets["bench"])])
+    ensure_benchmark(cfg)  # real robot data without data_config.yaml: used as it is, no benchmark generated into it
+    check_data_roots(cfg)
+    assert sorted(p.relative_to(up) for p in up.rglob("*")) == before
+    root, datasets = resolve_data_folder(up / "scand")  # a dataset folder opens as that dataset of its parent
+    assert root.root == up and datasets == ["scand"]
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("not GNM data")
+    with pytest.raises(FileNotFoundError, match="not a GNM folder"):
+        ensure_benchmark(parse_args(["--data", str(junk)]))
+    with pytest.raises(ValueError, match=r"--extra-data .*nope"):
+        check_data_roots(parse_args(["--data", str(up), "--extra-data", str(tmp_path / "nope")]))
+    assert main(["--data", str(up), "--extra-data", str(junk), "--no-generate"]) == 2  # refused before serving
+
+
+def test_real_robot_folder_from_extra_data(assets, real):
+    up = real["up"]
+    with open_app(assets["ckpt"], assets["bench"], extra=(up,)) as (app, s):
+        assert str(up) in s.root_dd.options  # --extra-data
+        s.root_dd.value = str(up)
+        settle(s)
+        tr = s.obs.traj
+        assert s.obs.world is None and tr.meta is None and tr.depth is None and tr.semantic is None
+        assert s.obs.spacing == UPSTREAM_SPACINGS["scand"]  # no data_config.yaml: the published spacing
+        # Ground plane + grid instead of the scene mesh, under the whole recorded path.
+        n = nodes(s)
+        assert {"/world/ground", "/world/grid", "/obs/robot"} <= n and "/world/mesh" not in n
+        ground = np.asarray(s.client.scene._handle_from_node_name["/world/ground"].vertices)
+        assert np.allclose(ground[:, 2], 0.0)
+        assert (ground[:, :2].min(0) < tr.position.min(0)).all() and (ground[:, :2].max(0) > tr.position.max(0)).all()
+        # A frame selection: the robot and the path follow the slider.
+        t = len(tr) // 2
+        s.t_slider.value = t
+        settle(s)
+        assert s.obs.t == t and np.allclose(s.obs.pose, [*tr.position[t], tr.yaw[t]])
+        assert {"/obs/past", "/obs/future"} <= nodes(s)
+        # The notice says what is off and why; those controls are not offered.
+        md = s.data_notice.content
+        assert s.data_notice.visible and "no 3D scene" in md
+        assert "closed-loop rollout" in md and "floor-click goals" in md and "ground-truth depth and semantics" in md
+        assert "closed loop (simulator)" not in s.ro_mode.options and "floor click" not in s.goal_dd.options
+        # The plan: K candidates with their imagined frames and predicted depth / semantics.
+        v = s.plan
+        k, nh = v.candidates.shape[:2]
+        assert v.obs.traj.name == tr.name and v.obs.t == t and v.chosen is not None
+        assert v.frames.shape == (k, nh, 32, 32, 3) and v.depth is not None and v.sim_frames is None
+        assert all(f"/plan/imagined/c{i}_{j}" in nodes(s) for i in range(k) for j in range(nh))
+        # Candidate panel: imagined, recorded, predicted depth, predicted semantics (no real labels, no scene).
+        assert s.cand_img.image.shape[0] == 4 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        assert "no depth and no semantics" in s.cand_md.content
+        # A stale closed-loop request (e.g. a page that still shows the old option) is refused, not crashed.
+        s.ro_mode.value = "closed loop (simulator)"
+        press(s.ro_step_btn)
+        settle(s)
+        assert s.rollout is None and "no closed loop (simulator) rollout here" in s.messages[-1]
+        s.goal_dd.value = "floor click"
+        s._guard(lambda: s.on_scene_click(np.array([*tr.position[t], 1.0]), np.array([0.0, 0.0, -1.0])))
+        assert "benchmark scene" in s.messages[-1]
+        s.goal_dd.value = "later frame"
+        settle(s)
+        # Imagined-only rollout, replay and teleop still work.
+        s.ro_mode.value = "imagined (paper)"
+        press(s.ro_step_btn)
+        settle(s)
+        assert s.rollout.config.mode == "imagined" and s.rollout_log[-1]["chosen"] is not None
+        s.ro_mode.value = "dataset replay"
+        for _ in range(2):
+            press(s.ro_step_btn)
+            settle(s)
+        assert s.rollout_log[-1]["step"] == 2 and s.rollout_log[-1]["ate"] == pytest.approx(0.0, abs=1e-9)
+        s.request_teleop("forward")
+        settle(s)
+        assert s.teleop_steps == 1 and "/teleop/robot" in nodes(s)
+        assert not failures(s)
+
+
+def test_mixed_root_switches_per_trajectory(assets, real):
+    with open_app(assets["ckpt"], real["mixed"]) as (app, s):
+        assert s.dataset_dd.value == real["mixed_ds"] and "robot_0" in s.traj_dd.options
+        scene_traj = next(n for n in s.traj_dd.options if n != "robot_0")
+        for name, has_scene in ((scene_traj, True), ("robot_0", False), (scene_traj, True)):
+            s.traj_dd.value = name
+            settle(s)
+            n = nodes(s)
+            assert (s.obs.world is not None) == has_scene
+            assert ("/world/mesh" in n) == has_scene and ("/world/ground" in n) == (not has_scene)
+            assert ("closed loop (simulator)" in s.ro_mode.options) == has_scene
+            assert ("floor click" in s.goal_dd.options) == has_scene
+            assert s.data_notice.visible == (not has_scene)
+            assert (s.plan.sim_frames is not None) == has_scene and s.plan.frames is not None
+        assert not failures(s)
+
+
+# ---------------------------------------------------------------------------------------------- baseline checkpoints
+# navwm-train --baseline vint|nomad / --head gmm / --no-world-model / --no-trajectory: same checkpoint
+# format, fewer parts. The app loads them, switches off what they lack and says why.
+
+
+def test_feature_semantics_checkpoint_on_labelled_real_data(assets, tmp_path):
+    """A checkpoint trained on pseudo-labelled robot data predicts SAM-like feature maps; a folder that
+    navwm-label has labelled (depth/{i}.png, semantic_features/{i}.npy) shows its real rows too."""
+    ckpt = make_tiny_checkpoint(assets["dir"] / "ckpt_features", semantic_features=6)
+    src = GNMRoot(assets["bench"])
+    ds = src.datasets[0]
+    tr0 = src.load_trajectory(ds, src.traj_names(ds, "test")[0])
+    rgb = np.stack([read_frame(f) for f in tr0.frames])
+    depth = np.stack([src.read_depth(f) for f in tr0.depth])
+    root = tmp_path / "labelled"
+    d = write_trajectory(root, "sacson", "run_0", rgb, tr0.position, tr0.yaw, depth=depth)  # no meta, no class labels
+    (d / "semantic_features").mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(len(rgb)):  # what navwm-label writes: float16 (C, r, r) at the reasoning head's resolution
+        np.save(d / "semantic_features" / f"{i}.npy", rng.standard_normal((6, 8, 8)).astype(np.float16))
+    with open_app(ckpt, root) as (app, s):
+        v = s.plan
+        assert s.obs.world is None and s.obs.spacing == UPSTREAM_SPACINGS["sacson"]
+        assert v.semantic.shape == (*v.candidates.shape[:2], 6, 8, 8)  # (K, N, S, r, r)
+        # imagined, recorded, predicted depth, real depth, predicted features, real features
+        assert s.cand_img.image.shape[0] == 6 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        assert "principal components" in s.legend.content
+        assert s.data_notice.visible and "ground-truth" not in s.data_notice.content  # labelled: only the scene is missing
+        assert not s.model_notice.visible and not failures(s)
+
+
+@pytest.mark.parametrize("kind", ["vint", "gmm", "no_trajectory"])
+def test_baseline_checkpoint_loads_with_missing_features_off(assets, real, kind):
+    spec = {"vint": dict(head="regression", world_model=False, reasoning=False), "gmm": dict(head="gmm"),
+            "no_trajectory": dict(trajectory=False)}[kind]  # fmt: skip
+    ckpt = make_tiny_checkpoint(assets["dir"] / f"ckpt_{kind}", **spec)
+    with open_app(ckpt, assets["bench"], extra=(real["up"],)) as (app, s):
+        caps = s.res.capabilities()
+        assert not caps.anchors and s.model_notice.visible and "baseline" in s.model_notice.content
+        assert s.plan_count >= 1 and not failures(s)  # the plan on connect was computed and drawn
+        assert "/plan/anchors" not in nodes(s)  # no codebook to draw
+        v = s.plan
+        if kind == "vint":  # no world model: the planner falls back to the head's own proposals
+            assert "no world model" in s.model_notice.content and "no anchor codebook" in s.model_notice.content
+            assert "cem" not in s.policy_dd.options and s.scorer_dd.options == ("intent",) and s.scorer_dd.disabled
+            assert s.steps_slider.disabled and all(b.disabled for b in s.tele_btns.values())
+            p = s.res.predictor()
+            pred = p.predict(v.obs.context, v.obs.obs, v.goal.image, spacing=v.obs.spacing, imagine=False)
+            assert v.planner == "foresight" and v.scorer == "intent" and v.chosen == 0 and v.frames is None
+            np.testing.assert_allclose(v.candidates, pred.waypoints, atol=1e-6)  # (1, N, 3): the regressed path
+            assert v.candidates.shape[0] == 1 and "/plan/cand_0" in nodes(s) and "nothing imagined" in s.latency_md.content
+            s.request_teleop("forward")
+            assert s.teleop is None and "no world model" in s.messages[-1]
+            assert s.ro_mode.options == ("closed loop (simulator)", "dataset replay")  # no imagined rollout
+            press(s.ro_step_btn)  # closed loop on the benchmark scene, deciding by the proposals
+            settle(s)
+            assert s.rollout.config.mode == "closed_loop" and s.rollout_log[-1]["chosen"] == 0
+            s.root_dd.value = str(real["up"])  # real robot data + no world model: only replay is left
+            settle(s)
+            assert s.ro_mode.options == ("dataset replay",) and s.plan.obs.world is None and s.plan.frames is None
+        elif kind == "gmm":  # a full NavWM with the mixture head: everything but the anchors
+            assert "no world model" not in s.model_notice.content and "gmm head" in s.model_notice.content
+            assert v.frames is not None and v.frames.shape[:2] == v.candidates.shape[:2] and v.depth is not None
+            s.request_teleop("forward")
+            settle(s)
+            assert s.teleop_steps == 1
+        else:  # no trajectory head: only the CEM planner, which samples its own action sequences
+            assert s.policy_dd.options == ("cem",) and "no trajectory head" in s.model_notice.content
+            assert v.planner == "cem" and v.chosen is not None and v.frames.shape[1] == 1
+            s.goal_dd.value = "no goal"
+            settle(s)
+            assert s.plan is v and "no trajectory head" in s.messages[-1]  # nothing to plan without a goal, said so
+        assert not failures(s)

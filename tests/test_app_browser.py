@@ -2,7 +2,8 @@
 
 The page connects, the 3D canvas draws the scene, a click on the GUI's Plan button reaches the
 server and the foresight images change, a hotkey steers the teleop, and two pages keep separate
-state. These tests need the Debian `chromium` package (scripts/setup --test installs it): without
+state. Real robot data without a scene (issue 7) draws a ground plane and shows why the
+simulator-only features are off. These tests need the Debian `chromium` package (scripts/setup --test installs it): without
 it they FAIL with that message, they never skip.
 """
 
@@ -16,7 +17,8 @@ import numpy as np
 import pytest
 
 from app.main import AppConfig, ExplorerApp
-from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint
+from app.session import GROUND_RGB
+from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint, make_upstream_folder
 
 pytestmark = pytest.mark.browser
 
@@ -145,3 +147,35 @@ def test_two_pages_keep_separate_state(browser, server):
     finally:
         p1.close()
         p2.close()
+
+
+@pytest.fixture(scope="module")
+def real_server(tmp_path_factory):
+    """Only real robot data: an upstream-style folder (frames + traj_data.pkl, no scene, no labels)."""
+    d = tmp_path_factory.mktemp("app_browser_real")
+    up = make_upstream_folder(d / "up", make_tiny_benchmark(d / "bench"), "recon", limit=1, offset=(30.0, 10.0))
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=up))
+    yield app
+    app.stop()
+
+
+def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server):
+    page, s = open_page(browser, real_server, 1)
+    try:
+        n = s.client.scene._handle_from_node_name
+        assert s.obs.world is None and "/world/ground" in n and "/world/mesh" not in n
+        # The notice is on the page, not only in the session.
+        page.get_by_text("Real robot data: no 3D scene").first.wait_for(timeout=30_000)
+        assert page.get_by_text("closed-loop rollout").first.is_visible()
+        # The canvas is not blank: most of the view is the (warm grey) ground plane, with the path,
+        # robot and candidates on it. An empty viser canvas is neutral white / grey (R == B).
+        warm = GROUND_RGB[0] - GROUND_RGB[2]
+
+        def drawn() -> bool:
+            region = canvas_pixels(page)[150:650, 50:650].reshape(-1, 3).astype(int)
+            ground = ((region[:, 0] - region[:, 2]) > warm // 3) & ((255 - region).max(1) > 30)
+            return ground.mean() > 0.3 and region.std() > 10
+
+        wait_until(drawn, 30, "the 3D canvas to show the ground plane")
+    finally:
+        page.close()
