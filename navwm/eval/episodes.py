@@ -155,7 +155,8 @@ def save_episodes(path: str | os.PathLike, episodes: list[Episode], spec: Episod
 
 
 def load_episodes(path: str | os.PathLike = DEFAULT_EPISODES, groups: tuple[str, ...] = GROUPS, limit: int | None = None) -> list[Episode]:
-    """Episodes of a file (of `groups`; the first `limit` of each group when given)."""
+    """Episodes of a file (of `groups`; when `limit` is given, an evenly spaced `limit` of each group,
+    so a small evaluation still covers every dataset of the group, not just the first)."""
     path = Path(path)
     try:
         obj = json.loads(path.read_text())
@@ -167,7 +168,9 @@ def load_episodes(path: str | os.PathLike = DEFAULT_EPISODES, groups: tuple[str,
     out = []
     for g in groups:
         mine = [e for e in eps if e.group == g]
-        out += mine[:limit] if limit is not None else mine
+        if limit is not None and len(mine) > limit:
+            mine = [mine[i] for i in np.unique(np.linspace(0, len(mine) - 1, max(limit, 0)).round().astype(int))] if limit > 0 else []
+        out += mine
     return out
 
 
