@@ -186,9 +186,13 @@ def run_suite(args) -> Path:
                 r = fn()
                 row[label] = r.cost.as_dict()
             cost[name] = row
-    _write_json(out / "planning_cost.json", {"episode": data[0].id if data else None, "threads": torch.get_num_threads(),
-                                             "cem": {"samples": ccfg.samples, "iterations": ccfg.iterations, "elites": ccfg.elites},
-                                             "costs": cost})  # fmt: skip
+    # Merged with an earlier process's file, so parallel / successive runs can fill one folder.
+    cost_file = out / "planning_cost.json"
+    old = json.loads(cost_file.read_text()) if cost_file.is_file() else None
+    if old is None or cost:
+        _write_json(cost_file, {"episode": data[0].id if data else old and old.get("episode"), "threads": torch.get_num_threads(),
+                                "cem": {"samples": ccfg.samples, "iterations": ccfg.iterations, "elites": ccfg.elites},
+                                "costs": (old or {}).get("costs", {}) | cost})  # fmt: skip
     print(f"navwm-eval: suite ran in {time.perf_counter() - t_all:.1f} s", flush=True)
     return out
 
