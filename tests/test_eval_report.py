@@ -16,6 +16,7 @@ from navwm.data.spec import parse_spec
 from navwm.eval import episodes as E
 from navwm.eval import report
 from navwm.eval.offline import load_predictions, score_offline
+from navwm.eval.planner import DEFAULT_SCORER
 from navwm.model.config import preset
 from navwm.model.navwm import NavWM
 
@@ -87,11 +88,11 @@ def test_whole_suite_writes_the_report(bench):
     assert "n/a" in md  # LPIPS / DreamSim without weights
     assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # no rollout imagines with a lent world model
     # ... but offline, the lent world model scores no_wm's candidates (Table 4 under one scorer).
-    assert "| no_wm + WM planner (ssim, world model of navwm) |" in md
+    assert f"| no_wm + WM planner ({DEFAULT_SCORER}, world model of navwm) |" in md
     m_no, a_no = load_predictions(out / "predictions" / "no_wm.npz")
     assert m_no["planned"] and not m_no["has_world_model"] and m_no["planner_world_model"] == "navwm"
-    assert a_no["scores_ssim"].shape == (3, 4) and np.isfinite(a_no["scores_ssim"]).all()
-    assert len(set(a_no["scores_ssim"][0].round(6))) > 1  # the candidates were imagined apart, not scored alike
+    assert a_no[f"scores_{DEFAULT_SCORER}"].shape == (3, 4) and np.isfinite(a_no[f"scores_{DEFAULT_SCORER}"]).all()
+    assert len(set(a_no[f"scores_{DEFAULT_SCORER}"][0].round(6))) > 1  # the candidates were imagined apart, not scored alike
     m_un, _ = load_predictions(out / "predictions" / "navwm__unseen.npz")
     assert m_un["group"] == "unseen" and m_un["datasets"] == ["navwm_forest"]
     for p in ("foresight.png", "trajectories.png", "k_sweep.png"):

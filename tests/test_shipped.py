@@ -1,5 +1,6 @@
 """The committed checkpoint loads strictly and predicts (what the app and evaluation rely on)."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -20,3 +21,39 @@ def test_shipped_checkpoint_loads_and_plans():
     assert pred.waypoints.shape == (k, n, 3) and pred.frames.shape == (k, n, s, s, 3)
     assert np.isclose(pred.probs.sum(), 1.0, atol=1e-5) and np.isfinite(pred.waypoints).all()
     assert pred.depth.shape[:2] == (k, n) and (pred.depth > 0).all()
+
+
+# Every shipped folder: what it must contain, and what its config says it is.
+EXPECTED = {
+    "navwm": {"head": "anchor", "reasoning": True, "world_model": True},
+    "navwm_step400": {"head": "anchor", "reasoning": True, "world_model": True},
+    "navwm_no_reasoning_step400": {"head": "anchor", "reasoning": False, "world_model": True},
+    "vint": {"head": "regression", "reasoning": False, "world_model": False},
+    "nomad": {"head": "diffusion", "reasoning": False, "world_model": False},
+    "gmm_head": {"head": "gmm", "reasoning": True, "world_model": False},
+    "diffusion_head": {"head": "diffusion", "reasoning": True, "world_model": False},
+}
+
+
+def test_every_shipped_checkpoint_is_what_its_name_says_and_small():
+    root = SHIPPED.parent
+    names = sorted(p.name for p in root.iterdir() if p.is_dir())
+    assert "navwm" in names
+    for name in names:
+        folder = root / name
+        size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+        assert size < 30 * 2**20, f"{folder}: {size / 2**20:.1f} MiB (aim: under 30)"
+        p = Predictor.from_pretrained(folder)
+        info = json.loads((folder / "normalization.json").read_text())
+        assert info.get("git_commit") and info.get("final_losses"), f"{folder}: no training record"
+        want = EXPECTED.get(name)
+        if want is None:
+            continue
+        m = p.model
+        assert p.cfg.trajectory.head == want["head"], name
+        assert (m.reasoning is not None) == want["reasoning"], name
+        assert (m.world_model is not None) == want["world_model"], name
+        s, c = p.cfg.frames.image_size, p.cfg.frames.context
+        frames = np.random.default_rng(1).integers(0, 255, (c + 2, s, s, 3), dtype=np.uint8)
+        pred = p.predict(frames[:c], frames[c], frames[c + 1], steps=1, imagine=False, reason=False)
+        assert np.isfinite(pred.waypoints).all() and pred.waypoints.shape[1:] == (p.cfg.frames.horizon, 3), name

@@ -16,11 +16,13 @@ Scorers (higher is better; SCORERS):
     psnr           PSNR of the last imagined frame to the goal frame
     intent         log p: no imagination at all (what a model without a world model can do)
 
-`DEFAULT_SCORER` ("ssim") was chosen by measurement (issue 4 report): on a tiny checkpoint trained
-3000 steps, closed-loop success was 0 for every scorer measured (no signal), so the tie-break was the
-offline ATE of the planner-chosen candidate over 64 seen test samples, where SSIM was best
-(0.373 vs latent 0.387, latent_intent 0.378, psnr 0.388). Re-measure on a real checkpoint with
-`navwm-eval --compare-scorers latent,latent_intent,ssim,psnr`.
+`DEFAULT_SCORER` ("latent_intent") was chosen by measurement on the shipped default checkpoint
+(issue 5): offline ATE of the candidate each scorer picks, 64 seen test samples (the saved scores of
+`navwm-eval`, runs/eval_v2/predictions/navwm.npz): intent 0.720, latent_intent 0.746, psnr 0.890,
+ssim 0.913, latent 1.038; a candidate drawn by intent probability 0.889, the best in hindsight 0.306.
+So the image-similarity scorers alone (the goal lies ~20 frames past the 4-frame horizon) pick worse
+than the intent prior; the latent distance *with* the prior is the best scorer that imagines. (The
+issue-4 choice of "ssim" came from a tiny checkpoint where no scorer gave a signal.)
 
 Cost: `count_network_evals` hooks the backbone and the CDiT and counts their forward calls and
 the frames they processed (one CDiT "frame evaluation" = one latent frame through the CDiT at one
@@ -47,7 +49,8 @@ from navwm.robot.kinematics import integrate
 
 SCORERS = ("latent", "latent_intent", "ssim", "psnr", "intent")
 IMAGINING_SCORERS = ("latent", "latent_intent", "ssim", "psnr")
-DEFAULT_SCORER = "ssim"
+DEFAULT_SCORER = "latent_intent"
+DEFAULT_CEM_SCORER = "ssim"  # CEM samples have no intent prior; ssim was the best image scorer on the shipped checkpoint
 POLICIES = ("foresight", "cem", "sample", "intent")
 
 
@@ -90,7 +93,7 @@ class CEMConfig:
     max_speed: float = 2.0  # spacing units per step; speeds are clipped to [0, max_speed]
     max_turn: float = 0.6  # rad per step; turn rates are clipped to [-max_turn, max_turn]
     min_std: float = 0.02  # floor of the refitted stds, so the search never collapses to a point
-    scorer: str = DEFAULT_SCORER
+    scorer: str = DEFAULT_CEM_SCORER
     steps: int | None = None
     seed: int = 0
 

@@ -129,7 +129,7 @@ def run_suite(args) -> Path:
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed)
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
-                     seed=args.seed, scorer=args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent")  # fmt: skip
+                     seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
     def rollouts(name, kind, mode, policy, eps, planner=pcfg):
         t0 = time.perf_counter()
@@ -589,6 +589,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="Euler steps of the world model (default: checkpoint)")
     p.add_argument("--cem-samples", type=int, default=32)
     p.add_argument("--cem-iterations", type=int, default=3)
+    p.add_argument("--cem-scorer", default=None, choices=("latent", "ssim", "psnr"),
+                   help="CEM's scorer (it has no intent prior; default: --scorer if CEM can use it, else latent)")
     p.add_argument("--lpips", default=None, help="LPIPS TorchScript weights (else reported n/a)")
     p.add_argument("--dreamsim", default=None, help="DreamSim TorchScript weights (else reported n/a)")
     p.add_argument("--seed", type=int, default=0)
