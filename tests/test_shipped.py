@@ -28,10 +28,10 @@ EXPECTED = {
     "navwm": {"head": "anchor", "reasoning": True, "world_model": True},
     "navwm_step400": {"head": "anchor", "reasoning": True, "world_model": True},
     "navwm_no_reasoning_step400": {"head": "anchor", "reasoning": False, "world_model": True},
-    "vint": {"head": "regression", "reasoning": False, "world_model": False},
-    "nomad": {"head": "diffusion", "reasoning": False, "world_model": False},
-    "gmm_head": {"head": "gmm", "reasoning": True, "world_model": False},
-    "diffusion_head": {"head": "diffusion", "reasoning": True, "world_model": False},
+    "vint_step400": {"head": "regression", "reasoning": False, "world_model": False},
+    "nomad_step400": {"head": "diffusion", "reasoning": False, "world_model": False},
+    "gmm_head_step400": {"head": "gmm", "reasoning": True, "world_model": False},
+    "diffusion_head_step400": {"head": "diffusion", "reasoning": True, "world_model": False},
 }
 
 
