@@ -176,6 +176,6 @@ def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server)
             ground = ((region[:, 0] - region[:, 2]) > warm // 3) & ((255 - region).max(1) > 30)
             return ground.mean() > 0.3 and region.std() > 10
 
-        wait_until(drawn, 30, "the 3D canvas to show the ground plane")
+        wait_until(drawn, 90, "the 3D canvas to show the ground plane")  # software WebGL is slow on a loaded machine
     finally:
         page.close()
