@@ -20,17 +20,7 @@ from navwm.eval import figures
 from navwm.model.config import preset
 from navwm.model.navwm import NavWM
 
-SPEC = {
-    "version": 1,
-    "global_seed": 7,
-    "image": {"width": 32, "height": 32, "hfov_deg": 90.0},
-    "driver": {"max_steps": 40},
-    "families": {
-        "warehouse": {"role": "seen", "train_seeds": [0], "test_seeds": [5], "routes_per_scene": 1},
-        "forest": {"role": "unseen", "train_seeds": [], "test_seeds": [3], "routes_per_scene": 1},
-    },
-}
-ANCHORS = np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32)
+from test_eval_report import ANCHORS, SPEC  # the same tiny benchmark and anchors as the evaluation suite's tests
 
 
 @pytest.fixture(scope="module")
