@@ -19,8 +19,9 @@ import argparse
 import os
 import sys
 import threading
-import traceback
 import time
+import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -124,11 +125,21 @@ class ExplorerApp:
         self.resources = Resources(config.checkpoint, device=config.device)
         self.sessions: dict[int, object] = {}
         self._lock = threading.Lock()
+        self._initial_camera_set = False
         self.server = viser.ViserServer(host=config.host, port=config.port, label="NavWM Explorer", verbose=False)
         self.server.gui.configure_theme(dark_mode=False, show_logo=False, control_width="large", brand_color=(40, 110, 200))
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+
+    def set_initial_camera(self, look_at: Sequence[float], position: Sequence[float]) -> None:
+        """The camera new pages open with (the first view any session showed); set once."""
+        with self._lock:
+            if self._initial_camera_set:
+                return
+            self._initial_camera_set = True
+        self.server.initial_camera.look_at = tuple(float(v) for v in look_at)
+        self.server.initial_camera.position = tuple(float(v) for v in position)
 
     @property
     def port(self) -> int:

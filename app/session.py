@@ -61,6 +61,7 @@ TELEOP_ACTIONS = {
 }
 TELEOP_HOTKEYS = {"forward": "I", "left": "J", "back": "K", "right": "L", "stay": "space"}
 RESET_HOTKEY = "R"
+REAIM_DELAYS_S = (1.5, 4.0, 8.0)  # re-aim the first view after these delays if the page moved its camera
 GROUND_RGB = (150, 140, 122)  # the ground plane drawn under real robot data (no scene mesh)
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 
@@ -880,34 +881,52 @@ class Session:
         if not self._camera_set:
             self._aim = o.pose.copy()
             self._aim_camera()
-            # A freshly loaded page applies its own initial camera after the first messages; aim again
-            # shortly after (nudged by 1 mm, since viser skips a camera update equal to its last one).
+            # A freshly loaded page applies its own initial camera after the first messages, later the
+            # busier the machine; aim again after a while, as long as the page's camera is not where
+            # this view put it (nudged by 1 mm: viser skips a camera update equal to its last one).
             pose = o.pose.copy()
-            timer = threading.Timer(1.5, lambda: self._reaim(pose))
-            timer.daemon = True
-            timer.start()
+            for delay in REAIM_DELAYS_S:
+                timer = threading.Timer(delay, lambda: self._reaim(pose))
+                timer.daemon = True
+                timer.start()
 
     def _reaim(self, pose: np.ndarray) -> None:
         with self.lock:
-            if self.closed or self.obs is None or self._aim is not None:
-                return
-            self._aim = pose + np.array([1e-3, 0.0, 0.0])
+            if self.closed or self.obs is None or self._aim is not None or not np.allclose(self.obs.pose, pose):
+                return  # the tab closed, an aim is still pending, or another view is up by now
+            target = self._camera_target(pose)[1]
             try:
+                if np.linalg.norm(np.asarray(self.client.camera.position) - target) < 0.5:
+                    return  # the page kept this view's camera
+                self._aim = pose + np.array([1e-3, 0.0, 0.0])
                 self._aim_camera()
             except Exception:  # the tab may have closed meanwhile
                 pass
 
+    @staticmethod
+    def _camera_target(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(look_at, position) of the overview camera: behind and high above the robot at `pose`."""
+        x, y, yaw = (float(v) for v in pose)
+        look_at = np.array([x + np.cos(yaw) * 2, y + np.sin(yaw) * 2, 0.0])
+        position = np.array([x - 4.0 * np.cos(yaw), y - 4.0 * np.sin(yaw), 12.0])  # high: walls and shelves do not block
+        return look_at, position
+
     def _aim_camera(self) -> None:
         """Look at the robot from behind and above. The browser reports its camera only after it has
-        connected, and viser's camera handle needs that first report, so an early aim waits for it."""
+        connected, and viser's camera handle needs that first report, so an early aim waits for it.
+        The first view of the app also becomes the server's initial camera: the pose later pages start
+        from (each starts on the same first trajectory) and the one "Reset view" returns to."""
         cam = self.client.camera
-        if self._aim is None or cam.update_timestamp == 0.0:
+        if self._aim is None:
             return
-        x, y, yaw = self._aim
+        look_at, position = self._camera_target(self._aim)
+        self.app.set_initial_camera(look_at, position)
+        if cam.update_timestamp == 0.0:
+            return
         self._aim = None
         cam.up_direction = (0.0, 0.0, 1.0)
-        cam.look_at = (x + np.cos(yaw) * 2, y + np.sin(yaw) * 2, 0.0)
-        cam.position = (x - 4.0 * np.cos(yaw), y - 4.0 * np.sin(yaw), 12.0)  # high: walls and shelves do not block
+        cam.position = tuple(position)  # viser moves look_at along with the position: set it after
+        cam.look_at = tuple(look_at)
         self._camera_set = True
 
     def _camera_height(self, o: Observation) -> float:

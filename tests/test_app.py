@@ -55,6 +55,13 @@ def press(button) -> None:
     button.value = False  # viser runs a button's callbacks whenever its value is assigned
 
 
+def wait_until_true(cond, timeout: float = 10.0) -> None:
+    t0 = time.time()
+    while not cond():
+        assert time.time() - t0 < timeout, "condition not reached in time"
+        time.sleep(0.02)
+
+
 def settle(session) -> None:
     assert session.worker.wait_idle(WAIT), "worker did not finish"
 
@@ -139,6 +146,15 @@ def test_connect_shows_scene_observation_and_plan(tab):
     assert s.plan_count >= 1 and s.plan.chosen is not None  # auto-plan on connect, with a planner choice
     m = s.res.predictor().cfg.frames.context
     assert s.obs_img.image.shape[1] == (m + 1) * (views.TILE_PX + views.PAD_PX) + views.PAD_PX  # context + current
+
+
+def test_first_view_aims_the_camera_and_becomes_the_initial_camera(server, tab):
+    """The overview camera looks at the robot, and new pages / "Reset view" start from that view."""
+    look_at, position = tab._camera_target(tab.obs.pose)
+    wait_until_true(lambda: np.allclose(tab.client.camera.position, position, atol=0.01))
+    assert np.allclose(tab.client.camera.look_at, look_at, atol=0.01)
+    assert np.allclose(server.server.initial_camera.position, position) and np.allclose(server.server.initial_camera.look_at, look_at)
+    assert np.hypot(*(look_at[:2] - tab.obs.pose[:2])) == pytest.approx(2.0)  # just ahead of the robot
 
 
 def test_plan_button_uses_the_planner_and_sends_every_candidate(tab):

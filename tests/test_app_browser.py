@@ -159,9 +159,7 @@ def real_server(tmp_path_factory):
     app.stop()
 
 
-@pytest.mark.xfail(strict=False, reason="passes alone (pytest tests/test_app_browser.py) but times out when the whole suite is "
-                   "collected: a module-level side effect of another test module, not found yet (session 2 notes)")
-def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server):
+def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server, tmp_path):
     page, s = open_page(browser, real_server, 1)
     try:
         n = s.client.scene._handle_from_node_name
@@ -174,12 +172,16 @@ def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server)
         warm = GROUND_RGB[0] - GROUND_RGB[2]
 
         def drawn() -> bool:
-            # Any clearly warm area proves the plane is drawn (an empty canvas has none); how much
-            # of the view it fills depends on when the client's camera was placed, so ask for 5 %.
+            # Any clearly warm area proves the plane is drawn (an empty canvas has none). Before the
+            # session re-aimed a camera the page had reset, this view stayed blank on a busy machine.
             region = canvas_pixels(page).reshape(-1, 3).astype(int)
             ground = ((region[:, 0] - region[:, 2]) > warm // 3) & ((255 - region).max(1) > 30)
             return ground.mean() > 0.05 and region.std() > 10
 
-        wait_until(drawn, 90, "the 3D canvas to show the ground plane")  # software WebGL is slow on a loaded machine
+        try:  # software WebGL is slow on a loaded machine
+            wait_until(drawn, 90, "the 3D canvas to show the ground plane")
+        except AssertionError as e:
+            page.screenshot(path=str(tmp_path / "page.png"))
+            raise AssertionError(f"{e}; the page as it was: {tmp_path / 'page.png'}") from None
     finally:
         page.close()
