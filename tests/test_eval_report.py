@@ -113,3 +113,11 @@ def test_whole_suite_writes_the_report(bench):
     (out / "report.md").unlink()
     assert report.main(["--out", str(out), "--rescore"]) == 0
     assert (out / "report.md").read_text() == before
+
+
+def test_single_trajectory_heads_get_no_planner_row():
+    """A ViNT-like head regresses one trajectory: a 'planned' row would only repeat the sampled one."""
+    meta = {"has_world_model": False, "planned": True, "planner_scorer": DEFAULT_SCORER, "planner_world_model": "navwm"}
+    assert report._planned({"meta": meta | {"num_candidates": 8}})
+    assert not report._planned({"meta": meta | {"num_candidates": 1}})
+    assert not report._planned({"meta": meta | {"planned": False, "num_candidates": 8}})

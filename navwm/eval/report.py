@@ -201,8 +201,9 @@ GROUP_TITLE = {"seen": "seen test split", "unseen": "unseen families' test split
 
 
 def _planned(r: dict) -> bool:
-    """Offline results with foresight scores (own world model or a lent one)."""
-    return bool(r["meta"].get("planned", r["meta"]["has_world_model"]))
+    """Offline results with foresight scores (own world model or a lent one) and more than one
+    candidate to choose from: a single regressed trajectory (ViNT-like) gets no planner row."""
+    return bool(r["meta"].get("planned", r["meta"]["has_world_model"])) and r["meta"].get("num_candidates", 2) > 1
 
 
 def _planner_label(r: dict) -> str:
@@ -387,8 +388,10 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 c = r["planner"]
                 wm = r["meta"].get("planner_world_model")
                 rows.append(["", CHECK + (f" ({wm})" if wm else ""), fmt(r["apd"]), fmt(c["ate"]), fmt(c["rpe"]), fmt(c["aoe"]), fmt(c["maoe"])])
-            else:
+            elif r["meta"].get("num_candidates", 2) > 1:
                 rows.append(["", CHECK, fmt(r["apd"]), DASH, DASH, DASH, DASH])
+            else:
+                rows.append(["", "n/a (K=1: nothing to choose)", fmt(r["apd"]), DASH, DASH, DASH, DASH])
         md += [f"## Table 4: proposal heads with and without world-model planning (offline, {GROUP_TITLE[group]})", "",
                _table(["Method", "WM planning", "APD ↑", "ATE ↓", "RPE ↓", "AOE ↓", "MAOE ↓"], rows), "",
                "APD is a property of the candidate set; as in the paper it is listed on the planning row. "
