@@ -52,6 +52,19 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
         torch.testing.assert_close(wa[k], wb[k], rtol=1e-5, atol=1e-6)
 
 
+def test_export_records_the_commit_training_started_at(tmp_path, monkeypatch):
+    import json
+
+    from navwm.train import trainer
+
+    commits = iter(["aaa111", "bbb222+dirty"])  # the first segment's commit, then the resumed one's
+    monkeypatch.setattr(trainer, "git_commit", lambda: next(commits))
+    train_main(_args(tmp_path / "r", "--stop-after", "3"))
+    train_main(_args(tmp_path / "r"))
+    info = json.loads((tmp_path / "r" / "stage1" / "final" / "normalization.json").read_text())
+    assert info["git_commit"] == "aaa111" and info["git_commits"] == ["aaa111", "bbb222+dirty"]
+
+
 def test_stage2_fine_tunes_only_the_world_model(tmp_path):
     train_main(_args(tmp_path / "r"))
     train_main(["--preset", "tiny", "--out", str(tmp_path / "r"), "--stage", "2", "--data", "synthetic:24",

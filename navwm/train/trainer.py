@@ -106,10 +106,16 @@ def global_batch_indices(n: int, step: int, batch_size: int, seed: int) -> tuple
 
 
 def git_commit() -> str:
+    """HEAD of the checkout this code runs from, with "+dirty" when the package's tracked files
+    differ from it (the weights then come from code no commit holds); "unknown" outside git."""
+    here = Path(__file__).parent
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=here).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", str(here.parent)],
+                                capture_output=True, text=True, check=True, cwd=here).stdout  # fmt: skip
     except Exception:
         return "unknown"
+    return head + ("+dirty" if status.strip() else "")
 
 
 # --------------------------------------------------------------------------- checkpoint I/O
@@ -149,7 +155,11 @@ class Trainer:
         self._ema_keys = [n for n, p in model.named_parameters() if p.requires_grad]
         self.step = 0
         self.last_logs: dict[str, float] = {}
+        # The commit each training segment (first start, every resume) ran at: the export records the
+        # commit training started at, not the one it happened to end at.
+        self.git_segments: list[str] = []
         self._resume()
+        self.git_segments.append(git_commit())
 
     # ------------------------------------------------------------------ state
     def _resume(self) -> None:
@@ -161,6 +171,7 @@ class Trainer:
         state = torch.load(last / "state.pt", weights_only=True)  # tensors / numbers only
         self.opt.load_state_dict(state["optimizer"])
         self.step = int(state["step"])
+        self.git_segments = list(state.get("git_segments", ["unknown"]))  # runs saved before this field: unknown
         torch.set_rng_state(state["torch_rng"])
         self._truncate_metrics(self.step)
 
@@ -171,7 +182,8 @@ class Trainer:
         def write(tmp: Path) -> None:
             save_file(_state(self.model), str(tmp / "model.safetensors"))
             save_file({k: v.contiguous() for k, v in self.ema.items()}, str(tmp / "ema.safetensors"))
-            torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
+            torch.save({"optimizer": self.opt.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state(),
+                        "git_segments": self.git_segments}, tmp / "state.pt")  # fmt: skip
             (tmp / "config.json").write_text(self.model.config.to_json())
 
         atomic_directory(self.run_dir / "last", write)
@@ -184,7 +196,9 @@ class Trainer:
         live = _state(self.model)
         self.model.load_state_dict(self.ema, strict=True)
         try:
-            extra = {"train": asdict(self.cfg), "step": self.step, "git_commit": git_commit(), "final_losses": self.last_logs}
+            extra = {"train": asdict(self.cfg), "step": self.step, "git_commit": self.git_segments[0], "final_losses": self.last_logs}
+            if len(self.git_segments) > 1:
+                extra["git_commits"] = self.git_segments  # resumed: the commit of every segment, in order
             self.model.save_pretrained(out, extra=extra)
         finally:
             self.model.load_state_dict(live, strict=True)
