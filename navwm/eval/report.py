@@ -248,9 +248,11 @@ def _load_rollouts(out: Path) -> list[dict]:
 def _group_stats(eps: list[dict], group: str) -> dict:
     mine = [e for e in eps if e["group"] == group]
     if not mine:
-        return {"n": 0, "sr": float("nan"), "ate": float("nan"), "rpe": float("nan"), "collisions": float("nan")}
+        return {"n": 0, "sr": float("nan"), "ate": float("nan"), "rpe": float("nan"), "collisions": float("nan"), "blocked": float("nan")}
+    # blocked: the share of executed steps that ran into an obstacle (the robot kept its place).
     return {"n": len(mine), "sr": metrics.success_rate([e["success"] for e in mine]), "ate": metrics.finite_mean([e["ate"] for e in mine]),
             "rpe": metrics.finite_mean([e["rpe"] for e in mine]), "collisions": float(np.mean([e["collisions"] for e in mine])),
+            "blocked": metrics.finite_mean([e["collisions"] / e["steps"] if e["steps"] else float("nan") for e in mine]),
             "decision_ms": float(np.mean([e["mean_decision_ms"] for e in mine]))}  # fmt: skip
 
 
@@ -348,17 +350,20 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             for s in st:
                 cells += [fmt(s["sr"], 2), fmt(s["ate"]), fmt(s["rpe"])]
             if mode == "closed_loop":
-                cells += [fmt(metrics.finite_mean([s["collisions"] for s in st if s["n"]]), 2)]
+                cells += [fmt(metrics.finite_mean([s["collisions"] for s in st if s["n"]]), 2),
+                          fmt(100 * metrics.finite_mean([s["blocked"] for s in st if s["n"]]), 0)]  # fmt: skip
             cells += [fmt(metrics.finite_mean([s.get("decision_ms", float("nan")) for s in st if s["n"]]), 0)]
             rows.append(cells)
         title = {"imagined": "imagined observations (the paper's protocol)", "closed_loop": "closed loop in the simulator",
                  "replay": "replay of the recorded path (oracle check)"}[mode]  # fmt: skip
         head = ["Method", "Seen SR ↑", "Seen ATE ↓", "Seen RPE ↓", "Unseen SR ↑", "Unseen ATE ↓", "Unseen RPE ↓"]
-        head += ["collisions / episode"] if mode == "closed_loop" else []
+        head += ["collisions / episode", "blocked steps %"] if mode == "closed_loop" else []
         head += ["ms / decision"]
         n_ep = {g: _group_stats(mine[0]["episodes"], g)["n"] for g in GROUPS}
+        note = (" Collisions and blocked steps are means over both groups; a blocked step ran into an obstacle, so the robot "
+                "kept its place and took the step's new heading." if mode == "closed_loop" else "")  # fmt: skip
         md += [f"## Table 2: image-goal rollouts, {title}", "", _table(head, rows), "",
-               f"Episodes: {n_ep['seen']} seen, {n_ep['unseen']} unseen.", ""]  # fmt: skip
+               f"Episodes: {n_ep['seen']} seen, {n_ep['unseen']} unseen.{note}", ""]  # fmt: skip
 
     # Tables 3 and 4.
     for group in GROUPS:
