@@ -86,6 +86,10 @@ def test_whole_suite_writes_the_report(bench):
         assert title in md, title
     assert "| navwm (sampled) |" in md and "| no_wm (sampled) |" in md and "copy current frame" in md
     assert "n/a" in md  # LPIPS / DreamSim without weights
+    closed = md.split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
+    assert "| blocked steps % |" in closed.splitlines()[2]  # the header of the closed-loop table
+    for row in (line for line in closed.splitlines() if line.startswith("| navwm + ")):
+        assert 0 <= float(row.split("|")[-3]) <= 100, row  # a share of the executed steps
     assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # no rollout imagines with a lent world model
     # ... but offline, the lent world model scores no_wm's candidates (Table 4 under one scorer).
     assert f"| no_wm + WM planner ({DEFAULT_SCORER}, world model of navwm) |" in md
