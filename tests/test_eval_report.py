@@ -77,7 +77,7 @@ def test_whole_suite_writes_the_report(bench):
     argv = ["--ckpt", f"navwm={ck['navwm']}", "--ckpt", f"no_wm={ck['no_wm']}", "--data", str(data),
             "--episodes", str(base / "episodes.json"), "--out", str(out), "--max-samples", "3", "--max-episodes", "1",
             "--modes", "imagined,closed_loop", "--policies", "sample,foresight,cem", "--replay", "--budget-factor", "1.0",
-            "--compare-scorers", "latent,ssim", "--k-values", "1,4", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1",
+            "--compare-scorers", "latent,ssim", "--k-values", "1", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1",
             "--planner-wm", "navwm"]  # fmt: skip
     assert report.main(argv) == 0
     md = (out / "report.md").read_text()
@@ -86,6 +86,10 @@ def test_whole_suite_writes_the_report(bench):
         assert title in md, title
     assert "| navwm (sampled) |" in md and "| no_wm (sampled) |" in md and "copy current frame" in md
     assert "n/a" in md  # LPIPS / DreamSim without weights
+    # SR vs K: K=1 from its sweep rollouts, K=4 (every candidate) from the main foresight rollouts.
+    fig5 = md.split("## Fig. 5")[1].split("## ")[0]
+    sr = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in fig5.splitlines() if line.startswith("| ") and line[2].isdigit()}
+    assert sr["1"] != "–" and sr["4"] != "–" and sr["2"] == "–", sr
     closed = md.split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
     assert "| blocked steps % |" in closed.splitlines()[2]  # the header of the closed-loop table
     for row in (line for line in closed.splitlines() if line.startswith("| navwm + ")):

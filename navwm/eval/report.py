@@ -406,9 +406,16 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
     # K sweep.
     ksw = {n: r["k_sweep"] for n, r in off.items() if "k_sweep" in r and r["meta"]["has_world_model"]}
     sr_k: dict[str, dict[int, float]] = {}
+    swept: dict[str, tuple] = {}  # checkpoint -> (mode, scorer) of its sweep rollouts
     for r in runs:
         if r["kind"] == "ksweep":
             sr_k.setdefault(r["checkpoint"], {})[int(r["top_k"])] = _group_stats(r["episodes"], "seen")["sr"]
+            swept[r["checkpoint"]] = (r["mode"], r["scorer"])
+    for r in runs:  # the main foresight rollouts are the sweep's K = every candidate (same planner otherwise)
+        k_all = int(info.get(r["checkpoint"], {}).get("k", 0))
+        if (r["kind"] == "main" and r["policy"] == "foresight" and r.get("top_k") in (None, k_all) and k_all
+                and swept.get(r["checkpoint"]) == (r["mode"], r["scorer"])):  # fmt: skip
+            sr_k[r["checkpoint"]].setdefault(k_all, _group_stats(r["episodes"], "seen")["sr"])
     if ksw or sr_k:
         allk = sorted({k for v in ksw.values() for k in map(int, v)} | {k for v in sr_k.values() for k in v})
         names = sorted(set(ksw) | set(sr_k))
