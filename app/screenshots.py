@@ -1,6 +1,7 @@
 """Screenshots of each view of the NavWM Explorer for the README (docs/app_*.png), taken in headless Chromium.
 
     python -m app.screenshots [--checkpoint checkpoints/navwm] [--data data/benchmark] [--out docs]
+                              [--dataset navwm_office] [--timestep 10]
 
 Without the checkpoint folder a tiny untrained checkpoint is used (the imagined frames are then
 noise; rerun once the shipped checkpoint exists). Needs /usr/bin/chromium (scripts/setup --test).
@@ -19,7 +20,8 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
                  "--disable-sync", "--no-first-run"]  # fmt: skip
 
 
-def take(checkpoint: Path, data: Path, out: Path, chromium: str = "/usr/bin/chromium") -> list[Path]:
+def take(checkpoint: Path, data: Path, out: Path, chromium: str = "/usr/bin/chromium",
+         dataset: str | None = None, timestep: int = 0) -> list[Path]:
     from playwright.sync_api import sync_playwright
 
     from app.main import AppConfig, ExplorerApp
@@ -35,6 +37,14 @@ def take(checkpoint: Path, data: Path, out: Path, chromium: str = "/usr/bin/chro
             page.goto(app.url)
             (s,) = app.wait_for_sessions(1, timeout=120)
             s.worker.wait_idle(120)
+            if dataset is not None:
+                if dataset not in s.dataset_dd.options:
+                    raise SystemExit(f"app.screenshots: no dataset {dataset!r} in {data} (have {list(s.dataset_dd.options)})")
+                s.dataset_dd.value = dataset
+                s.worker.wait_idle(120)
+            if timestep:
+                s.t_slider.value = min(timestep, s.t_slider.max)
+                s.worker.wait_idle(120)
 
             def shot(name: str, settle: float = 2.5) -> None:
                 s.worker.wait_idle(120)
@@ -78,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default="checkpoints/navwm")
     p.add_argument("--data", default="data/benchmark")
     p.add_argument("--out", default="docs")
+    p.add_argument("--dataset", default="navwm_office", help="the dataset (scene family) shown; 'first' keeps the app's first one")
+    p.add_argument("--timestep", type=int, default=10, help="the observation's frame index in the first test trajectory")
     a = p.parse_args(argv)
     ckpt = Path(a.checkpoint)
     if not (ckpt / "config.json").is_file():
@@ -85,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
 
         ckpt = make_tiny_checkpoint(Path(tempfile.mkdtemp(prefix="navwm_shots_")) / "ckpt")
         print(f"app.screenshots: {a.checkpoint} missing: using a tiny untrained checkpoint (imagined frames are noise)")
-    for path in take(ckpt, Path(a.data), Path(a.out)):
+    dataset = None if a.dataset == "first" else a.dataset
+    for path in take(ckpt, Path(a.data), Path(a.out), dataset=dataset, timestep=a.timestep):
         print(path)
     return 0
 
