@@ -26,19 +26,16 @@ def test_shipped_checkpoint_loads_and_plans():
 # Every shipped folder: what it must contain, and what its config says it is.
 EXPECTED = {
     "navwm": {"head": "anchor", "reasoning": True, "world_model": True},
-    "navwm_step400": {"head": "anchor", "reasoning": True, "world_model": True},
-    "navwm_no_reasoning_step400": {"head": "anchor", "reasoning": False, "world_model": True},
-    "vint_step400": {"head": "regression", "reasoning": False, "world_model": False},
-    "nomad_step400": {"head": "diffusion", "reasoning": False, "world_model": False},
-    "gmm_head_step400": {"head": "gmm", "reasoning": True, "world_model": False},
-    "diffusion_head_step400": {"head": "diffusion", "reasoning": True, "world_model": False},
+    "navwm_no_reasoning": {"head": "anchor", "reasoning": False, "world_model": True},
+    "vint": {"head": "regression", "reasoning": False, "world_model": False},
+    "nomad": {"head": "diffusion", "reasoning": False, "world_model": False},
 }
 
 
 def test_every_shipped_checkpoint_is_what_its_name_says_and_small():
     root = SHIPPED.parent
     names = sorted(p.name for p in root.iterdir() if p.is_dir())
-    assert "navwm" in names
+    assert names == sorted(EXPECTED), f"checkpoints/ holds {names}, the report ships {sorted(EXPECTED)}"
     for name in names:
         folder = root / name
         size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
@@ -46,9 +43,7 @@ def test_every_shipped_checkpoint_is_what_its_name_says_and_small():
         p = Predictor.from_pretrained(folder)
         info = json.loads((folder / "normalization.json").read_text())
         assert info.get("git_commit") and info.get("final_losses"), f"{folder}: no training record"
-        want = EXPECTED.get(name)
-        if want is None:
-            continue
+        want = EXPECTED[name]
         m = p.model
         assert p.cfg.trajectory.head == want["head"], name
         assert (m.reasoning is not None) == want["reasoning"], name
