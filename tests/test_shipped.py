@@ -29,6 +29,8 @@ EXPECTED = {
     "navwm_no_reasoning": {"head": "anchor", "reasoning": False, "world_model": True},
     "vint": {"head": "regression", "reasoning": False, "world_model": False},
     "nomad": {"head": "diffusion", "reasoning": False, "world_model": False},
+    "gmm_head": {"head": "gmm", "reasoning": True, "world_model": False},
+    "diffusion_head": {"head": "diffusion", "reasoning": True, "world_model": False},
 }
 
 
