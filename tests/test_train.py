@@ -1,6 +1,7 @@
 """Trainer: schedule, resume after an interruption, and torchrun DDP == one process (tiny preset)."""
 
 import csv
+import json
 import os
 import socket
 import subprocess
@@ -53,8 +54,6 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
 
 
 def test_export_records_the_commit_training_started_at(tmp_path, monkeypatch):
-    import json
-
     from navwm.train import trainer
 
     commits = iter(["aaa111", "bbb222+dirty"])  # the first segment's commit, then the resumed one's
@@ -73,6 +72,11 @@ def test_stage2_fine_tunes_only_the_world_model(tmp_path):
     s2 = load_file(str(tmp_path / "r" / "stage2" / "final" / "model.safetensors"))
     changed = {k.split(".")[0] for k in s1 if not torch.equal(s1[k], s2[k])}
     assert "world_model" in changed and not changed - {"world_model", "uncertainty"}
+    # The stage-2 checkpoint names what it started from, so its export keeps stage 1's commit.
+    info1 = json.loads((tmp_path / "r" / "stage1" / "final" / "normalization.json").read_text())
+    info2 = json.loads((tmp_path / "r" / "stage2" / "final" / "normalization.json").read_text())
+    assert info2["init"] == {"path": str(tmp_path / "r" / "stage1" / "final"), "step": info1["step"], "git_commit": info1["git_commit"]}
+    assert "init" not in info1
 
 
 def _free_port() -> int:

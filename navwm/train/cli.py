@@ -157,7 +157,9 @@ def train_main(argv: list[str] | None = None) -> int:
         init = Path(a.init) if a.init else Path(a.out) / "stage1" / "final"
         model = NavWM.from_pretrained(init)
         model.train()
+        lineage = init_record(init)
     else:
+        lineage = None
         try:
             over = stage1_overrides(a)
         except ValueError as e:  # e.g. --head regression --num-anchors 4
@@ -181,10 +183,23 @@ def train_main(argv: list[str] | None = None) -> int:
     if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not (run / "last").exists():
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
     tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at))
-    out = Trainer(model, source, tc).fit()
+    out = Trainer(model, source, tc, init=lineage).fit()
     if out is not None and int(os.environ.get("RANK", "0")) == 0:
         print(f"navwm-train: exported {out}")
     return 0
+
+
+def init_record(init: Path) -> dict:
+    """What a stage-2 run starts from: the checkpoint's path, step and git commit(s), from its
+    normalization.json (older checkpoints without a record: "unknown")."""
+    import json
+
+    stats = init / "normalization.json"
+    info = json.loads(stats.read_text()) if stats.is_file() else {}
+    rec = {"path": str(init), "step": info.get("step"), "git_commit": info.get("git_commit", "unknown")}
+    if info.get("git_commits"):
+        rec["git_commits"] = info["git_commits"]
+    return rec
 
 
 def export_main(argv: list[str] | None = None) -> int:

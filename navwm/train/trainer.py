@@ -124,8 +124,11 @@ def _state(model: nn.Module) -> dict[str, torch.Tensor]:
 
 
 class Trainer:
-    def __init__(self, model: NavWM, source: BatchSource, config: TrainConfig):
+    def __init__(self, model: NavWM, source: BatchSource, config: TrainConfig, init: dict | None = None):
+        """`init`: what a stage-2 run started from (path, step, git commit of that checkpoint); the
+        export carries it, so a stage-2 checkpoint still names the commit stage 1 was trained at."""
         self.cfg = config
+        self.init = init
         self.rank, self.world, self.device = init_distributed()
         if config.batch_size % self.world:
             raise ValueError(f"global batch {config.batch_size} is not divisible by {self.world} ranks")
@@ -199,6 +202,8 @@ class Trainer:
             extra = {"train": asdict(self.cfg), "step": self.step, "git_commit": self.git_segments[0], "final_losses": self.last_logs}
             if len(self.git_segments) > 1:
                 extra["git_commits"] = self.git_segments  # resumed: the commit of every segment, in order
+            if self.init is not None:
+                extra["init"] = self.init
             self.model.save_pretrained(out, extra=extra)
         finally:
             self.model.load_state_dict(live, strict=True)
