@@ -5,7 +5,9 @@ from the files alone. Also: the episode list is deterministic and checked agains
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from navwm.data import generate as gen
 from navwm.data.spec import parse_spec
 from navwm.eval import episodes as E
 from navwm.eval import report
-from navwm.eval.offline import load_predictions, score_offline
+from navwm.eval.offline import load_predictions, nav_metrics, score_offline
 from navwm.eval.planner import DEFAULT_SCORER
 from navwm.model.config import preset
 from navwm.model.navwm import NavWM
@@ -30,6 +32,7 @@ SPEC = {
         "forest": {"role": "unseen", "train_seeds": [], "test_seeds": [3], "routes_per_scene": 1},
     },
 }
+ROOT = Path(__file__).resolve().parents[1]
 ANCHORS = np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32)
 
 
@@ -121,6 +124,32 @@ def test_whole_suite_writes_the_report(bench):
     (out / "report.md").unlink()
     assert report.main(["--out", str(out), "--rescore"]) == 0
     assert (out / "report.md").read_text() == before
+
+    # bench/planner_weight.py rescoring the saved predictions: w = 1 is the planner's own pick,
+    # a huge w the most probable candidate's.
+    spec = importlib.util.spec_from_file_location("planner_weight", ROOT / "bench" / "planner_weight.py")
+    pw = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pw)
+    assert DEFAULT_SCORER == "latent_intent"
+    one, huge, intent = pw.sweep(out / "predictions" / "navwm.npz", [1.0, 1e9])
+    assert np.isclose(one["ate"], s["chosen"]["latent_intent"]["ate"]) and np.isclose(one["rpe"], s["chosen"]["latent_intent"]["rpe"])
+    assert np.isclose(huge["ate"], s["chosen"]["intent"]["ate"]) and huge["differs"] == 0.0
+    assert np.isclose(intent["ate"], s["chosen"]["intent"]["ate"]) and np.isinf(intent["w"])
+    # Crafted scores: candidate 0 is by far the most probable, candidate 3 has a slightly better
+    # latent term. w = 0 must pick 3 everywhere, w = 1 candidate 0 (its log-prior lead outweighs 0.1).
+    with np.load(out / "predictions" / "navwm.npz", allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    n, k = a["probs"].shape
+    probs = np.full((n, k), 0.1 / (k - 1))
+    probs[:, 0] = 0.9
+    latent = np.zeros((n, k))
+    latent[:, 3] = 0.1
+    a["probs"], a["scores_latent_intent"] = probs.astype(np.float32), latent + np.log(probs)
+    np.savez(base / "crafted.npz", **a)
+    zero, one, _ = pw.sweep(base / "crafted.npz", [0.0, 1.0])
+    wp, gt, sp = a["waypoints"], a["gt"], a["spacing"]
+    assert zero["differs"] == 1.0 and one["differs"] == 0.0 and zero["outside_top2"] == 1.0
+    assert np.isclose(zero["ate"], nav_metrics(wp[:, 3], gt, sp)["ate"]) and np.isclose(one["ate"], nav_metrics(wp[:, 0], gt, sp)["ate"])
 
 
 def test_single_trajectory_heads_get_no_planner_row():
