@@ -29,7 +29,7 @@ from navwm.constants import NUM_SEMANTIC_CLASSES
 from navwm.data.labels import DEFAULT_FEATURE_CHANNELS
 from navwm.model.config import PROPOSAL_HEADS, preset
 from navwm.model.heads import build_anchor_codebook
-from navwm.model.navwm import NavWM
+from navwm.model.navwm import STATS_NAME, NavWM
 from navwm.train.data import SyntheticLatentSource
 from navwm.train.trainer import TrainConfig, Trainer
 
@@ -194,7 +194,7 @@ def init_record(init: Path) -> dict:
     normalization.json (older checkpoints without a record: "unknown")."""
     import json
 
-    stats = init / "normalization.json"
+    stats = init / STATS_NAME
     info = json.loads(stats.read_text()) if stats.is_file() else {}
     rec = {"path": str(init), "step": info.get("step"), "git_commit": info.get("git_commit", "unknown")}
     if info.get("git_commits"):
@@ -214,7 +214,7 @@ def export_main(argv: list[str] | None = None) -> int:
     p.add_argument("--metrics", nargs="*", default=[], help="metrics CSVs / loss plots to copy beside the weights")
     a = p.parse_args(argv)
     model = NavWM.from_pretrained(a.src)
-    stats = Path(a.src) / "normalization.json"
+    stats = Path(a.src) / STATS_NAME
     extra = json.loads(stats.read_text()) if stats.is_file() else {}
     extra = {k: v for k, v in extra.items() if k not in ("latent_scaling_factor", "metric_waypoint_spacing")}
     extra["exported_from"] = str(a.src)
