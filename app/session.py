@@ -113,6 +113,10 @@ class PlanView:
     scorer: str = ""
     explanation: str = ""
     sim_frames: np.ndarray | None = None  # (C, N, H, W, 3) what the scene shows at each candidate pose
+    # The world model's geometric prior: the current frame warped by the predicted depth to each pose
+    # (issue 13), and where it was visible; the imagined frames add what the warp could not know.
+    prior_frames: np.ndarray | None = None  # (C, N, H, W, 3)
+    prior_visible: np.ndarray | None = None  # (C, N, H, W) bool
     timings: dict = field(default_factory=dict)
 
     @property
@@ -631,15 +635,17 @@ class Session:
         anchors = pred.anchors if pred is not None else (p.model.trajectory.anchors.cpu().numpy() if caps.anchors else None)
         if res is None:
             view_kw = dict(planner="none", candidates=pred.waypoints, probs=pred.probs, frames=pred.frames,
-                           depth=pred.depth, semantic=pred.semantic, explanation=why_not)  # fmt: skip
+                           depth=pred.depth, semantic=pred.semantic, explanation=why_not,
+                           prior_frames=pred.prior_frames, prior_visible=pred.prior_visible)  # fmt: skip
         elif res.planner == "cem":
             view_kw = dict(planner="cem", candidates=res.candidates, probs=None, frames=res.frames, chosen=res.index,
                            scores=res.scores, scorer=res.scorer, explanation=res.explanation)  # fmt: skip
         else:
             frames = res.frames if res.frames is not None else pred.frames
+            src = res.prediction if res.frames is not None and res.prediction is not None else pred
             view_kw = dict(planner=res.planner, candidates=res.candidates, probs=res.probs, frames=frames, depth=pred.depth,
                            semantic=pred.semantic, chosen=res.index, scores=res.scores, scorer=res.scorer,
-                           explanation=res.explanation)  # fmt: skip
+                           explanation=res.explanation, prior_frames=src.prior_frames, prior_visible=src.prior_visible)  # fmt: skip
             if res.prediction is not None:
                 timings.update({f"planner_{k}": v for k, v in res.prediction.timings_ms.items()})
         if res is not None:
@@ -778,6 +784,11 @@ class Session:
         if view.frames is not None:
             rows.append(list(view.frames[k]))
             labels.append(f"imagined c{k}")
+        if view.prior_frames is not None and k < len(view.prior_frames):
+            # What the geometry alone gives (the current frame moved by the predicted depth), its holes
+            # in magenta: the difference to the row above is what the world model added.
+            rows.append(list(views.mark_holes(view.prior_frames[k], view.prior_visible[k])))
+            labels.append("depth warp (holes)")
         real_depth = real_sem = real_feat = None
         if have_future:
             rows.append([self.res.frame(tr.frames[t + j]) for j in range(1, n + 1)])

@@ -120,16 +120,17 @@ def make_tiny_checkpoint(out: str | Path, seed: int = 0, head: str | None = None
 
     import torch
 
-    from navwm.model.config import preset
+    from navwm.model.config import preset, without_prior
     from navwm.model.navwm import NavWM
 
     cfg = preset("tiny")
     tc = cfg.trajectory
     if head is not None:
         tc = dataclasses.replace(tc, head=head, num_anchors=1 if head == "regression" else tc.num_anchors)
+    wm = cfg.world_model if reasoning else without_prior(cfg.world_model, cfg.vae.latent_channels)
     cfg = dataclasses.replace(
         cfg, trajectory=dataclasses.replace(tc, enabled=trajectory),
-        world_model=dataclasses.replace(cfg.world_model, enabled=world_model),
+        world_model=dataclasses.replace(wm, enabled=world_model),
         reasoning=dataclasses.replace(cfg.reasoning, enabled=reasoning, **(
             dict(semantic_mode="features", semantic_channels=semantic_features) if semantic_features else {})),
     )  # fmt: skip

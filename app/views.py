@@ -251,3 +251,14 @@ def to_jsonable(obj):
 
 def dumps(obj) -> str:
     return json.dumps(to_jsonable(obj), indent=1, sort_keys=True)
+
+
+HOLE_COLOUR = (255, 0, 255)
+
+
+def mark_holes(frames: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """(F, H, W, 3) uint8 frames with the pixels where `visible` (F, H, W) is False painted magenta:
+    the disocclusions a depth warp cannot fill (navwm.model.warp)."""
+    out = np.array(frames, dtype=np.uint8, copy=True)
+    out[~np.asarray(visible, dtype=bool)] = HOLE_COLOUR
+    return out

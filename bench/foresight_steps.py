@@ -55,8 +55,7 @@ def main() -> None:
                     enc = pred.encode(item["context"], item["obs"], item["goal"])
                     gen = torch.Generator(device=pred.device).manual_seed(a.seed + int(i))  # navwm-eval's seeds
                     wp = item["waypoints"].to(pred.device)[None, None]  # (1, 1, N, 3)
-                    lat = pred.model.imagine(enc, wp, float(item["spacing"]), steps=steps, generator=gen)[0, 0]
-                    frames = pred.decode_latents(lat)  # (N, H, W, 3) uint8
+                    frames = pred.imagine_frames(enc, wp, float(item["spacing"]), steps=steps, generator=gen)[1][0]  # (N, H, W, 3) uint8
                 fut, obs = _u8(item["future"]), _u8(item["obs"])
                 copy = np.broadcast_to(obs, fut.shape)
                 psnr.append(metrics.psnr(frames, fut))

@@ -23,6 +23,7 @@ import torch
 
 from navwm.geometry import to_local, to_world
 from navwm.model.navwm import Encoded, NavWM
+from navwm.model.warp import Warp, composite
 
 
 @dataclass
@@ -36,6 +37,11 @@ class Prediction:
     latents: torch.Tensor | None = None  # (K, N, C, h, w) imagined latents
     depth: np.ndarray | None = None  # (K, N, r, r) metres
     semantic: np.ndarray | None = None  # (K, N, r, r) class ids ("classes") or (K, N, S, r, r) features
+    # The world model's geometric prior (world_model.prior "pixel"): the current frame warped by the
+    # predicted depth to every candidate pose, holes pull-push filled, and where it was visible.
+    prior_frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8
+    prior_visible: np.ndarray | None = None  # (K, N, H, W) bool
+    generated: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the decoded CDiT latents (= frames unless composited)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -87,9 +93,23 @@ class Predictor:
         ctx = self.encode_images(context)
         if len(ctx) != m:
             raise ValueError(f"the model needs {m} context frames, got {len(ctx)}")
-        o = self.encode_images(obs)
+        x = self.to_tensor(obs)  # (1, 3, S, S)
+        o = self.model.vae.encode_scaled(x)
         g = self.encode_images(goal) if goal is not None else None
-        return self.model.encode(ctx[None], o, g, None)
+        return self.model.encode(ctx[None], o, g, None, obs_image=x)
+
+    @torch.no_grad()
+    def render_imagined(self, latents: torch.Tensor, prior: Warp | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Imagined latents (P, C, h, w) (+ their prior, fields (P, ...)) -> (frames (P, S, S, 3) uint8
+        as shown: composited with the warp where world_model.composite; the decoded latents alone;
+        the prior's frames) ."""
+        x = self.model.vae.decode_scaled(latents).clamp(0, 1)  # (P, 3, S, S)
+        to_u8 = lambda t: (t.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()  # noqa: E731
+        gen = to_u8(x)
+        if prior is None:
+            return gen, gen, None
+        shown = to_u8(composite(x, prior.warped, prior.visible)) if self.cfg.world_model.composite else gen
+        return shown, gen, to_u8(prior.warped)
 
     # ------------------------------------------------------------------ predictions
     @torch.no_grad()
@@ -111,10 +131,17 @@ class Predictor:
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
-            lat = self.model.imagine(enc, wp, sp, steps=steps, generator=gen)[0]  # (K, N, C, h, w)
+            lat, prior = self.model.imagine(enc, wp, sp, steps=steps, generator=gen, return_prior=True)
+            lat = lat[0]  # (K, N, C, h, w)
             pred.latents = lat
             t3 = time.perf_counter()
-            pred.frames = self.decode_latents(lat)
+            k, n = lat.shape[:2]
+            shown, generated, warped = self.render_imagined(lat.flatten(0, 1), prior)
+            pred.frames = shown.reshape(k, n, *shown.shape[1:])
+            pred.generated = generated.reshape(k, n, *generated.shape[1:])
+            if prior is not None:
+                pred.prior_frames = warped.reshape(k, n, *warped.shape[1:])
+                pred.prior_visible = prior.visible[:, 0].bool().cpu().numpy().reshape(k, n, *warped.shape[1:3])
             pred.timings_ms["decode"] = 1e3 * (time.perf_counter() - t3)
             pred.timings_ms["imagine"] = 1e3 * (t3 - t2)
         if reason and self.model.reasoning is not None:
@@ -126,13 +153,24 @@ class Predictor:
         return pred
 
     @torch.no_grad()
+    def imagine_frames(self, enc: Encoded, waypoints: torch.Tensor, spacing: float, steps: int | None = None,
+                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, np.ndarray]:
+        """waypoints (1, K, N, 3) spacing units -> (imagined latents (K, N, C, h, w), frames (K, N, S, S, 3)
+        uint8 as the user sees them: composited with the geometric prior where world_model.composite)."""
+        lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True)
+        lat = lat[0]
+        k, n = lat.shape[:2]
+        shown = self.render_imagined(lat.flatten(0, 1), prior)[0]
+        return lat, shown.reshape(k, n, *shown.shape[1:])
+
+    @torch.no_grad()
     def imagine_poses(self, enc: Encoded, poses: np.ndarray, spacing: float | None = None, steps: int | None = None, seed: int = 0) -> np.ndarray:
         """Imagined frames (P, H, W, 3) uint8 at arbitrary poses (P, 3) of the current frame (spacing units)."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         wp = torch.as_tensor(np.asarray(poses, dtype=np.float32), device=self.device)[None, None]  # (1, 1, P, 3)
         gen = torch.Generator(device=self.device).manual_seed(int(seed))
-        lat = self.model.imagine(enc, wp, sp, steps=steps, generator=gen)[0, 0]  # (P, C, h, w)
-        return self.decode_latents(lat)
+        lat, prior = self.model.imagine(enc, wp, sp, steps=steps, generator=gen, return_prior=True)
+        return self.render_imagined(lat[0, 0], prior)[0]  # (P, S, S, 3)
 
     def teleop(self, context, obs, spacing: float | None = None, steps: int | None = None) -> "TeleopSession":
         return TeleopSession(self, context, obs, spacing, steps)

@@ -63,7 +63,8 @@ def test_item_contract(root):
         "goal": ((3, H, W), torch.float32), "goal_mask": ((), torch.bool), "goal_pose": ((3,), torch.float32),
         "future": ((4, 3, H, W), torch.float32), "waypoints": ((4, 3), torch.float32),
         "actions": ((4, 3), torch.float32), "future_depth": ((4, H, W), torch.float32),
-        "future_semantic": ((4, H, W), torch.int64), "has_depth": ((), torch.bool),
+        "future_semantic": ((4, H, W), torch.int64), "obs_depth": ((H, W), torch.float32),
+        "obs_semantic": ((H, W), torch.int64), "has_depth": ((), torch.bool),
         "has_semantic": ((), torch.bool), "spacing": ((), torch.float32), "dataset_index": ((), torch.int64),
         "traj_index": ((), torch.int64), "t": ((), torch.int64), "goal_t": ((), torch.int64),
     }  # fmt: skip

@@ -123,3 +123,18 @@ def test_perceptual_metrics_are_never_faked(tmp_path):
     fn = M.load_perceptual_metric("lpips", path)
     a = np.zeros((2, 12, 12, 3))
     close(fn(a, a + 0.25), [0.5, 0.5], tol=1e-6)  # [0, 1] -> [-1, 1] doubles the distance
+
+
+def test_gradient_energy_and_sharpness_ratio():
+    from navwm.eval.metrics import gradient_energy, sharpness_ratio
+
+    flat = np.full((2, 8, 8, 3), 0.5)
+    assert np.allclose(gradient_energy(flat), 0.0)
+    ramp = np.tile((np.arange(8) / 8.0)[None, :, None], (8, 1, 3))  # +1/8 per column, none per row
+    assert np.isclose(gradient_energy(ramp), (1 / 8) ** 2)
+    rng = np.random.default_rng(0)
+    sharp = rng.random((4, 16, 16, 3))
+    blurred = (sharp + np.roll(sharp, 1, -2) + np.roll(sharp, 1, -3) + np.roll(np.roll(sharp, 1, -2), 1, -3)) / 4
+    assert sharpness_ratio(sharp, sharp) == 1.0
+    assert sharpness_ratio(blurred, sharp) < 0.5
+    assert np.isnan(sharpness_ratio(sharp, flat))

@@ -205,3 +205,47 @@ def test_anchor_embedding_lets_the_intent_head_learn_the_prior():
     (the default run's intent CE stayed at ln K); the per-anchor embedding fixes that."""
     with_emb, without = _intent_ce_after_training(True), _intent_ce_after_training(False)
     assert with_emb < 0.75 * without and without > 0.95 * math.log(8), (with_emb, without)
+
+
+def test_geometric_prior_conditions_the_cdit_and_stage2_warps_by_predicted_depth(tiny, monkeypatch):
+    """The preset's world model takes the depth-warp prior; stage 1 warps by the recorded depth of
+    frame t, stage 2 by world reasoning's prediction (as inference does)."""
+    cfg = tiny.config
+    assert tiny.has_prior and cfg.world_model.cdit.cond_channels == 2 * cfg.vae.latent_channels + 3
+    batch = _batch(cfg)
+    seen = []
+    real_prior = NavWM.prior
+
+    def spy(self, image, depth, rel):
+        seen.append(depth.clone())
+        return real_prior(self, image, depth, rel)
+
+    monkeypatch.setattr(NavWM, "prior", spy)
+    tiny(batch, stage=1)
+    tiny(batch, stage=2)
+    r = batch["obs_depth"].shape[-1]
+    torch.testing.assert_close(seen[0], batch["obs_depth"])  # recorded (all finite > 0 here)
+    with torch.no_grad():
+        enc = tiny.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"], obs_image=batch["obs_image"])
+    torch.testing.assert_close(seen[1], tiny.predicted_prior_depth(enc.world))
+    assert seen[1].shape == (4, r, r)
+    # Imagination builds the prior once per frame and returns it on request.
+    wp = torch.zeros(1, 3, cfg.frames.horizon, 3)
+    lat, prior = tiny.imagine(enc.select(torch.tensor([0])), wp, 0.25, return_prior=True)
+    assert lat.shape == (1, 3, cfg.frames.horizon, cfg.vae.latent_channels, cfg.latent_size, cfg.latent_size)
+    assert prior.warped.shape == (3 * cfg.frames.horizon, 3, cfg.frames.image_size, cfg.frames.image_size)
+    # Zero motion: everything is visible, and the warp is the current frame.
+    assert bool((prior.visible == 1).all())
+    torch.testing.assert_close(prior.warped[0], enc.obs_image[0], atol=1e-5, rtol=0)  # a bicubic sample at the pixel centres
+    with pytest.raises(ValueError, match="needs a geometric prior"):
+        tiny.velocity(lat[0, 0, :1], torch.zeros(1), torch.zeros(1, 3), enc.context[:1], enc.obs_latent[:1])
+
+
+def test_models_without_reasoning_get_the_world_model_without_prior():
+    cfg = preset("tiny", reasoning=ReasoningConfig(enabled=False))
+    assert cfg.world_model.prior == "none" and cfg.world_model.cdit.cond_channels == cfg.vae.latent_channels
+    model = NavWM(cfg)
+    loss, _ = model(_batch(cfg), stage=1)
+    assert torch.isfinite(loss) and not model.has_prior
+    with pytest.raises(ValueError, match="current_frame"):
+        NavWMConfig.from_dict({**preset("tiny").to_dict(), "reasoning": {**preset("tiny").to_dict()["reasoning"], "current_frame": False}})

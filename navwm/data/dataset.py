@@ -179,14 +179,15 @@ class NavSampleDataset(Dataset):
         if context is None:
             context = np.zeros((0, 3, *hw), np.float32)
         goal = np.zeros_like(obs) if masked else self._rgb(tr.frames[g])
+        # Labels of frames t (the current one: the geometric prior warps it by its depth) .. t+N.
         if tr.depth is not None:
-            fdepth = np.stack([self._label(tr.depth[i], True) for i in range(t + 1, t + 1 + n)])  # (N, H, W)
+            depth = np.stack([self._label(tr.depth[i], True) for i in range(t, t + 1 + n)])  # (N+1, H, W)
         else:
-            fdepth = np.zeros((n, *hw), np.float32)
+            depth = np.zeros((n + 1, *hw), np.float32)
         if tr.semantic is not None:
-            fsem = np.stack([self._label(tr.semantic[i], False) for i in range(t + 1, t + 1 + n)]).astype(np.int64)
+            sem = np.stack([self._label(tr.semantic[i], False) for i in range(t, t + 1 + n)]).astype(np.int64)
         else:
-            fsem = np.full((n, *hw), IGNORE_CLASS, np.int64)
+            sem = np.full((n + 1, *hw), IGNORE_CLASS, np.int64)
 
         gxy, gyaw = to_local(tr.position[g : g + 1], tr.yaw[g : g + 1], tr.position[t], float(tr.yaw[t]))
         goal_pose = np.array([gxy[0, 0] / spacing, gxy[0, 1] / spacing, gyaw[0]])  # (3,)
@@ -205,8 +206,10 @@ class NavSampleDataset(Dataset):
             "future": f32(future),
             "waypoints": f32(wp),
             "actions": f32(act),
-            "future_depth": f32(fdepth),
-            "future_semantic": torch.from_numpy(np.ascontiguousarray(fsem)),
+            "future_depth": f32(depth[1:]),
+            "future_semantic": torch.from_numpy(np.ascontiguousarray(sem[1:])),
+            "obs_depth": f32(depth[0]),  # (H, W) metres, 0 = no hit / no label
+            "obs_semantic": torch.from_numpy(np.ascontiguousarray(sem[0])),
             "has_depth": torch.tensor(tr.depth is not None),
             "has_semantic": torch.tensor(tr.semantic is not None),
             "spacing": torch.tensor(spacing, dtype=torch.float32),

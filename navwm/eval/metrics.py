@@ -217,6 +217,25 @@ def ssim(pred, target, window: int = 11, sigma: float = 1.5, k1: float = 0.01, k
     return s.mean(dim=(1, 2, 3)).numpy().reshape(lead)
 
 
+def gradient_energy(frames) -> np.ndarray:
+    """Image-gradient energy per frame: mean over pixels and channels of (I[y, x+1] - I[y, x])² +
+    (I[y+1, x] - I[y, x])² (forward differences, the last row / column dropped), frames in [0, 1].
+    (..., H, W, C) -> (...,). A blurred prediction has a fraction of its target's energy.
+    """
+    p = as_unit_frames(frames)
+    dx = np.diff(p, axis=-2)[..., :-1, :, :]  # (..., H-1, W-1, C)
+    dy = np.diff(p, axis=-3)[..., :, :-1, :]
+    return (dx**2 + dy**2).mean(axis=(-3, -2, -1))
+
+
+def sharpness_ratio(pred, target) -> float:
+    """Sharpness of predictions against their targets: sum of `gradient_energy(pred)` over all frames
+    / the same sum over the targets (a ratio of means, so near-flat frames do not dominate). 1 = as
+    detailed as the real frames, < 1 blurrier, > 1 noisier."""
+    e_t = float(gradient_energy(target).sum())
+    return float(gradient_energy(pred).sum()) / e_t if e_t > 0 else float("nan")
+
+
 # ---------------------------------------------------------------------------------------------
 # Episodes
 

@@ -151,8 +151,7 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
                 enc_s = shared.encode(item["context"], item["obs"], item["goal"])
                 wp = torch.as_tensor(pred.waypoints, dtype=torch.float32, device=shared.device)[None]
                 gen = torch.Generator(device=shared.device).manual_seed(cfg.seed + int(i))
-                latents = shared.model.imagine(enc_s, wp, sp, steps=cfg.steps, generator=gen)[0]
-                frames = shared.decode_latents(latents)
+                latents, frames = shared.imagine_frames(enc_s, wp, sp, steps=cfg.steps, generator=gen)
             goal_lat = shared.encode_images(item["goal"])[0] if plans else None
             goal_frame = _as_model_frame(goal_u8, size)
             for s in (IMAGINING_SCORERS if plans else ()) + ("intent",):
@@ -160,8 +159,7 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
         if has_wm:
             gt_wp = item["waypoints"].to(predictor.device)[None, None]  # (1, 1, N, 3)
             gen = torch.Generator(device=predictor.device).manual_seed(cfg.seed + int(i))
-            lat = predictor.model.imagine(enc, gt_wp, sp, steps=cfg.steps, generator=gen)[0, 0]  # (N, C, h, w)
-            rec["foresight"].append(predictor.decode_latents(lat))
+            rec["foresight"].append(predictor.imagine_frames(enc, gt_wp, sp, steps=cfg.steps, generator=gen)[1][0])  # (N, S, S, 3)
     arrays = {k: np.asarray(v) for k, v in rec.items() if k != "entries"}
     meta = {"version": OFFLINE_VERSION, "has_trajectory": has_traj, "has_world_model": has_wm,
             "has_reasoning": predictor.model.reasoning is not None, "head": getattr(mc.trajectory, "head", "anchor"),

@@ -84,6 +84,10 @@ class ReasoningConfig:
     si_lambda: float = 0.5
     lambda_depth: float = 1.0
     lambda_sem: float = 1.0
+    # Also predict the depth / semantics of the CURRENT frame t (one more decoder slot, pose 0): the
+    # world model's geometric prior warps the current frame by this depth at inference and in stage 2
+    # (issue 13). False keeps checkpoints written before this field loadable; the presets turn it on.
+    current_frame: bool = False
 
     def __post_init__(self):
         if self.semantic_mode not in ("classes", "features"):
@@ -146,19 +150,49 @@ class TrajectoryConfig:
             raise ValueError(f"diffusion_steps and diffusion_layers must be >= 1, got {self.diffusion_steps}, {self.diffusion_layers}")
 
 
+WORLD_MODEL_PRIORS = ("none", "pixel")
+
+
+def prior_cond_channels(prior: str, latent_channels: int) -> int:
+    """Pixel-aligned conditioning channels of the CDiT for a geometric prior (navwm.model.navwm.NavWM.prior):
+    "none": the current frame's latent (C); "pixel": that, the latent of the current frame warped to
+    the target pose (C), the visible share of each latent cell (1) and the backward flow (2)."""
+    if prior not in WORLD_MODEL_PRIORS:
+        raise ValueError(f"world_model.prior must be one of {WORLD_MODEL_PRIORS}, got {prior!r}")
+    return latent_channels if prior == "none" else 2 * latent_channels + 3
+
+
 @dataclass
 class WorldModelConfig:
-    """CDiT world model trained by rectified flow matching (paper 3.5, eq. 7)."""
+    """CDiT world model trained by rectified flow matching (paper 3.5, eq. 7).
+
+    prior      "none": the CDiT sees the current frame's latent and the pooled ray field only.
+               "pixel": the geometric prior of issue 13: the current frame, forward-warped in pixel
+               space by its depth (recorded in stage 1, predicted by world reasoning otherwise) to
+               each target pose, re-encoded by the VAE, with its visibility mask and flow field,
+               pixel-aligned with z_tau (navwm.model.warp). Warping the latent instead was measured
+               3 dB worse at t+4 before any learning (docs/results.md, "geometric prior").
+    composite  the imagined RGB frame keeps the warped current frame where it is visible and the
+               decoded CDiT latent in the holes (feathered): the VAE decoder of this CPU model
+               blurs what the warp keeps sharp. Only with prior "pixel".
+    Fields after `sample_steps` were added with issue 13; their defaults load older checkpoints.
+    """
 
     enabled: bool = True
     cdit: CDiTConfig = field(default_factory=lambda: CDiTConfig(cond_channels=4))
-    sample_steps: int = 4  # Euler steps at inference (4 matched 8 on foresight PSNR, at half the cost)
+    sample_steps: int = 4  # Euler steps at inference
+    prior: str = "none"
+    composite: bool = False
 
     def __post_init__(self):
         if isinstance(self.cdit, dict):
             self.cdit = CDiTConfig(**self.cdit)
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        if self.prior not in WORLD_MODEL_PRIORS:
+            raise ValueError(f"world_model.prior must be one of {WORLD_MODEL_PRIORS}, got {self.prior!r}")
+        if self.composite and self.prior == "none":
+            raise ValueError("world_model.composite needs a geometric prior (prior 'pixel') to composite with")
 
 
 @dataclass
@@ -186,8 +220,16 @@ class NavWMConfig:
                 f"CDiT expects {cd.latent_channels}x{cd.latent_size}^2 latents but the VAE makes "
                 f"{self.vae.latent_channels}x{lat}^2 at image_size {self.frames.image_size}"
             )
-        if cd.cond_channels not in (0, self.vae.latent_channels):
+        wm = self.world_model
+        if wm.prior == "none" and cd.cond_channels not in (0, self.vae.latent_channels):
             raise ValueError(f"CDiT cond_channels must be 0 or the latent channels {self.vae.latent_channels}, got {cd.cond_channels}")
+        if wm.enabled and wm.prior != "none":
+            want = prior_cond_channels(wm.prior, self.vae.latent_channels)
+            if cd.cond_channels != want:
+                raise ValueError(f"world_model.prior {wm.prior!r} needs CDiT cond_channels {want}, got {cd.cond_channels}")
+            if not (self.reasoning.enabled and self.reasoning.current_frame):
+                raise ValueError(f"world_model.prior {wm.prior!r} warps by the current frame's predicted depth: it needs "
+                                 "reasoning.enabled and reasoning.current_frame")
         if cd.context_dim != self.backbone.d_model:
             raise ValueError(f"CDiT context_dim {cd.context_dim} must equal backbone d_model {self.backbone.d_model}")
         if not (self.trajectory.enabled or self.world_model.enabled or self.reasoning.enabled):
@@ -225,24 +267,38 @@ def preset(name: str, **overrides: Any) -> NavWMConfig:
             frames=FrameConfig(image_size=32, context=2, horizon=2),
             vae=VAEConfig(base_channels=8, channel_mults=(1, 2), latent_channels=4),
             backbone=BackboneConfig(d_model=32, n_layers=1, patch_size=4, num_world_tokens=4, num_pool_tokens=4, pool_heads=2, mamba=MambaConfig(d_model=32, d_state=8, headdim=16, chunk_size=16)),
-            reasoning=ReasoningConfig(channels=16, num_upsamples=2),
+            reasoning=ReasoningConfig(channels=16, num_upsamples=2, current_frame=True),
             trajectory=TrajectoryConfig(num_anchors=4, hidden=32, anchor_embedding=True),
-            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32, cond_channels=4), sample_steps=2),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=8, patch_size=2, d_model=32, depth=1, num_heads=2, context_dim=32, ray_grid=4, time_freq_dim=32,
+                                                         cond_channels=prior_cond_channels("pixel", 4)), sample_steps=2, prior="pixel", composite=True),
         )
     elif name == "default":
-        cfg = NavWMConfig(name="default", trajectory=TrajectoryConfig(anchor_embedding=True))
+        cfg = NavWMConfig(name="default", reasoning=ReasoningConfig(current_frame=True), trajectory=TrajectoryConfig(anchor_embedding=True),
+                          world_model=WorldModelConfig(cdit=CDiTConfig(cond_channels=prior_cond_channels("pixel", 4)), prior="pixel", composite=True,
+                                                       sample_steps=1))
     elif name == "paper":
         cfg = NavWMConfig(
             name="paper",
             frames=FrameConfig(image_size=256),
             vae=VAEConfig(base_channels=128, channel_mults=(1, 2, 4), latent_channels=4),
             backbone=BackboneConfig(d_model=1024, n_layers=24, patch_size=2, num_world_tokens=64, num_pool_tokens=64, pool_heads=16, mamba=MambaConfig(d_model=1024, d_state=64, headdim=64)),
-            reasoning=ReasoningConfig(channels=256, num_upsamples=4),
+            reasoning=ReasoningConfig(channels=256, num_upsamples=4, current_frame=True),
             trajectory=TrajectoryConfig(hidden=1024, anchor_embedding=True),
-            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, mlp_ratio=4.0, context_dim=1024, ray_grid=16, time_freq_dim=256, cond_channels=4)),
+            world_model=WorldModelConfig(cdit=CDiTConfig(latent_channels=4, latent_size=32, patch_size=2, d_model=1152, depth=28, num_heads=16, mlp_ratio=4.0, context_dim=1024, ray_grid=16,
+                                                         time_freq_dim=256, cond_channels=prior_cond_channels("pixel", 4)), prior="pixel", composite=True),
         )
     else:
         raise ValueError(f"unknown preset {name!r}; choose from tiny, default, paper")
     if overrides:
+        if "world_model" not in overrides:
+            r = overrides.get("reasoning", cfg.reasoning)
+            if not (r.enabled and r.current_frame):  # nothing predicts the depth the prior warps by
+                overrides = {**overrides, "world_model": without_prior(cfg.world_model, cfg.vae.latent_channels)}
         cfg = dataclasses.replace(cfg, **overrides)
     return cfg
+
+
+def without_prior(wm: WorldModelConfig, latent_channels: int) -> WorldModelConfig:
+    """The world model without the geometric prior (what a model without world reasoning can have:
+    nothing predicts the depth to warp by); the CDiT keeps the current frame's latent."""
+    return dataclasses.replace(wm, prior="none", composite=False, cdit=dataclasses.replace(wm.cdit, cond_channels=latent_channels))

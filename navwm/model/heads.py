@@ -93,15 +93,18 @@ class WorldReasoningHead(nn.Module):
     h = w = g * 2**num_upsamples. Depth is predicted as log-depth (exp keeps it positive).
     """
 
-    def __init__(self, d_model: int, num_world_tokens: int, horizon: int, semantic_channels: int, channels: int = 64, num_upsamples: int = 3):
+    def __init__(self, d_model: int, num_world_tokens: int, horizon: int, semantic_channels: int, channels: int = 64, num_upsamples: int = 3,
+                 current_frame: bool = False):
         super().__init__()
+        self.current_frame = bool(current_frame)
         g = int(round(math.sqrt(num_world_tokens)))
         if g * g != num_world_tokens:
             raise ValueError(f"world reasoning needs a square number of world tokens, got {num_world_tokens}")
         self.grid, self.horizon, self.semantic_channels = g, horizon, semantic_channels
         self.inp = nn.Conv2d(d_model, channels, 1)
         self.pose = PoseEmbedding(2 * channels)
-        self.frame = nn.Embedding(horizon, 2 * channels)
+        # One slot per future frame, plus (current_frame) one for frame t itself, decoded at pose 0.
+        self.frame = nn.Embedding(horizon + int(self.current_frame), 2 * channels)
         ups: list[nn.Module] = []
         for _ in range(num_upsamples):
             ups += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(channels, channels, 3, padding=1), nn.GroupNorm(8, channels), nn.SiLU()]
@@ -110,11 +113,22 @@ class WorldReasoningHead(nn.Module):
         self.out_size = g * 2**num_upsamples
 
     def forward(self, world: torch.Tensor, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._decode(world, poses, self.frame.weight[: poses.shape[1]])
+
+    def current(self, world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Depth (B, h, w) metres and semantics (B, C, h, w) of the current frame t (its own slot, pose 0)."""
+        if not self.current_frame:
+            raise RuntimeError("this world-reasoning head has no current-frame slot (reasoning.current_frame = false)")
+        poses = world.new_zeros(world.shape[0], 1, 3)
+        depth, sem = self._decode(world, poses, self.frame.weight[self.horizon : self.horizon + 1])
+        return depth[:, 0], sem[:, 0]
+
+    def _decode(self, world: torch.Tensor, poses: torch.Tensor, slots: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, w_tok, d = world.shape
         n = poses.shape[1]
         x = world.transpose(1, 2).reshape(b, d, self.grid, self.grid)  # (B, D, g, g)
         x = self.inp(x)  # (B, c, g, g)
-        film = self.pose(poses) + self.frame.weight[:n]  # (B, N, 2c)
+        film = self.pose(poses) + slots  # (B, N, 2c)
         scale, shift = film.chunk(2, dim=-1)  # (B, N, c) each
         x = x[:, None] * (1 + scale[..., None, None]) + shift[..., None, None]  # (B, N, c, g, g)
         x = self.up(x.flatten(0, 1))  # (B*N, c, h, w)

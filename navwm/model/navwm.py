@@ -7,8 +7,12 @@
     propose    H -> K candidate trajectories with probabilities: the paper's anchor head (3.4, eq. 3-6)
                or a baseline head (GMM, NoMaD-like diffusion, ViNT-like regression; Tables 1, 4),
                chosen by `TrajectoryConfig.head` (navwm.model.proposals)
-    velocity   CDiT flow-matching velocity for a target frame given its relative pose (ray field),
-               the flow time and the context [H ; encoded current-frame tokens] (3.5, eq. 7)
+    prior      the geometric prior of each target pose (issue 13, navwm.model.warp): the current frame
+               forward-warped by its depth (recorded in stage 1, world reasoning's prediction in stage 2
+               and at inference), re-encoded, with its visibility and flow, pixel-aligned with z_tau
+    velocity   CDiT flow-matching velocity for a target frame given its relative pose (ray field, pooled
+               into AdaLN), the flow time, the context [H ; encoded current-frame tokens] (3.5, eq. 7)
+               and the pixel-aligned conditioning [current latent ; prior]
     imagine    Euler-integrate the flow for every (candidate, future step) in one batch
     loss       stage 1 (joint, teacher forcing, uncertainty-weighted eq. 8; the action term is the
                proposal head's own loss) and stage 2 (CDiT only, conditioned on predicted trajectories)
@@ -29,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from safetensors.torch import load_file, save_file
 
@@ -41,8 +46,10 @@ from navwm.model.losses import UncertaintyWeighting, closest_candidate, scale_in
 from navwm.model.mamba import BiMambaEncoder
 from navwm.model.pooling import AttentionalPooling
 from navwm.model.proposals import build_proposal_head
+from navwm.constants import CLASS_ID
 from navwm.model.rays import PinholeIntrinsics, plucker_ray_field
 from navwm.model.vae import KLAutoencoder
+from navwm.model.warp import Warp, depth_with_sky, warp_image
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -64,10 +71,15 @@ class Encoded:
     pooled: torch.Tensor  # (B, Q, D) H, attentional pooling of all encoded tokens
     context: torch.Tensor  # (B, Q + T, D) CDiT cross-attention memory: [H ; current-frame tokens]
     obs_latent: torch.Tensor  # (B, C, h, w) current frame latent
+    # With a geometric prior (world_model.prior != "none"): the current frame in [0, 1] and the depth
+    # it is warped by (world reasoning's prediction, +inf at the sky), both computed once per encode.
+    obs_image: torch.Tensor | None = None  # (B, 3, H, W)
+    prior_depth: torch.Tensor | None = None  # (B, r, r) metres
 
     def select(self, idx: torch.Tensor) -> "Encoded":
         """Rows `idx` (B',) of every field, e.g. to repeat an observation per candidate."""
-        return Encoded(self.world[idx], self.pooled[idx], self.context[idx], self.obs_latent[idx])
+        pick = lambda t: None if t is None else t[idx]  # noqa: E731
+        return Encoded(self.world[idx], self.pooled[idx], self.context[idx], self.obs_latent[idx], pick(self.obs_image), pick(self.prior_depth))
 
 
 class FrameTokenizer(nn.Module):
@@ -102,7 +114,7 @@ class NavWM(nn.Module):
         self.pool = AttentionalPooling(bc.d_model, bc.num_pool_tokens, bc.pool_heads)
         rc, tc = config.reasoning, config.trajectory
         self.reasoning = (
-            WorldReasoningHead(bc.d_model, bc.num_world_tokens, fc.horizon, rc.semantic_channels, rc.channels, rc.num_upsamples)
+            WorldReasoningHead(bc.d_model, bc.num_world_tokens, fc.horizon, rc.semantic_channels, rc.channels, rc.num_upsamples, rc.current_frame)
             if rc.enabled
             else None
         )
@@ -113,8 +125,17 @@ class NavWM(nn.Module):
         self.intrinsics = PinholeIntrinsics(width=fc.image_size, height=fc.image_size, fx=f, fy=f, cx=fc.image_size / 2, cy=fc.image_size / 2)
 
     # ------------------------------------------------------------------ encoding
-    def encode(self, context: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor | None, goal_mask: torch.Tensor | None = None) -> Encoded:
-        """context (B, M, C, h, w), obs (B, C, h, w), goal (B, C, h, w) or None, goal_mask (B,) bool (True = no goal)."""
+    @property
+    def has_prior(self) -> bool:
+        """The world model is conditioned on the geometric prior (world_model.prior != "none")."""
+        return self.world_model is not None and self.config.world_model.prior != "none"
+
+    def encode(self, context: torch.Tensor, obs: torch.Tensor, goal: torch.Tensor | None, goal_mask: torch.Tensor | None = None,
+               obs_image: torch.Tensor | None = None) -> Encoded:
+        """context (B, M, C, h, w), obs (B, C, h, w), goal (B, C, h, w) or None, goal_mask (B,) bool (True = no goal).
+
+        obs_image (B, 3, H, W) in [0, 1]: the current frame itself, which the geometric prior warps;
+        without it (a caller holding latents only) the prior warps the VAE decoding of `obs`."""
         b = obs.shape[0]
         if goal is None:
             goal = torch.zeros_like(obs)
@@ -133,7 +154,12 @@ class NavWM(nn.Module):
         t = self.tokenizer.tokens_per_frame
         m = self.config.frames.context
         current = out[:, w + m * t : w + (m + 1) * t]  # (B, T, D)
-        return Encoded(world=out[:, :w], pooled=pooled, context=torch.cat([pooled, current], 1), obs_latent=obs)
+        enc = Encoded(world=out[:, :w], pooled=pooled, context=torch.cat([pooled, current], 1), obs_latent=obs)
+        if self.has_prior:
+            with torch.no_grad():
+                enc.obs_image = obs_image if obs_image is not None else self.vae.decode_scaled(obs).clamp(0.0, 1.0)
+                enc.prior_depth = self.predicted_prior_depth(enc.world.detach())
+        return enc
 
     # ------------------------------------------------------------------ heads
     def reason(self, enc: Encoded, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -141,6 +167,39 @@ class NavWM(nn.Module):
         if self.reasoning is None:
             raise RuntimeError("this NavWM was built without world reasoning (reasoning.enabled = false)")
         return self.reasoning(enc.world, poses)
+
+    def reason_current(self, enc: Encoded) -> tuple[torch.Tensor, torch.Tensor]:
+        """The current frame's depth (B, r, r) metres and semantics (B, S, r, r) (reasoning.current_frame)."""
+        if self.reasoning is None:
+            raise RuntimeError("this NavWM was built without world reasoning (reasoning.enabled = false)")
+        return self.reasoning.current(enc.world)
+
+    def predicted_prior_depth(self, world: torch.Tensor) -> torch.Tensor:
+        """Depth (B, r, r) the prior warps by at inference: world reasoning's current-frame depth, +inf
+        where its semantics say sky (class mode; in feature mode nothing is marked, and relative
+        pseudo-label depth must have been given a metric scale, see navwm.model.warp.estimate_depth_scale)."""
+        depth, sem = self.reasoning.current(world)
+        sky = sem.argmax(1) == CLASS_ID["sky"] if self.config.reasoning.semantic_mode == "classes" else None
+        return depth_with_sky(depth.float(), sky)
+
+    def prior(self, obs_image: torch.Tensor, depth: torch.Tensor, rel_pose_m: torch.Tensor) -> tuple[torch.Tensor, Warp]:
+        """Geometric prior of target poses: obs_image (B, 3, H, W) in [0, 1], depth (B, r, r) metres of
+        the current frame (+inf = sky), rel_pose_m (B, 3) metres / rad -> (conditioning (B, C + 3, h, w):
+        [latent of the warped frame ; visible share of each latent cell ; backward flow / image size],
+        and the pixel-space `Warp` with its holes pull-push filled).
+
+        Pixel space, then re-encoded, not a warp of the latent: before any learning the pixel warp
+        decoded back through the VAE was 21.5 dB at t+4 on seen test samples, the latent warp 18.4
+        (copying 16.6). The VAE is frozen, so the encoder is not trained through this path."""
+        wp = warp_image(obs_image.float(), depth, rel_pose_m.float(), self.intrinsics)
+        h = self.config.latent_size
+        f = obs_image.shape[-1] // h
+        with torch.no_grad():
+            z = self.vae.encode_scaled(wp.warped)  # (B, C, h, w)
+        vis = F.avg_pool2d(wp.visible, f)  # (B, 1, h, w) share of each latent cell that is visible
+        size = torch.tensor([obs_image.shape[-1], obs_image.shape[-2]], dtype=torch.float32, device=obs_image.device)
+        flow = F.avg_pool2d(wp.flow, f) / size[None, :, None, None]  # (B, 2, h, w) in image widths
+        return torch.cat([z.to(obs_image.dtype), vis, flow], 1), wp
 
     def propose(self, enc: Encoded, generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """-> waypoints (B, K, N, 3) spacing units, probs (B, K), targets (B, K, 2), plus the head's own
@@ -150,22 +209,36 @@ class NavWM(nn.Module):
             raise RuntimeError("this NavWM was built without action prediction (trajectory.enabled = false)")
         return self.trajectory(enc.pooled, generator=generator, noise=noise)
 
-    def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor, obs_latent: torch.Tensor) -> torch.Tensor:
+    def velocity(self, z: torch.Tensor, tau: torch.Tensor, rel_pose_m: torch.Tensor, context: torch.Tensor, obs_latent: torch.Tensor,
+                 prior: torch.Tensor | None = None, rays: torch.Tensor | None = None) -> torch.Tensor:
         """z (B, C, h, w) at flow time tau (B,), target pose (B, 3) metres/rad in the current frame,
-        context (B, S, D), current latent (B, C, h, w) -> velocity (B, C, h, w)."""
+        context (B, S, D), current latent (B, C, h, w), prior (B, C + 3, h, w) from `prior` when the
+        world model has one -> velocity (B, C, h, w). `rays`: the pose's ray field, if already made."""
         if self.world_model is None:
             raise RuntimeError("this NavWM was built without a world model (world_model.enabled = false)")
-        g = self.config.world_model.cdit.ray_grid
-        rays = plucker_ray_field(rel_pose_m, self.intrinsics, (g, g), camera_height=self.config.frames.camera_height)  # (B, 6, g, g)
+        if (prior is None) == self.has_prior:
+            raise ValueError(f"velocity: this world model {'needs' if self.has_prior else 'takes no'} a geometric prior")
+        if rays is None:
+            rays = self.ray_field(rel_pose_m)
         cond = obs_latent if self.config.world_model.cdit.cond_channels else None
+        if prior is not None:
+            cond = torch.cat([obs_latent, prior], 1)  # (B, 2C + 3, h, w)
         return self.world_model(z, tau, rays, context, cond=cond)
 
+    def ray_field(self, rel_pose_m: torch.Tensor) -> torch.Tensor:
+        """Plücker ray field (B, 6, g, g) of target poses (B, 3) metres / rad: the pooled action of AdaLN."""
+        g = self.config.world_model.cdit.ray_grid
+        return plucker_ray_field(rel_pose_m, self.intrinsics, (g, g), camera_height=self.config.frames.camera_height)
+
     @torch.no_grad()
-    def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+    def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None,
+                return_prior: bool = False) -> torch.Tensor | tuple[torch.Tensor, Warp | None]:
         """Imagine the latents of every candidate's future frames in one batch.
 
         waypoints (B, K, N, 3) spacing units in the current frame; spacing (B,) or float metres.
-        Returns (B, K, N, C, h, w) scaled VAE latents.
+        Returns (B, K, N, C, h, w) scaled VAE latents; with `return_prior` also the geometric prior's
+        pixel-space `Warp` of every frame (fields (B*K*N, ...)), or None without a prior. The prior and
+        the ray field are made once per frame, not once per Euler step.
         """
         b, k, n, _ = waypoints.shape
         steps = steps or self.config.world_model.sample_steps
@@ -177,8 +250,15 @@ class NavWM(nn.Module):
         c, h = self.config.vae.latent_channels, self.config.latent_size
         z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
         rel = rel.reshape(b * k * n, 3)
-        z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx, obs), z0, steps)
-        return z1.view(b, k, n, c, h, h)
+        prior, wp = None, None
+        if self.has_prior:
+            if enc.obs_image is None or enc.prior_depth is None:
+                raise ValueError("imagine: this world model has a geometric prior; encode the observation with NavWM.encode first")
+            prior, wp = self.prior(enc.obs_image[idx], enc.prior_depth[idx], rel)
+        rays = self.ray_field(rel)
+        z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx, obs, prior, rays), z0, steps)
+        lat = z1.view(b, k, n, c, h, h)
+        return (lat, wp) if return_prior else lat
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
@@ -221,15 +301,21 @@ class NavWM(nn.Module):
             else:
                 matched = closest_candidate(prop["waypoints"].detach(), wp)
         if self.reasoning is not None and stage == 1:
-            depth, sem = self.reason(enc, wp)
+            depth, sem = self.reason(enc, wp)  # (B, N, r, r), (B, N, S, r, r)
+            depth_gt, sem_gt = batch["future_depth"], batch["future_semantic"]
+            if cfg.reasoning.current_frame:  # frame t's own slot joins the same losses
+                d0, s0 = self.reason_current(enc)
+                depth, sem = torch.cat([depth, d0[:, None]], 1), torch.cat([sem, s0[:, None]], 1)
+                depth_gt = torch.cat([depth_gt, batch["obs_depth"][:, None]], 1)
+                sem_gt = torch.cat([sem_gt, batch["obs_semantic"][:, None]], 1)
             l_reason = wp.new_zeros(())
             hd, hs = batch["has_depth"], batch["has_semantic"]
             if bool(hd.any()):
-                l_si = scale_invariant_log_loss(depth[hd], batch["future_depth"][hd], lam=cfg.reasoning.si_lambda)
+                l_si = scale_invariant_log_loss(depth[hd], depth_gt[hd], lam=cfg.reasoning.si_lambda)
                 l_reason = l_reason + cfg.reasoning.lambda_depth * l_si
                 logs["depth_si"] = float(l_si.detach())
             if bool(hs.any()):
-                l_sem = semantic_loss(sem[hs], batch["future_semantic"][hs], cfg.reasoning.semantic_mode)
+                l_sem = semantic_loss(sem[hs], sem_gt[hs], cfg.reasoning.semantic_mode)
                 l_reason = l_reason + cfg.reasoning.lambda_sem * l_sem
                 logs["semantic"] = float(l_sem.detach())
             if bool(hd.any()) or bool(hs.any()):
@@ -251,7 +337,18 @@ class NavWM(nn.Module):
             z0, tau = batch["fm_noise"], batch["fm_tau"]  # (B, C, h, w), (B,)
             z_tau = tau[:, None, None, None] * z1 + (1 - tau[:, None, None, None]) * z0
             ctx = enc.context if stage == 1 else enc.context.detach()
-            v = self.velocity(z_tau, tau, rel, ctx, batch["obs"])
+            prior = None
+            if self.has_prior:
+                # Stage 1 warps by the recorded depth of frame t (teacher forcing; 0 = no hit = sky);
+                # stage 2, like inference, by world reasoning's prediction (exposure bias, paper 3.6).
+                # Samples without recorded depth use the prediction in stage 1 too.
+                with torch.no_grad():
+                    pred_d = self.predicted_prior_depth(enc.world.detach())  # (B, r, r)
+                    if stage == 1:
+                        rec_d = depth_with_sky(batch["obs_depth"].float(), no_hit_is_sky=True)
+                        pred_d = torch.where(batch["has_depth"][:, None, None], rec_d, pred_d)
+                prior, _ = self.prior(batch["obs_image"], pred_d, rel)
+            v = self.velocity(z_tau, tau, rel, ctx, batch["obs"], prior)
             losses["visual"] = ((v - (z1 - z0)) ** 2).mean()
         total = self.uncertainty(losses)
         if unused is not None:

@@ -27,7 +27,7 @@ import torch
 
 from navwm.constants import NUM_SEMANTIC_CLASSES
 from navwm.data.labels import DEFAULT_FEATURE_CHANNELS
-from navwm.model.config import PROPOSAL_HEADS, preset
+from navwm.model.config import PROPOSAL_HEADS, preset, without_prior
 from navwm.model.heads import build_anchor_codebook
 from navwm.model.navwm import STATS_NAME, NavWM
 from navwm.train.data import SyntheticLatentSource
@@ -120,6 +120,10 @@ def stage1_overrides(a: argparse.Namespace) -> dict:
         over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=reasoning, semantic_mode=mode, semantic_channels=channels)
     if not world_model:
         over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
+    elif not reasoning or getattr(a, "prior", None) == "none":
+        # Nothing predicts the depth the geometric prior warps by without world reasoning: the
+        # ablation's CDiT keeps the current frame's latent and the pooled ray field (issue 13).
+        over["world_model"] = without_prior(cfg0.world_model, cfg0.vae.latent_channels)
     return over
 
 
@@ -139,7 +143,9 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", default=None, choices=tuple(BASELINES),
                    help="a paper baseline = head + ablations: vint = regression head, no world reasoning, no world model; "
                         "nomad = diffusion head, no world reasoning, no world model; gmm = gmm head in the full NavWM")
-    p.add_argument("--no-reasoning", action="store_true", help="ablation: without latent world reasoning")
+    p.add_argument("--no-reasoning", action="store_true", help="ablation: without latent world reasoning (and so without the geometric prior)")
+    p.add_argument("--prior", default=None, choices=("pixel", "none"),
+                   help="the world model's geometric prior (default: the preset's, pixel); none = the CDiT without the depth warp")
     p.add_argument("--semantic-mode", default=None, choices=("classes", "features"),
                    help="semantic target of world reasoning: classes (exact benchmark ids, CE; the presets') or features "
                         "(navwm-label's SAM feature maps, MSE; trajectories without them are masked)")

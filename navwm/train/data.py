@@ -6,6 +6,8 @@ r reasoning-map size):
     context (B, M, C, h, h)   obs, goal (B, C, h, h)   goal_mask (B,) bool
     future (B, N, C, h, h)    waypoints (B, N, 3)      spacing (B,)
     future_depth (B, N, r, r) metres, 0 = invalid      future_semantic (B, N, r, r) int64
+    obs_depth (B, r, r), obs_semantic (B, r, r)        the same labels of the current frame t
+    obs_image (B, 3, S, S) float in [0, 1]             the current frame (the world model's prior warps it)
     has_depth, has_semantic (B,) bool
     fm_frame (B,) int64, fm_tau (B,), fm_noise (B, C, h, h)   flow-matching draws (eq. 7)
 
@@ -65,6 +67,9 @@ class SyntheticLatentSource:
             "spacing": np.float32(0.25),
             "future_depth": base.uniform(0.5, 10.0, (n, r, r)).astype(np.float32),
             "future_semantic": base.integers(0, NUM_SEMANTIC_CLASSES, (n, r, r)).astype(np.int64),
+            "obs_depth": base.uniform(0.5, 10.0, (r, r)).astype(np.float32),
+            "obs_semantic": base.integers(0, NUM_SEMANTIC_CLASSES, (r, r)).astype(np.int64),
+            "obs_image": base.random((3, cfg.frames.image_size, cfg.frames.image_size)).astype(np.float32),
             "has_depth": np.bool_(True), "has_semantic": np.bool_(True),
             "fm_frame": np.int64(frame), "fm_tau": np.float32(tau), "fm_noise": noise,
         }

@@ -2,6 +2,9 @@
 
 `build_latent_cache` writes, per trajectory, `<cache>/<dataset>/<traj>.npz` with
     latents   (T, C, h, h) float16  scaled VAE posterior modes (navwm.model.vae.encode_scaled)
+    frames    (T, S, S, 3) uint8    the RGB frames at the model's image size S: the geometric prior
+                                    of the world model warps the current frame in pixel space
+                                    (navwm.model.warp), so training needs the image, not only its latent
     depth     (T, r, r)    float16  metres, 0 = invalid (only when the trajectory has depth)
     semantic  (T, r, r)    uint8    class ids (only when it has semantics)
     features  (T, C, r, r) float16  semantic feature pseudo-labels (only when navwm-label wrote
@@ -83,7 +86,7 @@ def _cache_is_current(npz: Path, traj_dir: Path) -> bool:
     relabelled since it was written make it stale)."""
     if not npz.is_file():
         return False
-    want = {"latents"} | {k for k, sub in (("depth", "depth"), ("semantic", "semantic"), ("features", SEMANTIC_FEATURES_DIR)) if (traj_dir / sub).is_dir()}
+    want = {"latents", "frames"} | {k for k, sub in (("depth", "depth"), ("semantic", "semantic"), ("features", SEMANTIC_FEATURES_DIR)) if (traj_dir / sub).is_dir()}
     try:
         with np.load(npz, allow_pickle=False) as z:
             if not want <= set(z.files):
@@ -122,7 +125,7 @@ def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out:
             frames = np.stack([cv2.resize(f, (image_size, image_size), interpolation=cv2.INTER_AREA) for f in frames])
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
         lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
-        arrays = {"latents": lat}
+        arrays = {"latents": lat, "frames": np.ascontiguousarray(frames, dtype=np.uint8)}
         if tr.depth is not None:
             arrays["depth"] = np.stack([_resize_label(gnm.read_depth(p), reason_size) for p in tr.depth]).astype(np.float16)
         if tr.semantic is not None:
@@ -189,10 +192,18 @@ class LatentNavDataset:
         rng = np.random.default_rng((self.seed, epoch, index, 1))  # separate stream from the plan's
         frame, tau, noise = flow_matching_draws(rng, n, c, h)
         has_d, has_s = "depth" in arr, self.semantic_key in arr
+        # Labels of frames t .. t+N: the current frame's depth is what stage 1 warps by.
         if self.semantic_key == "semantic":
-            sem = arr["semantic"][t + 1 : t + 1 + n].astype(np.int64) if has_s else np.full((n, self.r, self.r), IGNORE_CLASS, np.int64)
-        else:  # (N, C, r, r) feature maps; zeros where absent are masked by has_semantic, never trained on
-            sem = arr["features"][t + 1 : t + 1 + n].astype(np.float32) if has_s else np.zeros((n, self.cfg.reasoning.semantic_channels, self.r, self.r), np.float32)
+            sem = arr["semantic"][t : t + 1 + n].astype(np.int64) if has_s else np.full((n + 1, self.r, self.r), IGNORE_CLASS, np.int64)
+        else:  # (N+1, C, r, r) feature maps; zeros where absent are masked by has_semantic, never trained on
+            sem = arr["features"][t : t + 1 + n].astype(np.float32) if has_s else np.zeros((n + 1, self.cfg.reasoning.semantic_channels, self.r, self.r), np.float32)
+        depth = arr["depth"][t : t + 1 + n].astype(np.float32) if has_d else np.zeros((n + 1, self.r, self.r), np.float32)
+        if "frames" in arr:
+            image = arr["frames"][t].transpose(2, 0, 1).astype(np.float32) / 255.0  # (3, S, S)
+        else:  # a cache written before frames were cached: refused where the prior needs the image
+            if self.cfg.world_model.enabled and self.cfg.world_model.prior != "none":
+                raise CacheError(f"{tr.dataset}/{tr.name}: the latent cache has no frames, which the geometric prior needs (rerun navwm-cache-latents)")
+            image = np.zeros((3, fc.image_size, fc.image_size), np.float32)
         return {
             "context": lat[t - m : t].astype(np.float32),
             "obs": lat[t].astype(np.float32),
@@ -201,8 +212,11 @@ class LatentNavDataset:
             "future": lat[t + 1 : t + 1 + n].astype(np.float32),
             "waypoints": future_waypoints(tr.position, tr.yaw, t, n, spacing).astype(np.float32),
             "spacing": np.float32(spacing),
-            "future_depth": arr["depth"][t + 1 : t + 1 + n].astype(np.float32) if has_d else np.zeros((n, self.r, self.r), np.float32),
-            "future_semantic": sem,
+            "future_depth": depth[1:],
+            "future_semantic": sem[1:],
+            "obs_depth": depth[0],
+            "obs_semantic": sem[0],
+            "obs_image": image,
             "has_depth": np.bool_(has_d), "has_semantic": np.bool_(has_s),
             "fm_frame": np.int64(frame), "fm_tau": np.float32(tau), "fm_noise": noise,
         }

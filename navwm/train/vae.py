@@ -134,6 +134,17 @@ def load_split_frames(root: str | os.PathLike, split: str, image_size: int) -> n
     return out
 
 
+def extract_vae(checkpoint: str | os.PathLike, out: str | os.PathLike) -> Path:
+    """The frozen VAE inside a NavWM checkpoint folder, written as a VAE checkpoint `out/`.
+
+    A retrained NavWM keeps the autoencoder every other shipped checkpoint was trained with, so
+    their latents (and foresight numbers) stay comparable; its float16 weights load into float32."""
+    from navwm.model.navwm import NavWM
+
+    model = NavWM.from_pretrained(checkpoint)
+    return save_vae(model.vae, out, extra={"extracted_from": str(checkpoint), "scaling_factor": model.config.vae.scaling_factor})
+
+
 def main(argv: list[str] | None = None) -> int:
     """navwm-train-vae: train the KL autoencoder on the train-split frames; resumable."""
     import argparse
@@ -142,10 +153,12 @@ def main(argv: list[str] | None = None) -> int:
     from navwm.train.trainer import TrainConfig, Trainer
 
     p = argparse.ArgumentParser(prog="navwm-train-vae", description="Train the NavWM KL autoencoder on the frames of a GNM root.")
-    p.add_argument("--data", required=True, help="GNM root (its train splits are used)")
+    p.add_argument("--data", default=None, help="GNM root (its train splits are used)")
     p.add_argument("--out", required=True, help="run folder; the exported VAE is <out>/final")
+    p.add_argument("--from-checkpoint", default=None, metavar="NAVWM_DIR",
+                   help="train nothing: write the VAE inside this NavWM checkpoint to <out>/final (keeps shipped checkpoints comparable)")
     p.add_argument("--preset", default="default", help="NavWM preset whose VAE config and image size to train")
-    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -153,6 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stop-after", type=int, default=None)
     p.add_argument("--threads", type=int, default=0)
     a = p.parse_args(argv)
+    if a.from_checkpoint is not None:
+        out = extract_vae(a.from_checkpoint, Path(a.out) / "final")
+        print(f"navwm-train-vae: wrote the VAE of {a.from_checkpoint} to {out}")
+        return 0
+    if a.data is None or a.steps is None:
+        p.error("--data and --steps are required to train (or pass --from-checkpoint)")
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     cfg = preset(a.preset)
