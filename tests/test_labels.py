@@ -132,8 +132,11 @@ def test_labels_written_with_the_right_shapes_and_dtypes(root, models):
         else:
             assert marker["depth"] == "pseudo" and marker["depth_kind"] == "relative"
             d = read_depth(tr.depth[0])
-            # median 2 m before the pixels past the uint16 range are cut (exact: test_depth_conversions)
-            assert (d > 0).mean() > 0.5 and 1.0 < np.median(d[d > 0]) < 3.0
+            # median 2 m before the pixels past the uint16 range are cut (exact: test_depth_conversions),
+            # then the trajectory's odometry scale (the robot moves here, so there is one)
+            scale = marker["depth_scale_from_odometry"]
+            assert scale is not None and 1 / 16 <= scale <= 16
+            assert (d > 0).mean() > 0.3 and 1.0 < np.median(d[d > 0]) / scale < 3.0
     feats = np.stack([read_semantic_features(p) for p in gnm.load_trajectory("recon", "recon_traj0").semantic_features])
     assert feats.std() > 0.1  # the PCA scaling gives O(1) features, not a constant map
     _no_temporaries(root)
@@ -290,3 +293,21 @@ def test_import_navwm_never_imports_transformers():
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=Path(__file__).parents[1])
     assert r.returncode == 0, r.stderr
+
+
+def test_odometry_scale_recovers_the_metric_scale_of_relative_depth():
+    """Rendered frames of a robot driving forward, their metric depth divided by 4: the scale is ~4."""
+    from navwm.render import CameraIntrinsics, Renderer
+    from navwm.scenes import Material, SceneBuilder
+
+    b = SceneBuilder("odometry-scale")
+    b.add_quad((-30.0, -30.0), (30.0, 30.0), 0.0, "floor", Material("floor", "checker", (0.6, 0.6, 0.6), (0.3, 0.3, 0.3), 0.5))
+    b.add_box_bounds((5.0, -30.0, 0.0), (5.5, 30.0, 3.0), "wall", Material("wall", "brick", (0.7, 0.3, 0.2), (0.8, 0.8, 0.8), 0.25))
+    b.add_box_bounds((2.5, -0.5, 0.0), (3.0, 0.3, 1.0), "furniture", Material("box", "noise", (0.2, 0.5, 0.7), (0.1, 0.2, 0.3), 0.2))
+    position = np.stack([np.linspace(0.0, 0.8, 5), np.zeros(5)], 1)
+    yaw = np.zeros(5)
+    out = Renderer(b.build()).render(np.concatenate([position, yaw[:, None]], 1), CameraIntrinsics.from_fov(64, 64, 90.0))
+    relative = out.depth / 4.0  # the wrong scale
+    s = labels.odometry_depth_scale(out.rgb, relative, position, yaw, hfov_deg=90.0, width=64)
+    assert s is not None and abs(np.log(s / 4.0)) < np.log(1.3), s
+    assert labels.odometry_depth_scale(out.rgb, relative, np.zeros((5, 2)), yaw) is None  # the robot never moved

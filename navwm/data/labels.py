@@ -22,6 +22,11 @@ pseudo-metres z = 1 / d rescaled per frame so that the frame's median valid dept
 ~32x the median, e.g. sky), are stored as 0 = invalid. The scale of such a frame is arbitrary,
 which the scale-invariant log loss tolerates (exactly invariant with `si_lambda` = 1, half-weighted
 with the default 0.5); the per-frame median keeps the scale consistent over a trajectory. The
+world model's geometric prior, though, warps the current frame by the depth world reasoning learns
+from these labels, so it needs metres: `--metric-scale odometry` (the default) multiplies each
+trajectory's relative depth by the factor that best explains its own motion
+(`odometry_depth_scale`: warp frame i by s * depth to the odometry pose of frame i + 2, compare
+with that frame, median over 8 pairs; recorded as `depth_scale_from_odometry` in the marker). The
 shift of the affine-invariant output is ignored (z = 1/d is an approximation): use a metric
 checkpoint where metric depth matters. The kind is recorded in the manifest and every marker.
 
@@ -122,6 +127,46 @@ def relative_to_depth(disparity: np.ndarray, median_m: float = RELATIVE_MEDIAN_M
     z *= median_m / np.median(z[valid])
     z[z > _MAX_PNG_DEPTH_M] = 0.0
     return z.astype(np.float32)
+
+
+def odometry_depth_scale(frames: np.ndarray, depths: np.ndarray, position: np.ndarray, yaw: np.ndarray, hfov_deg: float = 90.0,
+                         width: int = 64, pairs: int = 8, gap: int = 2, min_move_m: float = 0.05) -> float | None:
+    """Metric scale of a trajectory's relative depth from the robot's odometry (issue 13).
+
+    frames (T, H, W, 3) uint8, depths (T, H, W) pseudo-metres (0 = invalid), position (T, 2) metres,
+    yaw (T,) radians. For up to `pairs` evenly spaced frame pairs (i, i + gap) between which the robot
+    moved at least `min_move_m`, `navwm.model.warp.estimate_depth_scale` finds the factor that makes
+    the depth warp of frame i to the odometry pose of frame i + gap best explain frame i + gap
+    (frames resized to `width` pixels wide, a pinhole of `hfov_deg`); the median over pairs is
+    returned, or None when no pair moved enough. The world model's prior warps by world
+    reasoning's depth, trained on these labels: without a metric scale it would move pixels by the
+    wrong amount for a given action."""
+    import torch
+
+    from navwm.geometry import to_local
+    from navwm.model.rays import PinholeIntrinsics
+    from navwm.model.warp import estimate_depth_scale
+
+    t = len(frames)
+    cand = [i for i in range(t - gap) if np.linalg.norm(position[i + gap] - position[i]) >= min_move_m]
+    if not cand:
+        return None
+    chosen = [cand[j] for j in np.unique(np.linspace(0, len(cand) - 1, min(pairs, len(cand))).round().astype(int))]
+    h0, w0 = frames.shape[1:3]
+    h = max(8, int(round(h0 * width / w0)))
+    f = width / (2.0 * np.tan(np.radians(hfov_deg) / 2.0))
+    k = PinholeIntrinsics(width=width, height=h, fx=f, fy=f, cx=width / 2, cy=h / 2)
+
+    def img(i):
+        return torch.from_numpy(cv2.resize(frames[i], (width, h), interpolation=cv2.INTER_AREA)).permute(2, 0, 1).float() / 255.0
+
+    scales = []
+    for i in chosen:
+        xy, dyaw = to_local(position[i + gap : i + gap + 1], yaw[i + gap : i + gap + 1], position[i], float(yaw[i]))
+        rel = torch.tensor([xy[0, 0], xy[0, 1], dyaw[0]], dtype=torch.float32)
+        d = torch.from_numpy(cv2.resize(depths[i].astype(np.float32), (width, h), interpolation=cv2.INTER_NEAREST))
+        scales.append(estimate_depth_scale(img(i), img(i + gap), d, rel, k))
+    return float(np.median(scales))
 
 
 def metric_to_depth(depth: np.ndarray) -> np.ndarray:
@@ -447,13 +492,20 @@ def _clean_stale(traj_dir: Path) -> None:
 
 
 def label_trajectory(traj_dir: Path, frames: tuple[Path, ...], depth: DepthLabeller | None, encoder: FeatureEncoder,
-                     reduction: FeatureReduction, settings_id: str, depth_kind: str, batch: int, bar=None) -> None:  # fmt: skip
-    """Label every frame of one trajectory; `depth` None keeps its existing depth/ folder."""
+                     reduction: FeatureReduction, settings_id: str, depth_kind: str, batch: int, bar=None,
+                     odometry: tuple[np.ndarray, np.ndarray] | None = None, hfov_deg: float = 90.0) -> None:  # fmt: skip
+    """Label every frame of one trajectory; `depth` None keeps its existing depth/ folder. Relative
+    depth is given the metric scale of `odometry` (position (T, 2), yaw (T,)), see
+    `odometry_depth_scale`, when it is passed."""
     _clean_stale(traj_dir)
     tmp = traj_dir / f"{TMP_PREFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
     (tmp / SEMANTIC_FEATURES_DIR).mkdir(parents=True)
     if depth is not None:
         (tmp / DEPTH_DIR).mkdir()
+    scale_later = depth is not None and depth_kind == "relative" and odometry is not None
+    kept: list[np.ndarray] = []
+    kept_frames: list[np.ndarray] = []
+    scale = None
     try:
         for start in range(0, len(frames), batch):
             idx = range(start, min(start + batch, len(frames)))
@@ -463,14 +515,24 @@ def label_trajectory(traj_dir: Path, frames: tuple[Path, ...], depth: DepthLabel
             x = np.stack(imgs)  # (B, H, W, 3)
             if depth is not None:
                 for i, d in zip(idx, depth.predict(x)):
-                    _write_png(tmp / DEPTH_DIR / f"{i}.png", depth_to_png(d))
+                    if scale_later:
+                        kept.append(d.astype(np.float32))
+                        kept_frames.append(imgs[i - idx.start])
+                    else:
+                        _write_png(tmp / DEPTH_DIR / f"{i}.png", depth_to_png(d))
             feats = reduction.apply(encoder.encode(x))  # (B, C, r, r)
             for i, f in zip(idx, feats):
                 np.save(tmp / SEMANTIC_FEATURES_DIR / f"{i}.npy", np.clip(f, -65000, 65000).astype(np.float16), allow_pickle=False)
             if bar is not None:
                 bar.update(len(idx))
+        if scale_later:
+            scale = odometry_depth_scale(np.stack(kept_frames), np.stack(kept), odometry[0], odometry[1], hfov_deg)
+            for i, d in enumerate(kept):
+                _write_png(tmp / DEPTH_DIR / f"{i}.png", depth_to_png(d * (scale if scale is not None else 1.0)))
         marker = {"version": LABELS_VERSION, "settings": settings_id, "frames": len(frames),
                   "depth": "pseudo" if depth is not None else "kept", "depth_kind": depth_kind if depth is not None else "existing"}  # fmt: skip
+        if scale_later:
+            marker["depth_scale_from_odometry"] = scale  # None: the robot never moved enough to measure it
         # Announce the swap first: a run killed between the renames below leaves a marker saying
         # depth/ is ours (so the next run replaces it) and not complete (so it relabels).
         atomic_write_text(traj_dir / MARKER_FILE, json.dumps({**marker, "complete": False}, indent=1, sort_keys=True) + "\n")
@@ -520,8 +582,11 @@ def fit_reduction(frames: list[Path], encoder: FeatureEncoder, channels: int, ma
 def label_root(root: str | os.PathLike, depth_model: str | os.PathLike, sam_model: str | os.PathLike, size: int,
                channels: int = DEFAULT_FEATURE_CHANNELS, datasets: list[str] | None = None, splits: list[str] | None = None,
                device: str = "cpu", batch: int = 8, depth_kind: str = "auto", depth_input: int = 518, pca_frames: int = 512,
-               replace_depth: bool = False, overwrite: bool = False, progress: bool = True) -> dict:  # fmt: skip
+               replace_depth: bool = False, overwrite: bool = False, progress: bool = True, metric_scale: str = "odometry",
+               hfov_deg: float = 90.0) -> dict:  # fmt: skip
     """Label the selected trajectories of a GNM root; returns {"labelled": n, "skipped": n, "manifest": path}."""
+    if metric_scale not in ("odometry", "none"):
+        raise LabelError(f"--metric-scale must be 'odometry' or 'none', got {metric_scale!r}")
     if size < 1 or channels < 1 or batch < 1 or pca_frames < 1:
         raise LabelError(f"--size, --channels, --batch and --pca-frames must be >= 1, got {size}, {channels}, {batch}, {pca_frames}")
     gnm = GNMRoot(root)
@@ -573,7 +638,8 @@ def label_root(root: str | os.PathLike, depth_model: str | os.PathLike, sam_mode
         "settings": settings,
         "settings_id": sid,
         "depth": {"model": str(depth_path.resolve()), "kind": kind,
-                  "stored_as": "uint16 millimetres, 0 = invalid; " + ("metres" if kind == "metric" else f"pseudo-metres 1/d, frame median {RELATIVE_MEDIAN_M} m")},
+                  "stored_as": "uint16 millimetres, 0 = invalid; " + ("metres" if kind == "metric" else f"pseudo-metres 1/d, frame median {RELATIVE_MEDIAN_M} m"
+                                                                        + (", times the trajectory's odometry scale (marker: depth_scale_from_odometry)" if metric_scale == "odometry" else ""))},
         "semantic": {"model": str(sam_path.resolve()), "encoder_channels": enc.channels, "size": size, "channels": channels,
                      "reduction": {"kind": "pca", "file": PCA_FILE, "fit_frames": reduction.fit_frames, "explained_variance": round(reduction.explained, 4)}},
     }  # fmt: skip
@@ -584,7 +650,8 @@ def label_root(root: str | os.PathLike, depth_model: str | os.PathLike, sam_mode
         for k in todo:
             tr = trajs[k]
             bar.set_postfix_str(f"{k[0]}/{k[1]}", refresh=False)
-            label_trajectory(tr.directory, tr.frames, dl if k in need else None, enc, reduction, sid, kind, batch, bar)
+            odo = (tr.position, tr.yaw) if metric_scale == "odometry" else None
+            label_trajectory(tr.directory, tr.frames, dl if k in need else None, enc, reduction, sid, kind, batch, bar, odo, hfov_deg)
     return result
 
 
@@ -600,6 +667,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=None, help="feature map side r (overrides --preset)")
     p.add_argument("--channels", type=int, default=DEFAULT_FEATURE_CHANNELS, help="C: PCA channels = the model's reasoning.semantic_channels")
     p.add_argument("--depth-kind", default="auto", choices=DEPTH_KINDS, help="relative (inverse depth) or metric head; auto reads the checkpoint config")
+    p.add_argument("--metric-scale", default="odometry", choices=("odometry", "none"),
+                   help="relative depth: scale each trajectory by its odometry (the warp of frame t by s * depth to frame t+2's "
+                        "recorded pose best explains frame t+2), so the world model's geometric prior moves pixels by metres")
+    p.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view of the robot camera, degrees (for --metric-scale)")
     p.add_argument("--depth-input", type=int, default=518, help="Depth Anything input shorter side without a preprocessor config")
     p.add_argument("--pca-frames", type=int, default=512, help="frames the feature PCA is fitted on (once per root)")
     p.add_argument("--replace-depth", action="store_true", help="also replace depth/ folders that navwm-label did not write")
@@ -621,7 +692,7 @@ def main(argv: list[str] | None = None) -> int:
             p.error(str(e))
     try:
         out = label_root(a.data, a.depth_model, a.sam_model, size, a.channels, a.datasets, a.splits, a.device, a.batch,
-                         a.depth_kind, a.depth_input, a.pca_frames, a.replace_depth, a.overwrite)  # fmt: skip
+                         a.depth_kind, a.depth_input, a.pca_frames, a.replace_depth, a.overwrite, metric_scale=a.metric_scale, hfov_deg=a.hfov)  # fmt: skip
     except (LabelError, GNMFormatError) as e:
         print(f"navwm-label: error: {e}", file=sys.stderr)
         return 2

@@ -314,7 +314,7 @@ def estimate_depth_scale(frame: torch.Tensor, next_frame: torch.Tensor, depth: t
     """Metric scale of a relative depth map from odometry: the factor s for which warping `frame`
     (3, H, W) by s * `depth` (H, W) to the recorded pose `rel_pose` (3,) (metres / radians, the
     robot's odometry to the frame after) best explains `next_frame` (3, H, W), by mean absolute
-    photometric error over the pixels visible in the warp. A log-spaced grid (default 1/16 .. 16,
+    photometric error (pixels the warp leaves empty cost as much as predicting the mean colour). A log-spaced grid (default 1/16 .. 16,
     64 values) is searched; the motion must include a translation (a pure rotation does not see
     depth, and this raises). For Depth Anything pseudo-labels that are relative (navwm-label)."""
     if float(torch.linalg.vector_norm(rel_pose[:2])) < 1e-3:
@@ -324,5 +324,9 @@ def estimate_depth_scale(frame: torch.Tensor, next_frame: torch.Tensor, depth: t
     n = len(scales)
     d = depth[None].expand(n, -1, -1) * scales[:, None, None].to(depth)
     wp = forward_warp(frame[None].expand(n, -1, -1, -1), d, rel_pose[None].expand(n, -1), intrinsics)
-    err = ((wp.warped - next_frame[None]).abs().mean(1, keepdim=True) * wp.visible).flatten(1).sum(1) / wp.visible.flatten(1).sum(1).clamp_min(1.0)
+    # Pixels the warp leaves empty cost what knowing nothing costs (next_frame against its mean colour),
+    # so a scale that pushes everything behind the camera or out of view cannot win with no error.
+    blind = (next_frame - next_frame.mean((1, 2), keepdim=True)).abs().mean()
+    diff = (wp.warped - next_frame[None]).abs().mean(1, keepdim=True)  # (n, 1, H, W)
+    err = (diff * wp.visible + blind * (1.0 - wp.visible)).flatten(1).mean(1)
     return float(scales[int(err.argmin())])
