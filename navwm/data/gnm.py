@@ -21,11 +21,11 @@ place with `os.replace`; text / YAML files are written to a temporary file and r
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import pickle
 import shutil
+import stat
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +36,7 @@ import numpy as np
 import yaml
 
 from navwm.constants import DEPTH_PNG_SCALE
+from navwm.data import safepickle
 
 SPLITS = ("train", "test")
 DATA_SPLITS_DIR = "data_splits"
@@ -51,6 +52,10 @@ class GNMFormatError(ValueError):
     """A file of a GNM folder is missing, truncated or has the wrong content; names the file."""
 
 
+# Positions and yaws of one trajectory: far above any recorded run (4 Hz for 28 days), far below a memory bomb.
+MAX_TRAJ_VALUES = 20_000_000
+
+
 class UnsafePickleError(GNMFormatError):
     """A pickle asked for a global outside the numpy allow-list; names the file and the global."""
 
@@ -59,55 +64,31 @@ class UnsafePickleError(GNMFormatError):
 # Safe pickle loading
 
 
-# Exactly what `np.ndarray.__reduce__`, numpy scalars and dtypes reference, across numpy 1.x
-# (numpy.core) and 2.x (numpy._core) pickles. `_codecs.encode` is what protocol 2 pickles of
-# numpy arrays use to store the raw bytes; it only turns a str into bytes.
-_ALLOWED_GLOBALS = {
-    ("numpy", "ndarray"),
-    ("numpy", "dtype"),
-    ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"),
-    ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "scalar"),
-    ("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.numeric", "_frombuffer"),
-    ("_codecs", "encode"),
-}
-
-
-class _NumpyOnlyUnpickler(pickle.Unpickler):
-    def __init__(self, file, path: str):
-        super().__init__(file)
-        self._path = path
-
-    def find_class(self, module: str, name: str):
-        if (module, name) in _ALLOWED_GLOBALS:
-            return super().find_class(module, name)
-        raise UnsafePickleError(f"{self._path}: refusing to unpickle global '{module}.{name}' (only numpy arrays, "
-                                "scalars, dicts and lists are allowed)")  # fmt: skip
-
-    def persistent_load(self, pid):
-        raise UnsafePickleError(f"{self._path}: refusing persistent id {pid!r} in pickle")
-
-
 def safe_load_pickle(path: str | os.PathLike) -> Any:
     """Load a pickle that may hold only dicts, lists, tuples, str/number scalars and numpy data.
 
-    Raises UnsafePickleError (naming the file and the refused global) for anything else, and
-    GNMFormatError for a missing, truncated or corrupt file.
+    Read by `navwm.data.safepickle` (an opcode interpreter that never runs pickle's own loader, so
+    no forged dtype, global or allocation can reach numpy). Raises UnsafePickleError (naming the
+    file and what was refused) for anything else, and GNMFormatError for a missing, truncated,
+    corrupt or oversized file.
     """
     path = str(path)
     try:
-        data = Path(path).read_bytes()
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):  # a named pipe or a device would block the reader (or never end)
+            raise GNMFormatError(f"{path}: not a regular file")
+        if st.st_size > safepickle.MAX_FILE_BYTES:
+            raise GNMFormatError(f"{path}: {st.st_size} bytes is too large for a trajectory pickle (limit {safepickle.MAX_FILE_BYTES})")
+        with open(path, "rb") as f:
+            data = f.read(safepickle.MAX_FILE_BYTES + 1)
     except OSError as e:
         raise GNMFormatError(f"{path}: cannot read pickle ({e.strerror or e})") from e
     try:
-        return _NumpyOnlyUnpickler(io.BytesIO(data), path).load()
-    except UnsafePickleError:
-        raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError,
-            KeyError, MemoryError, UnicodeDecodeError, OverflowError) as e:  # fmt: skip
-        raise GNMFormatError(f"{path}: truncated or corrupt pickle ({type(e).__name__}: {e})") from e
+        return safepickle.loads(data, path)
+    except safepickle.RefusedPickleError as e:
+        raise UnsafePickleError(str(e)) from e
+    except safepickle.SafePickleError as e:
+        raise GNMFormatError(str(e)) from e
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,6 +111,13 @@ def parse_traj_data(obj: Any, path: str) -> TrajData:
     missing = [k for k in ("position", "yaw") if k not in obj]
     if missing:
         raise GNMFormatError(f"{path}: missing key(s) {missing}; found {sorted(map(str, obj))}")
+    for key in ("position", "yaw"):
+        if not isinstance(obj[key], (np.ndarray, list, tuple)) or (isinstance(obj[key], np.ndarray) and obj[key].dtype.kind not in "biuf"):
+            raise GNMFormatError(f"{path}: '{key}' must be a real numeric array or list, got {type(obj[key]).__name__}")
+        try:
+            safepickle.count_elements(obj[key], MAX_TRAJ_VALUES)
+        except safepickle.SafePickleError as e:
+            raise GNMFormatError(f"{path}: '{key}' is not a trajectory-sized array ({e})") from e
     try:
         pos = np.asarray(obj["position"], dtype=np.float64)
         yaw = np.asarray(obj["yaw"], dtype=np.float64)
