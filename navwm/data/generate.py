@@ -220,6 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--force", action="store_true", help="re-render trajectories that already exist")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     args = p.parse_args(argv)
+    out = Path(args.out)
+    problem = (f"--workers must be >= 1, got {args.workers}" if args.workers < 1
+               else f"--out {out} exists and is not a folder" if out.exists() and not out.is_dir() else None)  # fmt: skip
+    if problem:
+        print(f"navwm-generate: error: {problem}", file=sys.stderr)
+        return 2
     try:
         spec = load_spec(args.spec)
         if args.families:

@@ -82,11 +82,16 @@ class BenchmarkSpec:
                              dict(self.driver), self.source)  # fmt: skip
 
 
-def _int(v, where: str, lo: int | None = None) -> int:
+MAX_IMAGE_SIDE = 4096
+
+
+def _int(v, where: str, lo: int | None = None, hi: int | None = None) -> int:
     if isinstance(v, bool) or not isinstance(v, numbers.Integral):
         raise SpecError(f"{where} must be an integer, got {v!r}")
     if lo is not None and v < lo:
         raise SpecError(f"{where} must be >= {lo}, got {v!r}")
+    if hi is not None and v > hi:
+        raise SpecError(f"{where} must be <= {hi}, got {v!r}")
     return int(v)
 
 
@@ -113,8 +118,10 @@ def parse_spec(obj: dict, source: str = "<memory>", known_families: dict | None 
     img = obj["image"]
     if not isinstance(img, dict) or set(img) != {"width", "height", "hfov_deg"}:
         raise SpecError(f"{f}: field 'image' must be an object with exactly width, height, hfov_deg; got {img!r}")
-    w = _int(img["width"], f"{f}: field 'image.width'", lo=1)
-    h = _int(img["height"], f"{f}: field 'image.height'", lo=1)
+    # Up to 4096 pixels a side: a frame is rendered and held in memory whole (a 100000^2 frame would
+    # need ~30 GB per buffer).
+    w = _int(img["width"], f"{f}: field 'image.width'", lo=1, hi=MAX_IMAGE_SIDE)
+    h = _int(img["height"], f"{f}: field 'image.height'", lo=1, hi=MAX_IMAGE_SIDE)
     fov = img["hfov_deg"]
     if isinstance(fov, bool) or not isinstance(fov, numbers.Real) or not 0 < fov < 180:
         raise SpecError(f"{f}: field 'image.hfov_deg' must be in (0, 180), got {fov!r}")
@@ -178,9 +185,11 @@ def load_spec(path: str | os.PathLike, known_families: dict | None = None) -> Be
     """Read and validate a spec JSON file; errors name the file (and the field)."""
     path = Path(path)
     try:
-        obj = json.loads(path.read_text())
+        obj = json.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise SpecError(f"{path}: cannot read spec ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise SpecError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from e
     except json.JSONDecodeError as e:
         raise SpecError(f"{path}: invalid JSON ({e})") from e
     return parse_spec(obj, str(path), known_families)

@@ -625,11 +625,22 @@ def main(argv: list[str] | None = None) -> int:
     for s in (s for s in args.compare_scorers.split(",") if s):
         if s not in IMAGINING_SCORERS:
             raise SystemExit(f"navwm-eval: unknown scorer {s!r} in --compare-scorers (choose from {IMAGINING_SCORERS})")
-    if not args.rescore:
-        if not args.ckpt:
-            raise SystemExit("navwm-eval: give at least one --ckpt name=path (or --rescore)")
-        run_suite(args)
-    report = build_report(args.out, args.lpips, args.dreamsim)
+    from navwm.data.gnm import GNMFormatError
+    from navwm.eval.episodes import EpisodeError
+    from navwm.model.navwm import CheckpointError
+
+    try:
+        if not args.rescore:
+            if not args.ckpt:
+                raise SystemExit("navwm-eval: give at least one --ckpt name=path (or --rescore)")
+            if any(m for m in args.modes.split(",") if m):
+                load_episodes(args.episodes)  # a bad episode list fails now, not after the offline pass
+            run_suite(args)
+        report = build_report(args.out, args.lpips, args.dreamsim)
+    except (GNMFormatError, CheckpointError, EpisodeError, FileNotFoundError) as e:
+        # A missing or malformed input (data root, checkpoint, episode list): one line, not a traceback.
+        print(f"navwm-eval: error: {e}", file=sys.stderr)
+        return 2
     print(f"navwm-eval: report -> {report}")
     return 0
 
