@@ -211,9 +211,9 @@ def test_stage2_conditions_the_cdit_on_the_closest_predicted_candidate(name, mon
     seen = {}
     real = model.velocity
 
-    def spy(z, tau, rel, ctx, obs):
+    def spy(z, tau, rel, ctx, obs, *prior):
         seen["rel"] = rel.clone()
-        return real(z, tau, rel, ctx, obs)
+        return real(z, tau, rel, ctx, obs, *prior)
 
     monkeypatch.setattr(model, "velocity", spy)
     with torch.no_grad():

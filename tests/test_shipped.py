@@ -54,3 +54,16 @@ def test_every_shipped_checkpoint_is_what_its_name_says_and_small():
         frames = np.random.default_rng(1).integers(0, 255, (c + 2, s, s, 3), dtype=np.uint8)
         pred = p.predict(frames[:c], frames[c], frames[c + 1], steps=1, imagine=False, reason=False)
         assert np.isfinite(pred.waypoints).all() and pred.waypoints.shape[1:] == (p.cfg.frames.horizon, 3), name
+
+
+def test_shipped_navwm_imagines_through_its_geometric_prior():
+    """Issue 13: the shipped world model warps the current frame by world reasoning's depth."""
+    p = Predictor.from_pretrained(SHIPPED)
+    cfg = p.cfg
+    assert p.model.has_prior and cfg.reasoning.current_frame and cfg.world_model.prior == "pixel"
+    s, m = cfg.frames.image_size, cfg.frames.context
+    frames = np.random.default_rng(2).integers(0, 255, (m + 2, s, s, 3), dtype=np.uint8)
+    pred = p.predict(frames[:m], frames[m], frames[m + 1])
+    k, n = cfg.trajectory.num_anchors, cfg.frames.horizon
+    assert pred.prior_frames.shape == (k, n, s, s, 3) and pred.prior_visible.shape == (k, n, s, s)
+    assert pred.prior_visible.dtype == bool and pred.generated.shape == pred.frames.shape

@@ -282,7 +282,7 @@ class NavWM(nn.Module):
         wp = batch["waypoints"]  # (B, N, 3)
         b = wp.shape[0]
         with torch.set_grad_enabled(stage == 1 and torch.is_grad_enabled()):
-            enc = self.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"])
+            enc = self.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"], obs_image=batch.get("obs_image"))
         losses: dict[str, torch.Tensor] = {}
         logs: dict[str, float] = {}
         prop, matched = None, None
@@ -343,7 +343,7 @@ class NavWM(nn.Module):
                 # stage 2, like inference, by world reasoning's prediction (exposure bias, paper 3.6).
                 # Samples without recorded depth use the prediction in stage 1 too.
                 with torch.no_grad():
-                    pred_d = self.predicted_prior_depth(enc.world.detach())  # (B, r, r)
+                    pred_d = enc.prior_depth  # (B, r, r) world reasoning's, made by encode
                     if stage == 1:
                         rec_d = depth_with_sky(batch["obs_depth"].float(), no_hit_is_sky=True)
                         pred_d = torch.where(batch["has_depth"][:, None, None], rec_d, pred_d)
