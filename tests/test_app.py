@@ -180,9 +180,11 @@ def test_plan_button_uses_the_planner_and_sends_every_candidate(tab):
     assert v.chosen == ref.index and f"c{ref.index}" in s.why_md.content
     assert s.last_plan_ms["sent"] > 0 and "ms / imagined frame" in s.latency_md.content
     assert len(s.chart.figure.data[0].y) == k  # one score bar per candidate
-    # Candidate panel: imagined, recorded, scene-at-pose, depth and semantics rows, real and predicted.
+    # Candidate panel: imagined, the depth warp it started from (issue 13), recorded, scene-at-pose,
+    # depth and semantics rows, real and predicted.
     s.cand_slider.value = (v.chosen + 1) % k
-    assert s.cand_img.image.shape[0] == 7 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+    assert v.prior_frames is not None and v.prior_visible.shape == v.prior_frames.shape[:-1]
+    assert s.cand_img.image.shape[0] == 8 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
     assert "ATE vs recorded path" in s.cand_md.content
 
 
@@ -402,8 +404,8 @@ def test_real_robot_folder_from_extra_data(assets, real):
         assert v.obs.traj.name == tr.name and v.obs.t == t and v.chosen is not None
         assert v.frames.shape == (k, nh, 32, 32, 3) and v.depth is not None and v.sim_frames is None
         assert all(f"/plan/imagined/c{i}_{j}" in nodes(s) for i in range(k) for j in range(nh))
-        # Candidate panel: imagined, recorded, predicted depth, predicted semantics (no real labels, no scene).
-        assert s.cand_img.image.shape[0] == 4 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        # Candidate panel: imagined, depth warp, recorded, predicted depth, predicted semantics (no real labels, no scene).
+        assert s.cand_img.image.shape[0] == 5 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
         assert "no depth and no semantics" in s.cand_md.content
         # A stale closed-loop request (e.g. a page that still shows the old option) is refused, not crashed.
         s.ro_mode.value = "closed loop (simulator)"
@@ -472,8 +474,8 @@ def test_feature_semantics_checkpoint_on_labelled_real_data(assets, tmp_path):
         v = s.plan
         assert s.obs.world is None and s.obs.spacing == UPSTREAM_SPACINGS["sacson"]
         assert v.semantic.shape == (*v.candidates.shape[:2], 6, 8, 8)  # (K, N, S, r, r)
-        # imagined, recorded, predicted depth, real depth, predicted features, real features
-        assert s.cand_img.image.shape[0] == 6 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        # imagined, depth warp, recorded, predicted depth, real depth, predicted features, real features
+        assert s.cand_img.image.shape[0] == 7 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
         assert "principal components" in s.legend.content
         assert s.data_notice.visible and "ground-truth" not in s.data_notice.content  # labelled: only the scene is missing
         assert not s.model_notice.visible and not failures(s)
