@@ -39,10 +39,12 @@ class CDiTConfig:
     Width 256 with a 4x MLP costs 11.2M parameters and 28 GFLOP, which at the ~145 GFLOP/s of
     2 CPU cores spends the whole 1 s planning budget (8 candidates x 4 frames) on 5 Euler steps.
     `context_dim` is what the caller's context tokens carry; one shared linear maps it to d_model.
-    `cond_channels` > 0 adds a pixel-aligned conditioning latent (NavWM passes the current frame's
-    latent) concatenated to z_tau before the patch embedding: most of a near future frame is the
-    current frame moved, and a CPU-sized model learns that far faster from an aligned input than
-    by cross-attention alone.
+    `cond_channels` > 0 adds pixel-aligned conditioning concatenated to z_tau before the patch
+    embedding: NavWM passes the current frame's latent and, with its geometric prior (issue 13), the
+    latent of the current frame warped to the target pose by the predicted depth, its visibility and
+    its backward flow (navwm.model.navwm.NavWM.prior). Most of a near future frame is the current
+    frame moved, and a CPU-sized model learns that far faster from an aligned input than by
+    cross-attention alone.
     """
 
     latent_channels: int = 4
