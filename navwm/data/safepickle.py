@@ -281,14 +281,10 @@ def loads(data: bytes, what: str = "pickle") -> Any:
             elif name == "BUILD":
                 state = pop()
                 stack.append(_build(pop(), state, what))
-            elif name in ("PUT", "BINPUT", "LONG_BINPUT"):
+            elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
                 if not stack:
-                    raise SafePickleError(f"{what}: PUT on an empty stack")
-                memo[int(arg)] = stack[-1]
-            elif name == "MEMOIZE":
-                if not stack:
-                    raise SafePickleError(f"{what}: MEMOIZE on an empty stack")
-                memo[len(memo)] = stack[-1]
+                    raise SafePickleError(f"{what}: {name} on an empty stack")
+                memo[len(memo) if name == "MEMOIZE" else int(arg)] = stack[-1]
             elif name in ("GET", "BINGET", "LONG_BINGET"):
                 if int(arg) not in memo:
                     raise SafePickleError(f"{what}: memo key {arg} missing")

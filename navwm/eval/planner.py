@@ -425,24 +425,17 @@ def cem_plan(predictor, context, obs, goal, spacing: float | None = None, config
 
         def score_fn(wp: np.ndarray) -> np.ndarray:
             end = torch.as_tensor(wp[:, -1:, :], dtype=torch.float32, device=predictor.device)[None]  # (1, S', 1, 3)
-            lat, img = predictor.imagine_frames(enc, end, sp, steps=cfg.steps, generator=gen)  # (S', 1, C, h, w), (S', 1, H, W, 3)
-            img = img if cfg.scorer in ("ssim", "psnr") else None
+            lat, shown = predictor.imagine_frames(enc, end, sp, steps=cfg.steps, generator=gen)  # (S', 1, C, h, w), (S', 1, H, W, 3)
             cost.frames_imagined += len(wp)
-            s = score_candidates(cfg.scorer, lat, img, goal_latent, goal_frame)
+            s = score_candidates(cfg.scorer, lat, shown if cfg.scorer in ("ssim", "psnr") else None, goal_latent, goal_frame)
             for row, key in enumerate(map(_key, wp[:, -1])):
-                frames_seen[key] = (lat[row], None if img is None else img[row])
+                frames_seen[key] = (lat[row], shown[row])  # (1, C, h, w), (1, H, W, 3) as the user sees it (composited with the prior's warp)
             return s
 
         trace = cem_optimize(score_fn, n, cfg)
-    keys = [_key(e) for e in trace.waypoints[:, -1]]
-    lat = torch.stack([frames_seen[k][0] for k in keys])  # (S, 1, C, h, w)
-    frames = predictor.decode_latents(lat)  # (S, 1, H, W, 3), decoded once for display (not counted)
-    if model.has_prior and predictor.cfg.world_model.composite:  # as the user sees them: with the prior's warp
-        end = torch.as_tensor(trace.waypoints[:, -1:, :], dtype=torch.float32, device=predictor.device)[None]
-        rel = end[0, :, 0] * torch.tensor([sp, sp, 1.0], device=predictor.device)  # (S, 3) metres
-        idx0 = torch.zeros(len(rel), dtype=torch.long, device=predictor.device)
-        _, wp = model.prior(enc.obs_image[idx0], enc.prior_depth[idx0], rel)
-        frames = predictor.render_imagined(lat[:, 0], wp)[0][:, None]
+    seen = [frames_seen[_key(e)] for e in trace.waypoints[:, -1]]
+    lat = torch.stack([z for z, _ in seen])  # (S, 1, C, h, w)
+    frames = np.stack([f for _, f in seen])  # (S, 1, H, W, 3), decoded when imagined
     idx = trace.best
     v, w = trace.population[idx]
     why = explain("cem", cfg.scorer, idx, trace.scores, trace.waypoints, sp) + (
