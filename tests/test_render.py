@@ -214,3 +214,36 @@ def test_bad_poses_rejected(wall_renderer):
         wall_renderer.render(np.array([0.0, np.nan, 0.0]), K)
     with pytest.raises(ValueError, match="camera_height"):
         wall_renderer.render(np.zeros(3), K, camera_height=-1.0)
+
+
+def test_threaded_render_is_bit_identical_to_one_thread(monkeypatch):
+    """Chunks on worker threads change nothing: every operation is per ray (any thread count, any chunk size)."""
+    from navwm.scenes import build_scene
+
+    scene = build_scene("park", 0)  # sky, clouds and textured hits in one frame
+    k = CameraIntrinsics.from_fov(48, 40, 90.0)
+    rng = np.random.default_rng(3)
+    free = np.argwhere(~scene.occupancy.occupied)
+    xy = scene.occupancy.cell_to_world(free[rng.integers(len(free), size=5)])
+    poses = np.concatenate([xy, rng.uniform(-np.pi, np.pi, (5, 1))], axis=1)
+    ref = Renderer(scene, threads=1).render(poses, k)
+    for threads, chunk in ((2, Renderer.CHUNK), (3, 1000)):
+        r = Renderer(scene, threads=threads)
+        monkeypatch.setattr(r, "CHUNK", chunk)
+        out = r.render(poses, k)
+        r.close()
+        np.testing.assert_array_equal(out.rgb, ref.rgb)
+        np.testing.assert_array_equal(out.depth, ref.depth)
+        np.testing.assert_array_equal(out.semantic, ref.semantic)
+
+
+def test_render_threads_validated(monkeypatch, wall_renderer):
+    from navwm.render.raycast import default_render_threads
+
+    with pytest.raises(ValueError, match="threads=0"):
+        Renderer(wall_renderer.scene, threads=0)
+    monkeypatch.setenv("NAVWM_RENDER_THREADS", "two")
+    with pytest.raises(ValueError, match="NAVWM_RENDER_THREADS='two'"):
+        default_render_threads()
+    monkeypatch.setenv("NAVWM_RENDER_THREADS", "1")
+    assert default_render_threads() == 1

@@ -9,6 +9,11 @@ procedural albedo at the hit point (`navwm.scenes.textures`) -> Lambert shading 
 fixed sun plus a weaker opposite fill and ambient -> mild distance fade to the horizon
 colour -> sky gradient (with procedural clouds on a plane high above) for misses.
 
+Both cores: the rays are cut into at least `threads` chunks and each chunk is intersected and
+shaded on a worker thread. Embree's intersection and the numpy shading release the GIL, so the
+chunks run in parallel (measured: intersection of 131k rays 23.9 ms on one thread, 13.0 ms wall on
+two). Every operation is per ray, so the frames are bit-identical for any thread count.
+
 Depth is z-depth along the optical axis (hit distance times the ray's forward component),
 0 where nothing is hit or the hit lies beyond `MAX_DEPTH_M`. Semantics: the hit face's class,
 "sky" (0) on a miss. Everything is vectorised float32 numpy; per-face tables are built once.
@@ -19,6 +24,9 @@ Shapes: B poses, H x W image, P = H * W rays per pose, R rays in total, F faces.
 from __future__ import annotations
 
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,16 +95,40 @@ class RayHits:
         return self.face >= 0
 
 
+def default_render_threads() -> int:
+    """Worker threads per renderer: the CPUs this process may run on (`NAVWM_RENDER_THREADS` overrides,
+    e.g. 1 inside each of several worker processes)."""
+    env = os.environ.get("NAVWM_RENDER_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"NAVWM_RENDER_THREADS={env!r} must be a positive integer") from None
+        if n < 1:
+            raise ValueError(f"NAVWM_RENDER_THREADS={env!r} must be a positive integer")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 class Renderer:
-    """Renders one `Scene`; build once, call `render` many times."""
+    """Renders one `Scene`; build once, call `render` many times (thread-safe: concurrent calls
+    share the renderer's worker pool)."""
 
     # Rays shaded per numpy pass: small enough that temporaries stay in cache (measured
     # ~1.5x faster than one pass over a whole batch of 32 64x64 frames).
     CHUNK = 32768
 
-    def __init__(self, scene: Scene, config: RenderConfig | None = None):
+    def __init__(self, scene: Scene, config: RenderConfig | None = None, threads: int | None = None):
         self.scene = scene
         self.config = config or RenderConfig()
+        self.threads = default_render_threads() if threads is None else int(threads)
+        if self.threads < 1:
+            raise ValueError(f"Renderer: threads={threads!r} must be >= 1")
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
         verts = np.ascontiguousarray(scene.mesh.vertices, dtype=np.float32)
         faces = np.ascontiguousarray(scene.mesh.faces, dtype=np.int32)
         n_faces = len(faces)
@@ -122,8 +154,21 @@ class Renderer:
         self._ndl = (self._normal @ self._sun).astype(np.float32)  # (F+1,) n . sun
         self._axis = np.concatenate([dominant_axis(n), [2]]).astype(np.int8)  # (F+1,) texture projection
         self._cls = np.concatenate([scene.face_class.astype(np.uint8), [CLASS_ID["sky"]]]).astype(np.uint8)
-        self._mat = np.concatenate([mat, [0]])  # (F+1,)
+        self._mat = np.concatenate([mat, [0]]).astype(np.int32)  # (F+1,)
         self._table = MaterialTable.from_materials(scene.materials)
+
+    def _executor(self) -> ThreadPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="navwm-render")
+            return self._pool
+
+    def close(self) -> None:
+        """Stop the worker threads (they also end with the process)."""
+        with self._pool_lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None
 
     # ------------------------------------------------------------------ rays
 
@@ -161,7 +206,6 @@ class Renderer:
         b, p = dirs.shape[:2]
         flat_dirs = dirs.reshape(-1, 3)  # (R, 3)
         flat_orig = np.repeat(origins, p, axis=0)  # (R, 3)
-        tfar, prim = self._intersect(flat_orig, flat_dirs)
         fwd = np.tile(camera_rays(intrinsics)[:, 2], b)  # (R,) forward component: z-depth = t * fwd
         pixel_angle = np.float32(1.0 / min(intrinsics.fx, intrinsics.fy))
 
@@ -169,10 +213,23 @@ class Renderer:
         rgb = np.empty((r_total, 3), np.float32)
         depth = np.empty(r_total, np.float32)
         semantic = np.empty(r_total, np.uint8)
-        for c0 in range(0, r_total, self.CHUNK):
-            sl = slice(c0, min(c0 + self.CHUNK, r_total))
-            self._shade_chunk(flat_orig[sl], flat_dirs[sl], tfar[sl], prim[sl], fwd[sl], pixel_angle,
-                              rgb[sl], depth[sl], semantic[sl])
+
+        def work(sl: slice) -> None:
+            o, d = flat_orig[sl], flat_dirs[sl]  # contiguous row slices of contiguous arrays
+            tfar, prim = self._intersect(o, d)
+            self._shade_chunk(o, d, tfar, prim, fwd[sl], pixel_angle, rgb[sl], depth[sl], semantic[sl])
+
+        # Equal chunks, at least one per thread and none above CHUNK rays.
+        # Below ~8k rays (two 64x64 frames) thread hand-off costs more than it saves.
+        n_chunks = max(min(self.threads, -(-r_total // 8192)), -(-r_total // self.CHUNK))
+        bounds = np.linspace(0, r_total, n_chunks + 1).astype(np.int64)
+        slices = [slice(int(a), int(z)) for a, z in zip(bounds[:-1], bounds[1:]) if z > a]
+        if self.threads == 1 or len(slices) == 1:
+            for sl in slices:
+                work(sl)
+        else:
+            for f in [self._executor().submit(work, sl) for sl in slices]:
+                f.result()  # re-raises a worker's exception here
         rgb8 = (np.clip(rgb, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
         hh, ww = intrinsics.height, intrinsics.width
         return RenderOutput(rgb=rgb8.reshape(b, hh, ww, 3), depth=depth.reshape(b, hh, ww), semantic=semantic.reshape(b, hh, ww))
@@ -181,7 +238,7 @@ class Renderer:
         """One chunk of n rays: origins, dirs (n, 3), tfar, prim, fwd (n,) -> writes rgb (n, 3), depth, semantic (n,)."""
         cfg = self.config
         hit = prim >= 0
-        face = np.where(hit, prim, len(self._cls) - 1)  # misses -> sentinel row
+        face = np.where(hit, prim, np.int32(len(self._cls) - 1))  # (n,) int32; misses -> sentinel row
         t = np.where(hit, tfar, np.float32(0.0))
         z = t * fwd
         z[(~hit) | (z > np.float32(cfg.max_depth))] = 0.0
