@@ -37,18 +37,6 @@ def rollout() -> ModuleType:
     return _load("navwm.eval.rollout")
 
 
-def availability() -> tuple[str | None, str | None]:
-    """(planner error, rollout error): None where the module imports."""
-    out = []
-    for fn in (planner, rollout):
-        try:
-            fn()
-            out.append(None)
-        except FeatureUnavailable as e:
-            out.append(str(e))
-    return out[0], out[1]
-
-
 def episode_from_selection(obs, goal, mode: str):
     """`navwm.eval.rollout.EpisodeData` for a rollout from the app's observation toward its goal.
 

@@ -41,7 +41,7 @@ from app.worker import LatestWorker, Ticket
 from navwm.constants import CLASS_ID, SEMANTIC_CLASSES
 from navwm.data.gnm import GNMFormatError, Trajectory
 from navwm.eval.metrics import ate
-from navwm.geometry import future_waypoints, to_local, to_world, wrap_angle
+from navwm.geometry import future_waypoints, to_world
 
 if TYPE_CHECKING:
     from app.main import ExplorerApp
@@ -1229,9 +1229,3 @@ def ground_plane(position: np.ndarray, margin: float = 5.0) -> tuple[np.ndarray,
     h = size / 2.0
     verts = np.array([[c[0] - h, c[1] - h, 0.0], [c[0] + h, c[1] - h, 0.0], [c[0] + h, c[1] + h, 0.0], [c[0] - h, c[1] + h, 0.0]], np.float32)
     return verts, np.array([[0, 1, 2], [0, 2, 3]], np.uint32), c, size
-
-
-def local_pose(world_pose: np.ndarray, origin: np.ndarray, spacing: float) -> np.ndarray:
-    """World (x, y, yaw) -> (x, y, yaw) in `origin`'s robot frame, x / y in spacing units."""
-    xy, yaw = to_local(np.asarray(world_pose, float)[None, :2], np.array([world_pose[2]]), origin[:2], float(origin[2]))
-    return np.array([xy[0, 0] / spacing, xy[0, 1] / spacing, float(wrap_angle(yaw[0]))])

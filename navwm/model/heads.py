@@ -229,8 +229,3 @@ class AnchorTrajectoryHead(ProposalHead):
         l_traj = trajectory_loss(out["raw"], waypoint_features(gt), k_star, self.huber_delta)
         logs = {"anchor": l_anchor.detach(), "traj": l_traj.detach()}
         return l_anchor + self.lambda_traj * l_traj, logs, closest_candidate(out["waypoints"].detach(), gt)
-
-    @staticmethod
-    def waypoint_regression_target(waypoints: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3) (x, y, yaw) -> (B, N, 4) (x, y, cos-1, sin) matching `raw`'s parametrisation."""
-        return waypoint_features(waypoints)
