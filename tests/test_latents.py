@@ -11,7 +11,6 @@ from navwm.data.dataset import NavSampleDataset
 from navwm.data.spec import parse_spec
 from navwm.model.config import preset
 from navwm.train.cli import train_main
-from navwm.train.data import reasoning_size
 from navwm.train.latents import CacheError, LatentNavDataset, build_latent_cache
 from navwm.train.vae import load_vae, main as vae_main
 
@@ -28,7 +27,7 @@ def pipeline(tmp_path_factory):
     gen.generate(parse_spec(SPEC, "test-spec"), data, workers=1, progress=False)
     assert vae_main(["--data", str(data), "--out", str(base / "vae"), "--preset", "tiny", "--steps", "3", "--batch", "8"]) == 0
     cfg = preset("tiny")
-    cache = build_latent_cache(data, base / "vae" / "final", base / "cache", reasoning_size(cfg), cfg.frames.image_size)
+    cache = build_latent_cache(data, base / "vae" / "final", base / "cache", cfg.reasoning_size, cfg.frames.image_size)
     return base, data, cache
 
 
@@ -41,11 +40,11 @@ def test_cache_contents_and_resume(pipeline):
     assert files and not list(cache.rglob(".*tmp*"))
     with np.load(files[0]) as z:
         assert z["latents"].dtype == np.float16 and z["latents"].shape[1:] == (4, 8, 8)
-        r = reasoning_size(preset("tiny"))
+        r = preset("tiny").reasoning_size
         assert z["depth"].shape[1:] == (r, r) and z["semantic"].dtype == np.uint8
     before = {f: f.stat().st_mtime_ns for f in files}
     cfg = preset("tiny")
-    build_latent_cache(data, base / "vae" / "final", cache, reasoning_size(cfg), cfg.frames.image_size)  # skips finished
+    build_latent_cache(data, base / "vae" / "final", cache, cfg.reasoning_size, cfg.frames.image_size)  # skips finished
     assert {f: f.stat().st_mtime_ns for f in files} == before
     with pytest.raises(CacheError, match="other settings"):
         build_latent_cache(data, base / "vae" / "final", cache, 99, cfg.frames.image_size)

@@ -18,7 +18,6 @@ from navwm.model.losses import semantic_loss
 from navwm.model.navwm import NavWM
 from navwm.model.vae import KLAutoencoder
 from navwm.train.cli import train_main
-from navwm.train.data import reasoning_size
 from navwm.train.latents import CacheError, LatentNavDataset, build_latent_cache
 from navwm.train.mixture import MixtureError, MixtureSource, allocate, load_mixture, parse_mixture
 from navwm.train.trainer import global_batch_indices
@@ -34,7 +33,7 @@ FEAT_C = 3
 
 def _cache(root, vae, out):
     cfg = preset("tiny")
-    return build_latent_cache(root, vae, out, reasoning_size(cfg), cfg.frames.image_size)
+    return build_latent_cache(root, vae, out, cfg.reasoning_size, cfg.frames.image_size)
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +203,7 @@ def test_features_mode_on_pseudo_labelled_data(world, tmp_path):
     cache = _cache(real, world / "vae", tmp_path / "cache-real")
     before = {p: p.stat().st_mtime_ns for p in cache.rglob("*.npz")}
     d, s = save_tiny_models(tmp_path / "models")
-    r = reasoning_size(preset("tiny"))
+    r = preset("tiny").reasoning_size
     assert labels.main(["--data", str(real), "--depth-model", str(d), "--sam-model", str(s), "--preset", "tiny",
                         "--channels", str(FEAT_C), "--threads", "1"]) == 0  # fmt: skip
     _cache(real, world / "vae", cache)

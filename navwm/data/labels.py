@@ -684,10 +684,9 @@ def main(argv: list[str] | None = None) -> int:
     size = a.size
     if size is None:
         from navwm.model.config import preset
-        from navwm.train.data import reasoning_size
 
         try:
-            size = reasoning_size(preset(a.preset))
+            size = preset(a.preset).reasoning_size
         except ValueError as e:
             p.error(str(e))
     try:

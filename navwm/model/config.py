@@ -239,6 +239,12 @@ class NavWMConfig:
     def latent_size(self) -> int:
         return self.frames.image_size // self.vae.downsample_factor
 
+    @property
+    def reasoning_size(self) -> int:
+        """Side r of the depth / semantic maps world reasoning predicts (and is trained on): the
+        sqrt(W) x sqrt(W) world-token grid upsampled `reasoning.num_upsamples` times by 2."""
+        return int(round(self.backbone.num_world_tokens**0.5)) * 2**self.reasoning.num_upsamples
+
     def to_dict(self) -> dict[str, Any]:
         return {"type": CONFIG_TYPE, "version": CONFIG_VERSION, **dataclasses.asdict(self)}
 

@@ -24,11 +24,6 @@ from navwm.constants import NUM_SEMANTIC_CLASSES
 from navwm.model.config import NavWMConfig
 
 
-def reasoning_size(cfg: NavWMConfig) -> int:
-    """Side r of the depth / semantic maps the world-reasoning head predicts (and is trained on)."""
-    return int(round(cfg.backbone.num_world_tokens**0.5)) * 2**cfg.reasoning.num_upsamples
-
-
 def flow_matching_draws(rng: np.random.Generator, horizon: int, c: int, h: int) -> tuple[int, float, np.ndarray]:
     """(target future frame index, tau ~ U(0, 1), z0 ~ N(0, I) (c, h, h)) for one sample."""
     return int(rng.integers(horizon)), float(rng.random()), rng.standard_normal((c, h, h)).astype(np.float32)
@@ -51,7 +46,7 @@ class SyntheticLatentSource:
         cfg = self.cfg
         m, n = cfg.frames.context, cfg.frames.horizon
         c, h = cfg.vae.latent_channels, cfg.latent_size
-        r = reasoning_size(cfg)
+        r = cfg.reasoning_size
         base = np.random.default_rng((self.seed, index))  # the sample's content: epoch-independent
         lat = base.standard_normal((m + 2 + n, c, h, h)).astype(np.float32)
         steps = np.abs(base.normal(1.0, 0.2, n)).astype(np.float32)

@@ -43,7 +43,7 @@ from navwm.data.gnm import SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text
 from navwm.data.labels import MARKER_FILE
 from navwm.geometry import future_waypoints
 from navwm.model.config import NavWMConfig
-from navwm.train.data import collate, flow_matching_draws, reasoning_size
+from navwm.train.data import collate, flow_matching_draws
 
 MANIFEST = "manifest.json"
 
@@ -156,7 +156,7 @@ class LatentNavDataset:
         if not (cache / MANIFEST).is_file():
             raise CacheError(f"{cache}: no latent cache here (run navwm-cache-latents first)")
         man = json.loads((cache / MANIFEST).read_text())
-        r = reasoning_size(config)
+        r = config.reasoning_size
         if man["reason_size"] != r or man["image_size"] != fc.image_size:
             raise CacheError(f"{cache / MANIFEST}: made for reasoning maps {man['reason_size']} / images {man['image_size']}, the model needs {r} / {fc.image_size}")
         if abs(man["scaling_factor"] - config.vae.scaling_factor) > 1e-6 * max(1.0, abs(config.vae.scaling_factor)):
@@ -248,7 +248,7 @@ def cache_main(argv: list[str] | None = None) -> int:
     from navwm.model.config import preset
 
     cfg = preset(a.preset)
-    out = build_latent_cache(a.data, a.vae, a.out, reasoning_size(cfg), cfg.frames.image_size)
+    out = build_latent_cache(a.data, a.vae, a.out, cfg.reasoning_size, cfg.frames.image_size)
     print(f"navwm-cache-latents: {out}")
     return 0
 
