@@ -1,0 +1,170 @@
+"""Goal-progress critic: a temporal-distance head in NavWM's latent space (issue 14).
+
+In the spirit of ViNT / NoMaD's distance head (Shah et al. 2023, Sridhar et al. 2024), but on the
+frozen VAE's scaled latents, so it reads imagined frames (the CDiT's output latents) as well as
+real ones. For a frame latent z and a goal latent g it predicts
+
+    log_dist  log(1 + d), d = how many recorded steps (frames, 4 Hz) separate the frame from the
+              goal further along the same route, trained on pairs 0 <= d <= max_offset
+    far_logit logit of "the goal is not ahead on this route": a frame of another scene, or the goal
+              lies behind (the route passed it), trained against the positives
+
+and `distance(z, g)` = (1 - p_far) * clamp(expm1(log_dist), 0, max_offset) + p_far * far_distance,
+in steps: what the foresight scorer reads along each candidate's imagined frames
+(navwm.eval.scorers) and what the topological graph localises by (navwm.eval.topological).
+
+The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
+-> flatten -> MLP -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
+(+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
+
+Letters: B batch, C latent channels, h latent size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from navwm.io import atomic_directory
+
+CRITIC_TYPE = "navwm-critic"
+CRITIC_VERSION = 1
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+METRICS_NAME = "metrics.json"
+
+
+class CriticError(RuntimeError):
+    """A critic folder is missing, malformed, or does not match its config."""
+
+
+@dataclass
+class CriticConfig:
+    latent_channels: int = 4
+    latent_size: int = 16
+    channels: tuple[int, ...] = (32, 64, 64)  # conv stages, strides 1, 2, 2, ...
+    hidden: int = 128
+    max_offset: int = 80  # largest same-route offset trained on (steps); covers the 20-60 step episode goals
+    far_distance: float = 120.0  # the distance (steps) a "far / unrelated" goal stands for
+
+    def __post_init__(self):
+        self.channels = tuple(int(c) for c in self.channels)
+        if self.latent_channels < 1 or self.latent_size < 4:
+            raise ValueError(f"CriticConfig: latent_channels >= 1 and latent_size >= 4 needed, got {self.latent_channels}, {self.latent_size}")
+        if not self.channels or min(self.channels) < 1 or self.hidden < 1:
+            raise ValueError(f"CriticConfig: channels and hidden must be positive, got {self.channels}, {self.hidden}")
+        if self.latent_size % (2 ** (len(self.channels) - 1)):
+            raise ValueError(f"CriticConfig: latent_size {self.latent_size} is not divisible by 2^{len(self.channels) - 1} (stride-2 stages)")
+        if self.max_offset < 1 or self.far_distance < self.max_offset:
+            raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
+
+    def to_json(self) -> str:
+        return json.dumps({"type": CRITIC_TYPE, "version": CRITIC_VERSION, **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "critic config") -> "CriticConfig":
+        d = dict(d)
+        if d.pop("type", None) != CRITIC_TYPE:
+            raise ValueError(f"{source}: not a critic config (type tag must be {CRITIC_TYPE!r})")
+        if d.pop("version", None) != CRITIC_VERSION:
+            raise ValueError(f"{source}: critic config version is not {CRITIC_VERSION}")
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise ValueError(f"{source}: {e}") from e
+
+
+class GoalDistanceCritic(nn.Module):
+    def __init__(self, config: CriticConfig):
+        super().__init__()
+        self.config = config
+        c = config.latent_channels
+        layers, prev = [], 3 * c
+        for i, ch in enumerate(config.channels):
+            layers += [nn.Conv2d(prev, ch, 3, stride=1 if i == 0 else 2, padding=1), nn.GroupNorm(min(8, ch), ch), nn.SiLU()]
+            prev = ch
+        self.convs = nn.Sequential(*layers)
+        side = config.latent_size // 2 ** (len(config.channels) - 1)
+        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(prev * side * side, config.hidden), nn.SiLU(), nn.Linear(config.hidden, 2))
+        # Start at "an unrelated goal, half the offset range away": a neutral prior, not 0 steps.
+        with torch.no_grad():
+            self.mlp[-1].weight.mul_(0.1)
+            self.mlp[-1].bias.copy_(torch.tensor([float(torch.log1p(torch.tensor(config.max_offset / 2.0))), 0.0]))
+
+    def _check(self, z: torch.Tensor, name: str) -> None:
+        c, h = self.config.latent_channels, self.config.latent_size
+        if z.ndim != 4 or tuple(z.shape[1:]) != (c, h, h):
+            raise ValueError(f"GoalDistanceCritic: {name} must be (B, {c}, {h}, {h}) latents, got shape {tuple(z.shape)}")
+
+    def forward(self, z: torch.Tensor, goal: torch.Tensor) -> dict[str, torch.Tensor]:
+        """z (B, C, h, h), goal (B, C, h, h) or (1, C, h, h) -> log_dist (B,), far_logit (B,)."""
+        self._check(z, "frame latents")
+        self._check(goal, "goal latents")
+        goal = goal.expand_as(z)
+        x = torch.cat([z, goal, z - goal], 1)  # (B, 3C, h, h)
+        out = self.mlp(self.convs(x))  # (B, 2)
+        return {"log_dist": out[:, 0], "far_logit": out[:, 1]}
+
+    def distance(self, z: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Expected steps (B,) from frame to goal: the same-route estimate blended with far_distance by p_far."""
+        o = self(z, goal)
+        near = torch.expm1(o["log_dist"]).clamp(0.0, float(self.config.max_offset))
+        p_far = torch.sigmoid(o["far_logit"])
+        return (1.0 - p_far) * near + p_far * self.config.far_distance
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:
+        """Write `path/` = config.json, model.safetensors (optionally `dtype`, e.g. float16), metrics.json, atomically."""
+
+        def write(tmp: Path) -> None:
+            (tmp / CONFIG_NAME).write_text(self.config.to_json())
+            state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+            if dtype is not None:
+                state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": CRITIC_TYPE})
+            if metrics is not None:
+                (tmp / METRICS_NAME).write_text(json.dumps(metrics, indent=1, sort_keys=True))
+
+        return atomic_directory(path, write)
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "GoalDistanceCritic":
+        path = Path(path)
+        cfg_file, w_file = path / CONFIG_NAME, path / WEIGHTS_NAME
+        if not path.is_dir():
+            raise CriticError(f"critic folder {path} does not exist")
+        for f in (cfg_file, w_file):
+            if not f.is_file():
+                raise CriticError(f"critic {path} lacks {f.name}")
+        try:
+            cfg = CriticConfig.from_dict(json.loads(cfg_file.read_text()), source=str(cfg_file))
+        except (ValueError, json.JSONDecodeError) as e:
+            raise CriticError(f"{cfg_file}: {e}") from e
+        model = cls(cfg)
+        try:
+            state = load_file(str(w_file), device=map_location)
+        except Exception as e:  # safetensors raises its own error types for corrupt files
+            raise CriticError(f"{w_file}: cannot read weights ({e})") from e
+        own = model.state_dict()
+        bad = sorted(set(own) ^ set(state)) + sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+        if bad:
+            raise CriticError(f"{w_file} does not match {cfg_file}: keys / shapes differ at {bad[:5]}")
+        model.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
+        return model.eval()
+
+
+def critic_loss(out: dict[str, torch.Tensor], offset: torch.Tensor, far: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """out of `GoalDistanceCritic.forward`, offset (B,) steps (ignored where far), far (B,) bool ->
+    Huber on log(1 + offset) over same-route pairs + binary cross-entropy of far_logit over all."""
+    pos = ~far
+    l_far = F.binary_cross_entropy_with_logits(out["far_logit"], far.float())
+    l_dist = F.smooth_l1_loss(out["log_dist"][pos], torch.log1p(offset[pos].float()), beta=0.5) if bool(pos.any()) else out["log_dist"].sum() * 0.0
+    return l_dist + l_far, {"dist": float(l_dist.detach()), "far": float(l_far.detach())}

@@ -1,0 +1,361 @@
+"""`navwm-train-critic`: train the goal-progress critic (navwm.model.critic) on the latent cache.
+
+    navwm-train-critic --data data/benchmark --cache cache/latents --out runs/critic --steps 3000
+    navwm-train-critic --data data/benchmark --cache cache/latents --evaluate runs/critic/final --split test
+
+Data: the TRAIN split minus a validation split of whole training scenes (navwm.data.validation);
+the test split is only ever read by `--evaluate ... --split test`. Pairs (`sample_pairs`), half of
+each batch same-route and half "far":
+
+    same route   offset o ~ U{0..max_offset} first (so every offset is equally represented, long
+                 ones included), then a trajectory longer than o (chance proportional to the number
+                 of frames t it offers) and t ~ U{0..T-1-o}: frame t, goal t + o, label o steps.
+                 Trajectories shorter than max_offset + 1 frames only offer the offsets they have.
+    far          with chance 1 - reverse_share a frame and a goal from trajectories of two different
+                 scenes; else the same trajectory with the goal `reverse_min`..max_offset steps BEHIND
+                 the frame (the route has passed it): both labelled far.
+
+Training: AdamW, linear warm-up then cosine, batch 256, Gaussian noise (std `noise`) on the frame
+latent so imagined (blurrier) latents are not off-distribution. Resumable: `out/last/` holds the
+weights, optimizer, step and RNG, written to a temporary folder and renamed; the metrics CSV is cut
+back to the checkpoint on resume; `out/final/` is the critic folder (with metrics.json: validation
+MAE and ranking accuracy). One torch thread by default (`--threads`).
+
+Metrics (`evaluate_critic`, on pairs drawn from the split with a fixed seed):
+    mae_steps        mean |distance(z, g) - o| over same-route pairs, steps (also per offset bucket)
+    far_accuracy     share of pairs whose p_far > 0.5 agrees with the label (same-route and far pairs)
+    rank_accuracy    over triples (t1 < t2 <= g on one route, g - t1 <= max_offset): share with
+                     distance(t2, g) < distance(t1, g), i.e. the closer frame is judged closer
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from navwm.data.validation import carve_validation, scene_key
+from navwm.io import atomic_directory
+from navwm.model.critic import CriticConfig, GoalDistanceCritic, critic_loss
+
+MANIFEST = "manifest.json"  # of the latent cache (navwm.train.latents.MANIFEST; not imported: that pulls the data stack)
+METRIC_COLUMNS = ("step", "lr", "loss", "dist", "far", "val_mae_steps", "val_far_accuracy", "val_rank_accuracy")
+OFFSET_BUCKETS = ((0, 4), (5, 20), (21, 40), (41, 60), (61, 10**9))
+
+
+@dataclass
+class CriticTrainConfig:
+    steps: int = 3000
+    batch: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    noise: float = 0.1  # std of the Gaussian noise on frame latents (scaled latents have std ~1)
+    reverse_share: float = 0.25  # of the far pairs: goal behind on the same route
+    reverse_min: int = 8  # steps behind, at least (a goal one step behind looks like the frame itself)
+    val_every: int = 500
+    ckpt_every: int = 250
+    seed: int = 0
+    val_scenes: int = 2  # per dataset, carved from the training scenes
+    stop_after: int | None = None  # stop (with a checkpoint, without the final export) once this many steps are done
+
+    def __post_init__(self):
+        for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes"):
+            if getattr(self, n) < 1:
+                raise ValueError(f"CriticTrainConfig.{n} must be >= 1, got {getattr(self, n)}")
+        if not 0.0 <= self.reverse_share <= 1.0 or self.noise < 0 or self.lr <= 0:
+            raise ValueError(f"CriticTrainConfig: need reverse_share in [0, 1], noise >= 0, lr > 0; got {self.reverse_share}, {self.noise}, {self.lr}")
+
+
+# --------------------------------------------------------------------------- pairs
+@dataclass
+class Pairs:
+    """Index arrays (B,) of one batch: frame (traj_z, t_z), goal (traj_g, t_g), offset label, far flag."""
+
+    traj_z: np.ndarray
+    t_z: np.ndarray
+    traj_g: np.ndarray
+    t_g: np.ndarray
+    offset: np.ndarray  # steps t_g - t_z for same-route pairs; -1 for far pairs
+    far: np.ndarray  # bool
+
+
+def sample_pairs(lengths: np.ndarray, scenes: list[str], n: int, rng: np.random.Generator, max_offset: int,
+                 reverse_share: float = 0.25, reverse_min: int = 8) -> Pairs:  # fmt: skip
+    """n pairs over trajectories of `lengths` (J,) frames and scene keys `scenes` (J,); see the module docstring."""
+    lengths = np.asarray(lengths, np.int64)
+    if len(lengths) == 0 or lengths.max() < 1:
+        raise ValueError("sample_pairs: no trajectory to draw from")
+    if len(scenes) != len(lengths):
+        raise ValueError(f"sample_pairs: {len(scenes)} scene keys for {len(lengths)} trajectories")
+    scene_id = np.unique(np.asarray(scenes), return_inverse=True)[1]
+    n_pos = n - n // 2
+    tz, ttz, tg, ttg, off, far = [], [], [], [], [], []
+    # Same route: the offset first, uniform over those some trajectory has.
+    longest = int(lengths.max()) - 1
+    o = rng.integers(0, min(max_offset, longest) + 1, n_pos)
+    for oi in o:
+        w = np.maximum(lengths - oi, 0).astype(np.float64)
+        j = int(rng.choice(len(lengths), p=w / w.sum()))
+        t = int(rng.integers(0, lengths[j] - oi))
+        tz.append(j), ttz.append(t), tg.append(j), ttg.append(t + int(oi)), off.append(int(oi)), far.append(False)
+    # Far: another scene, or the goal behind on the same route.
+    p_len = lengths / lengths.sum()
+    can_reverse = lengths > reverse_min
+    several_scenes = scene_id.max() > 0
+    for _ in range(n // 2):
+        reverse = (not several_scenes or rng.random() < reverse_share) and can_reverse.any()
+        if reverse:
+            w = np.where(can_reverse, lengths - reverse_min, 0).astype(np.float64)
+            j = int(rng.choice(len(lengths), p=w / w.sum()))
+            back = int(rng.integers(reverse_min, min(max_offset, lengths[j] - 1) + 1))
+            t = int(rng.integers(back, lengths[j]))
+            tz.append(j), ttz.append(t), tg.append(j), ttg.append(t - back)
+        else:
+            if not several_scenes:
+                raise ValueError("sample_pairs: far pairs need two scenes or a trajectory longer than reverse_min")
+            a = int(rng.choice(len(lengths), p=p_len))
+            others = scene_id != scene_id[a]
+            q = np.where(others, lengths, 0).astype(np.float64)
+            b = int(rng.choice(len(lengths), p=q / q.sum()))
+            tz.append(a), ttz.append(int(rng.integers(lengths[a]))), tg.append(b), ttg.append(int(rng.integers(lengths[b])))
+        off.append(-1), far.append(True)
+    arr = lambda x, dt=np.int64: np.asarray(x, dt)  # noqa: E731
+    return Pairs(arr(tz), arr(ttz), arr(tg), arr(ttg), arr(off), arr(far, bool))
+
+
+class LatentRoutes:
+    """The cached latents (J trajectories of (T, C, h, h) float16) of some trajectories, with their scenes."""
+
+    def __init__(self, data, cache, names: dict[str, list[str]]):
+        from navwm.data.gnm import GNMRoot
+
+        gnm = data if isinstance(data, GNMRoot) else GNMRoot(data)
+        cache = Path(cache)
+        if not (cache / MANIFEST).is_file():
+            raise FileNotFoundError(f"{cache}: no latent cache here (run navwm-cache-latents first)")
+        self.latents, self.scenes, self.ids = [], [], []
+        for ds in sorted(names):
+            for name in names[ds]:
+                f = cache / ds / f"{name}.npz"
+                if not f.is_file():
+                    raise FileNotFoundError(f"{f}: trajectory missing from the latent cache (rerun navwm-cache-latents)")
+                with np.load(f, allow_pickle=False) as z:
+                    self.latents.append(z["latents"])
+                self.scenes.append(scene_key(gnm, ds, name))
+                self.ids.append(f"{ds}/{name}")
+        if not self.latents:
+            raise ValueError(f"{cache}: no trajectory selected")
+        self.lengths = np.array([len(a) for a in self.latents])
+
+    @property
+    def latent_shape(self) -> tuple[int, ...]:
+        return tuple(self.latents[0].shape[1:])
+
+    def gather(self, traj: np.ndarray, t: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.stack([self.latents[j][i] for j, i in zip(traj, t)]).astype(np.float32))  # (B, C, h, h)
+
+
+# --------------------------------------------------------------------------- metrics
+@torch.no_grad()
+def evaluate_critic(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int = 4096, triples: int = 2048, seed: int = 1234,
+                    batch: int = 512) -> dict:  # fmt: skip
+    """Validation / test metrics on pairs drawn from `routes` with a fixed seed (module docstring)."""
+    critic.eval()
+    mo = critic.config.max_offset
+    rng = np.random.default_rng(seed)
+    p = sample_pairs(routes.lengths, routes.scenes, pairs, rng, mo)
+
+    def dist(tj, tz, gj, gz):
+        out = []
+        for i in range(0, len(tj), batch):
+            s = slice(i, i + batch)
+            out.append(critic.distance(routes.gather(tj[s], tz[s]), routes.gather(gj[s], gz[s])))
+        return torch.cat(out).numpy()
+
+    def far_prob(tj, tz, gj, gz):
+        return np.concatenate([torch.sigmoid(critic(routes.gather(tj[i : i + batch], tz[i : i + batch]),
+                                                    routes.gather(gj[i : i + batch], gz[i : i + batch]))["far_logit"]).numpy()
+                               for i in range(0, len(tj), batch)])  # fmt: skip
+
+    d = dist(p.traj_z, p.t_z, p.traj_g, p.t_g)
+    pf = far_prob(p.traj_z, p.t_z, p.traj_g, p.t_g)
+    pos = ~p.far
+    err = np.abs(d[pos] - p.offset[pos])
+    res = {"pairs": int(pairs), "mae_steps": float(err.mean()), "far_accuracy": float(((pf > 0.5) == p.far).mean()),
+           "mae_by_offset": {f"{lo}-{hi if hi < 10**9 else 'max'}": float(err[(p.offset[pos] >= lo) & (p.offset[pos] <= hi)].mean())
+                             for lo, hi in OFFSET_BUCKETS if ((p.offset[pos] >= lo) & (p.offset[pos] <= hi)).any()},
+           "max_offset": mo}  # fmt: skip
+    # Ranking: two frames on one route before the same goal; the closer one must be judged closer.
+    ok = routes.lengths >= 3
+    if ok.any():
+        w = np.where(ok, routes.lengths, 0).astype(np.float64)
+        j = rng.choice(len(routes.lengths), triples, p=w / w.sum())
+        g = np.array([rng.integers(2, routes.lengths[k]) for k in j])
+        t1 = np.array([rng.integers(max(0, gg - mo), gg - 1) for gg in g])
+        t2 = np.array([rng.integers(a + 1, gg + 1) for a, gg in zip(t1, g)])
+        d1, d2 = dist(j, t1, j, g), dist(j, t2, j, g)
+        res["rank_accuracy"] = float((d2 < d1).mean())
+        res["triples"] = int(triples)
+    return res
+
+
+# --------------------------------------------------------------------------- training
+def _lr(step: int, cfg: CriticTrainConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    prog = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, prog)))
+
+
+def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path, cfg: CriticTrainConfig,
+                 critic_cfg: CriticConfig, record: dict | None = None) -> Path | None:  # fmt: skip
+    """Train (resuming from out/last) and export out/final; returns the final folder (None when
+    `stop_after` stopped it first)."""
+    out = Path(out)
+    c, h = train.latent_shape[0], train.latent_shape[1]
+    if (c, h) != (critic_cfg.latent_channels, critic_cfg.latent_size):
+        raise ValueError(f"the latent cache holds {c}x{h}x{h} latents, the critic config expects "
+                         f"{critic_cfg.latent_channels}x{critic_cfg.latent_size}x{critic_cfg.latent_size}")  # fmt: skip
+    torch.manual_seed(cfg.seed)
+    critic = GoalDistanceCritic(critic_cfg)
+    opt = torch.optim.AdamW(critic.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = 0
+    last = out / "last"
+    metrics_csv = out / "metrics.csv"
+    if (last / "state.pt").is_file():
+        saved = CriticConfig.from_dict(json.loads((last / "config.json").read_text()), source=str(last / "config.json"))
+        if saved != critic_cfg:
+            raise ValueError(f"{last}: a run with another critic config ({saved}); choose another --out")
+        critic.load_state_dict(load_file(str(last / "model.safetensors")), strict=True)
+        state = torch.load(last / "state.pt", weights_only=True)
+        opt.load_state_dict(state["optimizer"])
+        step = int(state["step"])
+        if metrics_csv.is_file():  # logged after the checkpoint by a killed run: drop
+            with metrics_csv.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+            _write_rows(metrics_csv, rows, "w")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "train_config.json").write_text(json.dumps({"train": asdict(cfg), "critic": json.loads(critic_cfg.to_json()), **(record or {})}, indent=1))
+
+    def save_last() -> None:
+        def write(tmp: Path) -> None:
+            save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, str(tmp / "model.safetensors"))
+            torch.save({"optimizer": opt.state_dict(), "step": step}, tmp / "state.pt")
+            (tmp / "config.json").write_text(critic_cfg.to_json())
+
+        atomic_directory(last, write)
+
+    pending: list[dict] = []
+    bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    val_res: dict = {}
+    end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
+    while step < end:
+        rng = np.random.default_rng((cfg.seed, step))  # the batch is a function of (seed, step): resume-exact
+        p = sample_pairs(train.lengths, train.scenes, cfg.batch, rng, critic_cfg.max_offset, cfg.reverse_share, cfg.reverse_min)
+        z, g = train.gather(p.traj_z, p.t_z), train.gather(p.traj_g, p.t_g)
+        if cfg.noise > 0:
+            z = z + cfg.noise * torch.from_numpy(rng.standard_normal(z.shape).astype(np.float32))
+        lr = _lr(step, cfg)
+        for gr in opt.param_groups:
+            gr["lr"] = lr
+        critic.train()
+        loss, logs = critic_loss(critic(z, g), torch.from_numpy(p.offset), torch.from_numpy(p.far))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(critic.parameters(), 1.0)
+        opt.step()
+        step += 1
+        bar.update(1)
+        row = {"step": step, "lr": lr, "loss": float(loss.detach()), **logs}
+        if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+            val_res = evaluate_critic(critic, val, pairs=2048, triples=1024)
+            row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"))
+            bar.set_postfix(val_mae=f"{val_res['mae_steps']:.1f}", rank=f"{val_res.get('rank_accuracy', float('nan')):.2f}")
+        if step % 10 == 0 or "val_mae_steps" in row:
+            pending.append(row)
+        if step % cfg.ckpt_every == 0 or step == end:
+            _write_rows(metrics_csv, pending, "a")
+            pending = []
+            save_last()
+    bar.close()
+    if step < cfg.steps:
+        return None
+    final_val = evaluate_critic(critic, val) if val is not None else {}
+    metrics = {"validation": final_val, "steps": step, "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}
+    return critic.save_pretrained(out / "final", metrics=metrics)
+
+
+def _write_rows(path: Path, rows: list[dict], mode: str) -> None:
+    new = mode == "w" or not path.is_file()
+    with path.open(mode, newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="navwm-train-critic", description="Train (or evaluate) the goal-progress critic on the latent cache.")
+    p.add_argument("--data", required=True, help="GNM root (its splits and scene meta)")
+    p.add_argument("--cache", required=True, help="latent cache of that root (navwm-cache-latents)")
+    p.add_argument("--out", help="run folder (resumable; the critic is written to OUT/final)")
+    p.add_argument("--evaluate", metavar="CRITIC", help="only evaluate this critic folder on --split")
+    p.add_argument("--split", default="val", choices=("val", "test"), help="with --evaluate: the carved validation split or test")
+    p.add_argument("--steps", type=int, default=CriticTrainConfig.steps)
+    p.add_argument("--batch", type=int, default=CriticTrainConfig.batch)
+    p.add_argument("--lr", type=float, default=CriticTrainConfig.lr)
+    p.add_argument("--max-offset", type=int, default=CriticConfig.max_offset)
+    p.add_argument("--val-scenes", type=int, default=CriticTrainConfig.val_scenes, help="training scenes per dataset held out for validation")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stop-after", type=int, default=None, help="stop with a checkpoint after this many steps (resume later)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
+    a = p.parse_args(argv)
+    torch.set_num_threads(max(1, a.threads))
+    if (a.out is None) == (a.evaluate is None):
+        p.error("give --out to train or --evaluate CRITIC to evaluate")
+    for what, path in (("--data", a.data), ("--cache", a.cache)):
+        if not Path(path).is_dir():
+            print(f"navwm-train-critic: {what} {path} is not a folder", file=sys.stderr)
+            return 2
+    carve = carve_validation(a.data, a.val_scenes, a.seed)
+    if a.evaluate:
+        critic = GoalDistanceCritic.from_pretrained(a.evaluate)
+        if a.split == "val":
+            names = carve.val
+        else:
+            from navwm.data.gnm import GNMRoot
+
+            gnm = GNMRoot(a.data)
+            names = {ds: gnm.traj_names(ds, "test") for ds in gnm.datasets if (gnm.splits_dir / ds / "test" / "traj_names.txt").is_file()}
+        res = evaluate_critic(critic, LatentRoutes(a.data, a.cache, names))
+        print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
+        return 0
+    cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after)
+    train = LatentRoutes(a.data, a.cache, carve.train)
+    val = LatentRoutes(a.data, a.cache, carve.val)
+    ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
+                        far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset))  # fmt: skip
+    from navwm.train.trainer import git_commit
+
+    record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
+              "trajectories_shorter_than_max_offset": int((train.lengths <= a.max_offset).sum()),
+              "train_trajectories": len(train.lengths)}  # fmt: skip
+    final = train_critic(train, val, a.out, cfg, ccfg, record)
+    print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""The goal-progress critic: training pairs carry the right offset labels and negatives, the network
+round-trips through its folder strictly, a short training run learns the offset, resumes exactly,
+and the validation split is carved from training scenes only."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.model.critic import CriticConfig, CriticError, GoalDistanceCritic, critic_loss
+from navwm.train import critic as T
+
+TINY = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0)
+
+
+def test_pairs_offset_labels_and_negatives():
+    lengths = np.array([30, 8, 50, 40])
+    scenes = ["a/0", "a/0", "b/0", "c/1"]
+    p = T.sample_pairs(lengths, scenes, 4000, np.random.default_rng(0), max_offset=20, reverse_share=0.3, reverse_min=5)
+    pos, far = ~p.far, p.far
+    assert pos.sum() == 2000 and far.sum() == 2000
+    # Same-route pairs: one trajectory, goal ahead by exactly the label, inside the trajectory.
+    assert (p.traj_z[pos] == p.traj_g[pos]).all()
+    np.testing.assert_array_equal(p.t_g[pos] - p.t_z[pos], p.offset[pos])
+    assert (p.t_g[pos] < lengths[p.traj_g[pos]]).all() and (p.t_z[pos] >= 0).all()
+    # Every offset 0..20 occurs, with about equal counts (trajectory 1, 8 frames, offers only 0..7).
+    counts = np.bincount(p.offset[pos], minlength=21)
+    assert counts.min() > 50 and counts.max() < 160
+    assert (p.t_g[pos & (p.traj_z == 1)] - p.t_z[pos & (p.traj_z == 1)]).max() <= 7
+    # Far pairs: another scene, or the goal at least reverse_min steps behind on the same route.
+    other = far & (p.traj_z != p.traj_g)
+    behind = far & (p.traj_z == p.traj_g)
+    assert other.any() and behind.any()
+    assert all(scenes[a] != scenes[b] for a, b in zip(p.traj_z[other], p.traj_g[other]))
+    gap = p.t_z[behind] - p.t_g[behind]
+    assert gap.min() >= 5 and gap.max() <= 20
+    assert abs(behind.sum() / far.sum() - 0.3) < 0.05
+    assert (p.offset[far] == -1).all()
+
+
+def test_pairs_bad_input():
+    with pytest.raises(ValueError, match="scene keys"):
+        T.sample_pairs(np.array([10, 10]), ["a"], 8, np.random.default_rng(0), 5)
+    with pytest.raises(ValueError, match="no trajectory"):
+        T.sample_pairs(np.array([], np.int64), [], 8, np.random.default_rng(0), 5)
+
+
+def test_critic_round_trip_and_strict_load(tmp_path):
+    torch.manual_seed(0)
+    c = GoalDistanceCritic(TINY)
+    z, g = torch.randn(5, 2, 8, 8), torch.randn(1, 2, 8, 8)
+    d = c.distance(z, g)
+    assert d.shape == (5,) and (d >= 0).all() and (d <= TINY.far_distance).all()
+    c.save_pretrained(tmp_path / "c", metrics={"x": 1})
+    c2 = GoalDistanceCritic.from_pretrained(tmp_path / "c")
+    torch.testing.assert_close(c2.distance(z, g), d, atol=0, rtol=0)
+    assert json.loads((tmp_path / "c" / "metrics.json").read_text()) == {"x": 1}
+    with pytest.raises(ValueError, match=r"goal latents must be \(B, 2, 8, 8\)"):
+        c(z, torch.randn(1, 2, 16, 16))
+    # A config that does not match the weights is refused, naming the file.
+    cfg = json.loads((tmp_path / "c" / "config.json").read_text())
+    cfg["hidden"] = 32
+    (tmp_path / "c" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CriticError, match="does not match"):
+        GoalDistanceCritic.from_pretrained(tmp_path / "c")
+    cfg["type"] = "navwm"
+    (tmp_path / "c" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CriticError, match="not a critic config"):
+        GoalDistanceCritic.from_pretrained(tmp_path / "c")
+
+
+def test_loss_ignores_offsets_of_far_pairs():
+    out = {"log_dist": torch.tensor([0.0, 5.0]), "far_logit": torch.tensor([0.0, 0.0])}
+    l1, logs1 = critic_loss(out, torch.tensor([0, -1]), torch.tensor([False, True]))
+    l2, logs2 = critic_loss(out, torch.tensor([0, 99]), torch.tensor([False, True]))
+    torch.testing.assert_close(l1, l2)
+    assert logs1["dist"] == 0.0 and logs1["far"] == pytest.approx(np.log(2.0), abs=1e-6)
+
+
+class FakeRoutes(T.LatentRoutes):
+    """Synthetic routes whose latents encode the frame index (a ramp), so distance is learnable."""
+
+    def __init__(self, lengths, scenes, seed=0):
+        rng = np.random.default_rng(seed)
+        self.latents = []
+        for i, n in enumerate(lengths):
+            t = np.arange(n, dtype=np.float32)[:, None, None, None] / 10.0
+            base = rng.standard_normal((1, 2, 8, 8)).astype(np.float32) * 0.3 + i
+            self.latents.append((base + t * np.ones((1, 2, 8, 8), np.float32)).astype(np.float16))
+        self.scenes, self.ids = list(scenes), [f"x/{i}" for i in range(len(lengths))]
+        self.lengths = np.array(lengths)
+
+
+@pytest.mark.slow
+def test_short_training_learns_and_resumes_exactly(tmp_path):
+    routes = FakeRoutes([40, 40, 30, 30], ["a/0", "a/0", "b/0", "b/1"])
+    cfg = T.CriticTrainConfig(steps=120, batch=64, lr=3e-3, warmup=10, val_every=60, ckpt_every=30, noise=0.0)
+    before = T.evaluate_critic(GoalDistanceCritic(TINY), routes, pairs=256, triples=128)
+    T.train_critic(routes, routes, tmp_path / "full", cfg, TINY)
+    full = GoalDistanceCritic.from_pretrained(tmp_path / "full" / "final")
+    after = json.loads((tmp_path / "full" / "final" / "metrics.json").read_text())["validation"]
+    assert after["mae_steps"] < 0.6 * before["mae_steps"] and after["rank_accuracy"] > 0.7
+    # Killed after step 60 (its checkpoint) and resumed: the same weights as one uninterrupted run.
+    assert T.train_critic(routes, None, tmp_path / "part", T.CriticTrainConfig(**{**cfg.__dict__, "stop_after": 60}), TINY) is None
+    assert torch.load(tmp_path / "part" / "last" / "state.pt", weights_only=True)["step"] == 60
+    assert not (tmp_path / "part" / "final").exists()
+    T.train_critic(routes, None, tmp_path / "part", cfg, TINY)
+    resumed = GoalDistanceCritic.from_pretrained(tmp_path / "part" / "final")
+    for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=0, msg=k)
+
+
+def test_validation_carve_holds_out_whole_training_scenes(tmp_path):
+    from navwm.data.validation import carve_validation
+
+    root = tmp_path / "root"
+    (root / "data_splits" / "ds" / "train").mkdir(parents=True)
+    (root / "data_splits" / "ds" / "test").mkdir(parents=True)
+    names = [f"t{i}" for i in range(10)]
+    for i, n in enumerate(names):
+        (root / "ds" / n).mkdir(parents=True)
+        (root / "ds" / n / "traj_data.pkl").write_bytes(b"")
+        (root / "ds" / n / "meta.json").write_text(json.dumps({"scene": {"family": "office", "seed": i % 5}}))
+    (root / "data_splits" / "ds" / "train" / "traj_names.txt").write_text("\n".join(names[:8]))
+    (root / "data_splits" / "ds" / "test" / "traj_names.txt").write_text("\n".join(names[8:]))
+    c = carve_validation(root, scenes_per_dataset=2, seed=0)
+    assert len(c.val_scenes["ds"]) == 2
+    val, train = set(c.val["ds"]), set(c.train["ds"])
+    assert val and train and not val & train and val | train == set(names[:8])
+    seeds = lambda ns: {int(n[1:]) % 5 for n in ns}  # noqa: E731
+    assert not seeds(val) & seeds(train)  # no scene on both sides
+    assert c == carve_validation(root, scenes_per_dataset=2, seed=0)  # deterministic
+    assert c.describe()["source_split"] == "train"
+    with pytest.raises(ValueError, match="scenes_per_dataset"):
+        carve_validation(root, scenes_per_dataset=0)
