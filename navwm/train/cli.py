@@ -31,7 +31,7 @@ from navwm.model.config import PROPOSAL_HEADS, preset, without_prior
 from navwm.model.heads import build_anchor_codebook
 from navwm.model.navwm import STATS_NAME, NavWM
 from navwm.train.data import SyntheticLatentSource
-from navwm.train.trainer import TrainConfig, Trainer
+from navwm.train.trainer import TrainConfig, Trainer, has_checkpoint
 
 
 def _threads(n: int) -> None:
@@ -49,6 +49,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stop-after", type=int, default=None, help="checkpoint and stop once this many steps are done (resume later)")
     p.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="also export the EMA weights as <run>/step<n> at these steps (equal-budget ablations)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch default)")
+    p.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
+                   help="bfloat16: forward + loss under a bfloat16 autocast (weights, optimiser, EMA stay float32)")
 
 
 def build_source(data: str | None, cfg, split: str, cache: str | None, seed: int, mixture: str | None = None):
@@ -186,9 +188,9 @@ def train_main(argv: list[str] | None = None) -> int:
             model.vae.load_state_dict(vae.state_dict(), strict=True)
     source = build_source(a.data, model.config, "train", a.cache, a.seed, mixture=a.mixture)
     # Only the anchor head has a codebook; the baseline heads need no data-driven initialisation.
-    if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not (run / "last").exists():
+    if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not has_checkpoint(run):
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
-    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at))
+    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at), precision=a.precision)
     out = Trainer(model, source, tc, init=lineage).fit()
     if out is not None and int(os.environ.get("RANK", "0")) == 0:
         print(f"navwm-train: exported {out}")

@@ -5,8 +5,16 @@
 
 AdamW with the paper's warm-up + cosine schedule (navwm.train.schedule), gradient clipping, EMA
 weights, a tqdm bar and a metrics CSV on rank 0, and resumable checkpoints: `run_dir/last/` holds
-the weights, the EMA, the optimizer state, the step and the RNG state, written to a temporary
-folder and renamed. The final EMA model is exported as a NavWM checkpoint folder (`run_dir/final`).
+the weights, the EMA, the optimizer state, the step and the RNG state, written by
+`navwm.io.atomic_directory`. The final EMA model is exported as a NavWM checkpoint folder
+(`run_dir/final`).
+
+Crash safety (a kill -9 at any instruction): on start, rank 0 finishes or undoes an interrupted
+folder swap and removes temporary folders (`navwm.io.recover_parent`), resumes from the newest
+committed `last/` (an incomplete one is an error, never a silent restart from step 0), cuts the
+metrics CSV back to that step (rows logged after the checkpoint, and a half-written last line, go),
+and writes a `--snapshot-at` snapshot of that step if the kill lost it. Snapshots are exported
+before the checkpoint of their step, so a kill inside one always replays that step.
 
 Data order and all per-sample randomness (goal choice and masking, flow-matching noise, time and
 target frame) are functions of (seed, step, sample index) and never of the rank, so a run on R
@@ -16,6 +24,7 @@ ranks with local batch b takes exactly the optimisation steps of one process wit
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -32,7 +41,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
-from navwm.io import atomic_directory
+from navwm.io import atomic_directory, atomic_write_lines, recover_parent
 from navwm.model.navwm import NavWM
 from navwm.train.schedule import paper_lr
 
@@ -65,6 +74,9 @@ class TrainConfig:
     seed: int = 0
     stop_after: int | None = None  # stop (with a checkpoint) once this many steps are done in total
     snapshot_at: tuple[int, ...] = ()  # also export the EMA weights as run_dir/step<n> at these steps
+    # "bfloat16": forward and loss under a bfloat16 autocast (CPU matrix units); weights, gradients,
+    # the optimiser and the EMA stay float32 (bench/precision.py measures speed and loss curves).
+    precision: str = "float32"
 
     def __post_init__(self):
         if self.stage not in (1, 2):
@@ -77,6 +89,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
+        if self.precision not in ("float32", "bfloat16"):
+            raise ValueError(f"precision must be float32 or bfloat16, got {self.precision!r}")
 
 
 # --------------------------------------------------------------------------- distributed helpers
@@ -119,6 +133,21 @@ def git_commit() -> str:
 
 
 # --------------------------------------------------------------------------- checkpoint I/O
+CHECKPOINT_FILES = ("model.safetensors", "ema.safetensors", "state.pt", "config.json")
+
+
+def recover_run(run_dir: str | os.PathLike) -> list[str]:
+    """Repair a run folder after a kill (rank 0, before reading it): finish or undo interrupted
+    folder swaps of last/, snapshots and final/, and remove temporary files; one line per action."""
+    return recover_parent(run_dir)
+
+
+def has_checkpoint(run_dir: str | os.PathLike) -> bool:
+    """Whether a run folder holds a checkpoint to resume, committed or in the middle of its swap."""
+    run_dir = Path(run_dir)
+    return any((run_dir / n).is_dir() for n in ("last", ".last.new", ".last.old"))
+
+
 def _state(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu().clone() for k, v in model.state_dict().items()}
 
@@ -166,9 +195,22 @@ class Trainer:
 
     # ------------------------------------------------------------------ state
     def _resume(self) -> None:
+        if self.rank == 0:
+            for line in recover_run(self.run_dir):
+                print(f"navwm-train: {self.run_dir}: {line}", flush=True)
+        if self.world > 1:
+            dist.barrier()  # the other ranks read last/ only once rank 0 has repaired it
         last = self.run_dir / "last"
-        if not (last / "state.pt").is_file():
+        if not last.exists():
+            dropped = self._truncate_metrics(0)
+            if dropped and self.rank == 0:
+                print(f"navwm-train: {self.run_dir}: no checkpoint was completed yet: starting at step 0 "
+                      f"(dropped {dropped} metric rows logged before the first checkpoint)", flush=True)  # fmt: skip
             return
+        missing = [f for f in CHECKPOINT_FILES if not (last / f).is_file()]
+        if missing:
+            raise RuntimeError(f"{last}: incomplete checkpoint (missing {', '.join(missing)}); refusing to restart "
+                               "from step 0 over it: move the folder away to start afresh")  # fmt: skip
         self.model.load_state_dict(load_file(str(last / "model.safetensors")), strict=True)
         self.ema = load_file(str(last / "ema.safetensors"))
         state = torch.load(last / "state.pt", weights_only=True)  # tensors / numbers only
@@ -177,6 +219,8 @@ class Trainer:
         self.git_segments = list(state.get("git_segments", ["unknown"]))  # runs saved before this field: unknown
         torch.set_rng_state(state["torch_rng"])
         self._truncate_metrics(self.step)
+        if self.rank == 0:
+            print(f"navwm-train: {self.run_dir}: resuming at step {self.step} from {last}", flush=True)
 
     def save_last(self) -> None:
         if self.rank != 0:
@@ -209,23 +253,49 @@ class Trainer:
             self.model.load_state_dict(live, strict=True)
         return out
 
+    def _restore_snapshots(self) -> None:
+        """Export a `snapshot_at` snapshot of the resumed step that a kill lost (runs that exported
+        it after their checkpoint); the EMA just loaded is exactly that step's. An older lost
+        snapshot cannot be rebuilt: say so."""
+        for n in self.cfg.snapshot_at:
+            if n <= self.step and not (self.run_dir / f"step{n}").is_dir():
+                if n == self.step:
+                    print(f"navwm-train: {self.run_dir}: snapshot step{n} was lost: writing it again", flush=True)
+                    self.export(f"step{n}")
+                else:
+                    print(f"navwm-train: WARNING: {self.run_dir}/step{n} is missing and the run is past step {n} "
+                          f"(at {self.step}): it cannot be rebuilt", flush=True)  # fmt: skip
+
     # ------------------------------------------------------------------ metrics
     def _metrics_path(self) -> Path:
         return self.run_dir / f"metrics_stage{self.cfg.stage}.csv"
 
-    def _truncate_metrics(self, step: int) -> None:
-        """A killed run may have logged steps after its last checkpoint; drop them on resume."""
+    def _truncate_metrics(self, step: int) -> int:
+        """A killed run may have logged steps after its last checkpoint, or died inside a write; keep
+        only the complete rows of steps <= `step` (atomically). Returns how many rows were dropped."""
         p = self._metrics_path()
         if self.rank != 0 or not p.is_file():
-            return
-        with p.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        self._write_metrics(rows, mode="w")
+            return 0
+        lines = p.read_text().splitlines(keepends=True)
+        complete = [ln for ln in lines if ln.endswith("\n")]  # a kill mid-append leaves a line without its newline
+        rows, dropped = [], len(lines) - len(complete)
+        for r in csv.DictReader(complete):
+            ok = set(r) == set(METRIC_COLUMNS) and None not in r.values() and r["step"].isdigit()
+            if ok and int(r["step"]) <= step:
+                rows.append(r)
+            elif r:
+                dropped += 1
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_lines(p, buf.getvalue())
+        return dropped
 
-    def _write_metrics(self, rows: list[dict], mode: str = "a") -> None:
+    def _write_metrics(self, rows: list[dict]) -> None:
         p = self._metrics_path()
-        new = mode == "w" or not p.is_file()
-        with p.open(mode, newline="") as f:
+        new = not p.is_file()
+        with p.open("a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
             if new:
                 w.writeheader()
@@ -242,7 +312,8 @@ class Trainer:
         idx = idx[self.rank * local : (self.rank + 1) * local]
         batch = {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in self.source.batch(idx, epoch).items()}
         self.model.train()
-        loss, logs = self.ddp(batch, stage=cfg.stage)
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
+            loss, logs = self.ddp(batch, stage=cfg.stage)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for p in self.model.parameters() if p.requires_grad]
@@ -263,7 +334,8 @@ class Trainer:
         cfg = self.cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
-            (self.run_dir / f"train_stage{cfg.stage}.json").write_text(json.dumps(asdict(cfg), indent=1))
+            atomic_write_lines(self.run_dir / f"train_stage{cfg.stage}.json", json.dumps(asdict(cfg), indent=1))
+            self._restore_snapshots()
         end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"stage {cfg.stage}", disable=self.rank != 0, dynamic_ncols=True)
         pending: list[dict] = []
@@ -280,13 +352,14 @@ class Trainer:
                 t0, n0 = time.perf_counter(), self.step
                 pending.append(logs)
                 bar.set_postfix(loss=f"{logs['total']:.3f}", lr=f"{logs['lr']:.1e}")
+            # The snapshot goes first: a kill inside it then finds last/ at an earlier step and replays this one.
+            if self.step in cfg.snapshot_at:
+                self.export(f"step{self.step}")
             if self.step % cfg.ckpt_every == 0 or self.step == end:
                 if self.rank == 0 and pending:
                     self._write_metrics(pending)
                     pending = []
                 self.save_last()
-            if self.step in cfg.snapshot_at:
-                self.export(f"step{self.step}")
         bar.close()
         if self.world > 1:
             dist.barrier()
