@@ -1,5 +1,6 @@
 """Rollouts: a closed-loop episode driving straight to a goal in an empty walled scene succeeds,
-collisions are counted / stop the episode, imagined and replay modes run on a tiny model."""
+contacts are counted / stop the episode, a step into a wall slides along it, the privileged
+expert reaches a goal behind a wall, imagined and replay modes run on a tiny model."""
 
 from __future__ import annotations
 
@@ -55,7 +56,9 @@ class StraightStub:
     def __init__(self):
         self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=2, image_size=SIZE, spacing=SPACING))
         self.model = SimpleNamespace(trajectory=object(), world_model=None)
+        self.has_trajectory, self.has_world_model, self.has_reasoning, self.critic = True, False, False, None
         self.device = torch.device("cpu")
+        self.network_modules = dict  # no network: a decision's cost counts nothing
         self.seen: list[np.ndarray] = []
 
     def encode(self, context, obs, goal=None):
@@ -95,6 +98,48 @@ def test_closed_loop_collisions_count_or_stop(scene):
         assert st.decisions == before + 1
     assert st.reason == "budget" and st.steps == st.budget == int(np.ceil(1.5 * data.length))
     assert st.collisions == st.budget - 4  # 4 free steps to x = 5.5, then blocked every step
+
+
+class DiagonalStub(StraightStub):
+    """Always steps 45 degrees to the left without turning (a policy pressing into a wall on its left)."""
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+        wp = np.array([[[0.7, 0.7, 0.0], [1.4, 1.4, 0.0]]], float)
+        return Prediction(waypoints=wp, probs=np.array([1.0]), targets=wp[:, -1, :2], anchors=wp[:, -1, :2], spacing=spacing)
+
+
+def test_closed_loop_slides_along_the_wall_and_counts_contacts(scene):
+    # Heading +x at x = 4.5 with the wall across x = 6 ahead (y > -1): steps at 45 degrees into it.
+    data = episode(scene, (4.5, 0.0, 0.0), (8.0, 0.0, 0.0))
+    st = R.start_rollout(data, DiagonalStub(), R.RolloutConfig(mode="closed_loop", policy="intent"))
+    while not st.done:
+        R.step(st)
+    path = np.stack(st.path)
+    grid = scene.occupancy
+    assert grid.is_free(path[:, :2]).all()  # never inside the inflated geometry
+    face = 6.0 - scene.robot_radius
+    assert path[:, 0].max() < face + grid.resolution  # the inflated wall's face, to one grid cell
+    # Without a slide the robot would freeze at the face at y ~ 1.2; sliding, it goes on in +y
+    # along the face (until the wall along y = 3 stops it in the corner).
+    at_face = np.flatnonzero(path[:, 0] > face - 2 * grid.resolution)
+    assert len(at_face) > 2 and path[-1, 1] > path[at_face[0], 1] + 0.5
+    assert st.collisions >= 3 and R.summarize(st)["contact_model"] == "slide"
+
+
+def test_expert_ceiling_goes_around_the_wall(scene):
+    # The goal lies behind the wall across x = 6 (y > -1): the straight policy stays stuck at the
+    # wall, the privileged expert (A* with the map) drives around its end at y = -1.
+    data = episode(scene, (4.5, 0.0, 0.0), (8.0, 0.0, 0.0))
+    stuck = R.run_rollout(data, StraightStub(), R.RolloutConfig(mode="closed_loop", policy="intent"))
+    res = R.run_rollout(data, None, R.RolloutConfig(mode="closed_loop", policy="expert", budget_factor=3.0))
+    assert not stuck["success"] and stuck["collisions"] > 0
+    assert res["success"] and res["collisions"] == 0 and res["policy"] == "expert" and res["scorer"] == "map"
+    path = np.asarray(res["path"])
+    assert path[:, 1].min() < -1.0 and scene.occupancy.is_free(path[:, :2]).all()
+    steps = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
+    assert steps.max() <= 0.35 + 1e-9  # the robot's kinematic step limit
+    with pytest.raises(ValueError, match="closed_loop"):
+        R.RolloutConfig(mode="imagined", policy="expert")
 
 
 def test_imagined_and_replay_modes_on_a_tiny_model(scene):

@@ -1,18 +1,25 @@
 """`navwm-generate`: render the procedural benchmark into GNM-format datasets (DESIGN.md section 2).
 
 For every family of the spec and every scene seed (train scenes, then held-out test scenes):
-build the scene, drive `routes_per_scene` recordings with `navwm.robot.drive_route`, render
-RGB / depth / semantics along each filtered piece and write it with `navwm.data.gnm`. Then
-write the splits (a trajectory's split is its scene's split) and a data_config.yaml whose
-`metric_waypoint_spacing` is the measured mean step length of the dataset.
+build the scene, drive `routes_per_scene` recordings with `navwm.robot.drive_route`, then
+`spec.recovery_routes(routes_per_scene)` recovery recordings with
+`navwm.robot.recovery.drive_recovery` (starts off the route, facing a wall or a corner or with a
+large heading error, the expert re-planning from there; issue 14), render RGB / depth /
+semantics along each filtered piece and write it with `navwm.data.gnm`. Then write the splits (a
+trajectory's split is its scene's split) and a data_config.yaml whose `metric_waypoint_spacing`
+is the measured mean step length of the dataset.
 
 Determinism: route r of scene s of family f draws from
-`np.random.default_rng([global_seed, crc32(f), s, r])`, independent of worker count and order,
-so two runs of one spec give byte-identical files. Resume: a trajectory folder exists only once
-complete (atomic rename), and a per-scene manifest `_manifests/<dataset>/scene_<seed>.json`
-records a finished scene, so an interrupted run continues where it stopped.
+`np.random.default_rng([global_seed, crc32(f), s, r])`, recovery recording k from
+`np.random.default_rng([global_seed, crc32(f), s, k, 1])`, independent of worker count and
+order, so two runs of one spec give byte-identical files (and the nominal routes do not depend
+on the recovery share). Resume: a trajectory folder exists only once complete (atomic rename),
+and a per-scene manifest `_manifests/<dataset>/scene_<seed>.json` records a finished scene (and
+its number of recovery recordings), so an interrupted run continues where it stopped.
 
-Trajectory names: `<family>_s<seed>_r<route>_p<piece>` (piece = index after the GNM filter split).
+Trajectory names: `<family>_s<seed>_r<route>_p<piece>` (piece = index after the GNM filter split);
+recovery recordings are one piece each, `<family>_s<seed>_rec<k>_p0`; their meta.json `route`
+has a `recovery` entry (kind, goal, clearance ahead at the start, recovery-phase steps).
 """
 
 from __future__ import annotations
@@ -44,8 +51,17 @@ def route_rng(global_seed: int, family: str, scene_seed: int, route: int) -> np.
     return np.random.default_rng([int(global_seed), zlib.crc32(family.encode()), int(scene_seed), int(route)])
 
 
+def recovery_rng(global_seed: int, family: str, scene_seed: int, k: int) -> np.random.Generator:
+    """The generator of recovery recording k; a stream apart from the nominal routes'."""
+    return np.random.default_rng([int(global_seed), zlib.crc32(family.encode()), int(scene_seed), int(k), 1])
+
+
 def traj_name(family: str, scene_seed: int, route: int, piece: int) -> str:
     return f"{family}_s{scene_seed:04d}_r{route:03d}_p{piece}"
+
+
+def recovery_name(family: str, scene_seed: int, k: int) -> str:
+    return f"{family}_s{scene_seed:04d}_rec{k:03d}_p0"
 
 
 @dataclass(frozen=True)
@@ -74,11 +90,14 @@ def _manifest_path(out: Path, dataset: str, seed: int) -> Path:
     return out / MANIFEST_DIR / dataset / f"scene_{seed:04d}.json"
 
 
-def _read_manifest(path: Path, out: Path, dataset: str) -> dict | None:
-    """A finished scene's manifest, or None when absent / unreadable / its folders are missing."""
+def _read_manifest(path: Path, out: Path, dataset: str, recovery: int = 0) -> dict | None:
+    """A finished scene's manifest, or None when absent / unreadable / its folders are missing /
+    it was made with another number of recovery recordings."""
     try:
         m = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
+        return None
+    if m.get("recovery_routes", 0) != recovery:
         return None
     if not all((out / dataset / n / "traj_data.pkl").is_file() for n in m.get("names", [])):
         return None
@@ -91,14 +110,16 @@ def generate_scene(job: SceneJob) -> SceneResult:
     from navwm.render import CameraIntrinsics, Renderer
     from navwm.robot.driver import drive_route
     from navwm.robot.planner import Planner
+    from navwm.robot.recovery import drive_recovery
     from navwm.scenes import build_scene
 
     spec, fam = job.spec, job.spec.families[job.family]
     out = Path(job.out)
     dataset = fam.dataset
     mpath = _manifest_path(out, dataset, job.seed)
+    n_rec = spec.recovery_routes(fam.routes_per_scene)
     if not job.force:
-        m = _read_manifest(mpath, out, dataset)
+        m = _read_manifest(mpath, out, dataset, n_rec)
         if m is not None:
             return SceneResult(job.family, job.seed, job.split, tuple(m["names"]), m["frames"], m["step_sum"],
                                m["steps"], 0)  # fmt: skip
@@ -117,6 +138,37 @@ def generate_scene(job: SceneJob) -> SceneResult:
     names: list[str] = []
     frames = steps = rendered = 0
     step_sum = 0.0
+
+    def record(name: str, piece, route_meta: dict) -> None:
+        nonlocal frames, steps, rendered, step_sum
+        names.append(name)
+        frames += len(piece)
+        steps += len(piece) - 1
+        step_sum += float(np.linalg.norm(np.diff(piece.positions, axis=0), axis=1).sum())
+        if not job.force and (ddir / name / "traj_data.pkl").is_file():
+            return
+        poses = np.concatenate([piece.positions, piece.yaws[:, None]], axis=1)  # (T, 3)
+        chunks = [renderer.render(poses[i : i + RENDER_BATCH], intr) for i in range(0, len(poses), RENDER_BATCH)]
+        meta = {
+            "scene": {"family": job.family, "seed": job.seed},
+            "camera": intr.to_dict(),
+            "camera_height": float(scene.camera_height),
+            "robot_radius": float(scene.robot_radius),
+            "generator_version": GENERATOR_VERSION,
+            "spec_version": spec.version,
+            "split": job.split,
+            "route": route_meta,
+        }
+        write_trajectory(
+            out, dataset, name,
+            rgb=np.concatenate([c.rgb for c in chunks]),
+            position=piece.positions, yaw=piece.yaws,
+            depth=np.concatenate([c.depth for c in chunks]),
+            semantic=np.concatenate([c.semantic for c in chunks]),
+            meta=meta,
+        )  # fmt: skip
+        rendered += len(piece)
+
     for r in range(fam.routes_per_scene):
         rng = route_rng(spec.global_seed, job.family, job.seed, r)
         for _ in range(MAX_DRIVE_ATTEMPTS):
@@ -124,35 +176,23 @@ def generate_scene(job: SceneJob) -> SceneResult:
             if sum(len(p) for p in pieces) >= MIN_DRIVE_FRAMES:
                 break
         for k, piece in enumerate(pieces):
-            name = traj_name(job.family, job.seed, r, k)
-            names.append(name)
-            frames += len(piece)
-            steps += len(piece) - 1
-            step_sum += float(np.linalg.norm(np.diff(piece.positions, axis=0), axis=1).sum())
-            if not job.force and (ddir / name / "traj_data.pkl").is_file():
-                continue
-            poses = np.concatenate([piece.positions, piece.yaws[:, None]], axis=1)  # (T, 3)
-            chunks = [renderer.render(poses[i : i + RENDER_BATCH], intr) for i in range(0, len(poses), RENDER_BATCH)]
-            meta = {
-                "scene": {"family": job.family, "seed": job.seed},
-                "camera": intr.to_dict(),
-                "camera_height": float(scene.camera_height),
-                "robot_radius": float(scene.robot_radius),
-                "generator_version": GENERATOR_VERSION,
-                "spec_version": spec.version,
-                "split": job.split,
-                "route": {"index": r, "piece": k, "detour": bool(piece.detour)},
-            }
-            write_trajectory(
-                out, dataset, name,
-                rgb=np.concatenate([c.rgb for c in chunks]),
-                position=piece.positions, yaw=piece.yaws,
-                depth=np.concatenate([c.depth for c in chunks]),
-                semantic=np.concatenate([c.semantic for c in chunks]),
-                meta=meta,
-            )  # fmt: skip
-            rendered += len(piece)
+            record(traj_name(job.family, job.seed, r, k), piece, {"index": r, "piece": k, "detour": bool(piece.detour)})
+    missing = 0  # recovery recordings for which no attempt reached its goal as one piece
+    for k in range(n_rec):
+        rng = recovery_rng(spec.global_seed, job.family, job.seed, k)
+        for _ in range(MAX_DRIVE_ATTEMPTS):
+            rec = drive_recovery(scene, rng, cfg, planner)
+            if rec is not None:
+                break
+        if rec is None:
+            missing += 1
+            continue
+        info = {"kind": rec.kind, "goal": [round(float(v), 9) for v in rec.goal], "front_clearance_m": round(rec.front_clearance_m, 6),
+                "recovery_steps": rec.recovery_steps}  # fmt: skip
+        record(recovery_name(job.family, job.seed, k), rec, {"index": k, "piece": 0, "detour": False, "recovery": info})
     manifest = {"names": names, "frames": frames, "step_sum": round(step_sum, 9), "steps": steps}
+    if n_rec:
+        manifest |= {"recovery_routes": n_rec, "recovery_missing": missing}
     atomic_write_text(mpath, json.dumps(manifest, sort_keys=True, indent=1) + "\n")
     return SceneResult(job.family, job.seed, job.split, tuple(names), frames, manifest["step_sum"], steps, rendered)
 

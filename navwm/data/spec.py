@@ -10,6 +10,7 @@ JSON layout:
     {"version": 1, "global_seed": 20240601,
      "image": {"width": 64, "height": 64, "hfov_deg": 90.0},
      "driver": {...optional DriverConfig overrides...},
+     "recovery_share": 0.25,   # optional, default 0: share of each scene's recordings that are recovery drives
      "families": {"office": {"role": "seen", "train_seeds": [...], "test_seeds": [...],
                              "routes_per_scene": 6}, ...}}
 """
@@ -66,6 +67,13 @@ class BenchmarkSpec:
     families: dict[str, FamilySpec]
     driver: dict = field(default_factory=dict)  # DriverConfig field overrides
     source: str = "<memory>"  # the file it came from, for error messages
+    # Share of each scene's recordings that are recovery drives (navwm.robot.recovery, issue 14):
+    # a scene of R nominal routes also gets round(R * share / (1 - share)) recovery recordings.
+    recovery_share: float = 0.0
+
+    def recovery_routes(self, routes_per_scene: int) -> int:
+        """Recovery recordings of a scene with `routes_per_scene` nominal routes."""
+        return int(round(routes_per_scene * self.recovery_share / (1.0 - self.recovery_share)))
 
     def driver_config(self):
         """The `DriverConfig` of this spec (defaults plus the spec's overrides)."""
@@ -79,10 +87,11 @@ class BenchmarkSpec:
         if unknown:
             raise SpecError(f"{self.source}: families {unknown} are not in the spec (has {sorted(self.families)})")
         return BenchmarkSpec(self.version, self.global_seed, self.image, {n: self.families[n] for n in names},
-                             dict(self.driver), self.source)  # fmt: skip
+                             dict(self.driver), self.source, self.recovery_share)  # fmt: skip
 
 
 MAX_IMAGE_SIDE = 4096
+MAX_RECOVERY_SHARE = 0.9  # a spec of recovery drives only would have no nominal route to learn from
 
 
 def _int(v, where: str, lo: int | None = None, hi: int | None = None) -> int:
@@ -103,7 +112,7 @@ def parse_spec(obj: dict, source: str = "<memory>", known_families: dict | None 
     f = source
     if not isinstance(obj, dict):
         raise SpecError(f"{f}: the spec must be a JSON object, got {type(obj).__name__}")
-    allowed = {"version", "global_seed", "image", "families", "driver", "description"}
+    allowed = {"version", "global_seed", "image", "families", "driver", "description", "recovery_share"}
     extra = sorted(set(obj) - allowed)
     if extra:
         raise SpecError(f"{f}: unknown top-level field(s) {extra} (allowed: {sorted(allowed)})")
@@ -137,6 +146,10 @@ def parse_spec(obj: dict, source: str = "<memory>", known_families: dict | None 
             DriverConfig.from_dict(driver)
         except ValueError as e:
             raise SpecError(f"{f}: field 'driver' is invalid: {e}") from e
+
+    share = obj.get("recovery_share", 0.0)
+    if isinstance(share, bool) or not isinstance(share, numbers.Real) or not 0.0 <= share <= MAX_RECOVERY_SHARE:
+        raise SpecError(f"{f}: field 'recovery_share' must be a number in [0, {MAX_RECOVERY_SHARE}], got {share!r}")
 
     fams = obj["families"]
     if not isinstance(fams, dict) or not fams:
@@ -178,7 +191,7 @@ def parse_spec(obj: dict, source: str = "<memory>", known_families: dict | None 
             raise SpecError(f"{fld('test_seeds')} is empty: every family needs held-out test scenes")
         routes = _int(fs["routes_per_scene"], fld("routes_per_scene"), lo=1)
         families[name] = FamilySpec(name, role, seeds["train_seeds"], seeds["test_seeds"], routes)
-    return BenchmarkSpec(version, seed, image, families, dict(driver), source)
+    return BenchmarkSpec(version, seed, image, families, dict(driver), source, float(share))
 
 
 def load_spec(path: str | os.PathLike, known_families: dict | None = None) -> BenchmarkSpec:

@@ -11,10 +11,16 @@ Three modes (MODES):
                  from the 3D scene at the new pose (the scene is rebuilt from the trajectory's meta
                  with `navwm.scenes.build_scene` and rendered with the stored intrinsics). A step
                  whose straight segment leaves free space (the scene's occupancy grid, inflated by
-                 the robot radius) is a collision: counted and blocked (the robot keeps its place and
-                 takes the new heading), or the episode stops as a failure (`on_collision="stop"`).
+                 the robot radius) is a contact: counted, and the robot slides along the obstacle
+                 (`navwm.eval.contact.ContactModel`: it stops at the obstacle and keeps the
+                 tangential part of the rest of the step; it takes the step's new heading; it never
+                 enters the inflated grid), or the episode stops as a failure (`on_collision="stop"`).
     replay       the recorded path, step by step with the recorded frames: the oracle that checks
                  the bookkeeping (its SR is 1 and its ATE 0) and what the app shows beside a rollout.
+
+Policies: those of `navwm.eval.planner.POLICIES`, and `expert` (closed loop only): the privileged
+expert of `navwm.robot.expert` (A* with the map, clean pure pursuit), which needs no predictor and
+sees no image (no frame is rendered for it): the ceiling of the closed loop on the same episodes.
 
 An episode stops at success (within `success_radius` = 0.5 m of the goal position, checked after
 every executed waypoint) or when its step budget, ceil(budget_factor x episode length), is spent.
@@ -44,12 +50,15 @@ import numpy as np
 
 from navwm.data.gnm import GNMRoot, read_frame
 from navwm.eval import metrics
+from navwm.eval.contact import CONTACT_MODEL
 from navwm.eval.episodes import Episode, check_episode
 from navwm.eval.planner import POLICIES, CEMConfig, PlannerConfig, PlanResult, make_plan
 from navwm.geometry import to_local, to_world
 
 MODES = ("imagined", "closed_loop", "replay")
 COLLISION_POLICIES = ("count", "stop")
+EXPERT = "expert"  # the privileged expert's policy name (navwm.robot.expert)
+ROLLOUT_POLICIES = (*POLICIES, EXPERT)
 
 
 @dataclass
@@ -67,8 +76,10 @@ class RolloutConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"RolloutConfig.mode must be one of {MODES}, got {self.mode!r}")
-        if self.policy not in POLICIES:
-            raise ValueError(f"RolloutConfig.policy must be one of {POLICIES}, got {self.policy!r}")
+        if self.policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"RolloutConfig.policy must be one of {ROLLOUT_POLICIES}, got {self.policy!r}")
+        if self.policy == EXPERT and self.mode != "closed_loop":
+            raise ValueError(f"RolloutConfig: the {EXPERT} policy drives in the simulator only (mode 'closed_loop'), got mode {self.mode!r}")
         if self.execute < 1:
             raise ValueError(f"RolloutConfig.execute must be >= 1, got {self.execute}")
         if self.budget_factor < 1.0 or self.success_radius <= 0:
@@ -152,9 +163,11 @@ class RolloutState:
     budget: int
     rng: np.random.Generator
     renderer: object | None = None
+    contact: object | None = None  # navwm.eval.contact.ContactModel of the scene (closed loop)
+    expert: object | None = None  # navwm.robot.expert.PrivilegedExpert (policy "expert")
     steps: int = 0  # executed waypoints
     decisions: int = 0
-    collisions: int = 0
+    collisions: int = 0  # executed steps that touched an obstacle (contacts)
     done: bool = False
     success: bool = False
     reason: str = ""
@@ -170,23 +183,31 @@ class RolloutState:
 
 def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None) -> RolloutState:
     cfg = config or RolloutConfig()
-    if cfg.mode != "replay" and predictor is None:
+    if cfg.mode != "replay" and predictor is None and cfg.policy != EXPERT:
         raise ValueError(f"a {cfg.mode} rollout needs a predictor")
     if cfg.mode == "imagined" and getattr(predictor.model, "world_model", None) is None:
         raise ValueError("an imagined rollout needs a checkpoint with a world model (world_model.enabled = false here)")
-    renderer = None
+    renderer = contact = expert = None
     if cfg.mode == "closed_loop":
-        if data.scene is None or data.intrinsics is None:
+        if data.scene is None or (data.intrinsics is None and cfg.policy != EXPERT):
             raise ValueError(f"episode {data.id}: closed loop needs the scene and camera intrinsics")
-        from navwm.render import Renderer
+        from navwm.eval.contact import ContactModel
 
-        renderer = Renderer(data.scene)
+        contact = ContactModel(data.scene.occupancy)
+        if cfg.policy == EXPERT:
+            from navwm.robot.expert import PrivilegedExpert
+
+            expert = PrivilegedExpert(data.scene.occupancy, data.start_pose[:2], data.goal_pose[:2])
+        else:
+            from navwm.render import Renderer
+
+            renderer = Renderer(data.scene)
     if cfg.mode == "replay" and data.recorded_frames is None:
         raise ValueError(f"episode {data.id}: replay needs the recorded frames")
     budget = data.length if cfg.mode == "replay" else int(math.ceil(cfg.budget_factor * data.length))
     st = RolloutState(data=data, config=cfg, predictor=predictor, pose=np.asarray(data.start_pose, np.float64).copy(),
                       history=[*list(data.context), data.obs], path=[np.asarray(data.start_pose, np.float64).copy()],
-                      budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer)  # fmt: skip
+                      budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer, contact=contact, expert=expert)  # fmt: skip
     _check_success(st)
     return st
 
@@ -231,6 +252,10 @@ def step(state: RolloutState) -> RolloutState:
         st.wall_s += time.perf_counter() - t0
         return st
 
+    if cfg.policy == EXPERT:
+        _expert_step(st)
+        st.wall_s += time.perf_counter() - t0
+        return st
     ctx, obs = _model_inputs(st)
     p = make_plan(st.predictor, ctx, obs, d.goal_frame, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
     st.last_plan = p
@@ -250,27 +275,58 @@ def step(state: RolloutState) -> RolloutState:
     for j in range(k):
         new = np.array([xy[j, 0], xy[j, 1], yaw[j]])
         if cfg.mode == "closed_loop":
-            from navwm.robot.planner import segment_free
-
-            grid = d.scene.occupancy
-            if not segment_free(grid, st.pose[:2], new[:2], 0.5 * grid.resolution):
-                st.collisions += 1
-                if cfg.on_collision == "stop":
-                    st.steps += 1
-                    st.done, st.reason = True, "collision"
-                    break
-                new = np.array([st.pose[0], st.pose[1], yaw[j]])  # blocked: keep the place, take the heading
+            new = _contact_step(st, new)
+            if new is None:
+                break
             st.history.append(_render(st, new))
         else:
             st.history.append(imagined[j])
-        st.pose = new
-        st.path.append(new.copy())
-        st.steps += 1
-        _check_success(st)
+        _advance(st, new)
         if st.done:
             break
     st.wall_s += time.perf_counter() - t0
     return st
+
+
+def _contact_step(st: RolloutState, new: np.ndarray) -> np.ndarray | None:
+    """The pose (3,) the commanded pose `new` really leads to under the contact model (counting a
+    contact), or None when the contact ends the episode (`on_collision="stop"`)."""
+    res = st.contact.move(st.pose[:2], new[:2])
+    if res.contact:
+        st.collisions += 1
+        if st.config.on_collision == "stop":
+            st.steps += 1
+            st.done, st.reason = True, "collision"
+            return None
+    return np.array([res.position[0], res.position[1], new[2]])  # the commanded heading: it turns against a wall
+
+
+def _advance(st: RolloutState, new: np.ndarray) -> None:
+    st.pose = new
+    st.path.append(new.copy())
+    st.steps += 1
+    _check_success(st)
+
+
+def _expert_step(st: RolloutState) -> None:
+    """One decision of the privileged expert: `execute` poses of its plan under the contact model."""
+    from navwm.robot.expert import EXPLANATION
+
+    t0 = time.perf_counter()
+    world = st.expert.plan(st.pose, st.config.execute)  # (k, 3)
+    st.decisions += 1
+    cost = {"encoder_calls": 0, "cdit_calls": 0, "cdit_frames": 0, "frames_imagined": 0, "wall_ms": 1e3 * (time.perf_counter() - t0)}
+    st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": world[:, :2].tolist(), "index": 0, "explanation": EXPLANATION, "cost": cost})
+    if len(world) == 0:
+        st.done, st.reason = True, "no_path"
+        return
+    for new in world:
+        new = _contact_step(st, new)
+        if new is None:
+            return
+        _advance(st, new)
+        if st.done:
+            return
 
 
 def rollout_errors(path: np.ndarray, gt_poses: np.ndarray, spacing: float) -> tuple[float, float]:
@@ -295,8 +351,9 @@ def summarize(st: RolloutState) -> dict:
     costs = [dl["cost"] for dl in st.decisions_log]
     return {
         "id": st.data.id, "group": st.data.group, "mode": st.config.mode, "policy": st.config.policy,
-        "scorer": st.config.planner.scorer if st.config.policy == "foresight" else (st.config.cem.scorer if st.config.policy == "cem" else "intent"),
-        "top_k": st.config.planner.top_k, "execute": st.config.execute,
+        "scorer": _scorer_name(st.config),
+        "top_k": st.config.planner.top_k, "execute": st.config.execute, "budget_factor": st.config.budget_factor,
+        "contact_model": CONTACT_MODEL if st.config.mode == "closed_loop" else None,
         "success": bool(st.success), "reason": st.reason or ("running" if not st.done else ""),
         "final_distance_m": st.goal_distance, "steps": st.steps, "decisions": st.decisions, "budget": st.budget,
         "length": st.data.length, "collisions": st.collisions, "ate": a, "rpe": r,
@@ -304,6 +361,10 @@ def summarize(st: RolloutState) -> dict:
         "wall_s": st.wall_s, "mean_decision_ms": float(np.mean([c["wall_ms"] for c in costs])) if costs else 0.0,
         "mean_cdit_frames": float(np.mean([c["cdit_frames"] for c in costs])) if costs else 0.0,
     }  # fmt: skip
+
+
+def _scorer_name(cfg: RolloutConfig) -> str:
+    return {"foresight": cfg.planner.scorer, "cem": cfg.cem.scorer, EXPERT: "map"}.get(cfg.policy, "intent")
 
 
 def run_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None) -> dict:

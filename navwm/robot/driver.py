@@ -33,6 +33,55 @@ from navwm.robot.planner import Planner, PlannerConfig, dilate, path_length, res
 from navwm.scenes.scene import OccupancyGrid, Scene
 
 
+RECOVERY_KINDS = ("perturbed", "wall", "corner")
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Recovery recordings (issue 14, `navwm.robot.recovery`): the robot starts off an expert route,
+    often facing an obstacle, and the expert re-plans from there. Distances in metres, angles in
+    radians; clearances are measured on the scene grid (inflated by the robot radius), along a ray
+    from the robot's centre to the first blocked cell, i.e. the gap between the robot's disc and
+    the obstacle."""
+
+    kind_probs: tuple[float, float, float] = (0.3, 0.4, 0.3)  # perturbed, wall, corner (RECOVERY_KINDS)
+    # A wall / corner start has at most this clearance straight ahead: less than the minimum step
+    # (0.15 m), so every forward step of the robot's kinematics would collide; it must turn first.
+    contact_m: float = 0.1
+    gap_range_m: tuple[float, float] = (0.03, 0.08)  # clearance left in front when a wall start is placed
+    corner_side_m: float = 0.4  # a corner start also has an obstacle this close at 90 degrees to one side
+    reach_m: float = 3.0  # wall / corner starts lie within this distance of the route
+    offset_range_m: tuple[float, float] = (0.3, 1.0)  # perturbed starts: lateral offset from the route
+    heading_error_rad: tuple[float, float] = (0.6, 2.6)  # perturbed starts: heading error from the route direction
+    face_jitter_rad: float = 0.2  # wall / corner starts: heading noise around the direction to the obstacle
+    drive_m: float = 18.0  # the re-planned drive ends at the route point this far along the route past the start
+    # Forward motion of a turning step in the recovery phase: small enough to turn away from a wall
+    # 3 cm ahead (the arc's radius is creep / 0.4 rad = 2.5 cm), and > 0 so that the GNM filter,
+    # which drops steps without forward progress, keeps the turn in the trajectory.
+    creep_step_m: float = 0.01
+    handover_rad: float = 0.5  # the noisy driver takes over once the target is this close in angle, outside the exec margin
+    max_steps: int = 40  # recovery-phase steps before the attempt is given up
+    tries: int = 60  # start samples per attempt
+
+    def __post_init__(self) -> None:
+        def check(cond: bool, what: str) -> None:
+            if not cond:
+                raise ValueError(f"RecoveryConfig: {what}")
+
+        check(len(self.kind_probs) == len(RECOVERY_KINDS) and min(self.kind_probs) >= 0 and abs(sum(self.kind_probs) - 1) < 1e-6,
+              f"kind_probs must be {len(RECOVERY_KINDS)} non-negative numbers summing to 1 ({RECOVERY_KINDS}), got {self.kind_probs}")
+        check(0 < self.gap_range_m[0] <= self.gap_range_m[1] <= self.contact_m,
+              f"gap_range_m {self.gap_range_m} must lie in (0, contact_m={self.contact_m}]")
+        check(self.creep_step_m > 0, f"creep_step_m must be positive, got {self.creep_step_m}")
+        check(0 <= self.offset_range_m[0] <= self.offset_range_m[1], f"bad offset_range_m {self.offset_range_m}")
+        check(0 <= self.heading_error_rad[0] <= self.heading_error_rad[1] <= math.pi, f"bad heading_error_rad {self.heading_error_rad}")
+        for name in ("contact_m", "corner_side_m", "reach_m", "drive_m", "handover_rad"):
+            check(getattr(self, name) > 0, f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("max_steps", "tries"):
+            check(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        check(self.face_jitter_rad >= 0, f"face_jitter_rad must be >= 0, got {self.face_jitter_rad}")
+
+
 @dataclass(frozen=True)
 class DriverConfig:
     kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
@@ -61,6 +110,7 @@ class DriverConfig:
     start_yaw_noise: float = 0.35  # std of the start heading around the path direction, radians
     arc_samples: int = 12  # points per step for the swept-arc collision check
     max_tries: int = 60  # start / goal samples before giving up on a scene
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)  # recovery recordings (navwm.robot.recovery)
 
     def __post_init__(self) -> None:
         def check(cond: bool, what: str) -> None:
@@ -103,6 +153,8 @@ class DriverConfig:
                 d["kinematics"] = KinematicsConfig(**d["kinematics"])
             if isinstance(d.get("planner"), dict):
                 d["planner"] = PlannerConfig(**d["planner"])
+            if isinstance(d.get("recovery"), dict):
+                d["recovery"] = RecoveryConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d["recovery"].items()})
             return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
         except TypeError as e:  # unknown nested field
             raise ValueError(f"DriverConfig: {e}") from e
@@ -240,8 +292,13 @@ def _plan_drive(planner: Planner, sampler: _Sampler, rng: np.random.Generator, c
     return path, detour
 
 
-def _execute(grid: OccupancyGrid, path: np.ndarray, rng: np.random.Generator, cfg: DriverConfig) -> np.ndarray:
-    """Noisy pure pursuit along `path` (P, 2): recorded poses (T, 3) of collision-free steps."""
+def _execute(grid: OccupancyGrid, path: np.ndarray, rng: np.random.Generator, cfg: DriverConfig,
+             start_pose: np.ndarray | None = None, max_steps: int | None = None) -> np.ndarray:  # fmt: skip
+    """Noisy pure pursuit along `path` (P, 2): recorded poses (T, 3) of collision-free steps.
+
+    The robot starts at path[0] heading along the path (with `start_yaw_noise`), or at
+    `start_pose` (3,) when given (a recovery drive hands over here); at most `max_steps` poses
+    (default `cfg.max_steps`) are recorded."""
     kin = cfg.kinematics
     dt = kin.dt
     ds = 0.05
@@ -255,8 +312,11 @@ def _execute(grid: OccupancyGrid, path: np.ndarray, rng: np.random.Generator, cf
     # Per-route style: nominal speed, lookahead.
     nominal = rng.uniform(*cfg.speed_range)
     look = rng.uniform(*cfg.lookahead_range)
-    yaw0 = float(wrap_angle(ref_heading[min(q - 1, int(0.5 / ds))] + rng.normal(0.0, cfg.start_yaw_noise)))
-    pose = np.array([ref[0, 0], ref[0, 1], yaw0])
+    if start_pose is None:
+        yaw0 = float(wrap_angle(ref_heading[min(q - 1, int(0.5 / ds))] + rng.normal(0.0, cfg.start_yaw_noise)))
+        pose = np.array([ref[0, 0], ref[0, 1], yaw0])
+    else:
+        pose = np.asarray(start_pose, dtype=np.float64).copy()
     poses = [pose]
     idx = 0
     speed_dev = 0.0  # AR(1) deviation of the step length from nominal, metres/step
@@ -264,7 +324,7 @@ def _execute(grid: OccupancyGrid, path: np.ndarray, rng: np.random.Generator, cf
     slow_left = 0
     spins = 0  # consecutive in-place rotation steps
     spin_dir = 1.0
-    for _ in range(cfg.max_steps - 1):
+    for _ in range((cfg.max_steps if max_steps is None else max_steps) - 1):
         # Progress along the reference: closest point in a forward window.
         hi = min(q, idx + window)
         d = np.linalg.norm(ref[idx:hi] - pose[:2], axis=1)

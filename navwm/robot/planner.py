@@ -281,3 +281,56 @@ class Planner:
             return None
         pts = shortcut(self.plan_grid, pts, step)
         return smooth(self.plan_grid, pts, self.cfg.chaikin_iters, step)
+
+    def _anchors(self, xy: np.ndarray, grid: OccupancyGrid, reach_m: float) -> np.ndarray:
+        """Free coarse cells (L, 2) within `reach_m` of `xy` that a straight segment from `xy`
+        free in `grid` reaches, nearest first (ties by cell order, so the choice is deterministic)."""
+        cells = np.argwhere(~self._coarse)  # (F, 2)
+        centres = self._coarse_centre(cells)  # (F, 2)
+        d = np.linalg.norm(centres - xy, axis=1)
+        near = np.flatnonzero(d <= reach_m)
+        near = near[np.argsort(d[near], kind="stable")]
+        ok = [i for i in near if segment_free(grid, xy, centres[i], self.cfg.check_step_m)]
+        return cells[ok]
+
+    def plan_via_free(self, start_xy: np.ndarray, goal_xy: np.ndarray, grid: OccupancyGrid | None = None,
+                      reach_m: float = 2.0, max_anchors: int = 4) -> np.ndarray | None:  # fmt: skip
+        """`plan(start, goal)`, or, where the planning grid refuses an end (a robot within the
+        planning margin of a wall, e.g. a recovery start facing it), a path that leaves the start by
+        a straight segment to a nearby free coarse cell and reaches the goal by one from a free
+        coarse cell. Those end segments need only be free in `grid` (default: the scene grid the
+        planner was built on, without the margin). None when nothing within `reach_m` connects.
+        (P, 2) world xy from exactly start to exactly goal."""
+        grid = self.grid if grid is None else grid
+        start_xy = np.asarray(start_xy, dtype=np.float64)
+        goal_xy = np.asarray(goal_xy, dtype=np.float64)
+        direct = self.plan(start_xy, goal_xy)
+        if direct is not None:
+            return direct
+        if not (bool(grid.is_free(start_xy)) and bool(grid.is_free(goal_xy))):
+            return None
+        labels = self.coarse_components()
+        gy, gx = self._coarse.shape
+
+        def ends(xy: np.ndarray) -> np.ndarray:
+            rc = self.coarse_cell(xy)
+            if 0 <= rc[0] < gy and 0 <= rc[1] < gx and not self._coarse[rc] and points_free(self.plan_grid, xy[None]):
+                return np.asarray([rc])  # plannable itself: no end segment needed
+            return self._anchors(xy, grid, reach_m)[:max_anchors]
+
+        starts, goals = ends(start_xy), ends(goal_xy)
+        for sc in starts:
+            for gc in goals:
+                if labels[tuple(sc)] != labels[tuple(gc)]:
+                    continue
+                a = start_xy if self.coarse_cell(start_xy) == tuple(sc) else self._coarse_centre(sc[None])[0]
+                b = goal_xy if self.coarse_cell(goal_xy) == tuple(gc) else self._coarse_centre(gc[None])[0]
+                mid = self.plan(a, b)
+                if mid is None:
+                    continue
+                pts = [start_xy[None]] if a is not start_xy else []
+                pts.append(mid)
+                if b is not goal_xy:
+                    pts.append(goal_xy[None])
+                return np.concatenate(pts, axis=0)
+        return None
