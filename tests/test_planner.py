@@ -23,8 +23,10 @@ class StubPredictor:
     `winner` imagines the goal itself as its last frame, the others imagine noise."""
 
     def __init__(self, goal: np.ndarray, winner: int, probs: np.ndarray):
-        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=N, image_size=SIZE, spacing=0.25))
-        self.model = SimpleNamespace(trajectory=object(), world_model=object())
+        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=N, image_size=SIZE, spacing=0.25, hfov_deg=90.0, camera_height=0.5))
+        self.has_trajectory = self.has_world_model = True
+        self.has_reasoning = False
+        self.critic = self.foresight_weights = None
         self.device = torch.device("cpu")
         self.goal, self.winner, self.probs = goal, winner, probs
         rng = np.random.default_rng(1)
@@ -35,8 +37,11 @@ class StubPredictor:
         self.frames[winner, -1] = goal
         self.waypoints = np.stack([np.stack([[i + 1.0, 0.5 * (k - 1.5) * (i + 1), 0.0] for i in range(N)]) for k in range(K)])
 
+    def network_modules(self):
+        return {}
+
     def encode(self, context, obs, goal=None):
-        return "encoded"
+        return SimpleNamespace(obs_latent=torch.zeros(1, C, H, H))
 
     def encode_images(self, images):
         return self.goal_latent[None]

@@ -6,19 +6,23 @@ Two halves, so metrics can be recomputed without the model:
         the test split and writes everything to one npz:
             waypoints (S, K, N, 3), probs (S, K)      the K candidates and intent probabilities
             gt (S, N, 3), spacing (S,)                the recorded future (spacing units), metres/unit
-            scores_<scorer> (S, K)                    every foresight scorer's score of every candidate
+            scores_<scorer> (S, K)                    every registry scorer's score (navwm.eval.scorers) of every
+                                                      candidate, for the scorers the checkpoint can run
             sampled (S,)                              a candidate drawn by intent probability
             foresight (S, N, h, w, 3) uint8           imagined frames of the candidate that follows the
                                                       recorded path (the CDiT conditioned on gt)
             future (S, N, h, w, 3), obs (S, h, w, 3)  the real future frames and the current frame
             plus entries / flags (has_trajectory, has_world_model, head, K, ...)
     score_offline(npz) -> dict                          navigation metrics of the sampled candidate
-        and of the planner-chosen one (for every scorer and every top-k), APD, and foresight PSNR /
-        SSIM per horizon step with the copy-the-current-frame baseline beside them.
+        and of the planner-chosen one (for every scorer and every top-k), how often each scorer's
+        pick leaves the most probable candidate, APD, and foresight PSNR / SSIM per horizon step with
+        the copy-the-current-frame baseline beside them.
 
-Samples: NavSampleDataset over the test split of the seen datasets with the goal always shown
-(goal_mask_prob 0), an evenly spaced subset of `max_samples`. Frames are compared at the model's
-image size, in [0, 1].
+Samples: NavSampleDataset over the test split of the seen (or unseen) datasets with the goal always
+shown (goal_mask_prob 0), an evenly spaced subset of `max_samples`; `split="val"` takes them from
+the validation split carved from the TRAINING scenes instead (navwm.data.validation), which is what
+chooses the foresight scorer's weights (navwm.eval.choose_weights). Frames are compared at the
+model's image size, in [0, 1].
 """
 
 from __future__ import annotations
@@ -32,9 +36,11 @@ import numpy as np
 import torch
 
 from navwm.eval import metrics
-from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, _as_model_frame, score_candidates
+from navwm.eval import scorers as scoring
+from navwm.eval.planner import DEFAULT_SCORER, _as_model_frame, score_inputs
 
 OFFLINE_VERSION = 1
+SPLITS = ("test", "val")
 
 
 @dataclass
@@ -47,12 +53,16 @@ class OfflineConfig:
     planner_scorer: str = DEFAULT_SCORER  # the scorer whose choice is "planner-chosen" in the tables
     group: str = "seen"  # which families' test split when `datasets` is None: "seen" or "unseen"
     planner_world_model: str | None = None  # label of the shared world model (see predict_offline's imaginer)
+    split: str = "test"  # "val": the validation split carved from the training scenes (group is then ignored)
+    val_scenes: int = 2  # per dataset, for split "val" (navwm.data.validation.carve_validation)
 
     def __post_init__(self):
         if self.max_samples < 1:
             raise ValueError(f"OfflineConfig.max_samples must be >= 1, got {self.max_samples}")
-        if self.planner_scorer not in IMAGINING_SCORERS + ("intent",):
-            raise ValueError(f"OfflineConfig.planner_scorer {self.planner_scorer!r} is not a scorer")
+        if self.planner_scorer not in scoring.SCORERS:
+            raise ValueError(f"OfflineConfig.planner_scorer {self.planner_scorer!r} is not a scorer (choose from {scoring.SCORERS})")
+        if self.split not in SPLITS:
+            raise ValueError(f"OfflineConfig.split must be one of {SPLITS}, got {self.split!r}")
         if self.group not in ("seen", "unseen"):
             raise ValueError(f"OfflineConfig.group must be 'seen' or 'unseen', got {self.group!r}")
 
@@ -101,22 +111,33 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     cfg = config or OfflineConfig()
     mc = predictor.cfg
     m, n, size = mc.frames.context, mc.frames.horizon, mc.frames.image_size
-    ds_names = list(cfg.datasets) if cfg.datasets is not None else group_datasets(root, cfg.group)
+    carve = None
+    if cfg.split == "val":
+        from navwm.data.validation import carve_validation
+
+        carve = carve_validation(root, cfg.val_scenes, cfg.seed)
+        ds_names = sorted(carve.val) if cfg.datasets is None else [d for d in cfg.datasets if d in carve.val]
+    else:
+        ds_names = list(cfg.datasets) if cfg.datasets is not None else group_datasets(root, cfg.group)
     if not ds_names:
-        raise ValueError(f"{root}: no {cfg.group} dataset with a test split to evaluate on")
-    ds = NavSampleDataset(root, "test", datasets=ds_names, context=m, horizon=n, goal_offset=cfg.goal_offset,
+        raise ValueError(f"{root}: no {cfg.group if cfg.split == 'test' else 'validation'} dataset to evaluate on")
+    ds = NavSampleDataset(root, "test" if cfg.split == "test" else "train", datasets=ds_names, context=m, horizon=n, goal_offset=cfg.goal_offset,
                           goal_mask_prob=0.0, image_size=size, seed=cfg.seed)  # fmt: skip
-    if len(ds) == 0:
-        raise ValueError(f"{root}: the test split of {ds_names} has no sample with {m} context and {n} future frames")
-    idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.max_samples, len(ds))).round().astype(int))
-    has_traj = predictor.model.trajectory is not None
-    has_wm = predictor.model.world_model is not None
+    pool = np.arange(len(ds))
+    if carve is not None:  # only samples of the held-out training scenes
+        held = {(d, t) for d, names in carve.val.items() for t in names}
+        pool = np.array([i for i in pool if ds.entry(int(i))[:2] in held], np.int64)
+    if len(pool) == 0:
+        raise ValueError(f"{root}: the {cfg.split} split of {ds_names} has no sample with {m} context and {n} future frames")
+    idx = pool[np.unique(np.linspace(0, len(pool) - 1, min(cfg.max_samples, len(pool))).round().astype(int))]
+    has_traj = predictor.has_trajectory
+    has_wm = predictor.has_world_model
     shared = None  # the predictor that imagines the candidates (self, a shared world model, or none)
     if has_traj and has_wm:
         shared = predictor
     elif has_traj and imaginer is not None:
         ic = imaginer.cfg
-        if imaginer.model.world_model is None:
+        if not imaginer.has_world_model:
             raise ValueError("predict_offline: the imaginer has no world model")
         if (ic.frames.context, ic.frames.horizon, ic.frames.image_size) != (m, n, size):
             raise ValueError(f"predict_offline: the imaginer's frames (context {ic.frames.context}, horizon {ic.frames.horizon}, "
@@ -125,9 +146,21 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     plans = shared is not None
     rng = np.random.default_rng(cfg.seed)
     rec: dict[str, list] = {k: [] for k in ("gt", "spacing", "future", "obs", "entries")}
+    # Scorers this checkpoint (with its imaginer) can run: the intent prior always; the imagining ones
+    # with a world model; progress / foresight with a critic (and foresight with its weights);
+    # safety with world reasoning (the proposer's own, else the imaginer's).
+    reasoner = predictor if predictor.has_reasoning else (shared if shared is not None and shared.has_reasoning else None)
+    weights = shared.foresight_weights if shared is not None else None
+    run_scorers = [s for s in scoring.SCORERS
+                   if not scoring.missing_needs(s, world_model=plans, intent=has_traj, critic=plans and shared.critic is not None, reasoning=reasoner is not None)
+                   and (s != "foresight" or weights is not None)]  # fmt: skip
+    needs_reason = any(scoring.REGISTRY[s].needs_reasoning for s in run_scorers)
+    if plans and cfg.planner_scorer not in run_scorers:
+        raise ValueError(f"predict_offline: this checkpoint cannot run the planner scorer {cfg.planner_scorer!r} "
+                         f"(it can: {run_scorers}; progress / foresight need a critic/, foresight a foresight_weights.json)")  # fmt: skip
     if has_traj:
         rec.update(waypoints=[], probs=[], sampled=[])
-        rec.update({f"scores_{s}": [] for s in (IMAGINING_SCORERS if plans else ()) + ("intent",)})
+        rec.update({f"scores_{s}": [] for s in run_scorers})
     if has_wm:
         rec["foresight"] = []
     for i in idx:
@@ -146,26 +179,31 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
             rec["waypoints"].append(pred.waypoints)
             rec["probs"].append(pred.probs)
             rec["sampled"].append(int(rng.choice(len(pred.probs), p=pred.probs / pred.probs.sum())))
-            latents, frames = pred.latents, pred.frames
+            enc_s = enc
             if plans and shared is not predictor:
                 enc_s = shared.encode(item["context"], item["obs"], item["goal"])
                 wp = torch.as_tensor(pred.waypoints, dtype=torch.float32, device=shared.device)[None]
                 gen = torch.Generator(device=shared.device).manual_seed(cfg.seed + int(i))
-                latents, frames = shared.imagine_frames(enc_s, wp, sp, steps=cfg.steps, generator=gen)
+                pred.latents, pred.frames = shared.imagine_frames(enc_s, wp, sp, steps=cfg.steps, generator=gen)
+            if needs_reason:
+                pred.depth, pred.semantic = reasoner.reason_candidates(enc if reasoner is predictor else enc_s, pred.waypoints)
             goal_lat = shared.encode_images(item["goal"])[0] if plans else None
             goal_frame = _as_model_frame(goal_u8, size)
-            for s in (IMAGINING_SCORERS if plans else ()) + ("intent",):
-                rec[f"scores_{s}"].append(score_candidates(s, latents, frames, goal_lat, goal_frame, pred.probs))
+            inputs = score_inputs(shared or predictor, pred, goal_lat, goal_frame, enc_s if plans else None, weights)
+            for s in run_scorers:
+                rec[f"scores_{s}"].append(scoring.score(s, inputs))
         if has_wm:
             gt_wp = item["waypoints"].to(predictor.device)[None, None]  # (1, 1, N, 3)
             gen = torch.Generator(device=predictor.device).manual_seed(cfg.seed + int(i))
             rec["foresight"].append(predictor.imagine_frames(enc, gt_wp, sp, steps=cfg.steps, generator=gen)[1][0])  # (N, S, S, 3)
     arrays = {k: np.asarray(v) for k, v in rec.items() if k != "entries"}
     meta = {"version": OFFLINE_VERSION, "has_trajectory": has_traj, "has_world_model": has_wm,
-            "has_reasoning": predictor.model.reasoning is not None, "head": getattr(mc.trajectory, "head", "anchor"),
+            "has_reasoning": predictor.has_reasoning, "head": getattr(mc.trajectory, "head", "anchor"),
             "num_candidates": int(arrays["waypoints"].shape[1]) if has_traj else 0, "horizon": n, "image_size": size,
             "planner_scorer": cfg.planner_scorer if plans else "intent", "datasets": ds_names, "root": str(root),
-            "group": cfg.group, "planned": plans, "planner_world_model": None if shared is predictor else cfg.planner_world_model}  # fmt: skip
+            "group": cfg.group if cfg.split == "test" else "val", "split": cfg.split, "planned": plans,
+            "validation_split": carve.describe() if carve is not None else None, "goal_offset": list(ds.cfg.goal_offset),
+            "foresight_weights": None if weights is None else {t: getattr(weights, t) for t in scoring.WEIGHT_TERMS}, "planner_world_model": None if shared is predictor else cfg.planner_world_model}  # fmt: skip
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp.npz")
@@ -222,8 +260,12 @@ def score_offline(path: str | os.PathLike) -> dict:
         res["apd"] = float(metrics.apd(wp).mean())
         res["sampled"] = nav_metrics(_pick(wp, a["sampled"]), gt, sp)
         res["chosen"] = {}
+        res["leaves_top1"] = {}  # share of samples whose pick is not the most probable candidate
+        top1 = np.argmax(probs, axis=1)
         for key in sorted(k for k in a if k.startswith("scores_")):
-            res["chosen"][key.removeprefix("scores_")] = nav_metrics(_pick(wp, planner_choice(a[key], probs)), gt, sp)
+            pick = planner_choice(a[key], probs)
+            res["chosen"][key.removeprefix("scores_")] = nav_metrics(_pick(wp, pick), gt, sp)
+            res["leaves_top1"][key.removeprefix("scores_")] = float((pick != top1).mean())
         res["planner"] = res["chosen"][meta["planner_scorer"]]
         # K sweep (Fig. 5, offline): the planner choosing among the k most probable candidates.
         key = f"scores_{meta['planner_scorer']}"

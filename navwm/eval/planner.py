@@ -9,22 +9,12 @@
     sample / intent policies (`policy_plan`): no world model, a candidate drawn by intent probability
                 or the most probable one (the "raw sampling" rows of Tables 1, 3 and 4)
 
-Scorers (higher is better; SCORERS):
-    latent         -mean((z_N - z_goal)^2): VAE-latent distance of the last imagined frame to the goal
-    latent_intent  -d / median_K(d) + w log p: the latent distance made unitless, plus the intent prior
-    ssim           SSIM (navwm.eval.metrics.ssim) of the last imagined frame to the goal frame
-    psnr           PSNR of the last imagined frame to the goal frame
-    intent         log p: no imagination at all (what a model without a world model can do)
+Scorers: the registry of navwm.eval.scorers (name, what each needs, its formula); `SCORERS` are its
+names. The foresight planner asks world reasoning for the candidates' future depth / semantics only
+when its scorer needs them (safety, foresight) and the critic only when it reads goal progress.
+Which scorer is the default, and how each one fares, is measured in docs/results.md, not here.
 
-`DEFAULT_SCORER` ("latent_intent") was chosen by measurement on the shipped default checkpoint
-(issue 5): offline ATE of the candidate each scorer picks, 64 seen test samples (the saved scores of
-`navwm-eval`, runs/eval_v2/predictions/navwm.npz): intent 0.720, latent_intent 0.746, psnr 0.890,
-ssim 0.913, latent 1.038; a candidate drawn by intent probability 0.889, the best in hindsight 0.306.
-So the image-similarity scorers alone (the goal lies ~20 frames past the 4-frame horizon) pick worse
-than the intent prior; the latent distance *with* the prior is the best scorer that imagines. (The
-issue-4 choice of "ssim" came from a tiny checkpoint where no scorer gave a signal.)
-
-Cost: `count_network_evals` hooks the backbone and the CDiT and counts their forward calls and
+Cost: `count_network_evals` hooks the backbone and the CDiT (`Predictor.network_modules`) and counts their forward calls and
 the frames they processed (one CDiT "frame evaluation" = one latent frame through the CDiT at one
 Euler step); `PlanResult.cost` carries that and the wall time of the decision.
 
@@ -44,13 +34,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from navwm.eval import metrics
+from navwm.eval import scorers as scoring
+from navwm.eval.scorers import REGISTRY, SCORERS, ForesightWeights, ScoreInputs
 from navwm.robot.kinematics import integrate
 
-SCORERS = ("latent", "latent_intent", "ssim", "psnr", "intent")
-IMAGINING_SCORERS = ("latent", "latent_intent", "ssim", "psnr")
+IMAGINING_SCORERS = tuple(n for n in SCORERS if REGISTRY[n].needs_world_model)
+# Scorers a CEM sample can take: it has no intent probability and no world-reasoning query of its own.
+CEM_SCORERS = tuple(n for n in IMAGINING_SCORERS if not REGISTRY[n].needs_intent and not REGISTRY[n].needs_reasoning)
 DEFAULT_SCORER = "latent_intent"
-DEFAULT_CEM_SCORER = "ssim"  # CEM samples have no intent prior; ssim was the best image scorer on the shipped checkpoint
+DEFAULT_CEM_SCORER = "ssim"
 POLICIES = ("foresight", "cem", "sample", "intent")
 
 
@@ -67,6 +59,7 @@ class PlannerConfig:
     intent_weight: float = 1.0  # w of latent_intent
     steps: int | None = None  # Euler steps of the world model (None: the checkpoint's default)
     seed: int = 0  # noise of the world-model sampler
+    weights: ForesightWeights | None = None  # the foresight scorer's (None: the checkpoint's foresight_weights.json)
 
     def __post_init__(self):
         if self.scorer not in SCORERS:
@@ -104,8 +97,8 @@ class CEMConfig:
             raise ValueError(f"CEMConfig.iterations must be >= 1, got {self.iterations}")
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"CEMConfig.horizon must be >= 1 or None, got {self.horizon}")
-        if self.scorer not in IMAGINING_SCORERS or self.scorer == "latent_intent":
-            raise ValueError(f"CEMConfig.scorer must be one of latent, ssim, psnr (no intent prior for CEM samples), got {self.scorer!r}")
+        if self.scorer not in CEM_SCORERS:
+            raise ValueError(f"CEMConfig.scorer must be one of {CEM_SCORERS} (CEM samples have no intent prior or reasoning query), got {self.scorer!r}")
         if min(self.max_speed, self.max_turn, self.min_std) <= 0 or min(self.init_speed_std, self.init_turn_std) < 0:
             raise ValueError("CEMConfig: max_speed, max_turn and min_std must be positive and the initial stds >= 0")
 
@@ -158,8 +151,8 @@ class PlanResult:
 
 
 @contextlib.contextmanager
-def count_network_evals(model) -> Iterator[PlanCost]:
-    """Count backbone / CDiT forward calls of `model` (a NavWM) inside the block; times the block."""
+def count_network_evals(predictor) -> Iterator[PlanCost]:
+    """Count backbone / CDiT forward calls of `predictor.network_modules()` inside the block; times the block."""
     cost = PlanCost()
     hooks = []
 
@@ -171,8 +164,9 @@ def count_network_evals(model) -> Iterator[PlanCost]:
         cost.encoder_calls += 1
         cost.encoder_rows += int(inputs[0].shape[0])
 
+    mods = predictor.network_modules()
     for name, fn in (("world_model", on_cdit), ("backbone", on_encoder)):
-        mod = getattr(model, name, None)
+        mod = mods.get(name)
         if isinstance(mod, nn.Module):
             hooks.append(mod.register_forward_hook(fn))
     t0 = time.perf_counter()
@@ -204,32 +198,22 @@ def _as_model_frame(img, size: int) -> np.ndarray:
     return a
 
 
-def score_candidates(scorer: str, latents, frames, goal_latent, goal_frame, probs=None, intent_weight: float = 1.0) -> np.ndarray:
-    """Goal-alignment scores (K,), higher is better.
-
-    latents (K, F, C, h, w) imagined latents (torch or numpy), frames (K, F, H, W, 3) uint8 imagined
-    frames, goal_latent (C, h, w), goal_frame (H, W, 3) uint8, probs (K,) intent probabilities.
-    Only the last imagined frame (index F - 1) is compared with the goal: it is where the candidate
-    ends. Inputs a scorer does not use may be None.
-    """
-    if scorer not in SCORERS:
-        raise ValueError(f"unknown scorer {scorer!r}; choose from {SCORERS}")
-    if scorer in ("intent", "latent_intent"):
-        if probs is None:
-            raise PlannerError(f"scorer {scorer!r} needs intent probabilities")
-        logp = np.log(np.maximum(np.asarray(probs, np.float64), 1e-12))
-        if scorer == "intent":
-            return logp
-    if scorer in ("latent", "latent_intent"):
-        z = torch.as_tensor(latents).float()[:, -1]  # (K, C, h, w)
-        g = torch.as_tensor(goal_latent).float().to(z.device)
-        d = ((z - g) ** 2).flatten(1).mean(1).cpu().double().numpy()  # (K,)
-        if scorer == "latent":
-            return -d
-        return -d / max(float(np.median(d)), 1e-12) + intent_weight * logp
-    last = np.asarray(frames)[:, -1]  # (K, H, W, 3)
-    goal = np.broadcast_to(np.asarray(goal_frame), last.shape)
-    return metrics.ssim(last, goal) if scorer == "ssim" else metrics.psnr(last, goal)
+def check_goal_image(goal, obs, size: int) -> None:
+    """A goal image must come at the observation's size or the model's (size x size): anything else is
+    another camera or a mistake, and resizing it silently would score against a distorted goal."""
+    g = np.asarray(goal.detach().cpu() if isinstance(goal, torch.Tensor) else goal)
+    if isinstance(goal, torch.Tensor) and g.ndim == 3 and g.shape[0] == 3:
+        g = g.transpose(1, 2, 0)
+    if g.ndim != 3 or g.shape[-1] != 3:
+        raise PlannerError(f"a goal image must be (H, W, 3) RGB, got shape {g.shape}")
+    allowed = {(size, size)}
+    if obs is not None:
+        o = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs)
+        if isinstance(obs, torch.Tensor) and o.ndim == 3 and o.shape[0] == 3:
+            o = o.transpose(1, 2, 0)
+        allowed.add(tuple(o.shape[:2]))
+    if tuple(g.shape[:2]) not in allowed:
+        raise PlannerError(f"goal image of size {g.shape[1]}x{g.shape[0]} (W x H): it must match the observation or the model's {size}x{size}")
 
 
 def choose(scores: np.ndarray, probs: np.ndarray | None = None, top_k: int | None = None) -> tuple[int, np.ndarray]:
@@ -274,11 +258,32 @@ def _spacing(predictor, spacing) -> float:
 
 
 def _require(predictor, what: str, planner: str) -> None:
-    model = predictor.model
-    if what == "trajectory" and getattr(model, "trajectory", None) is None:
+    if what == "trajectory" and not predictor.has_trajectory:
         raise PlannerError(f"{planner} needs candidate trajectories but this checkpoint has no action prediction (trajectory.enabled = false); use the CEM planner")
-    if what == "world_model" and getattr(model, "world_model", None) is None:
+    if what == "world_model" and not predictor.has_world_model:
         raise PlannerError(f"{planner} needs imagination but this checkpoint has no world model (world_model.enabled = false); use the 'sample' or 'intent' policy")
+
+
+def _require_scorer(predictor, name: str, weights) -> None:
+    """PlannerError naming what the checkpoint lacks for scorer `name`."""
+    if name == "foresight" and weights is None:
+        raise PlannerError("scorer 'foresight' needs weights: a foresight_weights.json beside the checkpoint (navwm-choose-weights) or PlannerConfig.weights")
+    missing = scoring.missing_needs(name, world_model=predictor.has_world_model, intent=predictor.has_trajectory,
+                                    critic=predictor.critic is not None, reasoning=predictor.has_reasoning)  # fmt: skip
+    if missing:
+        hint = " (a critic/ folder beside the model: navwm-train-critic)" if "critic" in missing else ""
+        raise PlannerError(f"scorer {name!r} needs {', '.join(missing)}, which this checkpoint lacks{hint}")
+
+
+def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=None, intent_weight: float = 1.0) -> ScoreInputs:
+    """The `ScoreInputs` of one decision from a `Prediction` (its imagined latents / frames, depth and
+    semantics when predicted) and the encoded goal; `enc` gives the current frame's latent."""
+    sem = pred.semantic if pred.semantic is not None and pred.semantic.ndim == 4 else None  # feature mode: height decides alone
+    fc = predictor.cfg.frames
+    geo = scoring.FootprintGeometry(hfov_deg=fc.hfov_deg, camera_height=fc.camera_height)
+    return ScoreInputs(latents=pred.latents, frames=pred.frames, goal_latent=goal_latent, goal_frame=goal_frame, probs=pred.probs,
+                       obs_latent=enc.obs_latent[0] if enc is not None else None, depth=pred.depth, semantic=sem, spacing=pred.spacing,
+                       critic=predictor.critic, weights=weights, intent_weight=intent_weight, geometry=geo)  # fmt: skip
 
 
 def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None) -> PlanResult:
@@ -289,18 +294,23 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     """
     cfg = config or PlannerConfig()
     _require(predictor, "trajectory", "the foresight planner")
-    imagine = cfg.scorer in IMAGINING_SCORERS
-    if imagine:
+    sc = scoring.get(cfg.scorer)
+    if sc.needs_world_model:
         _require(predictor, "world_model", f"scorer {cfg.scorer!r}")
     if goal is None:
         raise PlannerError("image-goal planning needs a goal image")
+    size = predictor.cfg.frames.image_size
+    check_goal_image(goal, obs, size)
+    weights = cfg.weights if cfg.weights is not None else predictor.foresight_weights
+    _require_scorer(predictor, cfg.scorer, weights)
     sp = _spacing(predictor, spacing)
-    with count_network_evals(predictor.model) as cost:
+    with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
-        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=imagine, reason=False, steps=cfg.steps, seed=cfg.seed, encoded=enc)
-        goal_latent = predictor.encode_images(goal)[0] if imagine else None  # (C, h, w)
-        goal_frame = _as_model_frame(goal, predictor.cfg.frames.image_size)
-        raw = score_candidates(cfg.scorer, pred.latents, pred.frames, goal_latent, goal_frame, pred.probs, cfg.intent_weight)
+        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model, reason=sc.needs_reasoning, steps=cfg.steps,
+                                 seed=cfg.seed, encoded=enc)  # fmt: skip
+        goal_latent = predictor.encode_images(goal)[0] if sc.needs_world_model else None  # (C, h, w)
+        goal_frame = _as_model_frame(goal, size)
+        raw = scoring.score(cfg.scorer, score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight))
     if pred.frames is not None:
         cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
@@ -319,7 +329,7 @@ def policy_plan(predictor, context, obs, goal, policy: str, spacing: float | Non
         raise ValueError(f"policy_plan: policy must be 'sample' or 'intent', got {policy!r}")
     _require(predictor, "trajectory", f"policy {policy!r}")
     sp = _spacing(predictor, spacing)
-    with count_network_evals(predictor.model) as cost:
+    with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=False, reason=False, encoded=enc)
     p = np.asarray(pred.probs, np.float64)
@@ -413,11 +423,12 @@ def cem_plan(predictor, context, obs, goal, spacing: float | None = None, config
     _require(predictor, "world_model", "the CEM planner")
     if goal is None:
         raise PlannerError("image-goal planning needs a goal image")
+    check_goal_image(goal, obs, predictor.cfg.frames.image_size)
+    _require_scorer(predictor, cfg.scorer, None)
     sp = _spacing(predictor, spacing)
     n = cfg.horizon or predictor.cfg.frames.horizon
-    model = predictor.model
     frames_seen: dict[int, tuple] = {}
-    with count_network_evals(model) as cost:
+    with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         goal_latent = predictor.encode_images(goal)[0]
         goal_frame = _as_model_frame(goal, predictor.cfg.frames.image_size)
@@ -427,7 +438,9 @@ def cem_plan(predictor, context, obs, goal, spacing: float | None = None, config
             end = torch.as_tensor(wp[:, -1:, :], dtype=torch.float32, device=predictor.device)[None]  # (1, S', 1, 3)
             lat, shown = predictor.imagine_frames(enc, end, sp, steps=cfg.steps, generator=gen)  # (S', 1, C, h, w), (S', 1, H, W, 3)
             cost.frames_imagined += len(wp)
-            s = score_candidates(cfg.scorer, lat, shown if cfg.scorer in ("ssim", "psnr") else None, goal_latent, goal_frame)
+            inp = ScoreInputs(latents=lat, frames=shown, goal_latent=goal_latent, goal_frame=goal_frame, obs_latent=enc.obs_latent[0],
+                              critic=predictor.critic, spacing=sp)  # fmt: skip
+            s = scoring.score(cfg.scorer, inp)
             for row, key in enumerate(map(_key, wp[:, -1])):
                 frames_seen[key] = (lat[row], shown[row])  # (1, C, h, w), (1, H, W, 3) as the user sees it (composited with the prior's warp)
             return s

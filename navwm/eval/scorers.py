@@ -1,0 +1,312 @@
+"""Every foresight scorer in one registry (issue 14): what the planner, the offline evaluation, the
+explorer and bench/ choose from. Higher scores are better; each scorer maps one decision's
+`ScoreInputs` to scores (K,) over the K candidates.
+
+    name           needs                         formula (k: candidate, n = 1..N its imagined frames)
+    latent         world model                   -mean((z_kN - z_goal)^2), the VAE-latent distance of the last imagined frame
+    latent_intent  world model, intent           -d_k / median_k(d_k) + w log p_k, d_k the latent distance above
+    ssim           world model                   SSIM(frame_kN, goal) (navwm.eval.metrics.ssim)
+    psnr           world model                   PSNR(frame_kN, goal) dB
+    intent         intent                        log p_k: no imagination at all
+    progress       world model, critic           D(z_obs, g) - mean_n D(z_kn, g): steps of goal progress the critic
+                                                 (navwm.model.critic, D in steps) reads along the imagined frames
+    safety         reasoning                     -max(0, d_safe - min_n c_kn) / d_safe: c_kn the clearance (m) in the
+                                                 robot's footprint of world reasoning's depth / semantics at pose n
+                                                 (`footprint_clearance`), d_safe = radius + one step
+    foresight      world model, reasoning,       w_p progress_k + w_s safety_k + w_i log p_k, the weights from a
+                   intent, critic                `ForesightWeights` file chosen on the validation split carved
+                                                 from the TRAINING scenes (navwm-choose-weights)
+
+`Scorer` records the needs, so callers check a checkpoint can run a scorer before imagining
+anything (`missing_needs`). `score(name, inputs)` runs one and checks the result's shape.
+
+Letters: K candidates, N horizon (F imagined frames per candidate, F = N or 1 for CEM end frames),
+C latent channels, h latent size, r reasoning-map size, H x W pixels.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from navwm.constants import CLASS_ID
+from navwm.eval import metrics
+
+
+class ScorerError(ValueError):
+    """A scorer was asked for something its inputs or the checkpoint cannot give."""
+
+
+# --------------------------------------------------------------------------- inputs
+@dataclass
+class ScoreInputs:
+    """What one decision offers to the scorers; a scorer that needs a missing field raises ScorerError."""
+
+    latents: torch.Tensor | np.ndarray | None = None  # (K, F, C, h, w) imagined latents
+    frames: np.ndarray | None = None  # (K, F, H, W, 3) uint8 imagined frames as shown
+    goal_latent: torch.Tensor | np.ndarray | None = None  # (C, h, w)
+    goal_frame: np.ndarray | None = None  # (H, W, 3) uint8 at the model size
+    probs: np.ndarray | None = None  # (K,) intent probabilities
+    obs_latent: torch.Tensor | np.ndarray | None = None  # (C, h, w) the current frame's latent
+    depth: np.ndarray | None = None  # (K, N, r, r) metres, world reasoning at the candidate's future poses
+    semantic: np.ndarray | None = None  # (K, N, r, r) class ids (None in feature mode: height alone decides)
+    spacing: float | None = None  # metres per waypoint unit
+    critic: object | None = None  # navwm.model.critic.GoalDistanceCritic
+    weights: "ForesightWeights | None" = None
+    intent_weight: float = 1.0  # w of latent_intent
+    geometry: "FootprintGeometry | None" = None
+
+
+# --------------------------------------------------------------------------- safety geometry
+WALKABLE_CLASSES = ("sky", "floor", "ceiling", "road", "sidewalk", "terrain")  # never an obstacle in the footprint
+
+
+@dataclass(frozen=True)
+class FootprintGeometry:
+    """The robot and camera the clearance is measured for (the benchmark robot by default)."""
+
+    hfov_deg: float = 90.0
+    camera_height: float = 0.5  # metres above the floor
+    radius: float = 0.3  # metres: half the footprint corridor's width, and the body in front of the camera
+    min_height: float = 0.05  # metres: lower points are floor, whatever their class
+    max_height: float = 1.0  # metres: higher points pass over the robot
+    max_range: float = 5.0  # metres: the clearance of a free corridor
+
+    def __post_init__(self):
+        if not 0 < self.hfov_deg < 180 or min(self.camera_height, self.radius, self.max_range) <= 0 or self.max_height <= self.min_height:
+            raise ValueError(f"FootprintGeometry: invalid values {self}")
+
+
+def footprint_clearance(depth: np.ndarray, semantic: np.ndarray | None, geo: FootprintGeometry) -> np.ndarray:
+    """Forward clearance (...,) metres of depth maps (..., r, r) (z-depth, metres; <= 0 invalid).
+
+    Each pixel is lifted to the camera frame (x right = (u - r/2) z / f, height = camera_height -
+    (v - r/2) z / f, f = r / (2 tan(hfov / 2))); an obstacle point lies in the footprint corridor
+    |x| <= radius, at a height in (min_height, max_height), and (with semantics) is not of a
+    WALKABLE class. The clearance is the smallest z of those points, max_range when there is none.
+    """
+    d = np.asarray(depth, np.float64)
+    if d.ndim < 2 or d.shape[-1] != d.shape[-2]:
+        raise ScorerError(f"footprint_clearance: depth must be (..., r, r) square maps, got shape {d.shape}")
+    r = d.shape[-1]
+    f = r / (2.0 * math.tan(math.radians(geo.hfov_deg) / 2.0))
+    c = (np.arange(r) + 0.5 - r / 2.0) / f  # (r,) normalised image coordinate
+    x = c[None, :] * d  # (..., r, r) right of the optical axis
+    height = geo.camera_height - c[:, None] * d  # image rows grow downwards
+    obstacle = (d > 0) & np.isfinite(d) & (np.abs(x) <= geo.radius) & (height > geo.min_height) & (height < geo.max_height)
+    if semantic is not None:
+        s = np.asarray(semantic)
+        if s.shape != d.shape:
+            raise ScorerError(f"footprint_clearance: semantic {s.shape} must match depth {d.shape}")
+        walk = np.isin(s, [CLASS_ID[n] for n in WALKABLE_CLASSES])
+        obstacle &= ~walk
+    z = np.where(obstacle, d, np.inf).reshape(*d.shape[:-2], -1).min(-1)
+    return np.minimum(z, geo.max_range)
+
+
+# --------------------------------------------------------------------------- weights file
+WEIGHTS_TYPE = "navwm-scorer-weights"
+WEIGHTS_NAME = "foresight_weights.json"
+WEIGHT_TERMS = ("progress", "safety", "intent")
+
+
+@dataclass
+class ForesightWeights:
+    """Weights of the foresight scorer and where they came from (`chosen_on` must name the split)."""
+
+    progress: float = 1.0  # per step of predicted goal progress
+    safety: float = 1.0  # per unit of the safety term (in [-1, 0])
+    intent: float = 1.0  # per nat of intent log-probability
+    scorer: str = "foresight"
+    chosen_on: dict = field(default_factory=dict)  # the split record (navwm.data.validation.Carve.describe) and the objective
+
+    def __post_init__(self):
+        for t in WEIGHT_TERMS:
+            v = getattr(self, t)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ScorerError(f"ForesightWeights.{t} must be a finite number >= 0, got {v!r}")
+        if self.scorer != "foresight":
+            raise ScorerError(f"ForesightWeights are the 'foresight' scorer's, got scorer {self.scorer!r}")
+
+    def save(self, path: str | os.PathLike) -> Path:
+        from navwm.data.gnm import atomic_write_text
+
+        d = {"type": WEIGHTS_TYPE, "scorer": self.scorer, "weights": {t: float(getattr(self, t)) for t in WEIGHT_TERMS},
+             "chosen_on": self.chosen_on}  # fmt: skip
+        atomic_write_text(Path(path), json.dumps(d, indent=1, sort_keys=True))
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ForesightWeights":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ScorerError(f"{path}: not a readable weights file ({e})") from e
+        if not isinstance(d, dict) or d.get("type") != WEIGHTS_TYPE:
+            raise ScorerError(f"{path}: not a scorer weights file (type tag must be {WEIGHTS_TYPE!r})")
+        if d.get("scorer") != "foresight":
+            raise ScorerError(f"{path}: weights for scorer {d.get('scorer')!r}, not for 'foresight'")
+        w = d.get("weights")
+        if not isinstance(w, dict) or set(w) != set(WEIGHT_TERMS):
+            raise ScorerError(f"{path}: weights must name exactly {WEIGHT_TERMS}, got {sorted(w) if isinstance(w, dict) else w!r}")
+        if not (d.get("chosen_on") or {}).get("split"):
+            raise ScorerError(f"{path}: the file does not say which split chose the weights ('chosen_on.split')")
+        return cls(**{t: w[t] for t in WEIGHT_TERMS}, chosen_on=d["chosen_on"])
+
+
+# --------------------------------------------------------------------------- the scorers
+def _need(inp: ScoreInputs, scorer: str, *names: str):
+    missing = [n for n in names if getattr(inp, n) is None]
+    if missing:
+        raise ScorerError(f"scorer {scorer!r} needs {', '.join(missing)}")
+    return [getattr(inp, n) for n in names]
+
+
+def _logp(probs) -> np.ndarray:
+    return np.log(np.maximum(np.asarray(probs, np.float64), 1e-12))
+
+
+def _latent_distance(inp: ScoreInputs, scorer: str) -> np.ndarray:
+    lat, goal = _need(inp, scorer, "latents", "goal_latent")
+    z = torch.as_tensor(lat).float()[:, -1]  # (K, C, h, w)
+    g = torch.as_tensor(goal).float().to(z.device)
+    if g.shape != z.shape[1:]:
+        raise ScorerError(f"scorer {scorer!r}: goal latent of shape {tuple(g.shape)}, the imagined latents are {tuple(z.shape[1:])}")
+    return ((z - g) ** 2).flatten(1).mean(1).cpu().double().numpy()  # (K,)
+
+
+def score_latent(inp: ScoreInputs) -> np.ndarray:
+    return -_latent_distance(inp, "latent")
+
+
+def score_latent_intent(inp: ScoreInputs) -> np.ndarray:
+    d = _latent_distance(inp, "latent_intent")
+    (probs,) = _need(inp, "latent_intent", "probs")
+    return -d / max(float(np.median(d)), 1e-12) + inp.intent_weight * _logp(probs)
+
+
+def _last_and_goal(inp: ScoreInputs, scorer: str) -> tuple[np.ndarray, np.ndarray]:
+    frames, goal = _need(inp, scorer, "frames", "goal_frame")
+    last = np.asarray(frames)[:, -1]  # (K, H, W, 3)
+    goal = np.asarray(goal)
+    if goal.shape != last.shape[1:]:
+        raise ScorerError(f"scorer {scorer!r}: goal frame of shape {goal.shape}, the imagined frames are {last.shape[1:]}")
+    return last, np.broadcast_to(goal, last.shape)
+
+
+def score_ssim(inp: ScoreInputs) -> np.ndarray:
+    return metrics.ssim(*_last_and_goal(inp, "ssim"))
+
+
+def score_psnr(inp: ScoreInputs) -> np.ndarray:
+    return metrics.psnr(*_last_and_goal(inp, "psnr"))
+
+
+def score_intent(inp: ScoreInputs) -> np.ndarray:
+    (probs,) = _need(inp, "intent", "probs")
+    return _logp(probs)
+
+
+@torch.no_grad()
+def critic_distances(critic, latents, goal_latent, obs_latent=None) -> tuple[np.ndarray, float | None]:
+    """(D(z_kn, g) (K, F) steps, D(z_obs, g) or None) by the critic, one batch."""
+    z = torch.as_tensor(latents).float()  # (K, F, C, h, w)
+    g = torch.as_tensor(goal_latent).float()
+    c, h = critic.config.latent_channels, critic.config.latent_size
+    if tuple(g.shape) != (c, h, h):
+        raise ScorerError(f"the critic needs a goal latent of shape {(c, h, h)}, got {tuple(g.shape)} (a goal image of the wrong size?)")
+    if z.ndim != 5 or tuple(z.shape[2:]) != (c, h, h):
+        raise ScorerError(f"the critic needs imagined latents (K, F, {c}, {h}, {h}), got {tuple(z.shape)}")
+    d = critic.distance(z.flatten(0, 1), g[None]).view(z.shape[0], z.shape[1]).double().numpy()
+    d0 = None
+    if obs_latent is not None:
+        d0 = float(critic.distance(torch.as_tensor(obs_latent).float()[None], g[None])[0])
+    return d, d0
+
+
+def score_progress(inp: ScoreInputs) -> np.ndarray:
+    lat, goal, critic = _need(inp, "progress", "latents", "goal_latent", "critic")
+    d, d0 = critic_distances(critic, lat, goal, inp.obs_latent)
+    # Without the current frame every candidate shares the unknown D(z_obs, g): the ranking is the same.
+    return (d0 if d0 is not None else 0.0) - d.mean(1)
+
+
+def score_safety(inp: ScoreInputs) -> np.ndarray:
+    (depth,) = _need(inp, "safety", "depth")
+    geo = inp.geometry or FootprintGeometry()
+    spacing = inp.spacing if inp.spacing is not None else 0.25
+    c = footprint_clearance(depth, inp.semantic, geo)  # (K, N) metres
+    d_safe = geo.radius + spacing  # the body ahead of the camera plus one more step
+    return -np.maximum(0.0, d_safe - c.min(1)) / d_safe
+
+
+def score_foresight(inp: ScoreInputs) -> np.ndarray:
+    (w,) = _need(inp, "foresight", "weights")
+    total = w.intent * score_intent(inp)
+    if w.progress > 0:
+        total = total + w.progress * score_progress(inp)
+    if w.safety > 0:
+        total = total + w.safety * score_safety(inp)
+    return total
+
+
+@dataclass(frozen=True)
+class Scorer:
+    name: str
+    fn: Callable[[ScoreInputs], np.ndarray]
+    needs_world_model: bool = False
+    needs_intent: bool = False
+    needs_critic: bool = False
+    needs_reasoning: bool = False
+
+    @property
+    def imagines(self) -> bool:
+        return self.needs_world_model
+
+    @property
+    def description(self) -> str:
+        """Its row of the module docstring's table (needs, then the formula's first line)."""
+        return next(ln.split(maxsplit=1)[1].strip() for ln in __doc__.splitlines() if ln.strip().startswith(self.name + " "))
+
+
+REGISTRY: dict[str, Scorer] = {s.name: s for s in (
+    Scorer("latent", score_latent, needs_world_model=True),
+    Scorer("latent_intent", score_latent_intent, needs_world_model=True, needs_intent=True),
+    Scorer("ssim", score_ssim, needs_world_model=True),
+    Scorer("psnr", score_psnr, needs_world_model=True),
+    Scorer("intent", score_intent, needs_intent=True),
+    Scorer("progress", score_progress, needs_world_model=True, needs_critic=True),
+    Scorer("safety", score_safety, needs_reasoning=True),
+    Scorer("foresight", score_foresight, needs_world_model=True, needs_intent=True, needs_critic=True, needs_reasoning=True),
+)}  # fmt: skip
+SCORERS = tuple(REGISTRY)
+
+
+def get(name: str) -> Scorer:
+    if name not in REGISTRY:
+        raise ScorerError(f"unknown scorer {name!r}; choose from {SCORERS}")
+    return REGISTRY[name]
+
+
+def missing_needs(name: str, *, world_model: bool, intent: bool, critic: bool, reasoning: bool) -> list[str]:
+    """What a checkpoint lacks to run scorer `name` (empty: it can)."""
+    s = get(name)
+    have = {"world model": world_model, "intent probabilities": intent, "critic": critic, "world reasoning": reasoning}
+    need = {"world model": s.needs_world_model, "intent probabilities": s.needs_intent, "critic": s.needs_critic, "world reasoning": s.needs_reasoning}
+    return [k for k in need if need[k] and not have[k]]
+
+
+def score(name: str, inputs: ScoreInputs) -> np.ndarray:
+    """Scores (K,) float64 of scorer `name`; NaN never wins (the planner maps it to -inf)."""
+    out = np.asarray(get(name).fn(inputs), np.float64)
+    if out.ndim != 1:
+        raise ScorerError(f"scorer {name!r} returned shape {out.shape}, expected (K,)")
+    return out

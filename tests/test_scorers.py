@@ -1,0 +1,208 @@
+"""The scorer registry on crafted inputs whose right answer is known: a candidate driving into a wall
+loses the safety term, a candidate whose imagined frames approach the goal wins goal progress, the
+foresight score combines them with the intent prior; bad inputs fail naming the value."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.constants import CLASS_ID
+from navwm.eval import planner as P
+from navwm.eval import scorers as S
+from navwm.inference import Prediction
+
+R, C, H, N = 16, 2, 4, 3
+GEO = S.FootprintGeometry()  # 90 deg, camera 0.5 m up, radius 0.3 m
+
+
+def wall_view(dist: float) -> tuple[np.ndarray, np.ndarray]:
+    """Depth / semantics (R, R) of a wall facing the camera `dist` metres ahead, floor below it."""
+    f = R / 2.0  # 90 deg
+    rows = (np.arange(R) + 0.5 - R / 2) / f  # (R,) downward slope of each pixel row
+    floor_z = np.where(rows > 0, GEO.camera_height / np.maximum(rows, 1e-9), np.inf)  # z where the row meets the floor
+    z = np.minimum(np.broadcast_to(floor_z[:, None], (R, R)), dist)
+    sem = np.where(z < dist, CLASS_ID["floor"], CLASS_ID["wall"]).astype(np.uint8)
+    return z.astype(np.float32), sem
+
+
+def free_view() -> tuple[np.ndarray, np.ndarray]:
+    z, _ = wall_view(1e6)
+    z = np.where(np.isfinite(z) & (z < 1e5), z, 0.0).astype(np.float32)  # no hit above the horizon: invalid depth (sky)
+    sem = np.where(z > 0, CLASS_ID["floor"], CLASS_ID["sky"]).astype(np.uint8)
+    return z, sem
+
+
+def test_footprint_clearance_geometry():
+    z, sem = wall_view(1.2)
+    c = S.footprint_clearance(z, sem, GEO)
+    assert c == pytest.approx(1.2)
+    # Without semantics the height test alone keeps the floor out of the footprint.
+    assert S.footprint_clearance(z, None, GEO) == pytest.approx(1.2)
+    fz, fs = free_view()
+    assert S.footprint_clearance(fz, fs, GEO) == GEO.max_range
+    # A pole beside the corridor (1 m ahead, 0.6 m to the right) is no obstacle; inside it is.
+    zp = fz.copy()
+    col_out = int(R / 2 + 0.6 * (R / 2) / 1.0)  # x = (u - R/2) z / f
+    zp[:R // 2 + 2, col_out] = 1.0
+    sp = fs.copy()
+    sp[:R // 2 + 2, col_out] = CLASS_ID["pole"]
+    assert S.footprint_clearance(zp, sp, GEO) == GEO.max_range
+    zp[:R // 2 + 2, R // 2] = 1.0
+    sp[:R // 2 + 2, R // 2] = CLASS_ID["pole"]
+    assert S.footprint_clearance(zp, sp, GEO) == pytest.approx(1.0)
+    with pytest.raises(S.ScorerError, match=r"square maps, got shape \(4, 5\)"):
+        S.footprint_clearance(np.ones((4, 5)), None, GEO)
+
+
+def _depth_batch(kinds: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(K, N, R, R) views: 'wall' closes in to 0.15 m by the last pose, 'free' stays open."""
+    d, s = [], []
+    for k in kinds:
+        views = [wall_view(dist) for dist in np.linspace(0.8, 0.15, N)] if k == "wall" else [free_view()] * N
+        d.append(np.stack([v[0] for v in views]))
+        s.append(np.stack([v[1] for v in views]))
+    return np.stack(d), np.stack(s)
+
+
+def test_a_candidate_into_a_wall_loses_the_safety_term():
+    depth, sem = _depth_batch(["free", "wall", "free"])
+    inp = S.ScoreInputs(depth=depth, semantic=sem, spacing=0.25, geometry=GEO)
+    s = S.score("safety", inp)
+    assert s.shape == (3,) and s[0] == 0.0 and s[2] == 0.0
+    d_safe = GEO.radius + 0.25
+    assert s[1] == pytest.approx(-(d_safe - 0.15) / d_safe)
+
+
+class DistanceCritic:
+    """A critic whose distance is exactly 10 x the mean squared latent distance (steps)."""
+
+    config = SimpleNamespace(latent_channels=C, latent_size=H)
+
+    def distance(self, z, g):
+        return 10.0 * ((z - g) ** 2).flatten(1).mean(1)
+
+
+def approaching_latents(goal: torch.Tensor, obs: torch.Tensor, towards: list[bool]) -> torch.Tensor:
+    """(K, N, C, H, H): candidates that move from obs to the goal (towards) or away from it."""
+    out = []
+    for t in towards:
+        a = torch.linspace(0.3, 0.9, N) if t else -torch.linspace(0.3, 0.9, N)
+        out.append(torch.stack([obs + ai * (goal - obs) for ai in a]))
+    return torch.stack(out)
+
+
+def test_a_candidate_whose_imagined_frames_approach_the_goal_wins_progress():
+    g, o = torch.randn(C, H, H, generator=torch.Generator().manual_seed(0)), torch.zeros(C, H, H)
+    lat = approaching_latents(g, o, [False, True, False])
+    inp = S.ScoreInputs(latents=lat, goal_latent=g, obs_latent=o, critic=DistanceCritic())
+    s = S.score("progress", inp)
+    assert int(np.argmax(s)) == 1 and s[1] > 0 > s[0]
+    # The formula: D(obs, g) - mean_n D(z_n, g).
+    d0 = float(DistanceCritic().distance(o[None], g[None])[0])
+    dn = DistanceCritic().distance(lat[1], g[None].expand(N, -1, -1, -1)).mean()
+    assert s[1] == pytest.approx(d0 - float(dn), rel=1e-6)
+    with pytest.raises(S.ScorerError, match=r"goal latent of shape \(2, 4, 4\), got \(2, 8, 8\)"):
+        S.score("progress", S.ScoreInputs(latents=lat, goal_latent=torch.zeros(C, 8, 8), critic=DistanceCritic()))
+    with pytest.raises(S.ScorerError, match="needs critic"):
+        S.score("progress", S.ScoreInputs(latents=lat, goal_latent=g))
+
+
+def test_foresight_combines_progress_safety_and_intent():
+    g, o = torch.randn(C, H, H, generator=torch.Generator().manual_seed(1)), torch.zeros(C, H, H)
+    # 0: most probable, goes away; 1: approaches the goal but into a wall; 2: approaches, free.
+    lat = approaching_latents(g, o, [False, True, True])
+    depth, sem = _depth_batch(["free", "wall", "free"])
+    probs = np.array([0.6, 0.25, 0.15])
+    w = S.ForesightWeights(progress=1.0, safety=20.0, intent=1.0, chosen_on={"split": "test-fixture"})
+    inp = S.ScoreInputs(latents=lat, goal_latent=g, obs_latent=o, critic=DistanceCritic(), depth=depth, semantic=sem, spacing=0.25,
+                        probs=probs, weights=w, geometry=GEO)
+    s = S.score("foresight", inp)
+    assert int(np.argmax(s)) == 2
+    expect = S.score("progress", inp) + 20.0 * S.score("safety", inp) + np.log(probs)
+    np.testing.assert_allclose(s, expect, rtol=1e-12)
+    # With the intent prior alone the most probable candidate wins: the terms really decide.
+    only_intent = S.ForesightWeights(progress=0.0, safety=0.0, intent=1.0, chosen_on={"split": "x"})
+    assert int(np.argmax(S.score("foresight", S.ScoreInputs(probs=probs, weights=only_intent)))) == 0
+
+
+def test_weights_file_round_trip_and_refusals(tmp_path):
+    w = S.ForesightWeights(progress=0.5, safety=2.0, intent=1.0, chosen_on={"split": "val (training scenes)", "samples": 10})
+    f = w.save(tmp_path / "w.json")
+    assert S.ForesightWeights.load(f) == w
+    d = json.loads(f.read_text())
+    d["scorer"] = "latent_intent"
+    (tmp_path / "other.json").write_text(json.dumps(d))
+    with pytest.raises(S.ScorerError, match="weights for scorer 'latent_intent', not for 'foresight'"):
+        S.ForesightWeights.load(tmp_path / "other.json")
+    d["scorer"] = "foresight"
+    d["chosen_on"] = {}
+    (tmp_path / "nosplit.json").write_text(json.dumps(d))
+    with pytest.raises(S.ScorerError, match="which split chose the weights"):
+        S.ForesightWeights.load(tmp_path / "nosplit.json")
+    (tmp_path / "bad.json").write_text(json.dumps({"type": "navwm"}))
+    with pytest.raises(S.ScorerError, match="not a scorer weights file"):
+        S.ForesightWeights.load(tmp_path / "bad.json")
+    with pytest.raises(S.ScorerError, match="safety must be a finite number >= 0, got -1"):
+        S.ForesightWeights(safety=-1)
+
+
+def test_registry_describes_every_scorer_and_its_needs():
+    assert set(S.SCORERS) >= {"latent", "latent_intent", "ssim", "psnr", "intent", "progress", "safety", "foresight"}
+    for name in S.SCORERS:
+        assert S.get(name).description  # its row of the table
+    assert S.missing_needs("foresight", world_model=True, intent=True, critic=False, reasoning=False) == ["critic", "world reasoning"]
+    assert S.missing_needs("intent", world_model=False, intent=True, critic=False, reasoning=False) == []
+    with pytest.raises(S.ScorerError, match="unknown scorer 'nope'"):
+        S.get("nope")
+    assert P.SCORERS == S.SCORERS and "foresight" in P.IMAGINING_SCORERS and "safety" not in P.CEM_SCORERS
+
+
+class ForesightStub:
+    """The Predictor surface of the foresight planner with scripted proposals, imagination and geometry."""
+
+    def __init__(self, critic=None, weights=None):
+        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=1, horizon=N, image_size=8, spacing=0.25, hfov_deg=90.0, camera_height=0.5))
+        self.has_trajectory = self.has_world_model = self.has_reasoning = True
+        self.critic, self.foresight_weights = critic, weights
+        self.device = torch.device("cpu")
+        self.goal_latent = torch.randn(C, H, H, generator=torch.Generator().manual_seed(2))
+        self.obs_latent = torch.zeros(C, H, H)
+
+    def network_modules(self):
+        return {}
+
+    def encode(self, context, obs, goal=None):
+        return SimpleNamespace(obs_latent=self.obs_latent[None])
+
+    def encode_images(self, images):
+        return self.goal_latent[None]
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+        wp = np.stack([np.stack([[i + 1.0, 0.3 * (k - 1) * (i + 1), 0.0] for i in range(N)]) for k in range(3)])
+        p = Prediction(waypoints=wp, probs=np.array([0.6, 0.25, 0.15]), targets=wp[:, -1, :2], anchors=None, spacing=spacing)
+        if imagine:
+            p.latents = approaching_latents(self.goal_latent, self.obs_latent, [False, True, True])
+            p.frames = np.zeros((3, N, 8, 8, 3), np.uint8)
+        if reason:
+            p.depth, p.semantic = _depth_batch(["free", "wall", "free"])
+        return p
+
+
+def test_planner_runs_the_foresight_scorer_and_names_what_is_missing():
+    img = np.zeros((8, 8, 3), np.uint8)
+    w = S.ForesightWeights(progress=1.0, safety=20.0, intent=1.0, chosen_on={"split": "fixture"})
+    r = P.plan(ForesightStub(DistanceCritic(), w), img[None], img, img, config=P.PlannerConfig(scorer="foresight"))
+    assert r.index == 2 and r.scorer == "foresight"
+    assert P.plan(ForesightStub(DistanceCritic(), w), img[None], img, img, config=P.PlannerConfig(scorer="intent")).index == 0
+    with pytest.raises(P.PlannerError, match="needs critic"):
+        P.plan(ForesightStub(None, w), img[None], img, img, config=P.PlannerConfig(scorer="foresight"))
+    with pytest.raises(P.PlannerError, match="foresight_weights.json"):
+        P.plan(ForesightStub(DistanceCritic(), None), img[None], img, img, config=P.PlannerConfig(scorer="foresight"))
+    # A goal image of another size than the observation's and the model's is refused, naming it.
+    with pytest.raises(P.PlannerError, match="goal image of size 12x10"):
+        P.plan(ForesightStub(DistanceCritic(), w), img[None], img, np.zeros((10, 12, 3), np.uint8), config=P.PlannerConfig(scorer="foresight"))
