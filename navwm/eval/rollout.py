@@ -174,6 +174,9 @@ class RolloutState:
     last_plan: PlanResult | None = None
     decisions_log: list[dict] = field(default_factory=list)  # per decision: pose, chosen world path, explanation, cost
     wall_s: float = 0.0
+    # Goal source hook: (state, observation (S, S, 3)) -> the goal image of this decision. None: the
+    # episode's goal frame (single-goal mode); navwm.eval.topological gives the subgoal of a route graph.
+    goal_provider: object | None = None
 
     @property
     def goal_distance(self) -> float:
@@ -181,7 +184,8 @@ class RolloutState:
         return float(np.hypot(*(self.pose[:2] - self.data.goal_pose[:2])))
 
 
-def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None) -> RolloutState:
+def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | None = None, goal_provider=None) -> RolloutState:
+    """`goal_provider`: see RolloutState.goal_provider (None: the episode's goal frame)."""
     cfg = config or RolloutConfig()
     if cfg.mode != "replay" and predictor is None and cfg.policy != EXPERT:
         raise ValueError(f"a {cfg.mode} rollout needs a predictor")
@@ -207,7 +211,8 @@ def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | Non
     budget = data.length if cfg.mode == "replay" else int(math.ceil(cfg.budget_factor * data.length))
     st = RolloutState(data=data, config=cfg, predictor=predictor, pose=np.asarray(data.start_pose, np.float64).copy(),
                       history=[*list(data.context), data.obs], path=[np.asarray(data.start_pose, np.float64).copy()],
-                      budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer, contact=contact, expert=expert)  # fmt: skip
+                      budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer, contact=contact, expert=expert,
+                      goal_provider=goal_provider)  # fmt: skip
     _check_success(st)
     return st
 
@@ -257,7 +262,8 @@ def step(state: RolloutState) -> RolloutState:
         st.wall_s += time.perf_counter() - t0
         return st
     ctx, obs = _model_inputs(st)
-    p = make_plan(st.predictor, ctx, obs, d.goal_frame, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
+    goal = d.goal_frame if st.goal_provider is None else st.goal_provider(st, obs)
+    p = make_plan(st.predictor, ctx, obs, goal, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
     st.last_plan = p
     st.decisions += 1
     k = min(cfg.execute, len(p.waypoints))
