@@ -239,6 +239,75 @@ class Predictor:
         g = torch.as_tensor(goal_latent, dtype=torch.float32, device=self.device)
         return self.critic.distance(torch.as_tensor(latents, dtype=torch.float32, device=self.device), g[None]).cpu().numpy()
 
+    # ------------------------------------------------------------------ capabilities, encoded-state calls, planning extras (issue 14)
+    # The planner and the offline evaluation ask these, never `predictor.model`.
+    critic = None  # navwm.model.critic.GoalDistanceCritic, from <checkpoint>/critic/ (attach_planning)
+    foresight_weights = None  # navwm.eval.scorers.ForesightWeights, from <checkpoint>/foresight_weights.json
+
+    @property
+    def has_trajectory(self) -> bool:
+        return self.model.trajectory is not None
+
+    @property
+    def has_world_model(self) -> bool:
+        return self.model.world_model is not None
+
+    @property
+    def has_reasoning(self) -> bool:
+        return self.model.reasoning is not None
+
+    def network_modules(self) -> dict[str, torch.nn.Module]:
+        """The networks whose forward calls a decision's cost counts: "backbone" and, if present, "world_model" (the CDiT)."""
+        return {k: m for k, m in (("backbone", self.model.backbone), ("world_model", self.model.world_model)) if m is not None}
+
+    def attach_planning(self, folder) -> "Predictor":
+        """Load the planning extras a checkpoint folder may hold beside the model: the goal-progress
+        critic (`critic/`) and the foresight scorer's weights (`foresight_weights.json`). Absent files
+        leave them None; present but broken ones raise, naming the file."""
+        from pathlib import Path
+
+        from navwm.eval.scorers import WEIGHTS_NAME, ForesightWeights
+        from navwm.model.critic import GoalDistanceCritic
+
+        folder = Path(folder)
+        if (folder / "critic").is_dir():
+            self.attach_critic(GoalDistanceCritic.from_pretrained(folder / "critic", map_location=str(self.device)))
+        if (folder / WEIGHTS_NAME).is_file():
+            self.foresight_weights = ForesightWeights.load(folder / WEIGHTS_NAME)
+        return self
+
+    def attach_critic(self, critic) -> "Predictor":
+        """Use `critic` (a GoalDistanceCritic on this model's latents) for goal progress."""
+        c, h = self.cfg.vae.latent_channels, self.cfg.latent_size
+        if (critic.config.latent_channels, critic.config.latent_size) != (c, h):
+            raise ValueError(f"the critic reads {critic.config.latent_channels}x{critic.config.latent_size}^2 latents, "
+                             f"this model makes {c}x{h}^2")  # fmt: skip
+        self.critic = critic.to(self.device).eval()
+        return self
+
+    @torch.no_grad()
+    def reason_candidates(self, enc: Encoded, waypoints) -> tuple[np.ndarray, np.ndarray]:
+        """World reasoning at every candidate's future poses: waypoints (K, N, 3) spacing units ->
+        depth (K, N, r, r) metres, semantics (K, N, r, r) class ids ("classes") or (K, N, S, r, r) features."""
+        if not self.has_reasoning:
+            raise ValueError("this checkpoint has no world reasoning (reasoning.enabled = false)")
+        wp = torch.as_tensor(np.asarray(waypoints, np.float32), device=self.device)
+        k = wp.shape[0]
+        depth, sem = self.model.reason(enc.select(torch.zeros(k, dtype=torch.long, device=self.device)), wp)
+        depth, sem = depth.float(), sem.float()
+        semantic = sem.argmax(2).to(torch.uint8).cpu().numpy() if self.cfg.reasoning.semantic_mode == "classes" else sem.cpu().numpy()
+        return depth.cpu().numpy(), semantic
+
+    @torch.no_grad()
+    def goal_distance(self, latents: torch.Tensor, goal_latents: torch.Tensor) -> np.ndarray:
+        """The critic's steps from frames to goals: latents (P, C, h, w), goal_latents (C, h, w) (one goal
+        for all) or (P, C, h, w) (one per frame) -> (P,)."""
+        if self.critic is None:
+            raise ValueError("no goal-progress critic attached (a checkpoint folder's critic/, or attach_critic)")
+        g = torch.as_tensor(goal_latents, dtype=torch.float32, device=self.device)
+        g = g[None] if g.ndim == 3 else g
+        return self.critic.distance(torch.as_tensor(latents, dtype=torch.float32, device=self.device), g).cpu().numpy()
+
     def teleop(self, context, obs, spacing: float | None = None, steps: int | None = None) -> "TeleopSession":
         return TeleopSession(self, context, obs, spacing, steps)
 
