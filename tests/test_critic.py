@@ -50,7 +50,7 @@ def test_pairs_bad_input():
 
 def test_critic_round_trip_and_strict_load(tmp_path):
     torch.manual_seed(0)
-    c = GoalDistanceCritic(TINY)
+    c = GoalDistanceCritic(TINY).eval()
     z, g = torch.randn(5, 2, 8, 8), torch.randn(1, 2, 8, 8)
     d = c.distance(z, g)
     assert d.shape == (5,) and (d >= 0).all() and (d <= TINY.far_distance).all()
@@ -99,9 +99,9 @@ def test_short_training_learns_and_resumes_exactly(tmp_path):
     routes = FakeRoutes([40, 40, 30, 30], ["a/0", "a/0", "b/0", "b/1"])
     cfg = T.CriticTrainConfig(steps=120, batch=64, lr=3e-3, warmup=10, val_every=60, ckpt_every=30, noise=0.0)
     before = T.evaluate_critic(GoalDistanceCritic(TINY), routes, pairs=256, triples=128)
-    T.train_critic(routes, routes, tmp_path / "full", cfg, TINY)
+    T.train_critic(routes, None, tmp_path / "full", cfg, TINY)
     full = GoalDistanceCritic.from_pretrained(tmp_path / "full" / "final")
-    after = json.loads((tmp_path / "full" / "final" / "metrics.json").read_text())["validation"]
+    after = T.evaluate_critic(full, routes, pairs=256, triples=128)
     assert after["mae_steps"] < 0.6 * before["mae_steps"] and after["rank_accuracy"] > 0.7
     # Killed after step 60 (its checkpoint) and resumed: the same weights as one uninterrupted run.
     assert T.train_critic(routes, None, tmp_path / "part", T.CriticTrainConfig(**{**cfg.__dict__, "stop_after": 60}), TINY) is None

@@ -14,7 +14,7 @@ in steps: what the foresight scorer reads along each candidate's imagined frames
 (navwm.eval.scorers) and what the topological graph localises by (navwm.eval.topological).
 
 The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
--> flatten -> MLP -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
+-> flatten -> MLP (dropout before the last layer) -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
 (+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
 
 Letters: B batch, C latent channels, h latent size.
@@ -54,6 +54,7 @@ class CriticConfig:
     hidden: int = 128
     max_offset: int = 80  # largest same-route offset trained on (steps); covers the 20-60 step episode goals
     far_distance: float = 120.0  # the distance (steps) a "far / unrelated" goal stands for
+    dropout: float = 0.1  # before the last layer: 227 training routes are few for this many weights
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -63,6 +64,8 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: channels and hidden must be positive, got {self.channels}, {self.hidden}")
         if self.latent_size % (2 ** (len(self.channels) - 1)):
             raise ValueError(f"CriticConfig: latent_size {self.latent_size} is not divisible by 2^{len(self.channels) - 1} (stride-2 stages)")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"CriticConfig: dropout must lie in [0, 1), got {self.dropout}")
         if self.max_offset < 1 or self.far_distance < self.max_offset:
             raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
 
@@ -93,7 +96,8 @@ class GoalDistanceCritic(nn.Module):
             prev = ch
         self.convs = nn.Sequential(*layers)
         side = config.latent_size // 2 ** (len(config.channels) - 1)
-        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(prev * side * side, config.hidden), nn.SiLU(), nn.Linear(config.hidden, 2))
+        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(prev * side * side, config.hidden), nn.SiLU(), nn.Dropout(config.dropout),
+                                 nn.Linear(config.hidden, 2))  # fmt: skip
         # Start at "an unrelated goal, half the offset range away": a neutral prior, not 0 steps.
         with torch.no_grad():
             self.mlp[-1].weight.mul_(0.1)

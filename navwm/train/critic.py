@@ -16,10 +16,15 @@ each batch same-route and half "far":
                  the frame (the route has passed it): both labelled far.
 
 Training: AdamW, linear warm-up then cosine, batch 256, Gaussian noise (std `noise`) on the frame
-latent so imagined (blurrier) latents are not off-distribution. Resumable: `out/last/` holds the
-weights, optimizer, step and RNG, written to a temporary folder and renamed; the metrics CSV is cut
-back to the checkpoint on resume; `out/final/` is the critic folder (with metrics.json: validation
-MAE and ranking accuracy). One torch thread by default (`--threads`).
+latent so imagined (blurrier) latents are not off-distribution, and each pair mirrored left-right
+(frame and goal latents together) with chance 1/2: the critic overfits the 227 training routes
+otherwise (validation MAE rose from 19 to 26 steps between steps 500 and 2300 of a first run while
+the training loss kept falling). Every `val_every` steps the validation split is scored; the
+weights with the best validation ranking accuracy so far are kept in `out/best/`, and `out/final/`
+is that critic (early stopping on the carved training scenes, never on test; metrics.json names
+the step). Resumable: `out/last/` holds the weights, optimizer, step and torch RNG, written to a temporary
+folder and renamed; the metrics CSV is cut back to the checkpoint on resume. One torch thread by
+default (`--threads`).
 
 Metrics (`evaluate_critic`, on pairs drawn from the split with a fixed seed):
     mae_steps        mean |distance(z, g) - o| over same-route pairs, steps (also per offset bucket)
@@ -61,6 +66,7 @@ class CriticTrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 100
     noise: float = 0.1  # std of the Gaussian noise on frame latents (scaled latents have std ~1)
+    mirror: bool = True  # mirror frame and goal latents left-right together with chance 1/2
     reverse_share: float = 0.25  # of the far pairs: goal behind on the same route
     reverse_min: int = 8  # steps behind, at least (a goal one step behind looks like the frame itself)
     val_every: int = 500
@@ -241,6 +247,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         state = torch.load(last / "state.pt", weights_only=True)
         opt.load_state_dict(state["optimizer"])
         step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])  # dropout draws continue where they stopped
         if metrics_csv.is_file():  # logged after the checkpoint by a killed run: drop
             with metrics_csv.open() as f:
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
@@ -251,12 +258,15 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     def save_last() -> None:
         def write(tmp: Path) -> None:
             save_file({k: v.contiguous() for k, v in critic.state_dict().items()}, str(tmp / "model.safetensors"))
-            torch.save({"optimizer": opt.state_dict(), "step": step}, tmp / "state.pt")
+            torch.save({"optimizer": opt.state_dict(), "step": step, "torch_rng": torch.get_rng_state()}, tmp / "state.pt")
             (tmp / "config.json").write_text(critic_cfg.to_json())
 
         atomic_directory(last, write)
 
     pending: list[dict] = []
+    best_rank = -1.0
+    if (out / "best" / "metrics.json").is_file():
+        best_rank = float(json.loads((out / "best" / "metrics.json").read_text())["validation_quick"].get("rank_accuracy", -1.0))
     bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
     t0 = time.perf_counter()
     val_res: dict = {}
@@ -267,6 +277,9 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         z, g = train.gather(p.traj_z, p.t_z), train.gather(p.traj_g, p.t_g)
         if cfg.noise > 0:
             z = z + cfg.noise * torch.from_numpy(rng.standard_normal(z.shape).astype(np.float32))
+        if cfg.mirror:
+            flip = torch.from_numpy(rng.random(len(z)) < 0.5)[:, None, None, None]  # (B, 1, 1, 1)
+            z, g = torch.where(flip, z.flip(-1), z), torch.where(flip, g.flip(-1), g)
         lr = _lr(step, cfg)
         for gr in opt.param_groups:
             gr["lr"] = lr
@@ -282,6 +295,9 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
             val_res = evaluate_critic(critic, val, pairs=2048, triples=1024)
             row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"))
+            if val_res.get("rank_accuracy", -1.0) > best_rank:
+                best_rank = val_res["rank_accuracy"]
+                critic.save_pretrained(out / "best", metrics={"step": step, "validation_quick": val_res})
             bar.set_postfix(val_mae=f"{val_res['mae_steps']:.1f}", rank=f"{val_res.get('rank_accuracy', float('nan')):.2f}")
         if step % 10 == 0 or "val_mae_steps" in row:
             pending.append(row)
@@ -292,8 +308,14 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     bar.close()
     if step < cfg.steps:
         return None
+    chosen_step = step
+    if val is not None and (out / "best").is_dir():  # early stopping: the best validation ranking
+        best = GoalDistanceCritic.from_pretrained(out / "best")
+        critic.load_state_dict(best.state_dict(), strict=True)
+        chosen_step = int(json.loads((out / "best" / "metrics.json").read_text())["step"])
     final_val = evaluate_critic(critic, val) if val is not None else {}
-    metrics = {"validation": final_val, "steps": step, "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}
+    metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": "validation rank_accuracy" if val is not None else "last step",
+               "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}  # fmt: skip
     return critic.save_pretrained(out / "final", metrics=metrics)
 
 

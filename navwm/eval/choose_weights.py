@@ -1,0 +1,118 @@
+"""`navwm-choose-weights`: choose the foresight scorer's weights on the validation split carved from
+the TRAINING scenes (navwm.data.validation), never on test.
+
+    navwm-choose-weights --ckpt checkpoints/navwm --data data/benchmark --out checkpoints/navwm/foresight_weights.json
+
+1. `predict_offline(split="val")` runs the checkpoint (with its critic: the checkpoint's critic/ or
+   --critic) on up to --max-samples samples of the held-out training scenes and saves every
+   candidate's goal progress, safety and intent log-probability (scores_progress / _safety /
+   _intent) in --predictions (default: beside --out).
+2. `grid_search` scores every (w_p, w_s, w_i) of the grid on those saved terms: the objective is
+   the mean ATE (waypoint-spacing units) of the candidate the foresight score picks; the grid holds
+   w_p = w_s = 0 (the intent prior alone), so the choice never does worse than it on validation.
+   Ties go to the smaller total weight (the simpler score).
+3. The weights file records the split (the carve's held-out scenes), the goal offsets, the sample
+   count, the objective of the chosen weights and of the intent prior alone, and the grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from navwm.eval import metrics
+
+PROGRESS_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # per step of predicted progress
+SAFETY_GRID = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)  # per unit of the safety term, in [-1, 0]
+INTENT_GRID = (0.0, 1.0)  # the scale is free (argmax): w_i = 1, or no prior at all
+
+
+def pick_ate(terms: dict[str, np.ndarray], w: tuple[float, float, float], waypoints: np.ndarray, gt: np.ndarray) -> tuple[float, np.ndarray]:
+    """(mean ATE over samples, picks (S,)) of the foresight score w_p progress + w_s safety + w_i intent
+    on saved terms (S, K) each; waypoints (S, K, N, 3), gt (S, N, 3) spacing units."""
+    total = w[0] * terms["progress"] + w[1] * terms["safety"] + w[2] * terms["intent"]
+    pick = np.argmax(np.where(np.isnan(total), -np.inf, total), axis=1)
+    chosen = waypoints[np.arange(len(pick)), pick]
+    return float(metrics.ate(chosen, gt).mean()), pick
+
+
+def grid_search(terms: dict[str, np.ndarray], waypoints: np.ndarray, gt: np.ndarray, probs: np.ndarray) -> dict:
+    """Every grid point's ATE and share leaving the top-1 intent candidate; the best first."""
+    top1 = np.argmax(probs, axis=1)
+    rows = []
+    for w in itertools.product(PROGRESS_GRID, SAFETY_GRID, INTENT_GRID):
+        if sum(w) == 0:
+            continue
+        a, pick = pick_ate(terms, w, waypoints, gt)
+        rows.append({"progress": w[0], "safety": w[1], "intent": w[2], "ate": a, "leaves_top1": float((pick != top1).mean())})
+    rows.sort(key=lambda r: (round(r["ate"], 9), r["progress"] + r["safety"] + r["intent"]))
+    intent_only = next(r for r in rows if r["progress"] == 0 and r["safety"] == 0 and r["intent"] == 1.0)
+    return {"best": rows[0], "intent_only": intent_only, "grid": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="navwm-choose-weights", description="Choose the foresight scorer's weights on the validation split of the training scenes.")
+    p.add_argument("--ckpt", required=True, help="NavWM checkpoint folder")
+    p.add_argument("--data", required=True, help="GNM root (the carve comes from its train split)")
+    p.add_argument("--out", required=True, help="weights file to write (e.g. CKPT/foresight_weights.json)")
+    p.add_argument("--critic", default=None, help="critic folder (default: CKPT/critic)")
+    p.add_argument("--predictions", default=None, help="predictions npz of the validation samples (reused when it exists)")
+    p.add_argument("--max-samples", type=int, default=96)
+    p.add_argument("--goal-offset", type=int, nargs=2, default=None, metavar=("LO", "HI"), help="goal offsets (default: the training range N..20)")
+    p.add_argument("--val-scenes", type=int, default=2)
+    p.add_argument("--steps", type=int, default=None, help="Euler steps of the world model")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args(argv)
+    import torch
+
+    from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline
+    from navwm.eval.scorers import ForesightWeights
+    from navwm.inference import Predictor
+    from navwm.model.critic import GoalDistanceCritic
+
+    torch.set_num_threads(max(1, a.threads))
+    for what, path in (("--ckpt", a.ckpt), ("--data", a.data)):
+        if not Path(path).is_dir():
+            print(f"navwm-choose-weights: {what} {path} is not a folder", file=sys.stderr)
+            return 2
+    out = Path(a.out)
+    npz = Path(a.predictions) if a.predictions else out.with_name(out.stem + "_val_predictions.npz")
+    if not npz.is_file():
+        pred = Predictor.from_pretrained(a.ckpt)
+        if a.critic:
+            pred.attach_critic(GoalDistanceCritic.from_pretrained(a.critic))
+        if pred.critic is None:
+            print(f"navwm-choose-weights: {a.ckpt} has no critic/ folder and no --critic was given", file=sys.stderr)
+            return 2
+        pred.foresight_weights = None  # the terms are saved one by one; the weights are what this chooses
+        cfg = OfflineConfig(max_samples=a.max_samples, split="val", val_scenes=a.val_scenes, seed=a.seed, steps=a.steps,
+                            goal_offset=tuple(a.goal_offset) if a.goal_offset else None, planner_scorer="progress")  # fmt: skip
+        predict_offline(pred, a.data, npz, cfg)
+    meta, arr = load_predictions(npz)
+    if meta.get("split") != "val":
+        print(f"navwm-choose-weights: {npz} holds {meta.get('split')!r} samples; weights are chosen on the validation split only", file=sys.stderr)
+        return 2
+    missing = [k for k in ("scores_progress", "scores_safety", "scores_intent") if k not in arr]
+    if missing:
+        print(f"navwm-choose-weights: {npz} lacks {missing} (a checkpoint without a critic or world reasoning?)", file=sys.stderr)
+        return 2
+    terms = {k: arr[f"scores_{k}"] for k in ("progress", "safety", "intent")}
+    res = grid_search(terms, arr["waypoints"], arr["gt"], arr["probs"])
+    b = res["best"]
+    chosen_on = {"split": "val", "carve": meta["validation_split"], "samples": int(len(arr["gt"])), "goal_offset": meta["goal_offset"],
+                 "objective": "mean ATE (spacing units) of the picked candidate", "ate": b["ate"], "leaves_top1": b["leaves_top1"],
+                 "intent_only_ate": res["intent_only"]["ate"], "predictions": str(npz), "checkpoint": str(a.ckpt),
+                 "grid": {"progress": PROGRESS_GRID, "safety": SAFETY_GRID, "intent": INTENT_GRID}}  # fmt: skip
+    ForesightWeights(progress=b["progress"], safety=b["safety"], intent=b["intent"], chosen_on=chosen_on).save(out)
+    print(f"navwm-choose-weights: {out}: progress {b['progress']}, safety {b['safety']}, intent {b['intent']}; validation ATE {b['ate']:.3f} "
+          f"(intent alone {res['intent_only']['ate']:.3f}), leaves the top-1 intent candidate on {100 * b['leaves_top1']:.0f} % of {len(arr['gt'])} samples")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
