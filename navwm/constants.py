@@ -51,6 +51,11 @@ CONTROL_HZ = 4.0
 MIN_FORWARD_PROGRESS_M = 1e-5
 # Trajectories shorter than this many frames are dropped (upstream rule).
 MIN_TRAJ_LEN = 3
+# Training goals: g - t drawn from [N, GOAL_OFFSET_MAX] frames (clipped to the trajectory's end),
+# so they cover the rollout episodes (20-60 steps, navwm.eval.episodes; issue 14). Checkpoints whose
+# config has no goal offset field were trained with goals up to LEGACY_GOAL_OFFSET_MAX frames ahead.
+GOAL_OFFSET_MAX = 64
+LEGACY_GOAL_OFFSET_MAX = 20
 # Depth PNGs store millimetres in uint16; 0 means "no valid depth" (sky / beyond range).
 DEPTH_PNG_SCALE = 1000.0
 MAX_DEPTH_M = 65.0

@@ -1,5 +1,6 @@
 """Latent cache and LatentNavDataset on a tiny generated benchmark, trained end to end (tiny preset)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -57,6 +58,10 @@ def test_latent_dataset_matches_image_dataset_plan(pipeline):
     ds = LatentNavDataset(data, cache, "train", cfg, seed=5)
     img = NavSampleDataset(data, "train", context=cfg.frames.context, horizon=cfg.frames.horizon, seed=5)
     assert len(ds) == len(img) > 0
+    # The training goals come from the model config's range (which the image dataset's default equals).
+    assert ds.samples.cfg.goal_offset == cfg.frames.goal_offset == img.cfg.goal_offset
+    near = LatentNavDataset(data, cache, "train", preset("tiny", vae=vae.config, frames=dataclasses.replace(cfg.frames, goal_offset_max=3)), seed=5)
+    assert all(near.samples.plan(i, 0)[2] - near.samples.plan(i, 0)[1] <= 3 for i in range(len(near)))
     b1, b2 = ds.batch(np.arange(4), epoch=2), ds.batch(np.arange(4), epoch=2)
     for k in b1:
         assert torch.equal(b1[k], b2[k]), k

@@ -1,7 +1,8 @@
 """`NavSampleDataset`: training / evaluation samples from any GNM root (DESIGN.md section 2).
 
 One sample is anchored at frame t of a trajectory: M context frames t-M..t-1, the current
-observation t, a goal frame g later on the same trajectory (hidden with probability
+observation t, a goal frame g later on the same trajectory (g - t drawn uniformly from `goal_offset`,
+default N..GOAL_OFFSET_MAX = 64 frames, clipped to the trajectory's end; hidden with probability
 `goal_mask_prob`; 15% in the paper's implementation details, section 4.1), and the N future
 frames t+1..t+N with their waypoints / actions (GNM conventions, `navwm.geometry`) and, on
 benchmark data, their depth and semantics (the targets of latent world reasoning, section 3.3).
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from navwm.constants import IGNORE_CLASS
+from navwm.constants import GOAL_OFFSET_MAX, IGNORE_CLASS
 from navwm.data.gnm import GNMFormatError, GNMRoot, Trajectory
 from navwm.geometry import future_waypoints, to_local, waypoints_to_actions
 
@@ -34,7 +35,7 @@ from navwm.geometry import future_waypoints, to_local, waypoints_to_actions
 class SampleConfig:
     context: int = 4  # M
     horizon: int = 4  # N
-    goal_offset: tuple[int, int] = (4, 20)  # inclusive range of g - t, clipped to the trajectory end
+    goal_offset: tuple[int, int] = (4, GOAL_OFFSET_MAX)  # inclusive range of g - t, clipped to the trajectory end
     goal_mask_prob: float = 0.15
     image_size: tuple[int, int] | None = None  # (H, W) to resize to, None = as stored
     seed: int = 0
@@ -70,7 +71,7 @@ class NavSampleDataset(Dataset):
                  goal_mask_prob: float = 0.15, image_size: int | tuple[int, int] | None = None,
                  seed: int = 0, splits_dir: str | os.PathLike | None = None,
                  data_config: str | os.PathLike | None = None):  # fmt: skip
-        self.cfg = SampleConfig(context, horizon, tuple(goal_offset) if goal_offset is not None else (horizon, 20),
+        self.cfg = SampleConfig(context, horizon, tuple(goal_offset) if goal_offset is not None else (horizon, GOAL_OFFSET_MAX),
                                 goal_mask_prob, _as_size(image_size), seed)  # fmt: skip
         self.gnm = GNMRoot(root, splits_dir=splits_dir, data_config=data_config)
         self.split = split

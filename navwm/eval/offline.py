@@ -47,7 +47,7 @@ SPLITS = ("test", "val")
 class OfflineConfig:
     max_samples: int = 64
     datasets: tuple[str, ...] | None = None  # None: every dataset of the seen families with a test split
-    goal_offset: tuple[int, int] | None = None  # None: (N, 20) as in training
+    goal_offset: tuple[int, int] | None = None  # None: the checkpoint's training range (FrameConfig.goal_offset)
     steps: int | None = None  # Euler steps (None: checkpoint default)
     seed: int = 0
     planner_scorer: str = DEFAULT_SCORER  # the scorer whose choice is "planner-chosen" in the tables
@@ -121,8 +121,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
         ds_names = list(cfg.datasets) if cfg.datasets is not None else group_datasets(root, cfg.group)
     if not ds_names:
         raise ValueError(f"{root}: no {cfg.group if cfg.split == 'test' else 'validation'} dataset to evaluate on")
-    ds = NavSampleDataset(root, "test" if cfg.split == "test" else "train", datasets=ds_names, context=m, horizon=n, goal_offset=cfg.goal_offset,
-                          goal_mask_prob=0.0, image_size=size, seed=cfg.seed)  # fmt: skip
+    ds = NavSampleDataset(root, "test" if cfg.split == "test" else "train", datasets=ds_names, context=m, horizon=n,
+                          goal_offset=cfg.goal_offset if cfg.goal_offset is not None else mc.frames.goal_offset, goal_mask_prob=0.0, image_size=size, seed=cfg.seed)  # fmt: skip
     pool = np.arange(len(ds))
     if carve is not None:  # only samples of the held-out training scenes
         held = {(d, t) for d, names in carve.val.items() for t in names}

@@ -15,7 +15,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from navwm.constants import NUM_SEMANTIC_CLASSES
+from navwm.constants import GOAL_OFFSET_MAX, LEGACY_GOAL_OFFSET_MAX, NUM_SEMANTIC_CLASSES
 from navwm.model.cdit import CDiTConfig
 from navwm.model.mamba import MambaConfig
 from navwm.model.vae import VAEConfig
@@ -38,6 +38,15 @@ class FrameConfig:
     context: int = 4  # M past frames
     horizon: int = 4  # N future frames
     spacing: float = 0.25  # default metric_waypoint_spacing, metres per waypoint unit
+    # Training goals lie g - t in [goal_offset_min, goal_offset_max] frames ahead (0 for the minimum:
+    # the horizon N), clipped to the trajectory's end; the maximum covers the rollout episodes.
+    goal_offset_min: int = 0
+    goal_offset_max: int = GOAL_OFFSET_MAX
+
+    @property
+    def goal_offset(self) -> tuple[int, int]:
+        """(lo, hi) inclusive range of training goal offsets g - t, in frames."""
+        return (self.goal_offset_min or self.horizon, self.goal_offset_max)
 
     def __post_init__(self):
         if self.image_size <= 0 or self.image_size % 8:
@@ -48,6 +57,10 @@ class FrameConfig:
             raise ValueError(f"context and horizon must be >= 1, got {self.context}, {self.horizon}")
         if self.spacing <= 0:
             raise ValueError(f"spacing must be positive, got {self.spacing}")
+        lo, hi = self.goal_offset
+        if self.goal_offset_min < 0 or hi < lo:
+            raise ValueError(f"goal offsets need 0 <= goal_offset_min and goal_offset_max >= the minimum ({lo}: "
+                             f"goal_offset_min, 0 meaning the horizon), got {self.goal_offset_min}, {self.goal_offset_max}")
 
 
 @dataclass
@@ -259,6 +272,9 @@ class NavWMConfig:
         version = d.pop("version", None)
         if version != CONFIG_VERSION:
             raise ValueError(f"{source}: config version {version} is not supported (expected {CONFIG_VERSION})")
+        if isinstance(d.get("frames"), dict) and "goal_offset_max" not in d["frames"]:
+            # Written before the field existed: that checkpoint was trained with the old goal range.
+            d["frames"] = {**d["frames"], "goal_offset_max": LEGACY_GOAL_OFFSET_MAX}
         try:
             return cls(**d)
         except TypeError as e:

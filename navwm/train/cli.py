@@ -155,6 +155,8 @@ def train_main(argv: list[str] | None = None) -> int:
                    help=f"with --semantic-mode features: channels of the feature maps (navwm-label --channels; default {DEFAULT_FEATURE_CHANNELS})")
     p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
     p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
+    p.add_argument("--goal-offset-max", type=int, default=None,
+                   help="stage 1: farthest training goal, frames ahead (default: the preset's, 64, covering the rollout episodes)")
     _add_common(p)
     a = p.parse_args(argv)
     _threads(a.threads)
@@ -170,7 +172,9 @@ def train_main(argv: list[str] | None = None) -> int:
         lineage = None
         try:
             over = stage1_overrides(a)
-        except ValueError as e:  # e.g. --head regression --num-anchors 4
+            if a.goal_offset_max is not None:
+                over["frames"] = dataclasses.replace(preset(a.preset).frames, goal_offset_max=a.goal_offset_max)
+        except ValueError as e:  # e.g. --head regression --num-anchors 4, --goal-offset-max 1
             raise SystemExit(f"navwm-train: {e}") from e
         vae = None
         if a.vae:
