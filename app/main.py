@@ -1,7 +1,8 @@
 """`navwm-app`: the NavWM Explorer web app on viser (issue 6; DESIGN.md section 1).
 
-    navwm-app [--host 127.0.0.1] [--port 8080] [--checkpoint checkpoints/navwm] [--data data/benchmark]
-              [--extra-data <GNM root> ...] [--spec scenes/benchmark.json]
+    navwm-app [--host 127.0.0.1] [--port 8080] [--next-free-port] [--checkpoint checkpoints/navwm]
+              [--data data/benchmark] [--extra-data <GNM root> ...] [--allow-root DIR ...]
+              [--token TOKEN] [--spec scenes/benchmark.json] [--debug]
 
 Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` does not exist yet (or
 is empty, or holds a benchmark whose generation was interrupted), the benchmark of `--spec` is
@@ -11,12 +12,24 @@ the upstream GNM scripts (RECON, SCAND, ...: frames + traj_data.pkl, no scene, d
 a single dataset folder `.../recon` works too); they are checked before the server starts. A missing
 or mismatched checkpoint, or a baseline one, does not stop the app: the page says what is off and
 why. Each browser tab gets its own `app.session.Session`.
+
+Serving (issue 17): `--host` must be an address of this machine or a name resolving to one (checked
+before the server starts, IPv6 printed as `http://[::1]:8080`); a port in use is an error unless
+`--next-free-port` is given. "Open GNM folder" opens only folders inside the `--data` /
+`--extra-data` folders and the `--allow-root` folders (symbolic links resolved). Bound beyond
+loopback, every new tab first shows only a token box: the token is printed at start (`--token` sets
+it). Every CLI error is one line and exit status 2; `--debug` shows the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import hmac
+import ipaddress
 import os
+import secrets
+import socket
 import sys
 import threading
 import time
@@ -28,6 +41,9 @@ from pathlib import Path
 DEFAULT_CHECKPOINT = "checkpoints/navwm"
 DEFAULT_DATA = "data/benchmark"
 DEFAULT_SPEC = "scenes/benchmark.json"
+RESOLVE_TIMEOUT_S = 5.0
+NEXT_FREE_PORTS = 100  # --next-free-port tries this many ports after --port
+MAX_TOKEN_TRIES = 20  # wrong tokens a tab may enter before its box is switched off
 
 
 @dataclass
@@ -46,6 +62,10 @@ class AppConfig:
     # server's threads, and two OpenMP threads fighting them were slower here (teleop 8.7 vs 14.0
     # frames/s, bench/app.py); 0 leaves torch's default.
     threads: int = 1
+    allow_roots: tuple[Path, ...] = ()  # "Open GNM folder" may open folders inside these and the data roots
+    next_free_port: bool = False  # a port in use moves to the next free one instead of being an error
+    # Access token every new tab must enter; None: a random one when bound beyond loopback, none on it.
+    token: str | None = None
     data_roots: tuple[Path, ...] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -57,7 +77,98 @@ class AppConfig:
             raise ValueError(f"AppConfig: threads {self.threads!r} must be an integer >= 0")
         self.checkpoint, self.data, self.spec = Path(self.checkpoint), Path(self.data), Path(self.spec)
         self.extra_data = tuple(Path(p) for p in self.extra_data)
+        self.allow_roots = tuple(Path(p).expanduser() for p in self.allow_roots)
         self.data_roots = tuple(dict.fromkeys([self.data, *self.extra_data]))
+        if self.token is not None and (not isinstance(self.token, str) or len(self.token) < 8):
+            raise ValueError("AppConfig: token must be a string of at least 8 characters")
+
+    @property
+    def open_roots(self) -> tuple[Path, ...]:
+        """Real paths under which "Open GNM folder" may open a folder."""
+        return tuple(dict.fromkeys(Path(os.path.realpath(p.expanduser())) for p in (*self.data_roots, *self.allow_roots)))
+
+
+# --------------------------------------------------------------------------- serving checks
+def resolve_host(host: str) -> list[tuple[int, tuple]]:
+    """(family, sockaddr) of every address `host` names; ValueError with one line when it names
+    none (a malformed address like 999.1.1.1, an unknown name, a lookup slower than RESOLVE_TIMEOUT_S)."""
+    try:
+        ip = ipaddress.ip_address(host.strip("[]"))
+    except ValueError:
+        ip = None
+    if ip is not None:
+        fam = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
+        return [(fam, (str(ip), 0) if fam == socket.AF_INET else (str(ip), 0, 0, 0))]
+    if all(c.isdigit() or c == "." for c in host):
+        raise ValueError(f"--host {host}: not a valid IPv4 address")
+    box: dict = {}
+
+    def lookup() -> None:
+        try:
+            box["infos"] = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)
+        except OSError as e:
+            box["error"] = e
+
+    t = threading.Thread(target=lookup, daemon=True)
+    t.start()
+    t.join(RESOLVE_TIMEOUT_S)
+    if t.is_alive():
+        raise ValueError(f"--host {host}: name lookup took longer than {RESOLVE_TIMEOUT_S:.0f} s")
+    if "error" in box:
+        raise ValueError(f"--host {host}: cannot be resolved ({box['error']})")
+    out = list(dict.fromkeys((fam, addr) for fam, _, _, _, addr in box["infos"] if fam in (socket.AF_INET, socket.AF_INET6)))
+    if not out:
+        raise ValueError(f"--host {host}: resolves to no IPv4 / IPv6 address")
+    return out
+
+
+def is_loopback(host: str) -> bool:
+    """True when every address `host` names is a loopback address (only this machine can connect)."""
+    return all(ipaddress.ip_address(addr[0].split("%")[0]).is_loopback for _, addr in resolve_host(host))
+
+
+def _bind_error(host: str, port: int) -> OSError | None:
+    """The OSError binding (host, port) raises, None when every address of `host` can be bound."""
+    for fam, addr in resolve_host(host):
+        with socket.socket(fam, socket.SOCK_STREAM) as sock:
+            if fam == socket.AF_INET6:
+                sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: a port in TIME_WAIT is free
+            try:
+                sock.bind((addr[0], port, *addr[2:]))
+            except OSError as e:
+                return e
+    return None
+
+
+def choose_port(host: str, port: int, next_free: bool) -> int:
+    """The port to serve on: `port` when it can be bound on `host`, else with `next_free` the next
+    free one. ValueError (one line) for an address this machine does not have or a port in use."""
+    if port == 0:
+        return 0  # the OS picks a free one
+    for p in range(port, min(port + (NEXT_FREE_PORTS if next_free else 0), 65535) + 1):
+        e = _bind_error(host, p)
+        if e is None:
+            return p
+        if e.errno == errno.EADDRNOTAVAIL:
+            raise ValueError(f"--host {host}: no network interface of this machine has that address")
+        if e.errno in (errno.EACCES, errno.EPERM):
+            raise ValueError(f"--port {p} on {host}: permission denied (ports below 1024 need privileges)")
+        if e.errno != errno.EADDRINUSE:
+            raise ValueError(f"--host {host} --port {p}: cannot serve there ({e.strerror or e})")
+        if not next_free:
+            raise ValueError(f"--port {port} on {host} is in use; pick another --port, or pass --next-free-port to take the next free one")
+    raise ValueError(f"--port {port}..{port + NEXT_FREE_PORTS} on {host} are all in use")
+
+
+def url_for(host: str, port: int) -> str:
+    """The address to print: IPv6 in brackets, the wildcard addresses as localhost."""
+    h = host.strip("[]")
+    if h in ("0.0.0.0", "::"):
+        h = "localhost"
+    elif ":" in h:
+        h = f"[{h}]"
+    return f"http://{h}:{port}"
 
 
 def _first_trajectories(folder: Path, limit: int = 8) -> list[Path]:
@@ -124,9 +235,16 @@ class ExplorerApp:
             torch.set_num_threads(config.threads)
         self.resources = Resources(config.checkpoint, device=config.device)
         self.sessions: dict[int, object] = {}
+        self.gates: dict[int, tuple] = {}  # client id -> (token box, enter button) while a tab waits for the token
         self._lock = threading.Lock()
         self._initial_camera_set = False
-        self.server = viser.ViserServer(host=config.host, port=config.port, label="NavWM Explorer", verbose=False)
+        self.loopback = is_loopback(config.host)
+        self.token = config.token if config.token is not None else (None if self.loopback else secrets.token_urlsafe(16))
+        port = choose_port(config.host, config.port, config.next_free_port)
+        self.server = viser.ViserServer(host=config.host.strip("[]"), port=port, label="NavWM Explorer", verbose=False)
+        if port and self.server.get_port() != port:  # taken in the moment between the check and the bind
+            self.server.stop()
+            raise ValueError(f"--port {port} on {config.host} was taken while the server started; try again")
         self.server.gui.configure_theme(dark_mode=False, show_logo=False, control_width="large", brand_color=(40, 110, 200))
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._on_connect)
@@ -147,10 +265,57 @@ class ExplorerApp:
 
     @property
     def url(self) -> str:
-        host = self.config.host if self.config.host not in ("0.0.0.0", "::") else "localhost"
-        return f"http://{host}:{self.port}"
+        return url_for(self.config.host, self.port)
+
+    def allowed_folder(self, path: str) -> Path:
+        """`path` as a Path when its real location lies inside `config.open_roots`; Refused otherwise."""
+        from app.validate import Refused
+
+        p = Path(path).expanduser()
+        real = Path(os.path.realpath(p))
+        roots = self.config.open_roots
+        if not any(real == r or r in real.parents for r in roots):
+            raise Refused(f"Open GNM folder: {path} is outside the folders this server may open "
+                          f"({', '.join(map(str, roots))}); start navwm-app with --allow-root DIR to add one")  # fmt: skip
+        return p
 
     def _on_connect(self, client) -> None:
+        if self.token is not None:
+            self._gate(client)
+        else:
+            self._open_session(client)
+
+    def _gate(self, client) -> None:
+        """Show a new tab only a token box; the explorer opens once the printed token is entered."""
+        gui = client.gui
+        intro = gui.add_markdown("**NavWM Explorer** — this server is reachable from other machines: enter the access "
+                                 "token `navwm-app` printed when it started.")  # fmt: skip
+        box = gui.add_text("Access token", "")
+        enter = gui.add_button("Open the explorer")
+        tries = [0]
+        lock = threading.Lock()
+
+        def check(_event) -> None:
+            with lock:
+                if client.client_id not in self.gates:
+                    return  # already admitted
+                tries[0] += 1
+                if tries[0] > MAX_TOKEN_TRIES:
+                    enter.disabled = True
+                    return
+                given = box.value if isinstance(box.value, str) else ""
+                if not hmac.compare_digest(given.encode(), self.token.encode()):
+                    client.add_notification("NavWM Explorer", "wrong token", color="red", auto_close_seconds=4.0)
+                    return
+                del self.gates[client.client_id]
+            for h in (intro, box, enter):
+                h.remove()
+            self._open_session(client)
+
+        enter.on_click(check)
+        self.gates[client.client_id] = (box, enter)
+
+    def _open_session(self, client) -> None:
         from app.session import Session
 
         try:
@@ -164,6 +329,7 @@ class ExplorerApp:
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
+            self.gates.pop(client.client_id, None)
             s = self.sessions.pop(client.client_id, None)
         if s is not None:
             s.close()
@@ -203,10 +369,23 @@ def check_data_roots(cfg: AppConfig) -> None:
             raise ValueError(f"{flag} {root}: {e}") from e
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (through main's handler), not usage + message."""
+
+    def error(self, message: str):
+        raise ValueError(f"{message} (navwm-app --help lists the options)")
+
+
 def parse_args(argv: list[str] | None) -> AppConfig:
-    p = argparse.ArgumentParser(prog="navwm-app", description=__doc__.splitlines()[0])
-    p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8080)
+    p = _OneLineParser(prog="navwm-app", description=__doc__.splitlines()[0])
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address or name to serve on (default 127.0.0.1: this machine only); beyond loopback tabs need the printed token")
+    p.add_argument("--port", type=int, default=8080, help="port to serve on (in use: an error, unless --next-free-port)")
+    p.add_argument("--next-free-port", action="store_true", help=f"when --port is in use, take the next free one (up to +{NEXT_FREE_PORTS})")
+    p.add_argument("--allow-root", action="append", default=[],
+                   help="folder whose subfolders 'Open GNM folder' may open (repeatable); default: only inside --data / --extra-data")
+    p.add_argument("--token", default=None, help="access token tabs must enter (default: a random one, printed, when not on loopback)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error")
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="NavWM checkpoint folder (save_pretrained)")
     p.add_argument("--data", default=DEFAULT_DATA, help="GNM root to browse (the benchmark by default)")
     p.add_argument("--extra-data", action="append", default=[],
@@ -217,23 +396,36 @@ def parse_args(argv: list[str] | None) -> AppConfig:
     p.add_argument("--device", default="cpu", help="torch device of the model")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads for the model (default 1; 0 = torch default)")
     a = p.parse_args(argv)
+    for root in a.allow_root:
+        if not Path(root).expanduser().is_dir():
+            raise ValueError(f"--allow-root {root}: not a folder")
     return AppConfig(host=a.host, port=a.port, checkpoint=a.checkpoint, data=a.data, extra_data=tuple(a.extra_data),
-                     spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads)  # fmt: skip
+                     spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads,
+                     allow_roots=tuple(a.allow_root), next_free_port=a.next_free_port, token=a.token)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
+    debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     try:
         cfg = parse_args(argv)
+        resolve_host(cfg.host)  # an unusable --host fails before a benchmark is generated
         ensure_benchmark(cfg)
         check_data_roots(cfg)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"navwm-app: {e}", file=sys.stderr)
+        app = ExplorerApp(cfg)
+    except Exception as e:  # every CLI error is one line; --debug shows where it came from
+        if debug:
+            traceback.print_exc()
+        kind = "" if isinstance(e, (ValueError, FileNotFoundError)) else f"{type(e).__name__}: "
+        print(f"navwm-app: {kind}{e}" + ("" if debug else "  (--debug shows the traceback)" if kind else ""), file=sys.stderr)
         return 2
-    app = ExplorerApp(cfg)
     err = app.resources.load_model()
     if err:
         print(f"navwm-app: WARNING: {err} (serving the data views only)", file=sys.stderr)
+    for w in app.resources.model_warnings:
+        print(f"navwm-app: WARNING: checkpoint {cfg.checkpoint}: {w}", file=sys.stderr)
     print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint}, data {', '.join(map(str, cfg.data_roots))})", flush=True)
+    if app.token is not None:
+        print(f"navwm-app: access token (every new tab asks for it): {app.token}", flush=True)
     try:
         while True:
             time.sleep(3600)

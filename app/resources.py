@@ -20,13 +20,16 @@ Real robot data (RECON, SCAND, ... processed by the upstream GNM scripts) has fr
 no scene reference, depth or semantics: `scene_ref` is None for it and the app draws a ground plane
 instead of the scene mesh (app/session.py says which simulator-only features are off and why).
 
-Torch inference is serialised by `model_lock`: tabs share one model and two concurrent forward
-passes on 2 CPU cores would only slow each other down.
+Torch inference is serialised by `model_lock`, a FIFO lock (app/scheduling.py): tabs share one
+model, two concurrent forward passes on 2 CPU cores would only slow each other down, and in arrival
+order no tab can keep the model from another. Every file read goes through app/safeio.py (regular
+files only, size-capped, with a timeout on its own thread), and what files hold is checked by
+app/validate.py (meta.json that is not an object, absurd cameras); `Resources.model_warnings` says
+what is off in a checkpoint that still loads (anchors.json, normalization.json, config sections).
 """
 
 from __future__ import annotations
 
-import functools
 import os
 import threading
 from collections import OrderedDict
@@ -36,8 +39,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from navwm.data.gnm import (TRAJ_DATA_FILE, GNMFormatError, GNMRoot, Trajectory, read_depth, read_frame, read_semantic,
-                            read_semantic_features)  # fmt: skip
+from app import safeio
+from app.scheduling import FairLock, install_cancel_hooks
+from app.validate import camera_of_meta, checkpoint_warnings, meta_dict
+from navwm.data.gnm import (META_FILE, TRAJ_DATA_FILE, GNMFormatError, GNMRoot, Trajectory, read_depth, read_frame,
+                            read_semantic, read_semantic_features)  # fmt: skip
 from navwm.render import CameraIntrinsics, Renderer
 from navwm.scenes import build_scene, display_mesh
 from navwm.scenes.scene import Scene
@@ -123,10 +129,11 @@ class Resources:
     def __init__(self, checkpoint: str | os.PathLike, device: str = "cpu", max_worlds: int = 6):
         self.checkpoint = Path(checkpoint)
         self.device = device
-        self.model_lock = threading.Lock()
+        self.model_lock = FairLock()
         self._lock = threading.Lock()
         self._predictor = None
         self._model_error: str | None = None
+        self.model_warnings: list[str] = []  # what is off in a checkpoint that loaded (validate.checkpoint_warnings)
         self._caps: Capabilities | None = None
         self._roots: dict[str, tuple[GNMRoot, list[str]]] = {}
         self._trajs: dict[tuple[str, str, str], Trajectory] = {}
@@ -153,6 +160,9 @@ class Resources:
                 self._predictor = Predictor.from_pretrained(self.checkpoint, device=self.device)
             except (CheckpointError, ValueError, OSError) as e:
                 self._model_error = f"checkpoint '{self.checkpoint}' cannot be used: {e}"
+            else:
+                install_cancel_hooks(self._predictor.model)  # a superseded plan stops between network calls
+                self.model_warnings = checkpoint_warnings(self.checkpoint, self._predictor.model)
             return self._model_error
 
     @property
@@ -180,7 +190,8 @@ class Resources:
         with self._lock:
             hit = self._roots.get(key)
         if hit is None:
-            hit = resolve_data_folder(path)  # raises GNMFormatError naming the folder
+            # Listing a folder on a hung mount must not hold the tab forever.
+            hit = safeio.timed(lambda: resolve_data_folder(path), str(path))  # raises GNMFormatError naming the folder
             with self._lock:
                 self._roots[key] = hit
         return hit
@@ -214,30 +225,18 @@ class Resources:
         root, datasets = self._folder(root_path)
         if dataset not in datasets:
             raise GNMFormatError(f"{root_path}: no dataset '{dataset}' (found: {datasets})")
-        tr = root.load_trajectory(dataset, name)
+        tr = safeio.timed(lambda: _load_checked(root, dataset, name), f"{root.root}/{dataset}/{name}")
         with self._lock:
             self._trajs[key] = tr
         return tr
 
-    @staticmethod
-    @functools.lru_cache(maxsize=2048)
-    def frame(path: Path) -> np.ndarray:
-        return read_frame(path)  # shared by every tab: callers must not modify it
-
-    @staticmethod
-    @functools.lru_cache(maxsize=1024)
-    def depth(path: Path) -> np.ndarray:
-        return read_depth(path)
-
-    @staticmethod
-    @functools.lru_cache(maxsize=1024)
-    def semantic(path: Path) -> np.ndarray:
-        return read_semantic(path)
-
-    @staticmethod
-    @functools.lru_cache(maxsize=1024)
-    def semantic_features(path: Path) -> np.ndarray:
-        return read_semantic_features(path)  # (C, r, r) float32, navwm-label's pseudo-labels
+    # Decoded files shared by every tab (callers must not modify them); regular files only, read
+    # with a timeout off the caller's thread (app/safeio.py). Plain callables: Resources.frame(p)
+    # and self.res.frame(p) both work.
+    frame = safeio.TimedCache(read_frame, maxsize=2048)  # (H, W, 3) uint8
+    depth = safeio.TimedCache(read_depth, maxsize=1024)  # (H, W) float32 metres
+    semantic = safeio.TimedCache(read_semantic, maxsize=1024)  # (H, W) uint8 class ids
+    semantic_features = safeio.TimedCache(read_semantic_features, maxsize=1024)  # (C, r, r) float32, navwm-label's
 
     # ------------------------------------------------------------------ scenes
     def world(self, family: str, seed: int) -> World:
@@ -259,6 +258,20 @@ class Resources:
                 while len(self._worlds) > self._max_worlds:
                     self._worlds.popitem(last=False)
             return w
+
+
+MAX_META_BYTES = 1 << 20  # meta.json is a few hundred bytes; a larger one is not ours
+
+
+def _load_checked(root: GNMRoot, dataset: str, name: str) -> Trajectory:
+    """`root.load_trajectory` after checking the files it opens are regular (a named pipe would
+    block it) and meta.json is small."""
+    d = root.traj_dir(dataset, name)
+    safeio.check_regular(d / TRAJ_DATA_FILE)
+    meta = d / META_FILE
+    if os.path.lexists(meta):
+        safeio.check_regular(meta, MAX_META_BYTES)
+    return root.load_trajectory(dataset, name)
 
 
 def _has_trajectories(folder: Path) -> bool:
@@ -289,8 +302,7 @@ def resolve_data_folder(path: str | os.PathLike) -> tuple[GNMRoot, list[str]]:
 
 def scene_ref(traj: Trajectory) -> tuple[str, int] | None:
     """(family, seed) of a benchmark trajectory from its meta.json, None for upstream GNM folders."""
-    meta = traj.meta or {}
-    s = meta.get("scene")
+    s = meta_dict(traj.meta).get("scene")
     if not isinstance(s, dict) or "family" not in s or "seed" not in s:
         return None
     try:
@@ -301,15 +313,19 @@ def scene_ref(traj: Trajectory) -> tuple[str, int] | None:
 
 def intrinsics_of(traj: Trajectory, hfov_deg: float = 90.0) -> CameraIntrinsics:
     """Camera intrinsics from meta.json, else a square 90-degree camera at the frame size."""
-    meta = traj.meta or {}
-    if isinstance(meta.get("camera"), dict):
-        try:
-            return CameraIntrinsics.from_dict(meta["camera"])
-        except ValueError:
-            pass
+    return camera_and_note(traj, hfov_deg)[0]
+
+
+def camera_and_note(traj: Trajectory, hfov_deg: float = 90.0) -> tuple[CameraIntrinsics, str]:
+    """(intrinsics, note): meta.json's camera when `validate.camera_of_meta` accepts it for these
+    frames, else a square `hfov_deg` camera at the frame size and a note saying why."""
     h, w = Resources.frame(traj.frames[0]).shape[:2]
-    return CameraIntrinsics.from_fov(w, h, hfov_deg)
+    cam, why = camera_of_meta(traj.meta, (h, w))
+    if cam is not None:
+        return cam, ""
+    note = f"{traj.dataset}/{traj.name}: {why}; using a {hfov_deg:.0f}° camera at the {w}x{h} frame size" if why else ""
+    return CameraIntrinsics.from_fov(w, h, hfov_deg), note
 
 
-__all__ = ["UPSTREAM_SPACINGS", "Capabilities", "GNMFormatError", "ModelUnavailable", "Resources", "World", "intrinsics_of",
+__all__ = ["UPSTREAM_SPACINGS", "Capabilities", "GNMFormatError", "ModelUnavailable", "Resources", "World", "camera_and_note", "intrinsics_of",
            "resolve_data_folder", "scene_ref", "web_mesh"]

@@ -1,11 +1,19 @@
 """One browser tab of the NavWM Explorer: its GUI, its 3D scene and its state (issue 6, user stories 1-9).
 
 Everything here is per client (`client.gui`, `client.scene`), so two tabs never share a selection,
-a plan, a rollout or a teleop session. GUI callbacks only read the controls and submit work to the
-tab's `LatestWorker` (app/worker.py); model calls (`Predictor.predict`, `TeleopSession.imagine`),
-the planner and the rollout (`app/backends.py` -> `navwm.eval`) run on that worker thread, and a newer
-request supersedes an older one. The app holds no model logic: it calls the same inference, planner
-and rollout code that evaluation uses and draws what comes back.
+a plan, a rollout or a teleop session. GUI callbacks run nothing on viser's threads: each one submits
+its handler to the tab's `ui` worker (app/worker.py; file reads happen there, with timeouts, through
+app/safeio.py), and model calls (`Predictor.predict`, `TeleopSession.imagine`), the planner and the
+rollout (`app/backends.py` -> `navwm.eval`) run on the tab's `model` worker, queued FIFO for the shared
+model (`Resources.model_lock`). A newer request of a lane supersedes an older one; a superseded plan
+stops between two network calls (app/scheduling.py). The app holds no model logic: it calls the same
+inference, planner and rollout code that evaluation uses and draws what comes back.
+
+Controls are never trusted: a websocket can send any value. Handlers read them through
+`_pick` / `_int` / `_flag` (app/validate.py): dropdown values outside their options are refused (the
+control goes back to its last good value), numbers are clamped into range with a message in the
+tab. A selection that fails to load (a broken pickle in a new folder) puts every selection control
+back to what the view shows.
 
 Frames: world z-up metres (the benchmark scene's frame, or the trajectory's odometry frame for
 upstream GNM folders); model waypoints are in spacing units in the current robot frame and go to
@@ -26,6 +34,7 @@ from __future__ import annotations
 
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -36,7 +45,10 @@ import viser
 from app import views
 from app import backends
 from app.backends import FeatureUnavailable
-from app.resources import ModelUnavailable, World, intrinsics_of, scene_ref
+from app.resources import ModelUnavailable, World, camera_and_note, intrinsics_of, scene_ref
+from app.scheduling import Cancelled, cancellable
+from app import safeio
+from app.validate import Refused, choice, clamp_int, flag, text, vector3
 from app.worker import LatestWorker, Ticket
 from navwm.constants import CLASS_ID, SEMANTIC_CLASSES
 from navwm.data.gnm import GNMFormatError, Trajectory
@@ -64,6 +76,53 @@ RESET_HOTKEY = "R"
 REAIM_DELAYS_S = (1.5, 4.0, 8.0)  # re-aim the first view after these delays if the page moved its camera
 GROUND_RGB = (150, 140, 122)  # the ground plane drawn under real robot data (no scene mesh)
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
+# Ranges the server enforces whatever the page sends (the sliders show the same ones).
+GOAL_OFFSET = (1, 60)
+TOP_K = (1, 8)
+FLOW_STEPS = (1, 32)
+SEED = (0, 2**31 - 1)
+EXECUTE = (1, 8)
+
+
+class TabWorkers:
+    """The two threads of a tab: `ui` runs GUI handlers (file reads, drawing), `model` runs plans,
+    teleop and rollouts. `submit` / `is_current` / `cancel` are the model worker's; `wait_idle` and
+    `busy` cover both (a handler may submit model work), so tests and benches wait on one object."""
+
+    def __init__(self, name: str, on_error):
+        self.ui = LatestWorker(f"{name}-ui", on_error=on_error)
+        self.model = LatestWorker(f"{name}-model", on_error=on_error)
+
+    def submit(self, lane: str, fn) -> Ticket:
+        return self.model.submit(lane, fn)
+
+    def is_current(self, ticket: Ticket) -> bool:
+        return self.model.is_current(ticket)
+
+    def cancel(self, lane: str) -> None:
+        self.model.cancel(lane)
+
+    @property
+    def dropped(self) -> int:
+        return self.model.dropped
+
+    @property
+    def busy(self) -> bool:
+        return self.ui.busy or self.model.busy
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until both threads are idle at once; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not (self.ui.wait_idle(left) and self.model.wait_idle(max(deadline - time.monotonic(), 0.0))):
+                return False
+            if not self.busy:
+                return True
+
+    def close(self) -> None:
+        self.ui.close()
+        self.model.close()
 
 
 @dataclass
@@ -135,7 +194,11 @@ class Session:
         self.res = app.resources
         self.client = client
         self.lock = threading.RLock()
-        self.worker = LatestWorker(f"client{client.client_id}", on_error=self._job_failed)
+        self.worker = TabWorkers(f"client{client.client_id}", on_error=self._job_failed)
+        self._tls = threading.local()  # .suspend: this thread is updating controls itself (no callbacks)
+        self.errors: list[str] = []  # tracebacks of unexpected exceptions in this tab (tests assert none)
+        self._good: dict[int, object] = {}  # last accepted value per control (id of the handle)
+        self._selection: list[tuple] | None = None  # the selection controls as the current view shows them
         self.obs: Observation | None = None
         self.goal: Goal | None = None
         self.plan: PlanView | None = None
@@ -156,7 +219,6 @@ class Session:
         self._camera_set = False
         self._aim: np.ndarray | None = None
         self.closed = False
-        self._suspend = False  # True while the code itself updates controls (no callbacks wanted)
         self._build_gui()
         self._register_scene_events()
 
@@ -182,7 +244,7 @@ class Session:
                 self.obs_img = gui.add_image(views.blank_tile(text="no data"), label="context … current")
             with gui.add_folder("Goal"):
                 self.goal_dd = gui.add_dropdown("Goal", GOAL_MODES, initial_value="later frame")
-                self.goal_offset = gui.add_slider("Goal offset (frames)", 1, 60, 1, 12)
+                self.goal_offset = gui.add_slider("Goal offset (frames)", *GOAL_OFFSET, 1, 12)
                 self.goal_traj_dd = gui.add_dropdown("Goal trajectory", ("-",), visible=False)
                 self.goal_frame = gui.add_slider("Goal frame", 0, 1, 1, 0, visible=False)
                 self.goal_hint = gui.add_markdown("", visible=False)
@@ -196,14 +258,14 @@ class Session:
                     gui.add_markdown(f"**planner unavailable**: {e}")
                 self.policy_dd = gui.add_dropdown("Planner", policies, initial_value=policies[0])
                 self.scorer_dd = gui.add_dropdown("Scorer", scorers, initial_value=default)
-                self.k_slider = gui.add_slider("Candidates (top-K)", 1, 8, 1, 8)
+                self.k_slider = gui.add_slider("Candidates (top-K)", *TOP_K, 1, TOP_K[1])
                 # Start from the checkpoint's own Euler step count (what evaluation uses).
                 try:
                     default_steps = int(self.res.predictor().cfg.world_model.sample_steps)
                 except Exception:  # no usable model: the page already says why
                     default_steps = 8
-                self.steps_slider = gui.add_slider("Flow steps", 1, 32, 1, default_steps)
-                self.seed_num = gui.add_number("Sampling seed", 0, min=0, max=2**31 - 1, step=1)
+                self.steps_slider = gui.add_slider("Flow steps", *FLOW_STEPS, 1, min(max(default_steps, FLOW_STEPS[0]), FLOW_STEPS[1]))
+                self.seed_num = gui.add_number("Sampling seed", 0, min=SEED[0], max=SEED[1], step=1)
                 self.frustums_cb = gui.add_checkbox("Imagined frames in 3D", True)
                 self.auto_cb = gui.add_checkbox("Re-plan on change", True)
                 self.plan_btn = gui.add_button("Plan", icon=viser.Icon.PLAYER_PLAY, color="green")
@@ -218,7 +280,7 @@ class Session:
                 self.legend = gui.add_html(views.semantic_legend_html())
         with tabs.add_tab("Rollout", viser.Icon.PLAYER_TRACK_NEXT):
             self.ro_mode = gui.add_dropdown("Mode", tuple(ROLLOUT_MODES), initial_value="imagined (paper)")
-            self.ro_execute = gui.add_slider("Waypoints per decision", 1, 8, 1, 1)
+            self.ro_execute = gui.add_slider("Waypoints per decision", *EXECUTE, 1, 1)
             self.ro_step_btn = gui.add_button("Step", icon=viser.Icon.PLAYER_SKIP_FORWARD)
             self.ro_play_btn = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
             self.ro_pause_btn = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
@@ -240,43 +302,47 @@ class Session:
                                             "_teleop is off: this checkpoint has no world model to imagine frames with_")
             self.tele_img = gui.add_image(views.blank_tile(text="press I"), label="imagined | real scene")
 
-        # --- callbacks (each one only reads controls and submits work)
-        self.root_dd.on_update(lambda _: self._guard(self._on_root))
-        self.root_btn.on_click(lambda _: self._guard(self._on_open_folder))
-        self.dataset_dd.on_update(lambda _: self._guard(self._on_dataset))
-        self.split_dd.on_update(lambda _: self._guard(self._on_dataset))
-        self.traj_dd.on_update(lambda _: self._guard(self._on_traj))
-        self.t_slider.on_update(lambda _: self._guard(self._on_timestep))
-        for h in (self.goal_dd, self.goal_offset, self.goal_traj_dd, self.goal_frame):
-            h.on_update(lambda _: self._guard(self._on_goal))
-        self.goal_traj_dd.on_update(lambda _: self._guard(self._on_goal_traj))
-        self.plan_btn.on_click(lambda _: self.request_plan(time.perf_counter(), force=True))
-        self.frustums_cb.on_update(lambda _: self._guard(self._redraw_plan))
+        # --- callbacks: each one only queues its handler on the tab's ui thread (`_later`). One lane
+        # per handler: a newer event replaces a pending one of the same handler only (which reads
+        # the controls when it runs), never another handler's.
+        cb = self._callback
+        self.root_dd.on_update(cb("root", self._selecting(self._on_root)))
+        self.root_btn.on_click(cb("open", self._selecting(self._on_open_folder)))
+        self.dataset_dd.on_update(cb("dataset", self._selecting(self._on_dataset)))
+        self.split_dd.on_update(cb("split", self._selecting(self._on_dataset)))
+        self.traj_dd.on_update(cb("traj", self._selecting(self._on_traj)))
+        self.t_slider.on_update(cb("timestep", self._selecting(self._on_timestep)))
+        for h in (self.goal_dd, self.goal_offset, self.goal_frame):
+            h.on_update(cb("goal", self._on_goal))
+        self.goal_traj_dd.on_update(cb("goal-traj", lambda: (self._on_goal_traj(), self._on_goal())))
+        self.plan_btn.on_click(lambda _: self._plan_clicked())
+        self.frustums_cb.on_update(cb("redraw", self._redraw_plan))
         for h in (self.k_slider, self.steps_slider, self.seed_num, self.policy_dd, self.scorer_dd):
-            h.on_update(lambda _: self._guard(self._maybe_replan))
-        self.cand_slider.on_update(lambda _: self._guard(self._on_candidate))
-        self.ro_mode.on_update(lambda _: self.request_rollout("reset"))
-        self.ro_step_btn.on_click(lambda _: self.request_rollout("step"))
-        self.ro_play_btn.on_click(lambda _: self.request_rollout("play"))
-        self.ro_pause_btn.on_click(lambda _: self.request_rollout("pause"))
-        self.ro_reset_btn.on_click(lambda _: self.request_rollout("reset"))
-        self.export_gif.on_click(lambda _: self._guard(lambda: self.export("gif")))
-        self.export_mp4.on_click(lambda _: self._guard(lambda: self.export("mp4")))
+            h.on_update(cb("replan", self._maybe_replan))
+        self.auto_cb.on_update(cb("auto", lambda: self._flag(self.auto_cb)))
+        self.cand_slider.on_update(cb("candidate", self._on_candidate))
+        self.ro_mode.on_update(cb("rollout-reset", lambda: self.request_rollout("reset")))
+        self.ro_step_btn.on_click(cb("rollout-step", lambda: self.request_rollout("step")))
+        self.ro_play_btn.on_click(cb("rollout-step", lambda: self.request_rollout("play")))
+        self.ro_pause_btn.on_click(lambda _: self.request_rollout("pause"))  # only clears a flag: at once
+        self.ro_reset_btn.on_click(cb("rollout-reset", lambda: self.request_rollout("reset")))
+        self.export_gif.on_click(cb("export", lambda: self.export("gif")))
+        self.export_mp4.on_click(cb("export", lambda: self.export("mp4")))
         for name, btn in self.tele_btns.items():
             # on_hold fires once on press and then at 8 Hz while held: "hold to repeat".
-            btn.on_hold(lambda _, n=name: self.request_teleop(n), callback_hz=8.0)
-        self.tele_reset.on_click(lambda _: self.request_teleop("reset"))
+            btn.on_hold(cb("teleop", lambda n=name: self.request_teleop(n)), callback_hz=8.0)
+        self.tele_reset.on_click(cb("teleop-reset", lambda: self.request_teleop("reset")))
         # Hotkeys are viser commands (command palette); they work anywhere on the page.
         self.commands = {}
         for name, key in TELEOP_HOTKEYS.items():
             cmd = gui.add_command(f"Teleop: {name}", hotkey=key, description=f"imagine one '{name}' step")
-            cmd.on_trigger(lambda _, n=name: self.request_teleop(n))
+            cmd.on_trigger(cb("teleop", lambda n=name: self.request_teleop(n)))
             self.commands[name] = cmd
         cmd = gui.add_command("Teleop: reset to reality", hotkey=RESET_HOTKEY)
-        cmd.on_trigger(lambda _: self.request_teleop("reset"))
+        cmd.on_trigger(cb("teleop-reset", lambda: self.request_teleop("reset")))
         self.commands["reset"] = cmd
         plan_cmd = gui.add_command("Plan", hotkey="P", description="re-plan from the current observation")
-        plan_cmd.on_trigger(lambda _: self.request_plan(time.perf_counter(), force=True))
+        plan_cmd.on_trigger(lambda _: self._plan_clicked())
         self.commands["plan"] = plan_cmd
         self._apply_model_caps(caps, policies)
 
@@ -285,7 +351,8 @@ class Session:
 
         @self.client.scene.on_click()
         def _(event: viser.SceneClickEvent) -> None:
-            self._guard(lambda: self.on_scene_click(np.asarray(event.ray_origin), np.asarray(event.ray_direction)))
+            origin, direction = event.ray_origin, event.ray_direction
+            self._later("click", lambda: self.on_scene_click(origin, direction))
 
     # ================================================================== messages
     def say(self, text: str, level: str = "info") -> None:
@@ -299,35 +366,153 @@ class Session:
             self.client.add_notification("NavWM Explorer", text, color="red" if level == "error" else "yellow",
                                          auto_close_seconds=6.0)  # fmt: skip
 
+    def _callback(self, lane: str, fn):
+        """A viser callback that queues `fn` on the tab's ui thread (`_later`)."""
+        return lambda _event: self._later(lane, fn)
+
+    def _later(self, lane: str, fn) -> None:
+        """Run `fn` through `_guard` on the ui thread; a newer call of the same lane replaces a
+        pending one. Nothing runs on the caller's (viser's) thread, so a slow file can hold no
+        callback thread, and nothing is queued while this thread updates controls itself."""
+        if getattr(self._tls, "suspend", False) or self.closed:
+            return
+        try:
+            self.worker.ui.submit(lane, lambda _ticket: self._guard(fn))
+        except RuntimeError:  # the tab closed meanwhile
+            pass
+
+    def _plan_clicked(self) -> None:
+        t_click = time.perf_counter()  # the latency shown counts from the click, not from the queue
+        self._later("plan-request", lambda: self.request_plan(t_click, force=True))
+
     def _guard(self, fn) -> None:
-        """Run a GUI callback so that bad input shows a message instead of raising into viser."""
-        if self._suspend:
+        """Run a GUI handler so that bad input shows a message in the tab instead of raising into
+        viser: refused / clamped values warn, bad data and missing models are errors, anything else
+        is a bug, recorded in `errors` with its traceback."""
+        if getattr(self._tls, "suspend", False):
             return
         try:
             with self.lock:
                 fn()
-        except (GNMFormatError, ValueError, ModelUnavailable, OSError) as e:
+        except Refused as e:
+            self.say(str(e), "warn")
+        except (GNMFormatError, ValueError, ModelUnavailable, FeatureUnavailable, OSError) as e:
             self.say(str(e), "error")
+        except Exception as e:
+            self._unexpected(e, traceback.format_exc())
+
+    def _unexpected(self, e: BaseException, tb: str) -> None:
+        self.errors.append(tb)
+        print(tb, flush=True)
+        try:
+            self.say(f"internal error: {type(e).__name__}: {e}", "error")
+        except Exception:  # the tab may be gone
+            pass
 
     def _job_failed(self, lane: str, e: BaseException, tb: str) -> None:
-        self.say(f"{lane} failed: {type(e).__name__}: {e}", "error")
-        if not isinstance(e, (GNMFormatError, ValueError, ModelUnavailable)):
-            print(tb)
+        if isinstance(e, Cancelled):  # superseded by the tab's newer request: nothing to report
+            return
+        if isinstance(e, (GNMFormatError, ValueError, ModelUnavailable, FeatureUnavailable, OSError)):
+            self.say(f"{lane} failed: {type(e).__name__}: {e}", "error")
+        else:
+            self.errors.append(tb)
+            print(tb, flush=True)
+            self.say(f"{lane} failed: {type(e).__name__}: {e}", "error")
 
     def _set(self, handle, **props) -> None:
-        """Update controls without firing their callbacks."""
-        self._suspend = True
+        """Update controls without firing their callbacks (on this thread; other threads' events still run)."""
+        self._tls.suspend = True
         try:
             for k, v in props.items():
                 setattr(handle, k, v)
         finally:
-            self._suspend = False
+            self._tls.suspend = False
+
+    # ================================================================== reading controls (never trusted)
+    def _pick(self, handle, options=None) -> str:
+        """A dropdown's value, refused when it is not among `options` (default: the handle's own);
+        the control then goes back to its last good value."""
+        opts = tuple(handle.options if options is None else options)
+        try:
+            v = choice(handle.value, opts, handle.label)
+        except Refused:
+            good = self._good.get(id(handle))
+            self._restore(handle, good if good in opts else opts[0])
+            raise
+        self._good[id(handle)] = v
+        return v
+
+    def _int(self, handle, lo: int, hi: int, fix: bool = True) -> int:
+        """A slider / number as an integer in [lo, hi]: clamped with a warning in the tab (and the
+        control moved there when `fix`); a non-number is refused and the control reset."""
+        try:
+            v, note = clamp_int(handle.value, lo, hi, handle.label)
+        except Refused:
+            good = self._good.get(id(handle))
+            self._restore(handle, good if isinstance(good, int) and lo <= good <= hi else lo)
+            raise
+        if note and fix:
+            self._set(handle, value=v)
+            self.say(note, "warn")
+        self._good[id(handle)] = v
+        return v
+
+    def _flag(self, handle) -> bool:
+        try:
+            return flag(handle.value, handle.label)
+        except Refused:
+            self._restore(handle, bool(self._good.get(id(handle), False)))
+            raise
+
+    def _restore(self, handle, value) -> None:
+        """Put a control back to `value`. viser casts an assignment to the type of the value it holds,
+        so a value of another type (only ever set in-process, e.g. by the fuzz test) is replaced first."""
+        if type(handle._impl.value) is not type(value):
+            handle._impl.value = value
+        self._set(handle, value=value)
+
+    SELECTION = ("root_dd", "dataset_dd", "split_dd", "traj_dd", "t_slider", "goal_traj_dd", "goal_frame")
+
+    def _remember_selection(self) -> None:
+        """The selection controls as the view now shows them (restored when a new selection fails)."""
+        out = []
+        for name in self.SELECTION:
+            h = getattr(self, name)
+            out.append((h, tuple(h.options) if hasattr(h, "options") else None, getattr(h, "max", None), h.value))
+        self._selection = out
+
+    def _selecting(self, fn):
+        """`fn` as a selection change: when it fails (a folder whose pickle is refused, a missing
+        frame), every selection control returns to what the view still shows, then the error is
+        reported as usual."""
+
+        def run() -> None:
+            try:
+                fn()
+            except BaseException:
+                if self._selection is not None:
+                    for h, opts, mx, value in self._selection:
+                        props = {}
+                        if opts is not None:
+                            props["options"] = opts
+                        if mx is not None:
+                            props["max"] = mx
+                        self._set(h, **props, value=value)
+                raise
+            self._remember_selection()
+
+        return run
 
     # ================================================================== story 1: observation
     def start(self) -> None:
-        """Initial selection: first dataset / trajectory of the first data folder."""
+        """Initial selection (first dataset / trajectory of the first data folder), on the ui thread."""
+        self._later("root", self._selecting(self._on_root))
+        self._later("ready", self._greet)
+
+    def _greet(self) -> None:
         with self.lock:
-            self._guard(self._on_root)
+            for w in self.res.model_warnings:
+                self.say(f"checkpoint `{self.res.checkpoint}`: {w}", "warn")
             if self.res.model_error:
                 self.say("Browse the data; predictions need a checkpoint.", "warn")
             else:
@@ -336,27 +521,30 @@ class Session:
                 self.say(f"ready · checkpoint `{self.res.checkpoint}` ({c.name}, {head}, N={c.frames.horizon} steps, "
                          f"{c.frames.image_size} px)" + (" · baseline: the notice below says what is off" if caps.missing() else ""))  # fmt: skip
 
+    def _root_path(self) -> str:
+        return self._pick(self.root_dd)  # only folders the server listed or let this tab open
+
     def _root(self):
-        return self.res.root(self.root_dd.value)
+        return self.res.root(self._root_path())
 
     def _on_open_folder(self) -> None:
-        path = self.root_text.value.strip()
+        path = text(self.root_text.value, self.root_text.label).strip()
         if not path:
             raise ValueError("type the path of a GNM folder first")
-        p = Path(path).expanduser()
+        p = self.app.allowed_folder(path)  # Refused outside --allow-root (app/main.py)
         self.res.datasets(p)  # raises GNMFormatError naming the folder when it holds no GNM data
         opts = tuple(dict.fromkeys((*self.root_dd.options, str(p))))
         self._set(self.root_dd, options=opts, value=str(p))
         self._on_root()
 
     def _on_root(self) -> None:
-        ds = self.res.datasets(self.root_dd.value) or ["-"]
+        ds = self.res.datasets(self._root_path()) or ["-"]
         self._set(self.dataset_dd, options=tuple(ds), value=ds[0])
         self._on_dataset()
 
     def _traj_names(self, dataset: str) -> list[str]:
         root = self._root()
-        split = self.split_dd.value
+        split = self._pick(self.split_dd, SPLITS)
         splits = ("train", "test") if split == "all" else (split,)
         names: list[str] = []
         for s in splits:
@@ -366,23 +554,23 @@ class Session:
                 pass
         if not names:  # folders without split files (upstream roots): list the dataset folder
             d = root.root / dataset
-            names = sorted(p.name for p in d.iterdir() if (p / "traj_data.pkl").is_file()) if d.is_dir() else []
+            names = safeio.timed(lambda: sorted(p.name for p in d.iterdir() if (p / "traj_data.pkl").is_file()) if d.is_dir() else [], str(d))
         return names
 
     def _on_dataset(self) -> None:
-        ds = self.dataset_dd.value
+        ds = self._pick(self.dataset_dd)
         if ds == "-":
-            raise GNMFormatError(f"{self.root_dd.value}: no datasets found")
+            raise GNMFormatError(f"{self._root_path()}: no datasets found")
         names = self._traj_names(ds)
         if not names:
             self._set(self.traj_dd, options=("-",), value="-")
-            raise GNMFormatError(f"{self.root_dd.value}/{ds}: no trajectories in split '{self.split_dd.value}'")
+            raise GNMFormatError(f"{self._root_path()}/{ds}: no trajectories in split '{self.split_dd.value}'")
         self._set(self.traj_dd, options=tuple(names), value=names[0])
         self._set(self.goal_traj_dd, options=tuple(names), value=names[0])
         self._on_traj()
 
     def _on_traj(self) -> None:
-        tr = self._load_traj(self.traj_dd.value)
+        tr = self._load_traj(self._pick(self.traj_dd))
         m = self._context_len()
         t0 = min(m, len(tr) - 1)
         self._set(self.t_slider, max=max(len(tr) - 1, 1), value=t0)
@@ -392,7 +580,7 @@ class Session:
     def _load_traj(self, name: str) -> Trajectory:
         if name == "-":
             raise GNMFormatError("no trajectory selected")
-        return self.res.trajectory(self.root_dd.value, self.dataset_dd.value, name)
+        return self.res.trajectory(self._root_path(), self._pick(self.dataset_dd), name)
 
     def _context_len(self) -> int:
         try:
@@ -401,13 +589,11 @@ class Session:
             return 4
 
     def _spacing(self, dataset: str) -> tuple[float, str]:
-        return self.res.spacing(self.root_dd.value, dataset)
+        return self.res.spacing(self._root_path(), dataset)
 
     def _observation(self) -> Observation:
-        tr = self._load_traj(self.traj_dd.value)
-        t = int(self.t_slider.value)
-        if not 0 <= t < len(tr):
-            raise ValueError(f"timestep {t} is outside trajectory {tr.name} (0..{len(tr) - 1})")
+        tr = self._load_traj(self._pick(self.traj_dd))
+        t = self._int(self.t_slider, 0, len(tr) - 1)
         m = self._context_len()
         idx = [max(i, 0) for i in range(t - m, t)]
         ctx = np.stack([self.res.frame(tr.frames[i]) for i in idx])
@@ -415,6 +601,8 @@ class Session:
         ref = scene_ref(tr)
         world = self.res.world(*ref) if ref is not None else None
         pose = np.array([tr.position[t, 0], tr.position[t, 1], tr.yaw[t]])
+        cam_note = camera_and_note(tr)[1]  # a meta.json camera the app cannot use, and what it uses instead
+        note = "; ".join(n for n in (note, cam_note) if n)
         return Observation(tr, t, ctx, self.res.frame(tr.frames[t]), spacing, pose, world, note)
 
     def _on_timestep(self) -> None:
@@ -499,16 +687,16 @@ class Session:
 
     # ================================================================== story 2: goal
     def _on_goal_traj(self) -> None:
-        name = self.goal_traj_dd.value
+        name = self._pick(self.goal_traj_dd)
         if name == "-":
             return
         tr = self._load_traj(name)
-        self._set(self.goal_frame, max=max(len(tr) - 1, 1), value=min(int(self.goal_frame.value), len(tr) - 1))
+        self._set(self.goal_frame, max=max(len(tr) - 1, 1), value=self._int(self.goal_frame, 0, len(tr) - 1, fix=False))
 
     def _on_goal(self) -> None:
         if self.obs is None:
             return
-        mode = self.goal_dd.value
+        mode = self._pick(self.goal_dd, self.goal_modes(self.obs))
         self.goal_offset.visible = mode == "later frame"
         self.goal_traj_dd.visible = self.goal_frame.visible = mode == "dataset frame"
         self.goal_hint.visible = mode == "floor click"
@@ -525,18 +713,17 @@ class Session:
         if mode == "no goal":
             return Goal(None, None, "no goal")
         if mode == "later frame":
-            want = o.t + int(self.goal_offset.value)
+            offset = self._int(self.goal_offset, *GOAL_OFFSET)  # -10 would wrap round to a frame near the end
+            want = o.t + offset
             last = len(o.traj) - 1
             if want > last:
-                self.say(f"goal t+{int(self.goal_offset.value)} = frame {want} is beyond the end of {o.traj.name} "
+                self.say(f"goal t+{offset} = frame {want} is beyond the end of {o.traj.name} "
                          f"({len(o.traj)} frames): using its last frame {last}", "warn")  # fmt: skip
                 want = last
             return Goal(self.res.frame(o.traj.frames[want]), self._traj_pose(o.traj, want), f"frame {want}", index=want)
         if mode == "dataset frame":
-            tr = self._load_traj(self.goal_traj_dd.value)
-            i = int(self.goal_frame.value)
-            if not 0 <= i < len(tr):
-                raise ValueError(f"goal frame {i} is beyond the end of {tr.name} ({len(tr)} frames)")
+            tr = self._load_traj(self._pick(self.goal_traj_dd))
+            i = self._int(self.goal_frame, 0, len(tr) - 1)
             same_world = tr.name == o.traj.name or (scene_ref(tr) is not None and scene_ref(tr) == scene_ref(o.traj))
             return Goal(self.res.frame(tr.frames[i]), self._traj_pose(tr, i) if same_world else None, f"{tr.name} #{i}",
                         index=i if tr.name == o.traj.name and tr.dataset == o.traj.dataset else None)  # fmt: skip
@@ -555,6 +742,9 @@ class Session:
         """A click in the 3D view: in "floor click" goal mode, cast it into the scene and place the goal."""
         if self.goal_dd.value != "floor click":
             return
+        origin, direction = vector3(origin, "click origin"), vector3(direction, "click direction")
+        if not np.linalg.norm(direction) > 0:
+            raise Refused("click direction: a zero vector")
         o = self.obs
         if o is None or o.world is None:
             raise ValueError("floor clicks need a benchmark scene (this trajectory has no scene in meta.json)")
@@ -573,12 +763,12 @@ class Session:
 
     # ================================================================== stories 3-5: plan
     def _maybe_replan(self) -> None:
-        if self.auto_cb.value and self.res.model_error is None and self.obs is not None:
+        if self._flag(self.auto_cb) and self.res.model_error is None and self.obs is not None:
             self.request_plan(time.perf_counter())
 
     def _plan_settings(self) -> dict:
-        return dict(policy=self.policy_dd.value, scorer=self.scorer_dd.value, top_k=int(self.k_slider.value),
-                    steps=int(self.steps_slider.value), seed=int(self.seed_num.value))  # fmt: skip
+        return dict(policy=self._pick(self.policy_dd), scorer=self._pick(self.scorer_dd), top_k=self._int(self.k_slider, *TOP_K),
+                    steps=self._int(self.steps_slider, *FLOW_STEPS), seed=self._int(self.seed_num, *SEED))  # fmt: skip
 
     def request_plan(self, t_click: float, force: bool = False) -> Ticket | None:
         """Submit a plan for the current observation and goal (runs on the worker; newer supersedes)."""
@@ -668,10 +858,18 @@ class Session:
         note = self.client.add_notification("Planning", f"{settings['policy']}: {what}…", loading=True, with_close_button=False)
         try:
             t0 = time.perf_counter()
-            with self.res.model_lock:
-                if not self.worker.is_current(ticket):
+            superseded = lambda: not self.worker.is_current(ticket)  # noqa: E731
+            # Wait in line for the shared model (FIFO over all tabs), leave the line when superseded,
+            # and stop between two network calls when a newer plan of this tab comes in.
+            if not self.res.model_lock.acquire(abandon=superseded):
+                return
+            try:
+                if superseded():
                     return
-                view = self.compute_plan(obs, goal, **settings)
+                with cancellable(superseded):
+                    view = self.compute_plan(obs, goal, **settings)
+            finally:
+                self.res.model_lock.release()
             if not self.worker.is_current(ticket):
                 return
             with self.lock:
@@ -707,7 +905,7 @@ class Session:
     def _shown(self, view: PlanView) -> list[int]:
         """Candidates drawn: the top-K by score (CEM) or intent probability, plus the planner's choice."""
         order = list(np.argsort(-np.asarray(view.rank_key), kind="stable"))
-        keep = order[: int(self.k_slider.value)]
+        keep = order[: self._int(self.k_slider, *TOP_K, fix=False)]
         if view.chosen is not None and view.chosen not in keep:
             keep.append(view.chosen)
         return [int(i) for i in keep]
@@ -736,7 +934,7 @@ class Session:
             pts3 = np.concatenate([pts, np.full((len(pts), 1), PATH_Z + 0.01 * chosen)], axis=1)
             scene.add_spline_catmull_rom(f"/plan/cand_{k}", pts3, color=col, thickness=0.09 if chosen else 0.04)
             scene.add_label(f"/plan/label_{k}", self._label(view, k), position=tuple(pts3[-1] + [0, 0, 0.25]))
-            if self.frustums_cb.value and view.frames is not None:
+            if self._flag(self.frustums_cb) and view.frames is not None:
                 f = view.frames.shape[1]
                 for j in range(f):
                     jj = j if f == view.world_xy.shape[1] else view.world_xy.shape[1] - 1  # CEM: end frames only
@@ -776,7 +974,7 @@ class Session:
     def _show_candidate(self) -> None:
         view = self.plan
         o = view.obs
-        k = int(np.clip(self.cand_slider.value, 0, len(view.candidates) - 1))
+        k = self._int(self.cand_slider, 0, len(view.candidates) - 1)
         n = view.candidates.shape[1]
         tr, t = o.traj, o.t
         have_future = t + n < len(tr)
@@ -863,7 +1061,7 @@ class Session:
         if o.world is not None:
             key = ("scene", o.traj.dataset, scene_ref(o.traj))
         else:
-            key = ("plane", self.root_dd.value, o.traj.dataset, o.traj.name)
+            key = ("plane", str(o.traj.directory), o.traj.dataset, o.traj.name)
         if key != self._scene_key:
             scene.remove_by_name("/world")
             if o.world is not None:
@@ -1004,17 +1202,23 @@ class Session:
             o = self.obs
             if o is None:
                 return
-            if self.teleop is None:
-                with self.res.model_lock:
-                    self.teleop = p.teleop(o.context, o.obs, spacing=o.spacing, steps=int(self.steps_slider.value))
+            session = self.teleop
+            steps, seed = self._int(self.steps_slider, *FLOW_STEPS), self._int(self.seed_num, *SEED)
+        if session is None:
+            # Encoded without the tab's lock: waiting in line for the model must not block the tab's GUI.
+            with self.res.model_lock:
+                session = p.teleop(o.context, o.obs, spacing=o.spacing, steps=steps)
+            with self.lock:
+                if self.obs is not o:  # the observation changed meanwhile: this drive is stale
+                    return
+                self.teleop = session
                 self.teleop_origin = o.pose.copy()
                 self.teleop_frames = []
                 self.teleop_t0 = time.perf_counter()
                 self.teleop_steps = 0
-            session = self.teleop
         t0 = time.perf_counter()
         with self.res.model_lock:
-            frame = session.imagine(TELEOP_ACTIONS[action], seed=int(self.seed_num.value) + len(session.path))
+            frame = session.imagine(TELEOP_ACTIONS[action], seed=seed + len(session.path))
         dt = time.perf_counter() - t0
         with self.lock:
             if session is not self.teleop:  # reset while imagining
@@ -1059,15 +1263,16 @@ class Session:
         if command not in ("step", "play"):
             self.say(f"unknown rollout command {command!r}", "error")
             return None
-        mode = ROLLOUT_MODES[self.ro_mode.value]
-        if mode != "replay" and self.res.model_error is not None:
-            self.say(f"cannot roll out: {self.res.model_error}", "error")
-            return None
         with self.lock:
-            if self.obs is not None and self.ro_mode.value not in self.rollout_modes(self.obs):
+            label = self._pick(self.ro_mode, tuple(ROLLOUT_MODES))
+            mode = ROLLOUT_MODES[label]
+            if mode != "replay" and self.res.model_error is not None:
+                self.say(f"cannot roll out: {self.res.model_error}", "error")
+                return None
+            if self.obs is not None and label not in self.rollout_modes(self.obs):
                 why = ("it renders each new view from the 3D scene and this trajectory has none (real robot data)" if mode == "closed_loop"
                        else "this checkpoint cannot serve it (see the notice at the top)")  # fmt: skip
-                self.say(f"no {self.ro_mode.value} rollout here: {why}", "warn")
+                self.say(f"no {label} rollout here: {why}", "warn")
                 return None
         self.playing = command == "play"
         return self.worker.submit("rollout", lambda ticket: self._rollout_job(ticket))
@@ -1081,13 +1286,13 @@ class Session:
 
     def _start_rollout(self):
         ro = backends.rollout()
-        mode = ROLLOUT_MODES[self.ro_mode.value]
+        mode = ROLLOUT_MODES[self._pick(self.ro_mode, self.rollout_modes(self.obs))]
         s = self._plan_settings()
         data = backends.episode_from_selection(self.obs, self.goal, mode)  # ValueError says why not
         pl = backends.planner()
         cem_scorer = s["scorer"] if s["scorer"] in ("latent", "ssim", "psnr") else "latent"
         cfg = ro.RolloutConfig(
-            mode=mode, policy=s["policy"], execute=int(self.ro_execute.value), seed=s["seed"],
+            mode=mode, policy=s["policy"], execute=self._int(self.ro_execute, *EXECUTE), seed=s["seed"],
             planner=pl.PlannerConfig(scorer=s["scorer"], top_k=s["top_k"], steps=s["steps"], seed=s["seed"]),
             cem=pl.CEMConfig(scorer=cem_scorer, steps=s["steps"], seed=s["seed"]),
         )  # fmt: skip
@@ -1188,7 +1393,11 @@ class Session:
     def close(self) -> None:
         self.closed = True
         self.playing = False
-        self.worker.close()
+        self.worker.close()  # a running plan sees its ticket superseded and stops at its next network call
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until the tab's ui and model threads are both idle (tests, bench)."""
+        return self.worker.wait_idle(timeout)
 
 
 def missing_labels(tr: Trajectory) -> list[str]:

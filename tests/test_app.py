@@ -42,7 +42,7 @@ def server(assets):
 def tab(server):
     client = HeadlessClient(server.url)
     (session,) = server.wait_for_sessions(1)
-    assert session.worker.wait_idle(WAIT)
+    assert session.wait_idle(WAIT)
     yield session
     client.close()
 
@@ -63,7 +63,7 @@ def wait_until_true(cond, timeout: float = 10.0) -> None:
 
 
 def settle(session) -> None:
-    assert session.worker.wait_idle(WAIT), "worker did not finish"
+    assert session.wait_idle(WAIT), "worker did not finish"
 
 
 # ---------------------------------------------------------------------------------------------- pure views
@@ -183,6 +183,7 @@ def test_plan_button_uses_the_planner_and_sends_every_candidate(tab):
     # Candidate panel: imagined, the depth warp it started from (issue 13), recorded, scene-at-pose,
     # depth and semantics rows, real and predicted.
     s.cand_slider.value = (v.chosen + 1) % k
+    settle(s)
     assert v.prior_frames is not None and v.prior_visible.shape == v.prior_frames.shape[:-1]
     assert s.cand_img.image.shape[0] == 8 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
     assert "ATE vs recorded path" in s.cand_md.content
@@ -242,6 +243,7 @@ def test_teleop_commands_and_reset(tab):
     assert s.teleop.pose[0] > 1.5  # moved forward about two spacing units
     for cb in s.commands["reset"]._impl.trigger_cb:
         cb(None)
+    settle(s)  # callbacks only queue their handler on the tab's ui thread
     assert s.teleop is None and "/teleop/path" not in nodes(s)
 
 
@@ -256,6 +258,7 @@ def test_rollouts_in_three_modes_and_export(tab):
     assert "ATE 0.000" in s.ro_md.content and {"/rollout/path", "/rollout/robot"} <= nodes(s)
     for mode in ("imagined (paper)", "closed loop (simulator)"):
         s.ro_mode.value = mode  # resets the rollout
+        settle(s)
         assert s.rollout is None
         press(s.ro_step_btn)
         settle(s)
@@ -305,6 +308,7 @@ def test_missing_and_mismatched_checkpoint_keep_the_app_running(assets, tmp_path
             assert expect in s.status.content and "model unavailable" in s.status.content
             assert s.obs is not None and "/world/mesh" in nodes(s)  # the data views still work
             press(s.plan_btn)
+            settle(s)
             assert "cannot plan" in s.messages[-1]
             s.request_teleop("forward")
             assert "cannot drive" in s.messages[-1]

@@ -1,0 +1,116 @@
+"""Sharing the one model between tabs fairly, and stopping work nobody waits for (issue 17).
+
+    FairLock            a FIFO mutex: tabs get the model in the order they asked for it, so a tab
+                        that submits job after job (a held teleop key, a playing rollout) cannot
+                        keep another tab waiting; a waiter can give up its place (`abandon`)
+    cancellable(check)  while a job runs inside it, every forward call of the model's modules first
+                        asks `check()`; True raises `Cancelled`, which ends the job between two
+                        network evaluations (e.g. between Euler steps of a long imagination)
+    install_cancel_hooks(model)   the forward pre-hooks that make `cancellable` work (once per model)
+
+The hooks read a thread-local, so only the thread that runs a cancellable job can be stopped: a
+forward call of another tab (or of evaluation code) never sees its check.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+
+
+class Cancelled(Exception):
+    """A job stopped because a newer request of the same tab (or its closing) superseded it."""
+
+
+class FairLock:
+    """Mutual exclusion granted in arrival order (threading.Lock wakes an arbitrary waiter)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._queue: deque[object] = deque()
+        self._held = False
+
+    def acquire(self, blocking: bool = True, timeout: float = -1, abandon: Callable[[], bool] | None = None,
+                poll_s: float = 0.05) -> bool:  # fmt: skip
+        """Wait in line; False when not blocking and busy, on timeout, or when `abandon()` turns True
+        while waiting (checked every `poll_s`), in which case the place in line is given up."""
+        token = object()
+        deadline = None if timeout is None or timeout < 0 else time.monotonic() + timeout
+        with self._cond:
+            if not blocking and (self._held or self._queue):
+                return False
+            self._queue.append(token)
+            while self._held or self._queue[0] is not token:
+                now = time.monotonic()
+                if (abandon is not None and abandon()) or (deadline is not None and now >= deadline):
+                    self._queue.remove(token)
+                    self._cond.notify_all()  # the next in line may be first now
+                    return False
+                wait = poll_s if abandon is not None else None
+                if deadline is not None:
+                    wait = min(wait if wait is not None else deadline - now, deadline - now)
+                self._cond.wait(wait)
+            self._queue.popleft()
+            self._held = True
+            return True
+
+    def release(self) -> None:
+        with self._cond:
+            if not self._held:
+                raise RuntimeError("FairLock.release: the lock is not held")
+            self._held = False
+            self._cond.notify_all()
+
+    def locked(self) -> bool:
+        with self._cond:
+            return self._held
+
+    @property
+    def waiting(self) -> int:
+        """Threads in line (not counting the holder)."""
+        with self._cond:
+            return len(self._queue)
+
+    def __enter__(self) -> "FairLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+_local = threading.local()
+
+
+@contextlib.contextmanager
+def cancellable(check: Callable[[], bool]) -> Iterator[None]:
+    """Run the block so that model forward calls on this thread raise Cancelled once `check()` is True."""
+    outer = getattr(_local, "check", None)
+    _local.check = check
+    try:
+        yield
+    finally:
+        _local.check = outer
+
+
+def raise_if_cancelled() -> None:
+    """Raise Cancelled when the current thread's cancellable job was superseded."""
+    check = getattr(_local, "check", None)
+    if check is not None and check():
+        raise Cancelled("superseded by a newer request")
+
+
+def install_cancel_hooks(model) -> int:
+    """Add a forward pre-hook calling `raise_if_cancelled` to the children and grandchildren of
+    `model` (a torch nn.Module: its heads, the CDiT and its blocks), which are called once or a few
+    times per network evaluation, so a cancel lands within one Euler step at negligible cost;
+    idempotent. Returns the number of hooked modules."""
+    if getattr(model, "_navwm_cancel_hooks", None):
+        return len(model._navwm_cancel_hooks)
+    mods = [m for child in model.children() for m in (child, *child.children())]
+    handles = [m.register_forward_pre_hook(lambda _m, _inp: raise_if_cancelled()) for m in mods]
+    model._navwm_cancel_hooks = handles
+    return len(handles)
