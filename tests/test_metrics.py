@@ -138,3 +138,22 @@ def test_gradient_energy_and_sharpness_ratio():
     assert sharpness_ratio(sharp, sharp) == 1.0
     assert sharpness_ratio(blurred, sharp) < 0.5
     assert np.isnan(sharpness_ratio(sharp, flat))
+
+
+def test_wilson_interval_known_values():
+    # Textbook values (0 of 10: upper bound z^2 / (n + z^2)), then scipy's independent implementation.
+    from scipy.stats import binomtest
+
+    for (x, n), (lo, hi) in {(5, 10): (0.2366, 0.7634), (0, 10): (0.0, 0.2775), (10, 10): (0.7225, 1.0)}.items():
+        got = M.wilson_interval(x, n)
+        torch.testing.assert_close(torch.tensor(got, dtype=torch.float64), torch.tensor((lo, hi), dtype=torch.float64), atol=1e-4, rtol=0)
+    for x, n in ((8, 40), (24, 40), (1, 3), (39, 40), (17, 73)):
+        ref = binomtest(x, n).proportion_ci(confidence_level=0.95, method="wilson")
+        torch.testing.assert_close(torch.tensor(M.wilson_interval(x, n), dtype=torch.float64),
+                                   torch.tensor((ref.low, ref.high), dtype=torch.float64), atol=1e-9, rtol=0)  # fmt: skip
+    assert all(np.isnan(M.wilson_interval(0, 0)))
+    # It narrows with more episodes at the same SR, and always contains the SR.
+    w = [np.subtract(*M.wilson_interval(n // 2, n)[::-1]) for n in (10, 40, 160)]
+    assert w[0] > w[1] > w[2]
+    with pytest.raises(ValueError, match="successes"):
+        M.wilson_interval(5, 4)

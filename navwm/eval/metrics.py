@@ -11,6 +11,7 @@ H x W x C frames (channel-last).
     psnr, ssim        Table 1 / 3: foresight quality on frames in [0, 1]
     success, success_rate
                       Table 2: an episode succeeds when it ends within 0.5 m of the goal position
+    wilson_interval   Table 2: the 95 % Wilson score interval of an SR
     load_perceptual_metric
                       LPIPS / DreamSim: only from weights the user supplies; otherwise the metric is
                       reported as "n/a" (never a stand-in under those names)
@@ -255,6 +256,27 @@ def success_rate(successes) -> float:
     """SR = fraction of episodes that succeeded (mean of a bool array); NaN for no episode."""
     s = np.asarray(successes, dtype=np.float64).reshape(-1)
     return float(s.mean()) if s.size else float("nan")
+
+
+Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile: a two-sided 95 % interval
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a success rate: `successes` of `n` episodes, z = Z_95 for 95 %.
+
+        centre = (p + z^2 / 2n) / (1 + z^2 / n),  half = z sqrt(p (1 - p) / n + z^2 / 4n^2) / (1 + z^2 / n)
+
+    with p = successes / n; returns (centre - half, centre + half), within [0, 1] (unlike the
+    normal approximation it stays informative at SR 0 or 1 and for few episodes). (NaN, NaN) for n = 0."""
+    if n < 0 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval needs 0 <= successes <= n, got {successes} of {n}")
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 # ---------------------------------------------------------------------------------------------
