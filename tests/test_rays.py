@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+from navwm.camera import CameraIntrinsics
 from navwm.model.rays import (
-    PinholeIntrinsics,
     as_intrinsics,
     camera_flow_field,
     pixel_grid_directions,
@@ -17,7 +17,7 @@ from navwm.model.rays import (
     relative_pose_to_camera,
 )
 
-K = PinholeIntrinsics(width=64.0, height=48.0, fx=40.0, fy=40.0, cx=32.0, cy=24.0)
+K = CameraIntrinsics(width=64, height=48, fx=40.0, fy=40.0, cx=32.0, cy=24.0)
 TOL = dict(atol=1e-6, rtol=1e-6)
 
 
@@ -99,7 +99,7 @@ def test_intrinsics_forms_agree_and_bad_input_raises():
     with pytest.raises(ValueError, match="lacks"):
         as_intrinsics(SimpleNamespace(width=64, height=48))
     with pytest.raises(ValueError, match="fx"):
-        PinholeIntrinsics(width=64, height=48, fx=0.0, fy=1.0, cx=0.0, cy=0.0)
+        CameraIntrinsics(width=64, height=48, fx=0.0, fy=1.0, cx=0.0, cy=0.0)
     with pytest.raises(ValueError, match="grid_hw"):
         plucker_ray_field(pose, K, (0, 4))
 

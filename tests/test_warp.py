@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from navwm.model.rays import PinholeIntrinsics
 from navwm.model.warp import depth_with_sky, estimate_depth_scale, fill_holes, forward_warp, warp_image
 from navwm.render import CameraIntrinsics, Renderer
 from navwm.scenes import Material, SceneBuilder
 
-K = PinholeIntrinsics(width=32.0, height=32.0, fx=16.0, fy=16.0, cx=16.0, cy=16.0)  # 90 deg hfov
+K = CameraIntrinsics(width=32, height=32, fx=16.0, fy=16.0, cx=16.0, cy=16.0)  # 90 deg hfov
 
 
 def _pose(*p):
@@ -151,8 +150,7 @@ def test_warp_with_recorded_depth_matches_a_render_at_the_new_pose(static_scene,
     b = static_scene.render(np.array(pose), k)
     img = torch.from_numpy(a.rgb[0]).permute(2, 0, 1)[None].float() / 255
     depth = depth_with_sky(torch.from_numpy(a.depth), no_hit_is_sky=True)
-    kk = PinholeIntrinsics(width=64, height=64, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy)
-    wp = forward_warp(img, depth, torch.tensor([pose], dtype=torch.float32), kk)
+    wp = forward_warp(img, depth, torch.tensor([pose], dtype=torch.float32), k)  # the renderer's intrinsics, as they are
     real = torch.from_numpy(b.rgb[0]).permute(2, 0, 1).float() / 255
     vis = wp.visible[0, 0] > 0
     assert float(vis.float().mean()) > 0.6
@@ -172,10 +170,9 @@ def test_depth_scale_from_odometry_recovers_metric_depth(static_scene):
     b = static_scene.render(np.array([0.5, 0.0, 0.0]), k)
     img_a = torch.from_numpy(a.rgb[0]).permute(2, 0, 1).float() / 255
     img_b = torch.from_numpy(b.rgb[0]).permute(2, 0, 1).float() / 255
-    kk = PinholeIntrinsics(width=64, height=64, fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy)
     metric = depth_with_sky(torch.from_numpy(a.depth[0])[None], no_hit_is_sky=True)[0]
     relative = metric * 0.3  # a relative depth map at the wrong scale
-    s = estimate_depth_scale(img_a, img_b, relative, torch.tensor([0.5, 0.0, 0.0]), kk)
+    s = estimate_depth_scale(img_a, img_b, relative, torch.tensor([0.5, 0.0, 0.0]), k)
     assert abs(math.log(s * 0.3)) < math.log(1.25), s
     with pytest.raises(ValueError, match="translation"):
-        estimate_depth_scale(img_a, img_b, relative, torch.tensor([0.0, 0.0, 0.3]), kk)
+        estimate_depth_scale(img_a, img_b, relative, torch.tensor([0.0, 0.0, 0.3]), k)

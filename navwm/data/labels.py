@@ -144,7 +144,7 @@ def odometry_depth_scale(frames: np.ndarray, depths: np.ndarray, position: np.nd
     import torch
 
     from navwm.geometry import to_local
-    from navwm.model.rays import PinholeIntrinsics
+    from navwm.camera import CameraIntrinsics
     from navwm.model.warp import estimate_depth_scale
 
     t = len(frames)
@@ -155,7 +155,7 @@ def odometry_depth_scale(frames: np.ndarray, depths: np.ndarray, position: np.nd
     h0, w0 = frames.shape[1:3]
     h = max(8, int(round(h0 * width / w0)))
     f = width / (2.0 * np.tan(np.radians(hfov_deg) / 2.0))
-    k = PinholeIntrinsics(width=width, height=h, fx=f, fy=f, cx=width / 2, cy=h / 2)
+    k = CameraIntrinsics(width=int(width), height=int(h), fx=f, fy=f, cx=width / 2, cy=h / 2)
 
     def img(i):
         return torch.from_numpy(cv2.resize(frames[i], (width, h), interpolation=cv2.INTER_AREA)).permute(2, 0, 1).float() / 255.0

@@ -47,7 +47,8 @@ from navwm.model.mamba import BiMambaEncoder
 from navwm.model.pooling import AttentionalPooling
 from navwm.model.proposals import build_proposal_head
 from navwm.constants import CLASS_ID
-from navwm.model.rays import PinholeIntrinsics, plucker_ray_field
+from navwm.camera import CameraIntrinsics
+from navwm.model.rays import plucker_ray_field
 from navwm.model.vae import KLAutoencoder
 from navwm.model.warp import Warp, depth_with_sky, warp_image
 
@@ -122,7 +123,7 @@ class NavWM(nn.Module):
         self.world_model = CDiT(config.world_model.cdit) if config.world_model.enabled else None
         self.uncertainty = UncertaintyWeighting(TASKS)
         f = fc.image_size / (2.0 * math.tan(math.radians(fc.hfov_deg) / 2.0))
-        self.intrinsics = PinholeIntrinsics(width=fc.image_size, height=fc.image_size, fx=f, fy=f, cx=fc.image_size / 2, cy=fc.image_size / 2)
+        self.intrinsics = CameraIntrinsics(width=fc.image_size, height=fc.image_size, fx=f, fy=f, cx=fc.image_size / 2, cy=fc.image_size / 2)
 
     # ------------------------------------------------------------------ encoding
     @property

@@ -27,57 +27,44 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import torch
+
+from navwm.camera import CameraIntrinsics
 
 # Rotation taking camera-frame coordinates to robot-frame coordinates (columns are the camera
 # axes x right, y down, z forward written in the robot frame x forward, y left, z up).
 _R_ROBOT_FROM_CAM = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
 
 
-@dataclass(frozen=True)
-class PinholeIntrinsics:
-    """Pinhole intrinsics in pixels; same fields as `navwm.render.camera.CameraIntrinsics`."""
-
-    width: float
-    height: float
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    def __post_init__(self) -> None:
-        for name in ("width", "height", "fx", "fy"):
-            v = float(getattr(self, name))
-            if not v > 0.0:
-                raise ValueError(f"rays.PinholeIntrinsics: {name} must be > 0, got {v}")
-        for name in ("cx", "cy"):
-            if not math.isfinite(float(getattr(self, name))):
-                raise ValueError(f"rays.PinholeIntrinsics: {name} must be finite")
-
-
-def as_intrinsics(intrinsics: Any) -> PinholeIntrinsics:
-    """Accept any object with width/height/fx/fy/cx/cy attributes, a mapping with those keys,
-    or a sequence (fx, fy, cx, cy, width, height)."""
-    if isinstance(intrinsics, PinholeIntrinsics):
+def as_intrinsics(intrinsics: Any) -> CameraIntrinsics:
+    """The one intrinsics type (navwm.camera.CameraIntrinsics, also the renderer's) from itself, any
+    object with width/height/fx/fy/cx/cy attributes, a mapping with those keys, or a sequence
+    (fx, fy, cx, cy, width, height). Width and height must be whole numbers of pixels."""
+    if isinstance(intrinsics, CameraIntrinsics):
         return intrinsics
     fields = ("width", "height", "fx", "fy", "cx", "cy")
     if isinstance(intrinsics, Mapping):
         missing = [f for f in fields if f not in intrinsics]
         if missing:
             raise ValueError(f"rays: intrinsics mapping lacks {missing}")
-        return PinholeIntrinsics(**{f: float(intrinsics[f]) for f in fields})
-    if isinstance(intrinsics, Sequence) and not isinstance(intrinsics, str):
+        vals = {f: intrinsics[f] for f in fields}
+    elif isinstance(intrinsics, Sequence) and not isinstance(intrinsics, str):
         if len(intrinsics) != 6:
             raise ValueError(f"rays: intrinsics sequence must be (fx, fy, cx, cy, width, height), got {intrinsics!r}")
-        fx, fy, cx, cy, w, h = (float(v) for v in intrinsics)
-        return PinholeIntrinsics(width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy)
-    missing = [f for f in fields if not hasattr(intrinsics, f)]
-    if missing:
-        raise ValueError(f"rays: intrinsics object {type(intrinsics).__name__} lacks attributes {missing}")
-    return PinholeIntrinsics(**{f: float(getattr(intrinsics, f)) for f in fields})
+        fx, fy, cx, cy, w, h = intrinsics
+        vals = dict(width=w, height=h, fx=fx, fy=fy, cx=cx, cy=cy)
+    else:
+        missing = [f for f in fields if not hasattr(intrinsics, f)]
+        if missing:
+            raise ValueError(f"rays: intrinsics object {type(intrinsics).__name__} lacks attributes {missing}")
+        vals = {f: getattr(intrinsics, f) for f in fields}
+    for f in ("width", "height"):  # 64.0 pixels is 64; 64.5 is a mistake CameraIntrinsics names
+        v = vals[f]
+        if isinstance(v, float) and v.is_integer():
+            vals[f] = int(v)
+    return CameraIntrinsics(**{f: vals[f] if f in ("width", "height") else float(vals[f]) for f in fields})
 
 
 def _check_rel_pose(rel_pose: torch.Tensor) -> None:
