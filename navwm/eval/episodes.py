@@ -6,9 +6,13 @@ Success = ending within 0.5 m of the goal position. Episodes of seen families (t
 scenes) and of the unseen family are kept apart by `group`.
 
 The list is generated deterministically from a GNM root and committed (navwm/eval/episodes.json),
-so rollout numbers stay comparable across commits:
+so rollout numbers stay comparable across commits. After the data change, re-cut it (issue 14: at
+least 40 episodes per group, so an SR's 95 % interval is about +-0.15 wide or less):
 
-    python -m navwm.eval.episodes --data data/benchmark --out navwm/eval/episodes.json
+    navwm-episodes --data data/benchmark --out runs/episodes.json [--min-per-group 40]   # = python -m navwm.eval.episodes
+
+`recut_episodes` takes the fewest episodes per trajectory (`per_trajectory`, 1, 2, ...) that give
+every group at least `min_per_group`; an existing list is only replaced with `--overwrite`.
 
 Each episode records its start and goal poses; `check_episode` refuses an episode whose data no
 longer match (a regenerated benchmark), naming the trajectory.
@@ -21,17 +25,19 @@ import json
 import os
 import sys
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from navwm.data.gnm import GNMRoot, Trajectory, atomic_write_text
+from navwm.data.gnm import GNMFormatError, GNMRoot, Trajectory, atomic_write_text
 
 EPISODES_VERSION = 1
 GROUPS = ("seen", "unseen")
 DEFAULT_EPISODES = Path(__file__).with_name("episodes.json")
 POSE_TOL = 1e-6
+MIN_PER_GROUP = 40  # issue 14: episodes per group of a closed-loop evaluation
+MAX_PER_TRAJECTORY = 8  # recut_episodes gives up beyond this many episodes per trajectory
 
 
 class EpisodeError(ValueError):
@@ -107,11 +113,14 @@ def cut_episodes(traj: Trajectory, spacing: float, group: str, spec: EpisodeSpec
     if last_start < first:
         return []
     rng = np.random.default_rng([spec.seed, zlib.crc32(f"{traj.dataset}/{traj.name}".encode())])
-    out = []
+    out, cut = [], set()
     for r in range(spec.per_trajectory):
         s = int(rng.integers(first, last_start + 1))
         length = int(rng.integers(spec.min_len, min(spec.max_len, t - 1 - s) + 1))
         g = s + length
+        if (s, g) in cut:  # the same piece twice would only weigh it double
+            continue
+        cut.add((s, g))
         pose = lambda i: (float(traj.position[i, 0]), float(traj.position[i, 1]), float(traj.yaw[i]))  # noqa: E731
         out.append(Episode(f"{traj.dataset}/{traj.name}/{r}", group, traj.dataset, traj.name, s, g, float(spacing), pose(s), pose(g),
                            family, scene_seed))  # fmt: skip
@@ -135,15 +144,38 @@ def make_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, spli
             group, fam, seed = family_group(ds, tr, unseen)
             eps += cut_episodes(tr, sp, group, spec, fam, seed)
     eps = [e for g in GROUPS for e in eps if e.group == g]  # seen first, as load_episodes returns them
-    if max_per_group is not None:
-        kept = []
-        for g in GROUPS:
-            mine = [e for e in eps if e.group == g]
-            if len(mine) > max_per_group:
-                mine = [mine[i] for i in np.linspace(0, len(mine) - 1, max_per_group).round().astype(int)]
-            kept += mine
-        eps = kept
-    return eps
+    return thin_episodes(eps, max_per_group) if max_per_group is not None else eps
+
+
+def thin_episodes(eps: list[Episode], max_per_group: int) -> list[Episode]:
+    """An evenly spaced subset of at most `max_per_group` episodes of each group (order kept)."""
+    kept = []
+    for g in GROUPS:
+        mine = [e for e in eps if e.group == g]
+        if len(mine) > max_per_group:
+            mine = [mine[i] for i in np.linspace(0, len(mine) - 1, max_per_group).round().astype(int)]
+        kept += mine
+    return kept
+
+
+def recut_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, min_per_group: int = MIN_PER_GROUP,
+                   unseen: tuple[str, ...] = (), max_per_trajectory: int = MAX_PER_TRAJECTORY) -> tuple[list[Episode], EpisodeSpec]:  # fmt: skip
+    """Episodes of the test split of `root` with at least `min_per_group` in every group the data
+    have: `spec` with the smallest `per_trajectory` (from spec's own up to `max_per_trajectory`)
+    that reaches it. Returns (episodes, the spec used); EpisodeError names the counts when even
+    `max_per_trajectory` falls short."""
+    spec = spec or EpisodeSpec()
+    counts: dict[str, int] = {}
+    for p in range(spec.per_trajectory, max(spec.per_trajectory, max_per_trajectory) + 1):
+        trial = replace(spec, per_trajectory=p)
+        eps = make_episodes(root, trial, unseen=unseen)
+        counts = {g: sum(e.group == g for e in eps) for g in GROUPS}
+        if all(c >= min_per_group for c in counts.values() if c):
+            if not eps:
+                break
+            return eps, trial
+    raise EpisodeError(f"{root}: the test split gives {counts} episodes per group with up to {max_per_trajectory} per trajectory "
+                       f"(min length {spec.min_len}), fewer than {min_per_group}; more test scenes or routes are needed")
 
 
 def save_episodes(path: str | os.PathLike, episodes: list[Episode], spec: EpisodeSpec, source: str = "") -> Path:
@@ -196,14 +228,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unseen", default="", help="comma-separated datasets without scene meta to count as unseen")
     p.add_argument("--max-per-group", type=int, default=None)
+    p.add_argument("--min-per-group", type=int, default=MIN_PER_GROUP,
+                   help="raise --per-trajectory until every group has this many episodes (0: take --per-trajectory as given)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing episode list (e.g. the committed one, after the data changed)")
     a = p.parse_args(argv)
+    out = Path(a.out)
+    if out.exists() and not a.overwrite:
+        print(f"python -m navwm.eval.episodes: error: {out} exists; rollout numbers are tied to it (write a new file, or --overwrite "
+              "once the data it was cut from changed)", file=sys.stderr)  # fmt: skip
+        return 2
     spec = EpisodeSpec(a.min_len, a.max_len, a.context, a.per_trajectory, a.seed)
     unseen = tuple(s for s in a.unseen.split(",") if s)
-    eps = make_episodes(a.data, spec, unseen=unseen, max_per_group=a.max_per_group)
-    save_episodes(a.out, eps, spec, source=str(a.data))
+    try:
+        if a.min_per_group > 0:
+            eps, spec = recut_episodes(a.data, spec, a.min_per_group, unseen)
+            if a.max_per_group is not None:
+                eps = thin_episodes(eps, a.max_per_group)
+        else:
+            eps = make_episodes(a.data, spec, unseen=unseen, max_per_group=a.max_per_group)
+    except (EpisodeError, GNMFormatError) as e:
+        print(f"python -m navwm.eval.episodes: error: {e}", file=sys.stderr)
+        return 2
+    save_episodes(out, eps, spec, source=str(a.data))
     counts = {g: sum(e.group == g for e in eps) for g in GROUPS}
     mean_len = np.mean([e.length for e in eps]) if eps else float("nan")
-    print(f"episodes: {len(eps)} ({counts}), mean length {mean_len:.1f} steps -> {a.out}")
+    print(f"episodes: {len(eps)} ({counts}), {spec.per_trajectory} per trajectory, mean length {mean_len:.1f} steps -> {out}")
     return 0
 
 

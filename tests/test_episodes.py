@@ -1,0 +1,69 @@
+"""Re-cutting the episode list (issue 14): at least 40 episodes per group with the fewest episodes
+per trajectory, deterministic, no duplicate, never over an existing list without --overwrite."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from navwm.data.gnm import write_data_config, write_splits, write_trajectory
+from navwm.eval import episodes as E
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """navwm_a: 12 test trajectories (seen), navwm_b: 25 (counted unseen), all 70 frames; one
+    trajectory too short for any episode."""
+    r = tmp_path_factory.mktemp("eps")
+    rng = np.random.default_rng(0)
+    for ds, n in (("navwm_a", 12), ("navwm_b", 25)):
+        names = []
+        for i in range(n):
+            t = 70 if i else 10
+            yaw = np.cumsum(rng.uniform(-0.1, 0.1, t))
+            pos = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=0)
+            write_trajectory(r, ds, f"t{i}", np.zeros((t, 4, 4, 3), np.uint8), pos, yaw)
+            names.append(f"t{i}")
+        write_splits(r, ds, [], names)
+    write_data_config(r, {"navwm_a": {"metric_waypoint_spacing": 0.25}, "navwm_b": {"metric_waypoint_spacing": 0.25}})
+    return r
+
+
+def counts(eps):
+    return {g: sum(e.group == g for e in eps) for g in E.GROUPS}
+
+
+def test_recut_reaches_the_minimum_with_the_fewest_per_trajectory(root):
+    eps, spec = E.recut_episodes(root, min_per_group=40, unseen=("navwm_b",))
+    c = counts(eps)
+    assert min(c.values()) >= 40
+    # 11 usable seen trajectories need 4 episodes each; 3 would give at most 33 seen.
+    assert spec.per_trajectory == 4
+    fewer = E.make_episodes(root, replace(spec, per_trajectory=spec.per_trajectory - 1), unseen=("navwm_b",))
+    assert min(counts(fewer).values()) < 40
+    # No piece twice, every episode inside its trajectory and within the length range.
+    keys = [(e.dataset, e.traj, e.start, e.goal) for e in eps]
+    assert len(set(keys)) == len(keys)
+    assert all(spec.min_len <= e.length <= spec.max_len and e.start >= spec.context and e.goal < 70 for e in eps)
+    again, _ = E.recut_episodes(root, min_per_group=40, unseen=("navwm_b",))
+    assert again == eps
+
+
+def test_recut_names_the_counts_when_the_data_are_too_few(root):
+    with pytest.raises(E.EpisodeError, match="fewer than 500"):
+        E.recut_episodes(root, min_per_group=500, unseen=("navwm_b",), max_per_trajectory=3)
+
+
+def test_cli_writes_a_new_list_and_keeps_an_existing_one(root, tmp_path, capsys):
+    out = tmp_path / "episodes.json"
+    args = ["--data", str(root), "--out", str(out), "--unseen", "navwm_b"]
+    assert E.main(args) == 0
+    eps = E.load_episodes(out)
+    assert min(counts(eps).values()) >= 40 and counts(eps) == counts(E.recut_episodes(root, unseen=("navwm_b",))[0])
+    before = out.read_bytes()
+    assert E.main(args + ["--min-per-group", "0"]) == 2  # exists: refused, file untouched
+    assert "exists" in capsys.readouterr().err and out.read_bytes() == before
+    assert E.main(args + ["--min-per-group", "0", "--overwrite"]) == 0
+    assert counts(E.load_episodes(out)) == {"seen": 11, "unseen": 24}  # one per usable trajectory
