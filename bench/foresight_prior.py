@@ -31,7 +31,8 @@ import numpy as np
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", nargs="+", required=True, help="NAME=FOLDER checkpoints")
+    p.add_argument("--ckpt", nargs="+", required=True,
+                   help="NAME=FOLDER checkpoints; NAME=FOLDER@bfloat16 runs that one at bfloat16 (Predictor precision)")
     p.add_argument("--data", default="data/benchmark")
     p.add_argument("--groups", default="seen,unseen")
     p.add_argument("--samples", type=int, default=64)
@@ -45,7 +46,7 @@ def main() -> None:
     from navwm.data.dataset import NavSampleDataset
     from navwm.eval import metrics
     from navwm.eval.offline import OfflineConfig, _u8, group_datasets
-    from navwm.inference import Predictor
+    from navwm.inference import PRECISIONS, Predictor
     from navwm.model.warp import depth_with_sky, warp_image
 
     torch.set_num_threads(a.threads)
@@ -54,7 +55,10 @@ def main() -> None:
         if "=" not in spec:
             raise SystemExit(f"bench/foresight_prior.py: --ckpt takes NAME=FOLDER, got {spec!r}")
         name, folder = spec.split("=", 1)
-        preds[name] = Predictor.from_pretrained(folder)
+        precision = "float32"
+        if "@" in folder and folder.rsplit("@", 1)[1] in PRECISIONS:
+            folder, precision = folder.rsplit("@", 1)
+        preds[name] = Predictor.from_pretrained(folder, precision=precision)
     first = next(iter(preds.values())).cfg
     m, n, size = first.frames.context, first.frames.horizon, first.frames.image_size
     results: dict = {}
@@ -84,7 +88,11 @@ def main() -> None:
                 with torch.no_grad():
                     enc = pr.encode(item["context"], item["obs"], item["goal"])
                     if model.reasoning is not None and model.config.reasoning.current_frame:
-                        d = enc.prior_depth if enc.prior_depth is not None else model.predicted_prior_depth(enc.world)
+                        if enc.prior_depth is not None:
+                            d = enc.prior_depth
+                        else:
+                            with pr.autocast():
+                                d = model.predicted_prior_depth(enc.world).float()
                         rows.setdefault(f"warp_pred:{name}", []).append(_u8(warp_image(obs_t, d.expand(n, -1, -1), rel, model.intrinsics).warped))
                     if model.world_model is None:
                         continue
@@ -92,7 +100,7 @@ def main() -> None:
                     for steps in a.euler or [model.config.world_model.sample_steps]:
                         tag = name if not a.euler else f"{name}@{steps}"
                         gen = torch.Generator().manual_seed(a.seed + int(i))  # navwm-eval's seeds
-                        lat, prior = model.imagine(enc, wp, sp, steps=steps, generator=gen, return_prior=True)
+                        lat, prior = pr.imagine_latents(enc, wp, sp, steps=steps, generator=gen)
                         shown, decoded, _ = pr.render_imagined(lat[0, 0], prior)
                         rows.setdefault(tag, []).append(shown)
                         if model.config.world_model.composite:

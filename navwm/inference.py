@@ -8,12 +8,17 @@
     Predictor.teleop(context, obs)           a TeleopSession: imagine(action) renders the next frame
                                              of a hand-driven robot, reusing the encoded context
 
+Precision: `Predictor(model, precision="bfloat16")` runs the networks under a bfloat16 autocast (the
+matrix units of CPUs with AMX / AVX-512 BF16); the geometry (the depth warp) and every output stay
+float32. `bench/precision.py` measures both settings for speed and quality.
+
 Images at this API are uint8 (H, W, 3) RGB arrays (what the GNM reader returns) or float tensors
 in [0, 1] (3, H, W); waypoints are (x, y, yaw) in spacing units in the current robot frame.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
@@ -45,15 +50,35 @@ class Prediction:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+PRECISIONS = ("float32", "bfloat16")
+
+
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def _f32(x: torch.Tensor) -> torch.Tensor:
+    return x.float() if x.is_floating_point() else x
+
+
 class Predictor:
-    def __init__(self, model: NavWM, device: str | torch.device = "cpu"):
+    def __init__(self, model: NavWM, device: str | torch.device = "cpu", precision: str = "float32"):
         self.model = model.to(device).eval()
         self.device = torch.device(device)
         self.cfg = model.config
+        self.precision = check_precision(precision)
 
     @classmethod
-    def from_pretrained(cls, path, device: str = "cpu") -> "Predictor":
-        return cls(NavWM.from_pretrained(path, map_location=device), device).attach_planning(path)
+    def from_pretrained(cls, path, device: str = "cpu", precision: str = "float32") -> "Predictor":
+        return cls(NavWM.from_pretrained(path, map_location=device), device, precision).attach_planning(path)
+
+    def autocast(self):
+        """Context of every network call: a bfloat16 autocast for precision "bfloat16", else nothing."""
+        if self.precision == "bfloat16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     # ------------------------------------------------------------------ images <-> latents
     def to_tensor(self, images) -> torch.Tensor:
@@ -76,13 +101,15 @@ class Predictor:
 
     @torch.no_grad()
     def encode_images(self, images) -> torch.Tensor:
-        return self.model.vae.encode_scaled(self.to_tensor(images))  # (F, C, h, w)
+        with self.autocast():
+            return _f32(self.model.vae.encode_scaled(self.to_tensor(images)))  # (F, C, h, w)
 
     @torch.no_grad()
     def decode_latents(self, z: torch.Tensor) -> np.ndarray:
         """(..., C, h, w) latents -> (..., S, S, 3) uint8 RGB."""
         lead = z.shape[:-3]
-        x = self.model.vae.decode_scaled(z.reshape(-1, *z.shape[-3:]))  # (F, 3, S, S)
+        with self.autocast():
+            x = _f32(self.model.vae.decode_scaled(z.reshape(-1, *z.shape[-3:])))  # (F, 3, S, S)
         img = (x.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
         return img.reshape(*lead, *img.shape[1:])
 
@@ -94,22 +121,45 @@ class Predictor:
         if len(ctx) != m:
             raise ValueError(f"the model needs {m} context frames, got {len(ctx)}")
         x = self.to_tensor(obs)  # (1, 3, S, S)
-        o = self.model.vae.encode_scaled(x)
+        o = self.encode_images(x)
         g = self.encode_images(goal) if goal is not None else None
-        return self.model.encode(ctx[None], o, g, None, obs_image=x)
+        with self.autocast():
+            enc = self.model.encode(ctx[None], o, g, None, obs_image=x)
+        return enc.float()
 
     @torch.no_grad()
     def render_imagined(self, latents: torch.Tensor, prior: Warp | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Imagined latents (P, C, h, w) (+ their prior, fields (P, ...)) -> (frames (P, S, S, 3) uint8
         as shown: composited with the warp where world_model.composite; the decoded latents alone;
         the prior's frames) ."""
-        x = self.model.vae.decode_scaled(latents).clamp(0, 1)  # (P, 3, S, S)
+        with self.autocast():
+            x = _f32(self.model.vae.decode_scaled(latents)).clamp(0, 1)  # (P, 3, S, S)
         to_u8 = lambda t: (t.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()  # noqa: E731
         gen = to_u8(x)
         if prior is None:
             return gen, gen, None
         shown = to_u8(composite(x, prior.warped, prior.visible)) if self.cfg.world_model.composite else gen
         return shown, gen, to_u8(prior.warped)
+
+    # ------------------------------------------------------------------ model calls at the set precision
+    @torch.no_grad()
+    def propose(self, enc: Encoded, seed: int = 0) -> dict[str, torch.Tensor]:
+        """The proposal head on an encoded state -> float32 outputs (see `NavWM.propose`).
+
+        Sampled heads (diffusion) draw their candidates from `seed` on a generator of their own, which
+        leaves the imagination's noise stream exactly as it is for deterministic heads."""
+        with self.autocast():
+            out = self.model.propose(enc, generator=torch.Generator(device=self.device).manual_seed(int(seed)))
+        return {k: _f32(v) if isinstance(v, torch.Tensor) else v for k, v in out.items()}
+
+    @torch.no_grad()
+    def imagine_latents(self, enc: Encoded, waypoints: torch.Tensor, spacing, steps: int | None = None,
+                        generator: torch.Generator | None = None) -> tuple[torch.Tensor, Warp | None]:
+        """waypoints (B, K, N, 3) spacing units -> imagined latents (B, K, N, C, h, w) float32 and their
+        geometric prior (None without one): `NavWM.imagine` at the set precision."""
+        with self.autocast():
+            lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True)
+        return _f32(lat), prior
 
     # ------------------------------------------------------------------ predictions
     @torch.no_grad()
@@ -119,9 +169,7 @@ class Predictor:
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
         t1 = time.perf_counter()
-        # Sampled heads (diffusion) draw their candidates from `seed` too; a generator of their own
-        # leaves the imagination's noise stream exactly as it is for deterministic heads.
-        prop = self.model.propose(enc, generator=torch.Generator(device=self.device).manual_seed(int(seed)))
+        prop = self.propose(enc, seed)
         wp = prop["waypoints"]  # (1, K, N, 3)
         anchors = self.model.trajectory.anchors
         pred = Prediction(
@@ -131,7 +179,7 @@ class Predictor:
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
-            lat, prior = self.model.imagine(enc, wp, sp, steps=steps, generator=gen, return_prior=True)
+            lat, prior = self.imagine_latents(enc, wp, sp, steps, gen)
             lat = lat[0]  # (K, N, C, h, w)
             pred.latents = lat
             t3 = time.perf_counter()
@@ -146,7 +194,9 @@ class Predictor:
             pred.timings_ms["imagine"] = 1e3 * (t3 - t2)
         if reason and self.model.reasoning is not None:
             k = wp.shape[1]
-            depth, sem = self.model.reason(enc.select(torch.zeros(k, dtype=torch.long, device=self.device)), wp[0])
+            with self.autocast():
+                depth, sem = self.model.reason(enc.select(torch.zeros(k, dtype=torch.long, device=self.device)), wp[0])
+            depth, sem = depth.float(), sem.float()
             pred.depth = depth.cpu().numpy()
             pred.semantic = sem.argmax(2).to(torch.uint8).cpu().numpy() if self.cfg.reasoning.semantic_mode == "classes" else sem.cpu().numpy()
         pred.timings_ms.update(encode=1e3 * (t1 - t0), propose=1e3 * (t2 - t1), total=1e3 * (time.perf_counter() - t0))
@@ -157,7 +207,7 @@ class Predictor:
                        generator: torch.Generator | None = None) -> tuple[torch.Tensor, np.ndarray]:
         """waypoints (1, K, N, 3) spacing units -> (imagined latents (K, N, C, h, w), frames (K, N, S, S, 3)
         uint8 as the user sees them: composited with the geometric prior where world_model.composite)."""
-        lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True)
+        lat, prior = self.imagine_latents(enc, waypoints, spacing, steps, generator)
         lat = lat[0]
         k, n = lat.shape[:2]
         shown = self.render_imagined(lat.flatten(0, 1), prior)[0]
@@ -169,7 +219,7 @@ class Predictor:
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         wp = torch.as_tensor(np.asarray(poses, dtype=np.float32), device=self.device)[None, None]  # (1, 1, P, 3)
         gen = torch.Generator(device=self.device).manual_seed(int(seed))
-        lat, prior = self.model.imagine(enc, wp, sp, steps=steps, generator=gen, return_prior=True)
+        lat, prior = self.imagine_latents(enc, wp, sp, steps, gen)
         return self.render_imagined(lat[0, 0], prior)[0]  # (P, S, S, 3)
 
     # ------------------------------------------------------------------ capabilities, encoded-state calls, planning extras (issue 14)

@@ -159,16 +159,20 @@ class MambaMixer(nn.Module):
         xs, b_mat, c_mat = torch.split(xbc, [c.d_inner, c.ngroups * c.d_state, c.ngroups * c.d_state], dim=-1)
         dt = F.softplus(dt + self.dt_bias)  # (B, L, H) positive step sizes
         A = -torch.exp(self.A_log.float())  # (H,) negative decay rates
-        y = selective_scan(
-            xs.reshape(bsz, length, c.nheads, c.headdim),  # (B, L, H, P)
-            dt,
-            A,
-            b_mat.reshape(bsz, length, c.ngroups, c.d_state),  # (B, L, G, N)
-            c_mat.reshape(bsz, length, c.ngroups, c.d_state),  # (B, L, G, N)
-            D=self.D,
-            chunk_size=c.chunk_size,
-            impl=scan_impl or c.scan_impl,
-        )  # (B, L, H, P)
+        # The scan runs in float32 even under a bfloat16 autocast: its products are small batched
+        # matmuls whose casts cost more than they save here, and exp(segment sums) of the decays would
+        # lose their 8-bit-mantissa precision. The projections around it stay in low precision.
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            y = selective_scan(
+                xs.reshape(bsz, length, c.nheads, c.headdim).float(),  # (B, L, H, P)
+                dt.float(),
+                A,
+                b_mat.reshape(bsz, length, c.ngroups, c.d_state).float(),  # (B, L, G, N)
+                c_mat.reshape(bsz, length, c.ngroups, c.d_state).float(),  # (B, L, G, N)
+                D=self.D,
+                chunk_size=c.chunk_size,
+                impl=scan_impl or c.scan_impl,
+            )  # (B, L, H, P)
         y = self.norm(y.reshape(bsz, length, c.d_inner), z)  # (B, L, E)
         return self.out_proj(y)  # (B, L, D)
 

@@ -24,6 +24,7 @@ h = w latent size, T tokens per frame, W world tokens, Q pooled tokens, D width.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -76,6 +77,11 @@ class Encoded:
     # it is warped by (world reasoning's prediction, +inf at the sky), both computed once per encode.
     obs_image: torch.Tensor | None = None  # (B, 3, H, W)
     prior_depth: torch.Tensor | None = None  # (B, r, r) metres
+
+    def float(self) -> "Encoded":
+        """Every tensor in float32 (what a bfloat16 autocast leaves behind is cast back)."""
+        return dataclasses.replace(self, **{f.name: v.float() for f in dataclasses.fields(self)
+                                            if isinstance(v := getattr(self, f.name), torch.Tensor) and v.is_floating_point()})
 
     def select(self, idx: torch.Tensor) -> "Encoded":
         """Rows `idx` (B',) of every field, e.g. to repeat an observation per candidate."""
@@ -192,7 +198,10 @@ class NavWM(nn.Module):
         Pixel space, then re-encoded, not a warp of the latent: before any learning the pixel warp
         decoded back through the VAE was 21.5 dB at t+4 on seen test samples, the latent warp 18.4
         (copying 16.6). The VAE is frozen, so the encoder is not trained through this path."""
-        wp = warp_image(obs_image.float(), depth, rel_pose_m.float(), self.intrinsics)
+        # Geometry stays float32 under a bfloat16 autocast: an 8-bit mantissa would move pixels by up to
+        # ~0.4 % of their coordinates. Only the VAE re-encoding below may run in low precision.
+        with torch.autocast(device_type=obs_image.device.type, enabled=False):
+            wp = warp_image(obs_image.float(), depth.float(), rel_pose_m.float(), self.intrinsics)
         h = self.config.latent_size
         f = obs_image.shape[-1] // h
         with torch.no_grad():
@@ -200,7 +209,7 @@ class NavWM(nn.Module):
         vis = F.avg_pool2d(wp.visible, f)  # (B, 1, h, w) share of each latent cell that is visible
         size = torch.tensor([obs_image.shape[-1], obs_image.shape[-2]], dtype=torch.float32, device=obs_image.device)
         flow = F.avg_pool2d(wp.flow, f) / size[None, :, None, None]  # (B, 2, h, w) in image widths
-        return torch.cat([z.to(obs_image.dtype), vis, flow], 1), wp
+        return torch.cat([z.to(obs_image.dtype), vis.to(obs_image.dtype), flow.to(obs_image.dtype)], 1), wp
 
     def propose(self, enc: Encoded, generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """-> waypoints (B, K, N, 3) spacing units, probs (B, K), targets (B, K, 2), plus the head's own

@@ -120,11 +120,13 @@ def forward_warp(
     supersample: int = 2,
     z_tolerance: float = 0.03,
     near: float = 0.05,
+    values: bool = True,
 ) -> Warp:
     """Warp `src` (B, C, H, W) (the current frame, or any map aligned with it) to the camera at
     `rel_pose` (B, 3) = (dx, dy, dyaw) metres / radians in the current robot frame, using the
     current frame's z-depth `depth` (B, h, w) metres (+inf at infinity; NaN / <= 0 are not
-    splatted). `intrinsics` are those of the (H, W) image. See the module docstring."""
+    splatted). `intrinsics` are those of the (H, W) image. See the module docstring. With
+    `values=False` only the z-buffer (`depth`, `visible`) is computed; `warped` and `flow` are zeros."""
     _check_rel_pose(rel_pose)
     if src.ndim != 4:
         raise ValueError(f"warp: src must be (B, C, H, W), got {tuple(src.shape)}")
@@ -155,31 +157,36 @@ def forward_warp(
     ok = valid & in_front & (col >= 0) & (col < w) & (row >= 0) & (row < h) & torch.isfinite(u_t) & torch.isfinite(v_t)
     key_z = torch.where(finite, zt, torch.full_like(zt, _FAR_KEY))  # (B, P)
     pix = (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long() + torch.arange(b, device=src.device)[:, None] * (h * w)  # (B, P)
-    pix, key_z, ok_f = pix.reshape(-1), key_z.reshape(-1), ok.reshape(-1)
-    pix_ok = pix[ok_f]
-    z_ok = key_z[ok_f]
-    zmin = torch.full((b * h * w,), math.inf, device=src.device)
-    zmin = zmin.scatter_reduce(0, pix_ok, z_ok, reduce="amin", include_self=True)  # (B*H*W,)
-    win = z_ok <= zmin[pix_ok] * (1.0 + z_tolerance)  # (P_ok,) the nearest surface of each target pixel
-    pix_w = pix_ok[win]
-    # Values of the source sub-pixels: each takes its pixel's value (nearest), so a zero motion is the identity.
-    src_s = src if s == 1 else src.repeat_interleave(s, 2).repeat_interleave(s, 3)  # (B, C, Hs, Ws)
-    vals = src_s.permute(0, 2, 3, 1).reshape(-1, c)[ok_f][win]  # (P_w, C)
-    # Backward flow of each splat: where it came from minus the centre of the pixel it landed in.
-    us = ((torch.arange(w * s, device=src.device, dtype=torch.float32) + 0.5) / s)  # (Ws,)
-    vs = ((torch.arange(h * s, device=src.device, dtype=torch.float32) + 0.5) / s)  # (Hs,)
-    vv, uu = torch.meshgrid(vs, us, indexing="ij")
-    uv_src = torch.stack([uu, vv], -1).reshape(1, -1, 2).expand(b, -1, -1).reshape(-1, 2)[ok_f][win]  # (P_w, 2)
-    cr = torch.stack([col.reshape(-1)[ok_f][win], row.reshape(-1)[ok_f][win]], -1) + 0.5  # (P_w, 2) target pixel centres
-    zw = z_ok[win]
+    pix, key_z = pix.reshape(-1), key_z.reshape(-1)
+    sel = torch.nonzero(ok.reshape(-1)).squeeze(1)  # (P_ok,) one nonzero, then plain gathers (measured faster than masks)
+    pix_ok = pix[sel]
+    z_ok = key_z[sel]
     n = b * h * w
-    cnt = torch.zeros(n, device=src.device).index_add_(0, pix_w, torch.ones_like(zw))  # (B*H*W,)
-    acc = torch.zeros(n, c, device=src.device, dtype=vals.dtype).index_add_(0, pix_w, vals)
-    facc = torch.zeros(n, 2, device=src.device).index_add_(0, pix_w, uv_src - cr)
-    denom = cnt.clamp_min(1.0)[:, None]
-    warped = (acc / denom.to(acc.dtype)).reshape(b, h, w, c).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
-    flow = (facc / denom).reshape(b, h, w, 2).permute(0, 3, 1, 2).contiguous()  # (B, 2, H, W)
+    zmin = torch.full((n,), math.inf, device=src.device)
+    zmin = zmin.scatter_reduce(0, pix_ok, z_ok, reduce="amin", include_self=True)  # (B*H*W,)
+    win = torch.nonzero(z_ok <= zmin[pix_ok] * (1.0 + z_tolerance)).squeeze(1)  # the nearest surface of each target pixel
+    sel_w = sel[win]  # (P_w,) indices into the B*P sub-pixels
+    pix_w = pix_ok[win]
+    cnt = torch.zeros(n, device=src.device).index_add_(0, pix_w, torch.ones(len(pix_w), device=src.device))  # (B*H*W,)
     visible = (cnt > 0).float().reshape(b, 1, h, w)
+    if values:
+        # Values of the source sub-pixels: each takes its pixel's value (nearest), so a zero motion is the identity.
+        src_s = src if s == 1 else src.repeat_interleave(s, 2).repeat_interleave(s, 3)  # (B, C, Hs, Ws)
+        vals = src_s.permute(0, 2, 3, 1).reshape(-1, c)[sel_w]  # (P_w, C)
+        # Backward flow of each splat: where it came from minus the centre of the pixel it landed in.
+        us = ((torch.arange(w * s, device=src.device, dtype=torch.float32) + 0.5) / s)  # (Ws,)
+        vs = ((torch.arange(h * s, device=src.device, dtype=torch.float32) + 0.5) / s)  # (Hs,)
+        vv, uu = torch.meshgrid(vs, us, indexing="ij")
+        uv_src = torch.stack([uu, vv], -1).reshape(-1, 2)[sel_w % (h * w * s * s)]  # (P_w, 2)
+        cr = torch.stack([col.reshape(-1)[sel_w], row.reshape(-1)[sel_w]], -1) + 0.5  # (P_w, 2) target pixel centres
+        acc = torch.zeros(n, c, device=src.device, dtype=vals.dtype).index_add_(0, pix_w, vals)
+        facc = torch.zeros(n, 2, device=src.device).index_add_(0, pix_w, uv_src - cr)
+        denom = cnt.clamp_min(1.0)[:, None]
+        warped = (acc / denom.to(acc.dtype)).reshape(b, h, w, c).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
+        flow = (facc / denom).reshape(b, h, w, 2).permute(0, 3, 1, 2).contiguous()  # (B, 2, H, W)
+    else:  # only the z-buffer is wanted (warp_image splats depth, then samples colours backwards)
+        warped = src.new_zeros(b, c, h, w)
+        flow = torch.zeros(b, 2, h, w, device=src.device)
     dz = torch.where(zmin >= _FAR_KEY, torch.full_like(zmin, math.inf), zmin)
     dz = torch.where(torch.isinf(zmin), torch.zeros_like(zmin), dz).reshape(b, 1, h, w)
     return Warp(warped=warped.to(src.dtype), visible=visible, flow=flow, depth=dz)
@@ -283,7 +290,7 @@ def warp_image(image: torch.Tensor, depth: torch.Tensor, rel_pose: torch.Tensor,
     energy after filling (docs/results.md, "geometric prior")."""
     b, c, h, w = image.shape
     check_depth(depth, b, *depth.shape[1:])
-    splat = forward_warp(depth.new_zeros(b, 1, h, w), depth, rel_pose, intrinsics, **kwargs)
+    splat = forward_warp(depth.new_zeros(b, 1, h, w), depth, rel_pose, intrinsics, values=False, **kwargs)
     tgt = close_depth_cracks(splat.depth, crack_radius) if crack_radius > 0 else splat.depth
     wp = backward_sample(image, depth, tgt, rel_pose, intrinsics, mode=mode)
     if mode == "bicubic":
