@@ -41,7 +41,7 @@ import trimesh
 
 from app import safeio
 from app.scheduling import FairLock, install_cancel_hooks
-from app.validate import camera_of_meta, checkpoint_warnings, meta_dict
+from app.validate import camera_of_meta, checkpoint_warnings, config_section_warnings, meta_dict
 from navwm.data.gnm import (META_FILE, TRAJ_DATA_FILE, GNMFormatError, GNMRoot, Trajectory, read_depth, read_frame,
                             read_semantic, read_semantic_features)  # fmt: skip
 from navwm.render import CameraIntrinsics, Renderer
@@ -159,7 +159,8 @@ class Resources:
             try:
                 self._predictor = Predictor.from_pretrained(self.checkpoint, device=self.device)
             except (CheckpointError, ValueError, OSError) as e:
-                self._model_error = f"checkpoint '{self.checkpoint}' cannot be used: {e}"
+                why = "; ".join(config_section_warnings(self.checkpoint))  # what likely made it fail
+                self._model_error = f"checkpoint '{self.checkpoint}' cannot be used: {e}" + (f" ({why})" if why else "")
             else:
                 install_cancel_hooks(self._predictor.model)  # a superseded plan stops between network calls
                 self.model_warnings = checkpoint_warnings(self.checkpoint, self._predictor.model)

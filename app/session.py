@@ -197,6 +197,7 @@ class Session:
         self.worker = TabWorkers(f"client{client.client_id}", on_error=self._job_failed)
         self._tls = threading.local()  # .suspend: this thread is updating controls itself (no callbacks)
         self.errors: list[str] = []  # tracebacks of unexpected exceptions in this tab (tests assert none)
+        self.events = 0  # GUI events queued for the ui thread (tests wait on it)
         self._good: dict[int, object] = {}  # last accepted value per control (id of the handle)
         self._selection: list[tuple] | None = None  # the selection controls as the current view shows them
         self.obs: Observation | None = None
@@ -376,6 +377,7 @@ class Session:
         callback thread, and nothing is queued while this thread updates controls itself."""
         if getattr(self._tls, "suspend", False) or self.closed:
             return
+        self.events += 1
         try:
             self.worker.ui.submit(lane, lambda _ticket: self._guard(fn))
         except RuntimeError:  # the tab closed meanwhile

@@ -2,7 +2,9 @@
 
 `HeadlessClient` connects to the viser server exactly as a browser tab's websocket does (same
 subprotocol), so `on_client_connect` builds a real `Session`; it reads and counts the messages the
-server sends and discards them. Tests then drive that session's GUI handles from Python.
+server sends and discards them. Tests then drive that session's GUI handles from Python, or send
+what a page (or a hostile script) could send over the websocket: `send_gui_update` sets any value on
+any control, bypassing the page's slider limits and dropdown lists.
 
 `make_tiny_checkpoint` / `make_tiny_benchmark` build an untrained tiny NavWM (or a baseline of it:
 another proposal head, no world model, no reasoning) and a one-scene benchmark in seconds, for tests
@@ -48,6 +50,8 @@ class HeadlessClient:
         self.bytes_received = 0
         self.last_message_time = 0.0
         self._stop = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ws = None
         self._connected = threading.Event()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, daemon=True, name="headless-client")
@@ -63,6 +67,7 @@ class HeadlessClient:
 
         try:
             async with websockets.connect(self.url, subprotocols=[self.subprotocol], max_size=None) as ws:
+                self._loop, self._ws = asyncio.get_running_loop(), ws
                 # viser counts a client as connected once it reports its camera, as the browser does on load.
                 await ws.send(camera_message())
                 self._connected.set()
@@ -76,6 +81,21 @@ class HeadlessClient:
                     self.last_message_time = time.perf_counter()
         except Exception as e:  # surfaced through the constructor's timeout message
             self._error = e
+
+    def send(self, data: bytes, timeout: float = 5.0) -> None:
+        """Send one raw websocket message (msgpack bytes) and wait until it is written."""
+        if self._loop is None or self._ws is None:
+            raise RuntimeError("HeadlessClient.send: not connected")
+        asyncio.run_coroutine_threadsafe(self._ws.send(data), self._loop).result(timeout)
+
+    def send_gui_update(self, handle, value) -> None:
+        """What the page sends when a control changes: viser's GuiUpdateMessage for `handle` (a GUI
+        handle of this client's session) with any `value`, in or out of the control's range."""
+        import msgspec
+        from viser import _messages
+
+        msg = _messages.GuiUpdateMessage(uuid=handle._impl.uuid, updates={"value": value})
+        self.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
 
     def close(self) -> None:
         self._stop.set()
@@ -160,3 +180,42 @@ def make_upstream_folder(out: str | Path, bench: str | Path, dataset: str = "rec
         rgb = np.stack([read_frame(f) for f in tr.frames])
         write_trajectory(out, dataset, f"{ds}_{n}", rgb, tr.position + np.asarray(offset, np.float64), tr.yaw)
     return Path(out)
+
+
+# A pickle that calls `_codecs.encode` with a codec that does not exist: pickle's own loader raises
+# LookupError; navwm.data.safepickle refuses the global.
+CODEC_PICKLE = b"\x80\x02c_codecs\nencode\nX\x03\x00\x00\x00abcX\x0b\x00\x00\x00no-such-one\x86R."
+
+
+def make_hostile_folder(out: str | Path, bench: str | Path, dataset: str = "hostile") -> dict[str, str]:
+    """A GNM root `<out>/<dataset>/<traj>` of benchmark trajectories spoiled the ways other people's
+    data can be (issue 17) -> {kind: trajectory name}:
+
+        codec    traj_data.pkl is CODEC_PICKLE (refused as unsafe)
+        metalist meta.json holds a JSON list instead of an object
+        bigcam   meta.json names a 100000 x 100000 camera (would allocate tens of GB of rays)
+        pipe     frame 3 is a named pipe (opening it would block until a writer came)
+    """
+    import os
+
+    from navwm.data.gnm import GNMRoot, read_frame, write_trajectory
+
+    src = GNMRoot(bench)
+    ds = src.datasets[0]
+    tr = src.load_trajectory(ds, src.traj_names(ds, "test")[0])
+    rgb = np.stack([read_frame(f) for f in tr.frames])
+    names = {k: f"{k}_0" for k in ("codec", "metalist", "bigcam", "pipe")}
+    for kind, name in names.items():
+        d = write_trajectory(out, dataset, name, rgb, tr.position, tr.yaw, meta=dict(tr.meta or {}))
+        if kind == "codec":
+            (d / "traj_data.pkl").write_bytes(CODEC_PICKLE)
+        elif kind == "metalist":
+            (d / "meta.json").write_text("[1, 2, 3]")
+        elif kind == "bigcam":
+            meta = dict(tr.meta)
+            meta["camera"] = {"width": 100000, "height": 100000, "fx": 5e4, "fy": 5e4, "cx": 5e4, "cy": 5e4}
+            (d / "meta.json").write_text(json.dumps(meta))
+        else:
+            (d / "3.jpg").unlink()
+            os.mkfifo(d / "3.jpg")
+    return names

@@ -146,6 +146,18 @@ def _json_file(path) -> tuple[object, str]:
         return None, str(e)
 
 
+def config_section_warnings(folder) -> list[str]:
+    """One line per section of CONFIG_SECTIONS that a checkpoint's config.json lacks (its defaults
+    are then used, which for a trained model usually means weights that do not fit)."""
+    from navwm.model.navwm import CONFIG_NAME
+
+    cfg, _ = _json_file(Path(folder) / CONFIG_NAME)
+    if not isinstance(cfg, dict):
+        return []
+    return [f"{CONFIG_NAME} has no '{sec}' section: the model was built with the default {sec} settings"
+            for sec in CONFIG_SECTIONS if sec not in cfg]  # fmt: skip
+
+
 def checkpoint_warnings(folder, model) -> list[str]:
     """What is off in a checkpoint folder whose weights loaded (one line each, empty when nothing):
     config.json sections that were missing (their defaults were used), and an anchors.json /
@@ -156,12 +168,7 @@ def checkpoint_warnings(folder, model) -> list[str]:
     from navwm.model.navwm import ANCHORS_NAME, CONFIG_NAME, STATS_NAME
 
     folder = Path(folder)
-    out: list[str] = []
-    cfg, why = _json_file(folder / CONFIG_NAME)
-    if isinstance(cfg, dict):
-        for sec in CONFIG_SECTIONS:
-            if sec not in cfg:
-                out.append(f"{CONFIG_NAME} has no '{sec}' section: the model was built with the default {sec} settings")
+    out = config_section_warnings(folder)
     traj = getattr(model, "trajectory", None)
     codebook = getattr(traj, "anchors", None) if traj is not None else None
     anchors, why = _json_file(folder / ANCHORS_NAME)
