@@ -79,7 +79,7 @@ def test_whole_suite_writes_the_report(bench):
     out = base / "report"
     argv = ["--ckpt", f"navwm={ck['navwm']}", "--ckpt", f"no_wm={ck['no_wm']}", "--data", str(data),
             "--episodes", str(base / "episodes.json"), "--out", str(out), "--max-samples", "3", "--max-episodes", "1",
-            "--modes", "imagined,closed_loop", "--policies", "sample,foresight,cem", "--replay", "--budget-factor", "1.0",
+            "--modes", "imagined,closed_loop", "--policies", "sample,foresight,cem", "--replay", "--expert", "--budget-factor", "1.0",
             "--compare-scorers", "latent,ssim", "--k-values", "1", "--cem-samples", "5", "--cem-iterations", "1", "--threads", "1",
             "--planner-wm", "navwm"]  # fmt: skip
     assert report.main(argv) == 0
@@ -94,9 +94,19 @@ def test_whole_suite_writes_the_report(bench):
     sr = {line.split("|")[1].strip(): line.split("|")[2].strip() for line in fig5.splitlines() if line.startswith("| ") and line[2].isdigit()}
     assert sr["1"] != "–" and sr["4"] != "–" and sr["2"] == "–", sr
     closed = md.split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
-    assert "| blocked steps % |" in closed.splitlines()[2]  # the header of the closed-loop table
+    assert "| contact steps % |" in closed.splitlines()[2]  # the header of the closed-loop table
     for row in (line for line in closed.splitlines() if line.startswith("| navwm + ")):
         assert 0 <= float(row.split("|")[-3]) <= 100, row  # a share of the executed steps
+        sr, lo, hi = (float(x) for x in row.split("|")[2].replace("[", " ").replace("]", " ").replace(",", " ").split())
+        assert 0 <= lo <= sr <= hi <= 1, row  # SR with its Wilson interval
+    # The ceiling: the privileged expert on the same episodes reaches the goal and touches nothing.
+    ceiling = next(line for line in closed.splitlines() if line.startswith("| privileged expert"))
+    assert ceiling.split("|")[2].strip().startswith("1.00 [") and ceiling.split("|")[-3].strip() == "0"
+    assert "slid along it" in closed
+    # The header states the protocol the rollout files record, not the last call's defaults.
+    head = md.split("## ")[0]
+    assert "executed waypoints per decision: 1;" in head and "episodes per group: 1 seen, 1 unseen" in head
+    assert "step budget: 1.0 x" in head and "contact model: slide" in head
     assert "no_wm + foresight" not in md and "no_wm + cem" not in md  # no rollout imagines with a lent world model
     # ... but offline, the lent world model scores no_wm's candidates (Table 4 under one scorer).
     assert f"| no_wm + WM planner ({DEFAULT_SCORER}, world model of navwm) |" in md

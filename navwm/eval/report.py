@@ -9,6 +9,7 @@ report, e.g. with LPIPS weights, without running any model):
     predictions/<ckpt>.npz        offline predictions, seen test split (navwm.eval.offline)  Table 1, 3, 4, K sweep
     predictions/<ckpt>__unseen.npz  the same on the unseen families' test split         Table 1, 3, 4 (unseen)
     rollouts/<ckpt>__<run>.json   per-episode rollout results (navwm.eval.rollout)     Table 2, scorers, SR vs K
+    rollouts/expert.json          the privileged expert (A* with the map; --expert)    Table 2's ceiling
     planning_cost.json            one decision of the foresight vs the CEM planner
     checkpoints.json              name -> path, modules (WR / AP / WM), proposal head, K (merged, so
                                   several navwm-eval processes can fill one folder in parallel)
@@ -17,6 +18,10 @@ report, e.g. with LPIPS weights, without running any model):
 `--planner-wm NAME[=PATH]` lends one checkpoint's world model to the checkpoints that propose
 candidates but have none (the GMM / diffusion heads, ViNT- / NoMaD-like baselines): their candidates
 are imagined and scored by it offline, so Table 4 compares heads under one foresight scorer.
+
+The report's header states the protocol the rollout files record (waypoints executed per decision,
+step budget, contact model, episodes per group), not the last call's arguments. SRs carry their 95 %
+Wilson interval (`metrics.wilson_interval`).
 
 Tables follow the paper's layout (Tables 1-4, Fig. 5) with rows only for the checkpoints given
 and "–" where a metric does not apply; LPIPS / DreamSim are "n/a" unless --lpips / --dreamsim
@@ -27,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -37,11 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from navwm.eval import metrics
-from navwm.eval.episodes import DEFAULT_EPISODES, GROUPS, load_episodes
+from navwm.eval.episodes import DEFAULT_EPISODES, GROUPS, EpisodeSpec, load_episodes
 from navwm.eval.metrics import NOT_AVAILABLE, fmt
 from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline, score_offline
 from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, CEMConfig, PlannerConfig, cem_plan, plan
-from navwm.eval.rollout import MODES, RolloutConfig, load_episode_data, run_rollout
+from navwm.eval.rollout import EXPERT, MODES, RolloutConfig, load_episode_data, run_rollout
 
 DASH = "–"
 CHECK = "✓"
@@ -122,9 +126,9 @@ def run_suite(args) -> Path:
     # Rollouts (Table 2, scorer comparison, SR vs K).
     gnm = GNMRoot(args.data)
     episodes = load_episodes(args.episodes, limit=args.max_episodes)
-    ctx = max(i["context"] for i in info.values())
+    ctx = max((i["context"] for i in info.values()), default=EpisodeSpec().context)
     modes = [m for m in args.modes.split(",") if m]
-    need_scene = "closed_loop" in modes
+    need_scene = "closed_loop" in modes or args.expert
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed)
@@ -138,7 +142,8 @@ def run_suite(args) -> Path:
         tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
-                                                       "top_k": planner.top_k, "execute": args.execute, "episodes": res})  # fmt: skip
+                                                       "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
+                                                       "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
         sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
         print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
         return res
@@ -150,6 +155,16 @@ def run_suite(args) -> Path:
                 continue  # nothing to imagine the next observation with
             for pol in _policies_for(info[name], policies):
                 rollouts(name, "main", mode, pol, data)
+    if args.expert:
+        # The ceiling: A* with the map on the same episodes, contact model and step budget (no model).
+        t0 = time.perf_counter()
+        rc = RolloutConfig(mode="closed_loop", policy=EXPERT, execute=args.execute, budget_factor=args.budget_factor, seed=args.seed)
+        res = [run_rollout(d, None, rc) for d in data]
+        _write_json(out / "rollouts" / "expert.json", {"checkpoint": EXPERT, "kind": EXPERT, "mode": "closed_loop", "policy": EXPERT, "scorer": "map",
+                                                      "top_k": None, "execute": args.execute, "budget_factor": args.budget_factor,
+                                                      "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
+        print(f"navwm-eval: expert ceiling: {len(res)} episodes, SR {metrics.success_rate([r['success'] for r in res]):.2f}, "
+              f"{time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
     if args.replay:
         # The oracle replay needs no model; run it once under the first checkpoint's name.
         rc = RolloutConfig(mode="replay", policy="intent")
@@ -248,12 +263,52 @@ def _load_rollouts(out: Path) -> list[dict]:
 def _group_stats(eps: list[dict], group: str) -> dict:
     mine = [e for e in eps if e["group"] == group]
     if not mine:
-        return {"n": 0, "sr": float("nan"), "ate": float("nan"), "rpe": float("nan"), "collisions": float("nan"), "blocked": float("nan")}
-    # blocked: the share of executed steps that ran into an obstacle (the robot kept its place).
-    return {"n": len(mine), "sr": metrics.success_rate([e["success"] for e in mine]), "ate": metrics.finite_mean([e["ate"] for e in mine]),
-            "rpe": metrics.finite_mean([e["rpe"] for e in mine]), "collisions": float(np.mean([e["collisions"] for e in mine])),
+        nan = float("nan")
+        return {"n": 0, "sr": nan, "sr_ci": (nan, nan), "ate": nan, "rpe": nan, "collisions": nan, "blocked": nan}
+    wins = int(sum(bool(e["success"]) for e in mine))
+    # blocked: the share of executed steps that touched an obstacle (contact steps; before the slide
+    # contact model the robot kept its place at them).
+    return {"n": len(mine), "sr": metrics.success_rate([e["success"] for e in mine]), "sr_ci": metrics.wilson_interval(wins, len(mine)),
+            "ate": metrics.finite_mean([e["ate"] for e in mine]), "rpe": metrics.finite_mean([e["rpe"] for e in mine]),
+            "collisions": float(np.mean([e["collisions"] for e in mine])),
             "blocked": metrics.finite_mean([e["collisions"] / e["steps"] if e["steps"] else float("nan") for e in mine]),
             "decision_ms": float(np.mean([e["mean_decision_ms"] for e in mine]))}  # fmt: skip
+
+
+def _sr_cell(s: dict) -> str:
+    """SR with its 95 % Wilson interval, e.g. "0.45 [0.31, 0.60]"."""
+    if not s["n"]:
+        return fmt(s["sr"], 2)
+    lo, hi = s["sr_ci"]
+    return f"{fmt(s['sr'], 2)} [{lo:.2f}, {hi:.2f}]"
+
+
+def _values(runs: list[dict], key: str, default=None) -> str:
+    """The distinct values of `key` over rollout files, with the runs that used each when they differ."""
+    by: dict[str, list[str]] = {}
+    for r in runs:
+        v = r.get(key, default)
+        by.setdefault("?" if v is None else str(v), []).append(f"{r['checkpoint']} {r['policy']}")
+    if len(by) == 1:
+        return next(iter(by))
+    return "; ".join(f"{v} ({', '.join(sorted(set(names)))})" for v, names in by.items())
+
+
+def _protocol(runs: list[dict]) -> str:
+    """The rollout protocol the files under rollouts/ record (what actually ran)."""
+    loop = [r for r in runs if r["kind"] != "replay"]
+    if not loop:
+        return "no rollouts"
+    eps: dict[str, set] = {g: set() for g in GROUPS}
+    for r in loop:
+        for e in r["episodes"]:
+            eps[e["group"]].add(e["id"])
+    # Per-episode records say which contact model ran (absent: the rollout predates the slide model).
+    contact = {e.get("contact_model") or "freeze" for r in loop if r["mode"] == "closed_loop" for e in r["episodes"]}
+    files = _values(loop, "episodes_file")
+    return (f"executed waypoints per decision: {_values(loop, 'execute', 1)}; step budget: {_values(loop, 'budget_factor', '?')} x the "
+            f"episode length; episodes per group: {len(eps['seen'])} seen, {len(eps['unseen'])} unseen (episode list `{files}`)"
+            + (f"; closed-loop contact model: {', '.join(sorted(contact))}" if contact else ""))  # fmt: skip
 
 
 def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str | None = None) -> Path:
@@ -279,19 +334,22 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 if group == "seen":
                     arrays_of[name] = arr
     order = {n: i for i, n in enumerate(info)}
-    pol_order = {p: i for i, p in enumerate(("replay", "sample", "intent", "foresight", "cem"))}
+    pol_order = {p: i for i, p in enumerate(("replay", EXPERT, "sample", "intent", "foresight", "cem"))}
     runs = sorted(_load_rollouts(out), key=lambda r: (order.get(r["checkpoint"], -1), pol_order.get(r["policy"], 9), str(r["scorer"]), r["top_k"] or 0))
     cost = json.loads((out / "planning_cost.json").read_text()) if (out / "planning_cost.json").is_file() else {"costs": {}}
     md = ["# NavWM evaluation report", ""]
-    md.append(f"Data: `{run_args.get('data', '?')}`; episodes: `{run_args.get('episodes', '?')}` "
-              f"(up to {run_args.get('max_episodes') or 'all'} per group); offline samples: up to {run_args.get('max_samples', '?')} "
-              f"per family group's test split; planner scorer: `{run_args.get('scorer', DEFAULT_SCORER)}`; executed waypoints per decision: "
-              f"{run_args.get('execute', 1)}. ATE / RPE in waypoint-spacing units, AOE / MAOE in degrees, APD in spacing units, "
-              "PSNR in dB; SR = fraction of episodes ending within 0.5 m of the goal.")  # fmt: skip
+    # What ran, from the files (several navwm-eval calls may have filled this folder with different arguments).
+    n_off = {g: sorted({r["samples"] for r in off_g[g].values()}) for g in GROUPS if off_g[g]}
+    fs = [r for r in runs if r["policy"] == "foresight" and r["kind"] == "main"]
+    md.append(f"Data: `{run_args.get('data', '?')}`. Rollouts: {_protocol(runs)}"
+              + (f"; foresight scorer of the main rollouts: {_values(fs, 'scorer')}" if fs else "") + ". "
+              + (f"Offline samples per checkpoint: {'; '.join(f'{g} {v}' for g, v in n_off.items())}. " if n_off else "")
+              + "ATE / RPE in waypoint-spacing units, AOE / MAOE in degrees, APD in spacing units, PSNR in dB; SR = fraction of "
+              "episodes ending within 0.5 m of the goal, with its 95 % Wilson interval in brackets.")  # fmt: skip
     md.append("")
-    md.append("Checkpoints: " + ", ".join(f"`{n}` ({i['preset']}, head {i['head'] if i['ap'] else DASH}, K={i['k'] or DASH}, "
-                                          f"WR {CHECK if i['wr'] else CROSS} AP {CHECK if i['ap'] else CROSS} WM {CHECK if i['wm'] else CROSS})"
-                                          for n, i in info.items()))  # fmt: skip
+    md.append("Checkpoints: " + (", ".join(f"`{n}` ({i['preset']}, head {i['head'] if i['ap'] else DASH}, K={i['k'] or DASH}, "
+                                           f"WR {CHECK if i['wr'] else CROSS} AP {CHECK if i['ap'] else CROSS} WM {CHECK if i['wm'] else CROSS})"
+                                           for n, i in info.items()) or "none (model-free rollouts only)"))  # fmt: skip
     md.append("")
 
     # Table 1.
@@ -337,7 +395,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             md += [f"### Foresight per horizon step ({GROUP_TITLE[group]})", "", _table(head, hrows), ""]
 
     # Table 2.
-    main = [r for r in runs if r["kind"] in ("main", "replay")]
+    main = [r for r in runs if r["kind"] in ("main", "replay", EXPERT)]
     for mode in MODES:
         mine = [r for r in main if r["mode"] == mode]
         if not mine:
@@ -345,10 +403,12 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
         rows = []
         for r in mine:
             label = r["checkpoint"] if r["policy"] == "replay" else f"{r['checkpoint']} + {r['policy']}" + (f" ({r['scorer']})" if r["policy"] in ("foresight", "cem") else "")
+            if r["policy"] == EXPERT:
+                label = "privileged expert (A* with the map): the ceiling"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
-                cells += [fmt(s["sr"], 2), fmt(s["ate"]), fmt(s["rpe"])]
+                cells += [_sr_cell(s), fmt(s["ate"]), fmt(s["rpe"])]
             if mode == "closed_loop":
                 cells += [fmt(metrics.finite_mean([s["collisions"] for s in st if s["n"]]), 2),
                           fmt(100 * metrics.finite_mean([s["blocked"] for s in st if s["n"]]), 0)]  # fmt: skip
@@ -357,13 +417,20 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
         title = {"imagined": "imagined observations (the paper's protocol)", "closed_loop": "closed loop in the simulator",
                  "replay": "replay of the recorded path (oracle check)"}[mode]  # fmt: skip
         head = ["Method", "Seen SR ↑", "Seen ATE ↓", "Seen RPE ↓", "Unseen SR ↑", "Unseen ATE ↓", "Unseen RPE ↓"]
-        head += ["collisions / episode", "blocked steps %"] if mode == "closed_loop" else []
+        head += ["contacts / episode", "contact steps %"] if mode == "closed_loop" else []
         head += ["ms / decision"]
-        n_ep = {g: _group_stats(mine[0]["episodes"], g)["n"] for g in GROUPS}
-        note = (" Collisions and blocked steps are means over both groups; a blocked step ran into an obstacle, so the robot "
-                "kept its place and took the step's new heading." if mode == "closed_loop" else "")  # fmt: skip
+        n_ep = {g: sorted({_group_stats(r["episodes"], g)["n"] for r in mine}) for g in GROUPS}
+        note = ""
+        if mode == "closed_loop":
+            models = {e.get("contact_model") or "freeze" for r in mine for e in r["episodes"]}
+            how = {"slide": "the robot stopped at the obstacle and slid along it with the tangential part of the step "
+                            "(navwm.eval.contact)",
+                   "freeze": "the robot kept its place (the contact model before issue 14)"}  # fmt: skip
+            note = (" Contacts and contact steps are means over both groups; a contact step ran into an obstacle: "
+                    + "; ".join(f"{how.get(m, m)}" for m in sorted(models)) + "; it took the step's new heading.")  # fmt: skip
+        ep_txt = ", ".join(f"{'/'.join(map(str, n_ep[g]))} {g}" for g in GROUPS)
         md += [f"## Table 2: image-goal rollouts, {title}", "", _table(head, rows), "",
-               f"Episodes: {n_ep['seen']} seen, {n_ep['unseen']} unseen.{note}", ""]  # fmt: skip
+               f"Episodes: {ep_txt}. SR in brackets: 95 % Wilson interval.{note}", ""]  # fmt: skip
 
     # Tables 3 and 4.
     for group in GROUPS:
@@ -596,6 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default="imagined,closed_loop", help=f"rollout modes, comma-separated, from {MODES[:2]}")
     p.add_argument("--policies", default="sample,foresight,cem", help="policies: sample, intent, foresight, cem")
     p.add_argument("--replay", action="store_true", help="also run the recorded-path replay (oracle check)")
+    p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
     p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS, help="foresight scorer of the main runs")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
@@ -631,9 +699,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         if not args.rescore:
-            if not args.ckpt:
-                raise SystemExit("navwm-eval: give at least one --ckpt name=path (or --rescore)")
-            if any(m for m in args.modes.split(",") if m):
+            if not args.ckpt and not args.expert:
+                raise SystemExit("navwm-eval: give at least one --ckpt name=path (or --expert, or --rescore)")
+            if any(m for m in args.modes.split(",") if m) or args.expert:
                 load_episodes(args.episodes)  # a bad episode list fails now, not after the offline pass
             run_suite(args)
         report = build_report(args.out, args.lpips, args.dreamsim)
