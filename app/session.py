@@ -426,6 +426,12 @@ class Session:
         self._tls.suspend = True
         try:
             for k, v in props.items():
+                # viser casts an assignment to the type of the value a control holds; one holding a
+                # value of another type (never sent by a page, see _restore) is reset first.
+                if k == "options" and not isinstance(handle._impl.value, str):
+                    handle._impl.value = str(v[0])
+                elif k == "value" and type(handle._impl.value) is not type(v) and not isinstance(v, type(handle._impl.value)):
+                    handle._impl.value = v
                 setattr(handle, k, v)
         finally:
             self._tls.suspend = False
@@ -467,10 +473,8 @@ class Session:
             raise
 
     def _restore(self, handle, value) -> None:
-        """Put a control back to `value`. viser casts an assignment to the type of the value it holds,
-        so a value of another type (only ever set in-process, e.g. by the fuzz test) is replaced first."""
-        if type(handle._impl.value) is not type(value):
-            handle._impl.value = value
+        """Put a control back to `value` (`_set` replaces a value of another type first: only ever
+        set in-process, e.g. by the fuzz test, as viser casts what a page sends)."""
         self._set(handle, value=value)
 
     SELECTION = ("root_dd", "dataset_dd", "split_dd", "traj_dd", "t_slider", "goal_traj_dd", "goal_frame")
@@ -480,7 +484,11 @@ class Session:
         out = []
         for name in self.SELECTION:
             h = getattr(self, name)
-            out.append((h, tuple(h.options) if hasattr(h, "options") else None, getattr(h, "max", None), h.value))
+            opts = tuple(h.options) if hasattr(h, "options") else None
+            v = h.value
+            ok = v in opts if opts is not None else isinstance(v, int) and not isinstance(v, bool)
+            if ok:  # a control still holding an unchecked value of another handler is left out
+                out.append((h, opts, getattr(h, "max", None), v))
         self._selection = out
 
     def _selecting(self, fn):
