@@ -80,11 +80,13 @@ def test_generator_writes_recovery_recordings(generated):
     spec, out = generated
     root = GNMRoot(out)
     cfg = spec.driver_config()
-    assert spec.recovery_routes(2) == 2  # share 0.5 of the recordings: as many as the nominal routes
+    assert spec.recovery_routes(2) == 2 and spec.recovery_routes(3) == 3  # share 0.5: as many as the nominal trajectories
     for seed, split in ((0, "train"), (5, "test")):
         names = root.traj_names("navwm_office", split)
         rec = [n for n in names if "_rec" in n]
-        assert rec == [gen.recovery_name("office", seed, k) for k in range(2)]
+        man = json.loads((out / "_manifests" / "navwm_office" / f"scene_{seed:04d}.json").read_text())
+        assert man["recovery_routes"] == spec.recovery_routes(len(names) - len(rec)) == len(rec) + man["recovery_missing"]
+        assert rec == [gen.recovery_name("office", seed, k) for k in range(len(rec))] and len(rec) >= 2
         assert all(n.startswith(f"office_s{seed:04d}_r0") for n in names if n not in rec)
         scene = build_scene("office", seed)
         for n in rec:
@@ -136,6 +138,8 @@ def test_bad_recovery_config_names_the_field():
 
 def test_shipped_spec_has_a_recovery_share_of_20_to_30_percent():
     spec = load_spec(Path(__file__).resolve().parents[1] / "scenes" / "benchmark.json")
-    for fam in spec.families.values():
-        n = spec.recovery_routes(fam.routes_per_scene)
-        assert 0.2 <= n / (n + fam.routes_per_scene) <= 0.3, (fam.name, n)
+    assert 0.2 <= spec.recovery_share <= 0.3
+    # Per scene, rounded: a seen scene's 5 routes give ~7 trajectories, forest's 7 routes ~10.
+    for p in (6, 7, 8, 10):
+        n = spec.recovery_routes(p)
+        assert 0.2 <= n / (n + p) <= 0.3, (p, n)

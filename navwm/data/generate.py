@@ -2,7 +2,8 @@
 
 For every family of the spec and every scene seed (train scenes, then held-out test scenes):
 build the scene, drive `routes_per_scene` recordings with `navwm.robot.drive_route`, then
-`spec.recovery_routes(routes_per_scene)` recovery recordings with
+`spec.recovery_routes(P)` recovery recordings (P: the nominal trajectories the scene got, so that
+`recovery_share` of its trajectories are recovery drives) with
 `navwm.robot.recovery.drive_recovery` (starts off the route, facing a wall or a corner or with a
 large heading error, the expert re-planning from there; issue 14), render RGB / depth /
 semantics along each filtered piece and write it with `navwm.data.gnm`. Then write the splits (a
@@ -15,7 +16,7 @@ Determinism: route r of scene s of family f draws from
 order, so two runs of one spec give byte-identical files (and the nominal routes do not depend
 on the recovery share). Resume: a trajectory folder exists only once complete (atomic rename),
 and a per-scene manifest `_manifests/<dataset>/scene_<seed>.json` records a finished scene (and
-its number of recovery recordings), so an interrupted run continues where it stopped.
+its recovery share), so an interrupted run continues where it stopped.
 
 Trajectory names: `<family>_s<seed>_r<route>_p<piece>` (piece = index after the GNM filter split);
 recovery recordings are one piece each, `<family>_s<seed>_rec<k>_p0`; their meta.json `route`
@@ -90,14 +91,14 @@ def _manifest_path(out: Path, dataset: str, seed: int) -> Path:
     return out / MANIFEST_DIR / dataset / f"scene_{seed:04d}.json"
 
 
-def _read_manifest(path: Path, out: Path, dataset: str, recovery: int = 0) -> dict | None:
+def _read_manifest(path: Path, out: Path, dataset: str, recovery_share: float = 0.0) -> dict | None:
     """A finished scene's manifest, or None when absent / unreadable / its folders are missing /
-    it was made with another number of recovery recordings."""
+    it was made with another recovery share."""
     try:
         m = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if m.get("recovery_routes", 0) != recovery:
+    if m.get("recovery_share", 0.0) != recovery_share:
         return None
     if not all((out / dataset / n / "traj_data.pkl").is_file() for n in m.get("names", [])):
         return None
@@ -117,9 +118,8 @@ def generate_scene(job: SceneJob) -> SceneResult:
     out = Path(job.out)
     dataset = fam.dataset
     mpath = _manifest_path(out, dataset, job.seed)
-    n_rec = spec.recovery_routes(fam.routes_per_scene)
     if not job.force:
-        m = _read_manifest(mpath, out, dataset, n_rec)
+        m = _read_manifest(mpath, out, dataset, spec.recovery_share)
         if m is not None:
             return SceneResult(job.family, job.seed, job.split, tuple(m["names"]), m["frames"], m["step_sum"],
                                m["steps"], 0)  # fmt: skip
@@ -177,6 +177,7 @@ def generate_scene(job: SceneJob) -> SceneResult:
                 break
         for k, piece in enumerate(pieces):
             record(traj_name(job.family, job.seed, r, k), piece, {"index": r, "piece": k, "detour": bool(piece.detour)})
+    n_rec = spec.recovery_routes(len(names))
     missing = 0  # recovery recordings for which no attempt reached its goal as one piece
     for k in range(n_rec):
         rng = recovery_rng(spec.global_seed, job.family, job.seed, k)
@@ -191,8 +192,8 @@ def generate_scene(job: SceneJob) -> SceneResult:
                 "recovery_steps": rec.recovery_steps}  # fmt: skip
         record(recovery_name(job.family, job.seed, k), rec, {"index": k, "piece": 0, "detour": False, "recovery": info})
     manifest = {"names": names, "frames": frames, "step_sum": round(step_sum, 9), "steps": steps}
-    if n_rec:
-        manifest |= {"recovery_routes": n_rec, "recovery_missing": missing}
+    if spec.recovery_share:
+        manifest |= {"recovery_share": spec.recovery_share, "recovery_routes": n_rec, "recovery_missing": missing}
     atomic_write_text(mpath, json.dumps(manifest, sort_keys=True, indent=1) + "\n")
     return SceneResult(job.family, job.seed, job.split, tuple(names), frames, manifest["step_sum"], steps, rendered)
 

@@ -10,7 +10,7 @@ JSON layout:
     {"version": 1, "global_seed": 20240601,
      "image": {"width": 64, "height": 64, "hfov_deg": 90.0},
      "driver": {...optional DriverConfig overrides...},
-     "recovery_share": 0.25,   # optional, default 0: share of each scene's recordings that are recovery drives
+     "recovery_share": 0.25,   # optional, default 0: share of each scene's trajectories that are recovery drives
      "families": {"office": {"role": "seen", "train_seeds": [...], "test_seeds": [...],
                              "routes_per_scene": 6}, ...}}
 """
@@ -18,6 +18,7 @@ JSON layout:
 from __future__ import annotations
 
 import json
+import math
 import numbers
 import os
 from dataclasses import dataclass, field
@@ -67,13 +68,14 @@ class BenchmarkSpec:
     families: dict[str, FamilySpec]
     driver: dict = field(default_factory=dict)  # DriverConfig field overrides
     source: str = "<memory>"  # the file it came from, for error messages
-    # Share of each scene's recordings that are recovery drives (navwm.robot.recovery, issue 14):
-    # a scene of R nominal routes also gets round(R * share / (1 - share)) recovery recordings.
+    # Share of each scene's trajectories that are recovery drives (navwm.robot.recovery, issue 14):
+    # a scene whose nominal routes gave P trajectories (GNM pieces) also gets
+    # floor(P * share / (1 - share) + 1/2) recovery recordings (one trajectory each).
     recovery_share: float = 0.0
 
-    def recovery_routes(self, routes_per_scene: int) -> int:
-        """Recovery recordings of a scene with `routes_per_scene` nominal routes."""
-        return int(round(routes_per_scene * self.recovery_share / (1.0 - self.recovery_share)))
+    def recovery_routes(self, nominal_trajectories: int) -> int:
+        """Recovery recordings of a scene whose nominal routes gave `nominal_trajectories` pieces."""
+        return int(math.floor(nominal_trajectories * self.recovery_share / (1.0 - self.recovery_share) + 0.5))
 
     def driver_config(self):
         """The `DriverConfig` of this spec (defaults plus the spec's overrides)."""
