@@ -263,6 +263,9 @@ def step(state: RolloutState) -> RolloutState:
         return st
     ctx, obs = _model_inputs(st)
     goal = d.goal_frame if st.goal_provider is None else st.goal_provider(st, obs)
+    s = st.predictor.cfg.frames.image_size
+    if goal is not None and goal.shape[:2] != obs.shape[:2]:  # a recorded goal at another size than the model's observation
+        goal = cv2.resize(goal, (s, s), interpolation=cv2.INTER_AREA)
     p = make_plan(st.predictor, ctx, obs, goal, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
     st.last_plan = p
     st.decisions += 1
