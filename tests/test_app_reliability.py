@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from app import safeio
 from app.main import AppConfig, ExplorerApp, choose_port, main, resolve_host, url_for
