@@ -41,6 +41,22 @@ def test_pairs_offset_labels_and_negatives():
     assert (p.offset[far] == -1).all()
 
 
+def test_imagined_pairs_label_offsets_from_the_imagined_frame():
+    lengths = np.array([30, 40])
+    bank = T.ImaginedBank(traj=np.array([0, 0, 1, 1]), frame=np.array([5, 6, 20, 21]), latents=np.zeros((4, 2, 8, 8), np.float16))
+    p, rows = T.sample_bank_pairs(bank, lengths, ["a/0", "b/0"], 2000, np.random.default_rng(0), max_offset=12, reverse_share=0.5, reverse_min=3)
+    np.testing.assert_array_equal(p.traj_z, bank.traj[rows])
+    np.testing.assert_array_equal(p.t_z, bank.frame[rows])  # the frame side is the imagined frame's route index
+    pos = ~p.far
+    assert pos.sum() == 1000 and (p.traj_g[pos] == p.traj_z[pos]).all()
+    np.testing.assert_array_equal(p.t_g[pos] - p.t_z[pos], p.offset[pos])
+    assert p.offset[pos].max() == 12 and p.offset[pos].min() == 0 and (p.t_g[pos] < lengths[p.traj_g[pos]]).all()
+    behind = p.far & (p.traj_g == p.traj_z)
+    assert behind.any() and ((p.t_z - p.t_g)[behind] >= 3).all()
+    other = p.far & (p.traj_g != p.traj_z)
+    assert other.any()
+
+
 def test_pairs_bad_input():
     with pytest.raises(ValueError, match="scene keys"):
         T.sample_pairs(np.array([10, 10]), ["a"], 8, np.random.default_rng(0), 5)

@@ -83,7 +83,7 @@ class DistanceCritic:
 
     config = SimpleNamespace(latent_channels=C, latent_size=H)
 
-    def distance(self, z, g):
+    def route_distance(self, z, g):
         return 10.0 * ((z - g) ** 2).flatten(1).mean(1)
 
 
@@ -103,8 +103,8 @@ def test_a_candidate_whose_imagined_frames_approach_the_goal_wins_progress():
     s = S.score("progress", inp)
     assert int(np.argmax(s)) == 1 and s[1] > 0 > s[0]
     # The formula: D(obs, g) - mean_n D(z_n, g).
-    d0 = float(DistanceCritic().distance(o[None], g[None])[0])
-    dn = DistanceCritic().distance(lat[1], g[None].expand(N, -1, -1, -1)).mean()
+    d0 = float(DistanceCritic().route_distance(o[None], g[None])[0])
+    dn = DistanceCritic().route_distance(lat[1], g[None].expand(N, -1, -1, -1)).mean()
     assert s[1] == pytest.approx(d0 - float(dn), rel=1e-6)
     with pytest.raises(S.ScorerError, match=r"goal latent of shape \(2, 4, 4\), got \(2, 8, 8\)"):
         S.score("progress", S.ScoreInputs(latents=lat, goal_latent=torch.zeros(C, 8, 8), critic=DistanceCritic()))

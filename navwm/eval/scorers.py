@@ -9,7 +9,7 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
     psnr           world model                   PSNR(frame_kN, goal) dB
     intent         intent                        log p_k: no imagination at all
     progress       world model, critic           D(z_obs, g) - mean_n D(z_kn, g): steps of goal progress the critic
-                                                 (navwm.model.critic, D in steps) reads along the imagined frames
+                                                 (navwm.model.critic route_distance, steps) reads along the imagined frames
     safety         reasoning                     -max(0, d_safe - min_n c_kn) / d_safe: c_kn the clearance (m) in the
                                                  robot's footprint of world reasoning's depth / semantics at pose n
                                                  (`footprint_clearance`), d_safe = radius + one step
@@ -217,7 +217,8 @@ def score_intent(inp: ScoreInputs) -> np.ndarray:
 
 @torch.no_grad()
 def critic_distances(critic, latents, goal_latent, obs_latent=None) -> tuple[np.ndarray, float | None]:
-    """(D(z_kn, g) (K, F) steps, D(z_obs, g) or None) by the critic, one batch."""
+    """(D(z_kn, g) (K, F) steps, D(z_obs, g) or None) by the critic's same-route head
+    (GoalDistanceCritic.route_distance), one batch."""
     z = torch.as_tensor(latents).float()  # (K, F, C, h, w)
     g = torch.as_tensor(goal_latent).float()
     c, h = critic.config.latent_channels, critic.config.latent_size
@@ -225,10 +226,10 @@ def critic_distances(critic, latents, goal_latent, obs_latent=None) -> tuple[np.
         raise ScorerError(f"the critic needs a goal latent of shape {(c, h, h)}, got {tuple(g.shape)} (a goal image of the wrong size?)")
     if z.ndim != 5 or tuple(z.shape[2:]) != (c, h, h):
         raise ScorerError(f"the critic needs imagined latents (K, F, {c}, {h}, {h}), got {tuple(z.shape)}")
-    d = critic.distance(z.flatten(0, 1), g[None]).view(z.shape[0], z.shape[1]).double().numpy()
+    d = critic.route_distance(z.flatten(0, 1), g[None]).view(z.shape[0], z.shape[1]).double().numpy()
     d0 = None
     if obs_latent is not None:
-        d0 = float(critic.distance(torch.as_tensor(obs_latent).float()[None], g[None])[0])
+        d0 = float(critic.route_distance(torch.as_tensor(obs_latent).float()[None], g[None])[0])
     return d, d0
 
 

@@ -10,8 +10,9 @@ real ones. For a frame latent z and a goal latent g it predicts
               lies behind (the route passed it), trained against the positives
 
 and `distance(z, g)` = (1 - p_far) * clamp(expm1(log_dist), 0, max_offset) + p_far * far_distance,
-in steps: what the foresight scorer reads along each candidate's imagined frames
-(navwm.eval.scorers) and what the topological graph localises by (navwm.eval.topological).
+in steps: what the topological graph localises by (navwm.eval.topological); `route_distance(z, g)`
+= clamp(expm1(log_dist), 0, max_offset), the same-route head alone: what goal progress reads along
+each candidate's imagined frames (navwm.eval.scorers).
 
 The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
 -> flatten -> MLP (dropout before the last layer) -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
@@ -118,11 +119,19 @@ class GoalDistanceCritic(nn.Module):
         return {"log_dist": out[:, 0], "far_logit": out[:, 1]}
 
     def distance(self, z: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """Expected steps (B,) from frame to goal: the same-route estimate blended with far_distance by p_far."""
+        """Expected steps (B,) from frame to goal: the same-route estimate blended with far_distance by
+        p_far. For goals that may lie behind or elsewhere (the topological graph's localisation)."""
         o = self(z, goal)
         near = torch.expm1(o["log_dist"]).clamp(0.0, float(self.config.max_offset))
         p_far = torch.sigmoid(o["far_logit"])
         return (1.0 - p_far) * near + p_far * self.config.far_distance
+
+    def route_distance(self, z: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Steps (B,) from frame to goal assuming the goal lies ahead on the route (the same-route head
+        alone). What goal progress reads: candidates of one decision share the route, and on the
+        validation split this head ranks two frames 1-8 steps apart better than the blend (p_far
+        fires on a fifth of the same-route pairs beyond 20 steps and adds its noise)."""
+        return torch.expm1(self(z, goal)["log_dist"]).clamp(0.0, float(self.config.max_offset))
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:

@@ -14,6 +14,13 @@ each batch same-route and half "far":
     far          with chance 1 - reverse_share a frame and a goal from trajectories of two different
                  scenes; else the same trajectory with the goal `reverse_min`..max_offset steps BEHIND
                  the frame (the route has passed it): both labelled far.
+    imagined     with --imagine CKPT, a share `imagined_share` of every batch takes its frame from
+                 the world model's imagination instead (`imagine_bank`): the checkpoint encodes a
+                 training sample (context, frame t, a goal N..20 ahead) from the cache and imagines
+                 frames t+1..t+N at the recorded poses; an imagined frame t+n is paired like a real
+                 one (goal o steps after t+n, or far). The planner reads IMAGINED frames, whose
+                 latents the VAE never made: a critic trained on real latents alone ranked the
+                 candidates of a decision barely above chance (docs: README, "Planning").
 
 Training: AdamW, linear warm-up then cosine, batch 256, Gaussian noise (std `noise`) on the frame
 latent so imagined (blurrier) latents are not off-distribution, and each pair mirrored left-right
@@ -28,9 +35,12 @@ default (`--threads`).
 
 Metrics (`evaluate_critic`, on pairs drawn from the split with a fixed seed):
     mae_steps        mean |distance(z, g) - o| over same-route pairs, steps (also per offset bucket)
+    route_mae_steps  the same for route_distance (the same-route head alone); constant_mae_steps: a
+                     constant guess (the median offset) for scale
     far_accuracy     share of pairs whose p_far > 0.5 agrees with the label (same-route and far pairs)
     rank_accuracy    over triples (t1 < t2 <= g on one route, g - t1 <= max_offset): share with
-                     distance(t2, g) < distance(t1, g), i.e. the closer frame is judged closer
+                     distance(t2, g) < distance(t1, g), i.e. the closer frame is judged closer;
+                     route_rank_accuracy_gap4: route_distance with t2 = t1 + U{1..4} (one decision's span)
 """
 
 from __future__ import annotations
@@ -54,7 +64,7 @@ from navwm.io import atomic_directory
 from navwm.model.critic import CriticConfig, GoalDistanceCritic, critic_loss
 
 MANIFEST = "manifest.json"  # of the latent cache (navwm.train.latents.MANIFEST; not imported: that pulls the data stack)
-METRIC_COLUMNS = ("step", "lr", "loss", "dist", "far", "val_mae_steps", "val_far_accuracy", "val_rank_accuracy")
+METRIC_COLUMNS = ("step", "lr", "loss", "dist", "far", "val_mae_steps", "val_far_accuracy", "val_rank_accuracy", "val_imagined_rank")
 OFFSET_BUCKETS = ((0, 4), (5, 20), (21, 40), (41, 60), (61, 10**9))
 
 
@@ -74,6 +84,7 @@ class CriticTrainConfig:
     seed: int = 0
     val_scenes: int = 2  # per dataset, carved from the training scenes
     stop_after: int | None = None  # stop (with a checkpoint, without the final export) once this many steps are done
+    imagined_share: float = 0.5  # of each batch, pairs whose frame is imagined (only with an ImaginedBank)
 
     def __post_init__(self):
         for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes"):
@@ -140,6 +151,76 @@ def sample_pairs(lengths: np.ndarray, scenes: list[str], n: int, rng: np.random.
     return Pairs(arr(tz), arr(ttz), arr(tg), arr(ttg), arr(off), arr(far, bool))
 
 
+@dataclass
+class ImaginedBank:
+    """Imagined latents of route frames: frame `frame[e]` of trajectory `traj[e]` (LatentRoutes order)."""
+
+    traj: np.ndarray  # (E,)
+    frame: np.ndarray  # (E,)
+    latents: np.ndarray  # (E, C, h, h) float16
+
+
+@torch.no_grad()
+def imagine_bank(model, data, cache, names: dict[str, list[str]], routes: "LatentRoutes", anchors: int, seed: int = 0,
+                 batch: int = 32) -> ImaginedBank:  # fmt: skip
+    """Imagine frames t+1..t+N of `anchors` training samples (drawn with `seed`) of the trajectories
+    `names` with the NavWM `model` (teacher-forced on the recorded poses, its default Euler steps)."""
+    from navwm.train.latents import LatentNavDataset
+
+    datasets = sorted(names)
+    src = LatentNavDataset(data, cache, "train", model.config, seed=seed, datasets=datasets, goal_mask_prob=0.0)
+    keep = {(d, n) for d in datasets for n in names[d]}
+    row = {rid: i for i, rid in enumerate(routes.ids)}
+    pool = np.array([i for i in range(len(src)) if src.samples.entry(i)[:2] in keep], np.int64)
+    if len(pool) == 0:
+        raise ValueError("imagine_bank: no training sample on the selected trajectories")
+    rng = np.random.default_rng((seed, 7))
+    pick = np.sort(rng.choice(pool, min(anchors, len(pool)), replace=False))
+    n = model.config.frames.horizon
+    tj, fr, lat = [], [], []
+    gen = torch.Generator().manual_seed(seed)
+    model.eval()
+    for i in tqdm(range(0, len(pick), batch), desc="imagining", dynamic_ncols=True):
+        idx = pick[i : i + batch]
+        b = src.batch(idx, 0)
+        enc = model.encode(b["context"], b["obs"], b["goal"], b["goal_mask"], obs_image=b["obs_image"])
+        z = model.imagine(enc, b["waypoints"][:, None], b["spacing"], generator=gen)[:, 0]  # (B, N, C, h, h)
+        for k, j in enumerate(idx):
+            d, name, t = src.samples.entry(int(j))
+            r = row[f"{d}/{name}"]
+            tj += [r] * n
+            fr += list(range(t + 1, t + 1 + n))
+            lat.append(z[k].numpy().astype(np.float16))
+    return ImaginedBank(np.asarray(tj, np.int64), np.asarray(fr, np.int64), np.concatenate(lat))
+
+
+def sample_bank_pairs(bank: ImaginedBank, lengths: np.ndarray, scenes: list[str], n: int, rng: np.random.Generator, max_offset: int,
+                      reverse_share: float = 0.25, reverse_min: int = 8) -> tuple[Pairs, np.ndarray]:  # fmt: skip
+    """n pairs whose frame is an imagined latent (the bank rows (B,) are returned beside): half same
+    route (goal o ~ U{0..min(max_offset, T-1-f)} steps after the imagined frame f), half far (another
+    scene's frame, or a goal reverse_min.. steps behind)."""
+    scene_id = np.unique(np.asarray(scenes), return_inverse=True)[1]
+    e = rng.integers(0, len(bank.traj), n)
+    tj, f = bank.traj[e], bank.frame[e]
+    gj, gt, off = tj.copy(), np.zeros(n, np.int64), np.full(n, -1, np.int64)
+    far = np.zeros(n, bool)
+    far[n - n // 2 :] = True
+    for i in range(n):
+        j, fi = int(tj[i]), int(f[i])
+        if not far[i]:
+            o = int(rng.integers(0, min(max_offset, lengths[j] - 1 - fi) + 1))
+            gt[i], off[i] = fi + o, o
+        elif fi >= reverse_min and (rng.random() < reverse_share or scene_id.max() == 0):
+            gt[i] = fi - int(rng.integers(reverse_min, min(max_offset, fi) + 1))
+        else:
+            q = np.where(scene_id != scene_id[j], lengths, 0).astype(np.float64)
+            if q.sum() == 0:
+                raise ValueError("sample_bank_pairs: far pairs need two scenes or frames past reverse_min")
+            gj[i] = int(rng.choice(len(lengths), p=q / q.sum()))
+            gt[i] = int(rng.integers(lengths[gj[i]]))
+    return Pairs(tj, f, gj, gt, off, far), e
+
+
 class LatentRoutes:
     """The cached latents (J trajectories of (T, C, h, h) float16) of some trajectories, with their scenes."""
 
@@ -182,11 +263,12 @@ def evaluate_critic(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int
     rng = np.random.default_rng(seed)
     p = sample_pairs(routes.lengths, routes.scenes, pairs, rng, mo)
 
-    def dist(tj, tz, gj, gz):
+    def dist(tj, tz, gj, gz, route=False):
+        fn = critic.route_distance if route else critic.distance
         out = []
         for i in range(0, len(tj), batch):
             s = slice(i, i + batch)
-            out.append(critic.distance(routes.gather(tj[s], tz[s]), routes.gather(gj[s], gz[s])))
+            out.append(fn(routes.gather(tj[s], tz[s]), routes.gather(gj[s], gz[s])))
         return torch.cat(out).numpy()
 
     def far_prob(tj, tz, gj, gz):
@@ -198,7 +280,10 @@ def evaluate_critic(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int
     pf = far_prob(p.traj_z, p.t_z, p.traj_g, p.t_g)
     pos = ~p.far
     err = np.abs(d[pos] - p.offset[pos])
-    res = {"pairs": int(pairs), "mae_steps": float(err.mean()), "far_accuracy": float(((pf > 0.5) == p.far).mean()),
+    near = dist(p.traj_z[pos], p.t_z[pos], p.traj_g[pos], p.t_g[pos], route=True)
+    res = {"pairs": int(pairs), "mae_steps": float(err.mean()), "route_mae_steps": float(np.abs(near - p.offset[pos]).mean()),
+           "constant_mae_steps": float(np.abs(p.offset[pos] - np.median(p.offset[pos])).mean()),
+           "far_accuracy": float(((pf > 0.5) == p.far).mean()),
            "mae_by_offset": {f"{lo}-{hi if hi < 10**9 else 'max'}": float(err[(p.offset[pos] >= lo) & (p.offset[pos] <= hi)].mean())
                              for lo, hi in OFFSET_BUCKETS if ((p.offset[pos] >= lo) & (p.offset[pos] <= hi)).any()},
            "max_offset": mo}  # fmt: skip
@@ -213,6 +298,9 @@ def evaluate_critic(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int
         d1, d2 = dist(j, t1, j, g), dist(j, t2, j, g)
         res["rank_accuracy"] = float((d2 < d1).mean())
         res["triples"] = int(triples)
+        # What planning needs: frames 1..4 steps apart (one decision's candidates), by the same-route head.
+        t3 = np.minimum(t1 + rng.integers(1, 5, len(t1)), g)
+        res["route_rank_accuracy_gap4"] = float((dist(j, t3, j, g, route=True) < dist(j, t1, j, g, route=True)).mean())
     return res
 
 
@@ -224,10 +312,35 @@ def _lr(step: int, cfg: CriticTrainConfig) -> float:
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, prog)))
 
 
+@torch.no_grad()
+def evaluate_imagined(critic: GoalDistanceCritic, routes: LatentRoutes, bank: ImaginedBank, horizon: int, triples: int = 2048,
+                      seed: int = 4321) -> dict:  # fmt: skip
+    """On imagined frames of held-out routes: route_rank_accuracy = share of (a < b) pairs of one
+    sample's imagined frames t+1+a, t+1+b, with a goal G >= t+N ahead (G - t - N ~ U{0..20}), whose
+    route_distance puts t+1+b closer; route_mae_steps = mean |route_distance - (G - frame)|."""
+    critic.eval()
+    rng = np.random.default_rng(seed)
+    anchors = len(bank.traj) // horizon
+    k = rng.integers(0, anchors, triples)
+    a = rng.integers(0, horizon - 1, triples)
+    b = np.array([rng.integers(x + 1, horizon) for x in a])
+    ea, eb = k * horizon + a, k * horizon + b
+    tj = bank.traj[ea]
+    last = bank.frame[k * horizon + horizon - 1]
+    g = np.minimum(last + rng.integers(0, 21, triples), routes.lengths[tj] - 1)
+    goal = routes.gather(tj, g)
+    za, zb = (torch.from_numpy(bank.latents[e].astype(np.float32)) for e in (ea, eb))
+    da, db = critic.route_distance(za, goal).numpy(), critic.route_distance(zb, goal).numpy()
+    err = np.abs(np.concatenate([da - (g - bank.frame[ea]), db - (g - bank.frame[eb])]))
+    return {"route_rank_accuracy": float((db < da).mean()), "route_mae_steps": float(err.mean()), "triples": int(triples)}
+
+
 def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path, cfg: CriticTrainConfig,
-                 critic_cfg: CriticConfig, record: dict | None = None) -> Path | None:  # fmt: skip
+                 critic_cfg: CriticConfig, record: dict | None = None, bank: ImaginedBank | None = None,
+                 val_bank: ImaginedBank | None = None, horizon: int = 4) -> Path | None:  # fmt: skip
     """Train (resuming from out/last) and export out/final; returns the final folder (None when
-    `stop_after` stopped it first)."""
+    `stop_after` stopped it first). With `bank`, a share of each batch pairs imagined frames; with
+    `val_bank` the early stopping reads the imagined validation frames' ranking (what planning uses)."""
     out = Path(out)
     c, h = train.latent_shape[0], train.latent_shape[1]
     if (c, h) != (critic_cfg.latent_channels, critic_cfg.latent_size):
@@ -266,17 +379,24 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     pending: list[dict] = []
     best_rank = -1.0
     if (out / "best" / "metrics.json").is_file():
-        best_rank = float(json.loads((out / "best" / "metrics.json").read_text())["validation_quick"].get("rank_accuracy", -1.0))
+        q = json.loads((out / "best" / "metrics.json").read_text())["validation_quick"]
+        best_rank = float(q["imagined"]["route_rank_accuracy"] if val_bank is not None else q.get("rank_accuracy", -1.0))
     bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
     t0 = time.perf_counter()
     val_res: dict = {}
     end = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
     while step < end:
         rng = np.random.default_rng((cfg.seed, step))  # the batch is a function of (seed, step): resume-exact
-        p = sample_pairs(train.lengths, train.scenes, cfg.batch, rng, critic_cfg.max_offset, cfg.reverse_share, cfg.reverse_min)
+        n_im = int(round(cfg.batch * cfg.imagined_share)) if bank is not None else 0
+        p = sample_pairs(train.lengths, train.scenes, cfg.batch - n_im, rng, critic_cfg.max_offset, cfg.reverse_share, cfg.reverse_min)
         z, g = train.gather(p.traj_z, p.t_z), train.gather(p.traj_g, p.t_g)
         if cfg.noise > 0:
             z = z + cfg.noise * torch.from_numpy(rng.standard_normal(z.shape).astype(np.float32))
+        if n_im:
+            q, rows = sample_bank_pairs(bank, train.lengths, train.scenes, n_im, rng, critic_cfg.max_offset, cfg.reverse_share, cfg.reverse_min)
+            z = torch.cat([z, torch.from_numpy(bank.latents[rows].astype(np.float32))])
+            g = torch.cat([g, train.gather(q.traj_g, q.t_g)])
+            p = Pairs(*(np.concatenate([getattr(p, f), getattr(q, f)]) for f in ("traj_z", "t_z", "traj_g", "t_g", "offset", "far")))
         if cfg.mirror:
             flip = torch.from_numpy(rng.random(len(z)) < 0.5)[:, None, None, None]  # (B, 1, 1, 1)
             z, g = torch.where(flip, z.flip(-1), z), torch.where(flip, g.flip(-1), g)
@@ -294,9 +414,13 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         row = {"step": step, "lr": lr, "loss": float(loss.detach()), **logs}
         if val is not None and (step % cfg.val_every == 0 or step == cfg.steps):
             val_res = evaluate_critic(critic, val, pairs=2048, triples=1024)
-            row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"))
-            if val_res.get("rank_accuracy", -1.0) > best_rank:
-                best_rank = val_res["rank_accuracy"]
+            if val_bank is not None:
+                val_res["imagined"] = evaluate_imagined(critic, val, val_bank, horizon, triples=1024)
+            crit = val_res["imagined"]["route_rank_accuracy"] if val_bank is not None else val_res.get("rank_accuracy", -1.0)
+            row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"),
+                       val_imagined_rank=val_res.get("imagined", {}).get("route_rank_accuracy"))  # fmt: skip
+            if crit > best_rank:
+                best_rank = crit
                 critic.save_pretrained(out / "best", metrics={"step": step, "validation_quick": val_res})
             bar.set_postfix(val_mae=f"{val_res['mae_steps']:.1f}", rank=f"{val_res.get('rank_accuracy', float('nan')):.2f}")
         if step % 10 == 0 or "val_mae_steps" in row:
@@ -314,7 +438,10 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         critic.load_state_dict(best.state_dict(), strict=True)
         chosen_step = int(json.loads((out / "best" / "metrics.json").read_text())["step"])
     final_val = evaluate_critic(critic, val) if val is not None else {}
-    metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": "validation rank_accuracy" if val is not None else "last step",
+    if val_bank is not None:
+        final_val["imagined"] = evaluate_imagined(critic, val, val_bank, horizon)
+    chosen_by = "last step" if val is None else ("validation imagined route_rank_accuracy" if val_bank is not None else "validation rank_accuracy")
+    metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": chosen_by,
                "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}  # fmt: skip
     return critic.save_pretrained(out / "final", metrics=metrics)
 
@@ -326,6 +453,28 @@ def _write_rows(path: Path, rows: list[dict], mode: str) -> None:
         if new:
             w.writeheader()
         w.writerows(rows)
+
+
+def _banks(a, carve, train: LatentRoutes, val: LatentRoutes) -> tuple[ImaginedBank, ImaginedBank, int]:
+    """The imagined banks of the train and validation carves, cached in OUT/imagined_{train,val}.npz
+    (a resumed run reuses them; they are a function of the checkpoint, the carve, --anchors and --seed)."""
+    from navwm.model.navwm import NavWM
+
+    model = NavWM.from_pretrained(a.imagine)
+    out = {}
+    for part, names, routes, anchors in (("train", carve.train, train, a.anchors), ("val", carve.val, val, max(200, a.anchors // 6))):
+        f = Path(a.out) / f"imagined_{part}.npz"
+        if f.is_file():
+            with np.load(f, allow_pickle=False) as z:
+                out[part] = ImaginedBank(z["traj"], z["frame"], z["latents"])
+            continue
+        bank = imagine_bank(model, a.data, a.cache, names, routes, anchors, seed=a.seed)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.stem}.tmp.npz")
+        np.savez(tmp, traj=bank.traj, frame=bank.frame, latents=bank.latents)
+        tmp.replace(f)
+        out[part] = bank
+    return out["train"], out["val"], model.config.frames.horizon
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -342,6 +491,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-scenes", type=int, default=CriticTrainConfig.val_scenes, help="training scenes per dataset held out for validation")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stop-after", type=int, default=None, help="stop with a checkpoint after this many steps (resume later)")
+    p.add_argument("--imagine", metavar="CKPT", default=None, help="NavWM checkpoint whose imagined frames join the training pairs")
+    p.add_argument("--anchors", type=int, default=3000, help="with --imagine: training samples imagined (N frames each)")
+    p.add_argument("--imagined-share", type=float, default=CriticTrainConfig.imagined_share)
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
@@ -364,17 +516,23 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate_critic(critic, LatentRoutes(a.data, a.cache, names))
         print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
         return 0
-    cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after)
+    cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
+                            imagined_share=a.imagined_share)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
+    bank = val_bank = None
+    horizon = 4
+    if a.imagine:
+        bank, val_bank, horizon = _banks(a, carve, train, val)
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset))  # fmt: skip
     from navwm.train.trainer import git_commit
 
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
               "trajectories_shorter_than_max_offset": int((train.lengths <= a.max_offset).sum()),
-              "train_trajectories": len(train.lengths)}  # fmt: skip
-    final = train_critic(train, val, a.out, cfg, ccfg, record)
+              "train_trajectories": len(train.lengths), "imagined_by": a.imagine,
+              "imagined_frames": 0 if bank is None else int(len(bank.traj))}  # fmt: skip
+    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon)
     print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
     return 0
 
