@@ -1,0 +1,300 @@
+"""One decision of the explorer on a NavWM checkpoint, staged so the chosen candidate is ready first
+(issue 16 item 5: the app holds no model logic; issue 15: encode once, decode only what is shown).
+
+    decide(predictor, context, obs, goal, settings, spacing, on_chosen=None) -> Decision
+
+A decision is the visual-foresight planner of paper section 3.5 (navwm.eval.planner.plan), one of
+the raw policies (sample / intent, `policy_plan`), the CEM comparison point (`cem_plan`), or, without
+a goal image, the model's goal-free proposals. Around the planner it adds what a person looks at:
+every candidate's imagined frames (also for the policies that imagine nothing to choose), world
+reasoning's depth / semantics and the geometric prior of every candidate.
+
+Order of work for the proposal-based planners, each network part run once per decision:
+
+    encode        context, current frame and goal through the VAE in one batch, the goal latent kept
+                  for scoring (`Predictor.encode` + the planner's own goal encode did it twice)
+    propose       the trajectory head: K candidates + intent probabilities
+    imagine       the CDiT: latents of all K x N future frames in one batch (`imagine_latents`)
+    reason        depth / semantics of every candidate's future poses (`reason_candidates`)
+    score         the scorer registry (navwm.eval.scorers) on the latents; pixel scorers (ssim, psnr)
+                  get the decoded last frame of every candidate only
+    decode        the chosen candidate's N frames, then `on_chosen(decision)`, then the other
+                  (K - 1) x N frames
+
+`foresight_plan` is that pipeline for the foresight planner; `navwm.eval.planner.plan` (which
+decodes every frame before it chooses) is its oracle: tests/test_explore.py asserts equal choice,
+scores and frames.
+
+Letters: K candidates, N horizon, M context frames, C latent channels, h latent size, S image size.
+Waypoints are (x, y, yaw) in spacing units in the current robot frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from navwm.eval import planner as planning
+from navwm.eval import scorers as scoring
+from navwm.inference import Prediction, Predictor
+from navwm.model.navwm import Encoded
+
+GOAL_FREE = "none"  # Decision.planner without a goal image (or when the chosen planner cannot run)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the user chose for one decision; validated on construction."""
+
+    policy: str = "foresight"  # one of navwm.eval.planner.POLICIES
+    scorer: str = planning.DEFAULT_SCORER
+    top_k: int | None = None
+    steps: int | None = None  # Euler steps (None: the checkpoint's)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.policy not in planning.POLICIES:
+            raise ValueError(f"Settings.policy {self.policy!r} is not one of {planning.POLICIES}")
+        if self.scorer not in scoring.SCORERS:
+            raise ValueError(f"Settings.scorer {self.scorer!r} is not one of {scoring.SCORERS}")
+        for name in ("top_k", "steps"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise ValueError(f"Settings.{name} must be an integer >= 1 or None, got {v!r}")
+
+    @property
+    def cem_scorer(self) -> str:
+        """The scorer CEM runs with: the chosen one when a CEM sample can take it, else the CEM default."""
+        return self.scorer if self.scorer in planning.CEM_SCORERS else planning.DEFAULT_CEM_SCORER
+
+
+@dataclass
+class Decision:
+    """One decision: C candidates (the K proposals, or CEM's last population) and what was imagined.
+
+    `ready` marks the candidates whose imagined frames are decoded: only the chosen one when
+    `on_chosen` sees the decision, all of them when `decide` returns.
+    """
+
+    planner: str  # "foresight" | "cem" | "sample" | "intent" | GOAL_FREE
+    candidates: np.ndarray  # (C, N, 3) spacing units
+    probs: np.ndarray | None  # (C,) intent probabilities (None for CEM samples)
+    anchors: np.ndarray | None  # (K, 2) the anchor codebook; None for heads without one
+    spacing: float
+    chosen: int | None = None  # the planner's pick; None goal-free
+    scores: np.ndarray | None = None  # (C,) higher is better; -inf = did not compete
+    scorer: str = ""
+    explanation: str = ""
+    frames: np.ndarray | None = None  # (C, F, S, S, 3) uint8 imagined frames as shown (F = N, or 1 for CEM end frames)
+    ready: np.ndarray | None = None  # (C,) bool: frames[c] decoded
+    depth: np.ndarray | None = None  # (C, N, r, r) metres (proposals only)
+    semantic: np.ndarray | None = None  # (C, N, r, r) class ids or (C, N, S', r, r) features
+    prior_frames: np.ndarray | None = None  # (C, N, S, S, 3) the current frame warped to each pose
+    prior_visible: np.ndarray | None = None  # (C, N, S, S) bool
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def first(self) -> int:
+        """The candidate shown first: the planner's choice, else the most probable."""
+        if self.chosen is not None:
+            return self.chosen
+        return int(np.argmax(self.probs)) if self.probs is not None else 0
+
+
+class _Clock:
+    def __init__(self):
+        self.t = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (now - self.t)
+        self.t = now
+
+
+def encode_decision(predictor: Predictor, context, obs, goal=None) -> tuple[Encoded, torch.Tensor | None]:
+    """context (M, H, W, 3), obs (H, W, 3), goal (H, W, 3) or None -> (the encoded state (batch 1),
+    the goal latent (C, h, w) or None): every frame through the VAE in one batch, as `Predictor.encode`
+    does frame group by frame group."""
+    m = predictor.cfg.frames.context
+    ctx = predictor.to_tensor(context)  # (M, 3, S, S)
+    if len(ctx) != m:
+        raise ValueError(f"the model needs {m} context frames, got {len(ctx)}")
+    x = predictor.to_tensor(obs)  # (1, 3, S, S)
+    parts = [ctx, x] + ([predictor.to_tensor(goal)] if goal is not None else [])
+    z = predictor.encode_images(torch.cat(parts))  # (M + 1 [+ 1], C, h, w)
+    g = z[m + 1 : m + 2] if goal is not None else None
+    with torch.no_grad(), predictor.autocast():
+        enc = predictor.model.encode(z[None, :m], z[m : m + 1], g, None, obs_image=x)
+    return enc.float(), (g[0] if g is not None else None)
+
+
+def _rows(prior, idx: torch.Tensor):
+    """The geometric prior (a navwm.model.warp.Warp, fields (K*N, ...)) at rows idx."""
+    if prior is None:
+        return None
+    return dataclasses.replace(prior, **{f.name: getattr(prior, f.name)[idx] for f in dataclasses.fields(prior)})
+
+
+def _goal_frame(goal, size: int) -> np.ndarray:
+    g = np.asarray(goal)
+    return g if g.shape[:2] == (size, size) else cv2.resize(g, (size, size), interpolation=cv2.INTER_AREA)
+
+
+class _Imagined:
+    """Imagined latents of K x N frames and their prior; decodes candidates on demand into `d`."""
+
+    def __init__(self, predictor: Predictor, d: Decision, lat: torch.Tensor, prior):
+        self.p, self.d, self.lat, self.prior = predictor, d, lat, prior  # lat (K, N, C, h, w)
+        k, n = lat.shape[:2]
+        s = predictor.cfg.frames.image_size
+        d.frames = np.zeros((k, n, s, s, 3), np.uint8)
+        d.ready = np.zeros(k, bool)
+        if prior is not None:
+            d.prior_frames = np.zeros((k, n, s, s, 3), np.uint8)
+            d.prior_visible = np.zeros((k, n, s, s), bool)
+
+    def decode(self, cands) -> None:
+        cands = [int(c) for c in cands if not self.d.ready[c]]
+        if not cands:
+            return
+        k, n = self.lat.shape[:2]
+        c = torch.as_tensor(cands)
+        rows = (c[:, None] * n + torch.arange(n)[None]).reshape(-1)  # (len(cands) * N,)
+        sub = _rows(self.prior, rows)
+        shown, _, warped = self.p.render_imagined(self.lat[c].flatten(0, 1), sub)
+        self.d.frames[cands] = shown.reshape(len(cands), n, *shown.shape[1:])
+        if sub is not None:
+            self.d.prior_frames[cands] = warped.reshape(len(cands), n, *warped.shape[1:])
+            self.d.prior_visible[cands] = sub.visible[:, 0].bool().cpu().numpy().reshape(len(cands), n, *warped.shape[1:3])
+        self.d.ready[cands] = True
+
+    def last_frames(self) -> np.ndarray:
+        """(K, 1, S, S, 3) the last imagined frame of every candidate as shown (pixel scorers read only these)."""
+        k, n = self.lat.shape[:2]
+        rows = torch.arange(k) * n + (n - 1)
+        return self.p.render_imagined(self.lat[:, -1], _rows(self.prior, rows))[0][:, None]
+
+
+def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, settings: Settings, spacing: float,
+                   on_chosen: Callable[[Decision], None] | None = None, reason: bool = True, clock: _Clock | None = None) -> Decision:  # fmt: skip
+    """The visual-foresight planner on an encoded state, chosen candidate decoded first (see the module
+    docstring); raises navwm.eval.planner.PlannerError for what the checkpoint cannot run."""
+    clock = clock or _Clock()
+    sc = scoring.get(settings.scorer)
+    if not predictor.has_trajectory:
+        raise planning.PlannerError("the foresight planner needs candidate trajectories but this checkpoint has no action prediction")
+    if sc.needs_world_model and not predictor.has_world_model:
+        raise planning.PlannerError(f"scorer {settings.scorer!r} needs imagination but this checkpoint has no world model")
+    size = predictor.cfg.frames.image_size
+    planning.check_goal_image(goal, obs, size)
+    weights = predictor.foresight_weights
+    if settings.scorer == "foresight" and weights is None:
+        raise planning.PlannerError("scorer 'foresight' needs weights: a foresight_weights.json beside the checkpoint (navwm-choose-weights)")
+    missing = scoring.missing_needs(settings.scorer, world_model=predictor.has_world_model, intent=True,
+                                    critic=predictor.critic is not None, reasoning=predictor.has_reasoning)  # fmt: skip
+    if missing:
+        raise planning.PlannerError(f"scorer {settings.scorer!r} needs {', '.join(missing)}, which this checkpoint lacks")
+    d, imagined = _proposals(predictor, enc, settings, spacing, reason or sc.needs_reasoning, clock)
+    pred = Prediction(waypoints=d.candidates, probs=d.probs, targets=d.candidates[:, -1, :2], anchors=d.anchors, spacing=spacing,
+                      latents=imagined.lat if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
+    if sc.needs_world_model:
+        if settings.scorer in ("ssim", "psnr"):  # pixel scorers: the last frame of each candidate is all they read
+            pred.frames = imagined.last_frames()
+        raw = scoring.score(settings.scorer, planning.score_inputs(predictor, pred, goal_latent, _goal_frame(goal, size), enc, weights))
+    else:
+        raw = scoring.score(settings.scorer, planning.score_inputs(predictor, pred, None, None, enc, weights))
+    d.chosen, d.scores = planning.choose(raw, d.probs, settings.top_k)
+    d.planner, d.scorer = "foresight", settings.scorer
+    d.explanation = planning.explain("foresight", settings.scorer, d.chosen, d.scores, d.candidates, spacing, d.probs)
+    clock.lap("score")
+    _finish(d, imagined, on_chosen, clock)
+    return d
+
+
+def _proposals(predictor: Predictor, enc: Encoded, settings: Settings, spacing: float, reason: bool,
+               clock: _Clock, candidates: np.ndarray | None = None, probs: np.ndarray | None = None) -> tuple[Decision, "_Imagined | None"]:  # fmt: skip
+    """Propose (unless `candidates` (K, N, 3) are given), imagine every candidate when there is a world
+    model, and reason about their future poses -> (a Decision without a choice, the imagination)."""
+    anchors = predictor.model.trajectory.anchors
+    if candidates is None:
+        prop = predictor.propose(enc, settings.seed)
+        candidates, probs = prop["waypoints"][0].cpu().numpy(), prop["probs"][0].cpu().numpy()
+        clock.lap("propose")
+    d = Decision(planner=GOAL_FREE, candidates=candidates, probs=probs, spacing=spacing,
+                 anchors=anchors.cpu().numpy() if anchors is not None else None)  # fmt: skip
+    wp = torch.as_tensor(np.asarray(candidates, np.float32), device=predictor.device)
+    imagined = None
+    if predictor.has_world_model:
+        gen = torch.Generator(device=predictor.device).manual_seed(int(settings.seed))
+        lat, prior = predictor.imagine_latents(enc, wp[None], spacing, settings.steps, gen)
+        imagined = _Imagined(predictor, d, lat[0], prior)
+        clock.lap("imagine")
+    if reason and predictor.has_reasoning:
+        with predictor.autocast():
+            d.depth, d.semantic = predictor.reason_candidates(enc, wp)
+        clock.lap("reason")
+    return d, imagined
+
+
+def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock) -> None:
+    """Decode the first candidate, hand the decision to `on_chosen`, then decode the others."""
+    if imagined is not None:
+        imagined.decode([d.first])
+        clock.lap("decode_chosen")
+    if on_chosen is not None:
+        d.timings_ms = dict(clock.ms)
+        on_chosen(d)
+        clock.t = time.perf_counter()  # the caller's drawing is not the model's time
+    if imagined is not None:
+        imagined.decode(range(len(d.candidates)))
+        clock.lap("decode_rest")
+    d.timings_ms = dict(clock.ms)
+
+
+def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing: float | None = None,
+           on_chosen: Callable[[Decision], None] | None = None, rng: np.random.Generator | None = None) -> Decision:  # fmt: skip
+    """One decision for (context (M, H, W, 3), obs (H, W, 3), goal (H, W, 3) or None) images.
+
+    A planner the checkpoint cannot run (PlannerError) falls back to the goal-free proposals, the
+    explanation says why; a checkpoint without a trajectory head then raises ValueError.
+    """
+    sp = float(spacing if spacing is not None else predictor.cfg.frames.spacing)
+    clock = _Clock()
+    enc, goal_latent = encode_decision(predictor, context, obs, goal)
+    clock.lap("encode")
+    why_not = "no goal image: the planner needs one, so these are the model's goal-free proposals ranked by intent"
+    if goal is not None:
+        try:
+            if settings.policy == "foresight":
+                return foresight_plan(predictor, enc, goal_latent, goal, obs, settings, sp, on_chosen, clock=clock)
+            if settings.policy == "cem":
+                cfg = planning.CEMConfig(scorer=settings.cem_scorer, steps=settings.steps, seed=settings.seed)
+                res = planning.cem_plan(predictor, context, obs, goal, sp, cfg, encoded=enc)
+                clock.lap("cem")
+                d = Decision(planner="cem", candidates=res.candidates, probs=None, anchors=None, spacing=sp, chosen=res.index,
+                             scores=res.scores, scorer=res.scorer, explanation=res.explanation, frames=res.frames,
+                             ready=np.ones(len(res.candidates), bool))  # fmt: skip
+                _finish(d, None, on_chosen, clock)
+                return d
+            res = planning.policy_plan(predictor, context, obs, goal, settings.policy, sp, rng or np.random.default_rng(settings.seed),
+                                       settings.top_k, encoded=enc)  # fmt: skip
+            clock.lap("propose")
+            d, imagined = _proposals(predictor, enc, settings, sp, True, clock, res.candidates, res.probs)
+            d.planner, d.chosen, d.scores, d.scorer, d.explanation = res.planner, res.index, res.scores, res.scorer, res.explanation
+            _finish(d, imagined, on_chosen, clock)
+            return d
+        except planning.PlannerError as e:
+            why_not = f"{settings.policy} planner cannot run on this checkpoint: {e}"
+    if not predictor.has_trajectory:
+        raise ValueError(f"nothing to show: {why_not}; this checkpoint has no trajectory head, so there are no goal-free proposals")
+    d, imagined = _proposals(predictor, enc, settings, sp, True, clock)
+    d.explanation = why_not
+    _finish(d, imagined, on_chosen, clock)
+    return d

@@ -1,0 +1,79 @@
+"""navwm.explore (issue 16 item 5, issue 15): the explorer's staged decision agrees with the
+planner it stages (navwm.eval.planner.plan decodes every frame before choosing: the oracle), hands
+the chosen candidate over before the others are decoded, and encodes each frame once."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from app.testing import make_tiny_checkpoint
+from navwm.eval import planner as planning
+from navwm.explore import Settings, decide, encode_decision
+from navwm.inference import Predictor
+
+
+@pytest.fixture(scope="module")
+def predictor(tmp_path_factory):
+    return Predictor.from_pretrained(make_tiny_checkpoint(tmp_path_factory.mktemp("explore") / "ckpt"))
+
+
+def images(p: Predictor, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    s = p.cfg.frames.image_size
+    ctx = rng.integers(0, 256, (p.cfg.frames.context, s, s, 3), dtype=np.uint8)
+    obs = rng.integers(0, 256, (s, s, 3), dtype=np.uint8)
+    goal = rng.integers(0, 256, (s, s, 3), dtype=np.uint8)
+    return ctx, obs, goal
+
+
+def test_batched_encode_matches_the_predictors(predictor):
+    ctx, obs, goal = images(predictor)
+    enc, g = encode_decision(predictor, ctx, obs, goal)
+    ref = predictor.encode(ctx, obs, goal)
+    for name in ("world", "pooled", "context", "obs_latent"):
+        torch.testing.assert_close(getattr(enc, name), getattr(ref, name), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(g, predictor.encode_images(goal)[0], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("scorer", ["latent", "latent_intent", "ssim", "intent"])
+def test_staged_foresight_agrees_with_the_planner(predictor, scorer):
+    ctx, obs, goal = images(predictor, 1)
+    st = Settings(policy="foresight", scorer=scorer, top_k=6, steps=2, seed=3)
+    seen = []
+
+    def on_chosen(d):  # the chosen candidate is decoded, the others not yet
+        seen.append((d.chosen, d.ready.copy(), d.frames[d.chosen].copy()))
+
+    d = decide(predictor, ctx, obs, goal, st, on_chosen=on_chosen)
+    enc = predictor.encode(ctx, obs, goal)
+    ref = planning.plan(predictor, ctx, obs, goal, None, planning.PlannerConfig(scorer=scorer, top_k=6, steps=2, seed=3), encoded=enc)
+    assert d.chosen == ref.index and d.planner == "foresight"
+    np.testing.assert_allclose(d.scores, ref.scores, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(d.candidates, ref.candidates, atol=1e-6)
+    if ref.frames is not None:  # the intent scorer imagines nothing to choose; the explorer still imagines for display
+        assert np.abs(d.frames.astype(int) - ref.frames.astype(int)).max() <= 1  # uint8 rounding of equal floats
+    (chosen, ready, first), = seen
+    assert chosen == d.chosen and ready.sum() == 1 and ready[chosen]
+    np.testing.assert_array_equal(first, d.frames[chosen])
+    assert d.ready.all() and d.depth is not None and d.depth.shape[:2] == d.candidates.shape[:2]
+    assert {"encode", "propose", "imagine", "decode_chosen", "decode_rest"} <= set(d.timings_ms)
+
+
+def test_goal_free_and_policies(predictor):
+    ctx, obs, goal = images(predictor, 2)
+    d = decide(predictor, ctx, obs, None, Settings(steps=1))
+    assert d.planner == "none" and d.chosen is None and d.ready.all() and "no goal image" in d.explanation
+    for policy in ("intent", "sample"):
+        d = decide(predictor, ctx, obs, goal, Settings(policy=policy, steps=1))
+        assert d.planner == policy and d.chosen is not None and d.frames is not None and d.ready.all()
+    d = decide(predictor, ctx, obs, goal, Settings(policy="cem", scorer="latent", steps=1))
+    assert d.planner == "cem" and d.frames.shape[1] == 1
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="policy"):
+        Settings(policy="teleport")
+    with pytest.raises(ValueError, match="top_k"):
+        Settings(top_k=0)
