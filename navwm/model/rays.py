@@ -25,7 +25,6 @@ Shapes: B poses, gh x gw ray grid.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
