@@ -1,11 +1,12 @@
 """Speed of the NavWM default preset on this machine (issue 3 targets: plan < 1 s, teleop frame < 80 ms).
 
-    python bench/model.py [--preset default] [--checkpoint DIR] [--threads 2] [--repeats 7]
+    python bench/model.py [--preset default] [--checkpoint DIR] [--threads 2] [--repeats 7] [--precision bfloat16]
 
 Prints medians of: training samples/s (stage 1, batch 32, cached-latent batches), the time to plan
 one observation (K candidates x N imagined frames, all decoded to RGB, plus depth/semantics), one
 teleop frame, and the chunked vs reference selective scan at the backbone's own shape. Weights are
-random unless a checkpoint is given: speed does not depend on them.
+random unless a checkpoint is given: speed does not depend on them. `--precision bfloat16` runs the
+networks under a bfloat16 autocast (bench/precision.py compares both settings interleaved, part by part).
 """
 
 from __future__ import annotations
@@ -30,13 +31,14 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--precision", default="float32", choices=("float32", "bfloat16"))
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     model = NavWM.from_pretrained(a.checkpoint) if a.checkpoint else NavWM(preset(a.preset))
     cfg = model.config
     print(f"preset {cfg.name}: parameters " + ", ".join(f"{k} {v / 1e6:.2f}M" for k, v in count_parameters(model).items()))
-    print(f"torch {torch.__version__}, {a.threads} threads, median of {a.repeats}")
+    print(f"torch {torch.__version__}, {a.threads} threads, {a.precision}, median of {a.repeats}")
 
     # Training throughput (stage 1, all tasks, AdamW step included).
     src = SyntheticLatentSource(cfg, 4 * a.batch, seed=0)
@@ -47,7 +49,8 @@ def main() -> None:
     def train_step():
         b = batches[next(it) % 4]
         model.train()
-        loss, _ = model(b, stage=1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=a.precision == "bfloat16"):
+            loss, _ = model(b, stage=1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -57,7 +60,7 @@ def main() -> None:
 
     # Planning one observation: encode, propose K, imagine K x N frames (one batch), decode, reason.
     model.eval()
-    pred = Predictor(model)
+    pred = Predictor(model, precision=a.precision)
     s, m = cfg.frames.image_size, cfg.frames.context
     rng = np.random.default_rng(0)
     ctx = rng.integers(0, 255, (m, s, s, 3), dtype=np.uint8)

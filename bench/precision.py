@@ -12,6 +12,8 @@ slows both alike; medians and the ratio float32 / bfloat16 are printed for:
     plan           Predictor.predict: all of the above + proposals + depth / semantics
     teleop         one hand-driven imagined frame
     train step     stage 1, batch --batch, forward + backward + AdamW (bfloat16 = autocast; weights stay float32)
+    train, fused AdamW     the same with AdamW(fused=True)
+    train, compiled        the same through torch.compile (--compile)
 
 Quality is measured by the same code paths elsewhere, at each setting:
 `bench/foresight_prior.py --ckpt f32=checkpoints/navwm bf16=checkpoints/navwm@bfloat16` (PSNR / SSIM) and
@@ -41,6 +43,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--no-train", action="store_true", help="skip the training step")
+    p.add_argument("--compile", action="store_true", help="also time a torch.compile'd training step (compiles first: minutes)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -79,34 +82,40 @@ def main() -> None:
     if not a.no_train:
         src = SyntheticLatentSource(cfg, 4 * a.batch, seed=0)
         batches = [src.batch(np.arange(i * a.batch, (i + 1) * a.batch), 0) for i in range(4)]
-        for pr in PRECISIONS:
-            model = copy.deepcopy(base).train()
-            opt = torch.optim.AdamW([q for q in model.parameters() if q.requires_grad], lr=1e-4)
-            counter = iter(range(10**9))
+        variants = {"train step": {}, "train, fused AdamW": {"fused": True}}
+        if a.compile:
+            variants["train, compiled"] = {"compile": True}
+        for label, opts in variants.items():
+            for pr in PRECISIONS:
+                model = copy.deepcopy(base).train()
+                net = torch.compile(model) if opts.get("compile") else model
+                opt = torch.optim.AdamW([q for q in model.parameters() if q.requires_grad], lr=1e-4, fused=opts.get("fused", None))
+                counter = iter(range(10**9))
 
-            def train_step(model=model, opt=opt, counter=counter, pr=pr):
-                b = batches[next(counter) % 4]
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=pr == "bfloat16"):
-                    loss, _ = model(b, stage=1)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
+                def train_step(net=net, model=model, opt=opt, counter=counter, pr=pr):
+                    b = batches[next(counter) % 4]
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=pr == "bfloat16"):
+                        loss, _ = net(b, stage=1)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
 
-            fns[pr]["train step"] = train_step
+                fns[pr][label] = train_step
 
     times = {pr: {k: [] for k in fns[pr]} for pr in PRECISIONS}
     with torch.no_grad():
         for pr in PRECISIONS:  # warm-up: oneDNN picks and caches its kernels per shape
             for k, f in fns[pr].items():
-                if k != "train step":
+                if not k.startswith("train"):
                     f()
     for pr in PRECISIONS:
-        if "train step" in fns[pr]:
-            fns[pr]["train step"]()
+        for k, f in fns[pr].items():
+            if k.startswith("train"):
+                f()
     for _ in range(a.repeats):
         for k in fns["float32"]:
             for pr in PRECISIONS:
-                ctxm = torch.enable_grad() if k == "train step" else torch.no_grad()
+                ctxm = torch.enable_grad() if k.startswith("train") else torch.no_grad()
                 with ctxm:
                     t0 = time.perf_counter()
                     fns[pr][k]()
@@ -114,10 +123,12 @@ def main() -> None:
     k_, n_ = fixed["float32"][1].shape[1:3]
     print(f"{cfg.name}: K={k_} x N={n_} frames, {cfg.world_model.sample_steps} Euler steps, torch {torch.__version__}, "
           f"{a.threads} threads, median of {a.repeats}, interleaved")  # fmt: skip
-    print(f"{'part':12s} {'float32 ms':>11s} {'bfloat16 ms':>12s} {'speed-up':>9s}")
+    print(f"{'part':20s} {'float32 ms':>11s} {'bfloat16 ms':>12s} {'speed-up':>9s}")
+    t32 = float(np.median(times["float32"]["train step"])) * 1e3 if "train step" in times["float32"] else None
     for k in fns["float32"]:
         f32, bf = (float(np.median(times[pr][k])) * 1e3 for pr in PRECISIONS)
-        print(f"{k:12s} {f32:11.1f} {bf:12.1f} {f32 / bf:8.2f}x")
+        extra = f"   (vs float32 train step: {t32 / bf:.2f}x)" if k.startswith("train") and k != "train step" and t32 else ""
+        print(f"{k:20s} {f32:11.1f} {bf:12.1f} {f32 / bf:8.2f}x{extra}")
 
 
 if __name__ == "__main__":

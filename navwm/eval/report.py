@@ -95,14 +95,14 @@ def run_suite(args) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpts = dict(_parse_ckpt(c) for c in args.ckpt)
-    predictors = {name: Predictor.from_pretrained(path) for name, path in ckpts.items()}
+    predictors = {name: Predictor.from_pretrained(path, precision=args.precision) for name, path in ckpts.items()}
     info = {name: {"path": str(ckpts[name]), **_modules(p.model)} for name, p in predictors.items()}
     imaginer, wm_name = None, None
     if args.planner_wm:
         wm_name, wm_path = args.planner_wm.split("=", 1) if "=" in args.planner_wm else (args.planner_wm, None)
         if wm_path is None and wm_name not in ckpts:
             raise SystemExit(f"navwm-eval: --planner-wm {wm_name!r} is not one of the --ckpt names {sorted(ckpts)} (or give NAME=PATH)")
-        imaginer = predictors[wm_name] if wm_path is None else Predictor.from_pretrained(wm_path)
+        imaginer = predictors[wm_name] if wm_path is None else Predictor.from_pretrained(wm_path, precision=args.precision)
         if imaginer.model.world_model is None:
             raise SystemExit(f"navwm-eval: --planner-wm {args.planner_wm!r} has no world model")
     for name in info:
@@ -678,6 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dreamsim", default=None, help="DreamSim TorchScript weights (else reported n/a)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
+                   help="network precision (bfloat16: autocast on CPU matrix units; geometry and outputs stay float32)")
     p.add_argument("--rescore", action="store_true", help="only rebuild the report from the files under --out")
     return p
 
