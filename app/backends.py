@@ -1,52 +1,26 @@
-"""The app's link to the evaluation code: the planner (`navwm.eval.planner`) and rollouts
-(`navwm.eval.rollout`), imported on first use.
-
-The app never scores candidates or steps a robot itself. When those modules cannot be imported
-(an older checkout, a broken install) the planner and rollout panels say so with the import error
-instead of showing anything made up. This module also turns the app's current selection into the
-rollout API's `EpisodeData` (start pose, goal, recorded poses and frames, scene for closed loop).
+"""The app's selection as the rollout API's input: `episode_from_selection` turns the current
+observation and goal into `navwm.eval.rollout.EpisodeData` (start pose, goal, recorded poses and
+frames, the scene for closed loop). The rollout itself, and every planner, is navwm's.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
-from types import ModuleType
 
 import numpy as np
 
-
-class FeatureUnavailable(RuntimeError):
-    """The planner / rollout code is missing; the message says what failed to import."""
-
-
-def _load(name: str) -> ModuleType:
-    try:
-        return importlib.import_module(name)
-    except Exception as e:  # ImportError, or a SyntaxError in a half-written file
-        raise FeatureUnavailable(f"{name} cannot be imported ({type(e).__name__}: {e})") from e
-
-
-def planner() -> ModuleType:
-    """`navwm.eval.planner` (make_plan, PlannerConfig, CEMConfig, SCORERS, POLICIES, PlannerError)."""
-    return _load("navwm.eval.planner")
-
-
-def rollout() -> ModuleType:
-    """`navwm.eval.rollout` (EpisodeData, RolloutConfig, start_rollout, step, summarize, MODES)."""
-    return _load("navwm.eval.rollout")
+from navwm.eval import rollout as ro
 
 
 def episode_from_selection(obs, goal, mode: str):
     """`navwm.eval.rollout.EpisodeData` for a rollout from the app's observation toward its goal.
 
-    obs: app.session.Observation; goal: app.session.Goal; mode in rollout.MODES. The recorded
+    obs: app.state.Observation; goal: app.state.Goal; mode in rollout.MODES. The recorded
     reference (gt_poses) is the trajectory from t to the goal frame when the goal is a later frame
     of the same trajectory; for a goal placed by a floor click it is the straight line to the goal
     at the dataset spacing (so the step budget scales with the distance), and ATE / RPE then measure
     the deviation from that line. Raises ValueError with the reason when no rollout is possible.
     """
-    ro = rollout()
     if goal is None or goal.image is None:
         raise ValueError("a rollout needs a goal image: choose a later frame or click the floor")
     if goal.pose is None:

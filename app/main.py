@@ -2,7 +2,7 @@
 
     navwm-app [--host 127.0.0.1] [--port 8080] [--next-free-port] [--checkpoint checkpoints/navwm]
               [--data data/benchmark] [--extra-data <GNM root> ...] [--allow-root DIR ...]
-              [--token TOKEN] [--spec scenes/benchmark.json] [--debug]
+              [--token TOKEN] [--spec scenes/benchmark.json] [--precision float32|bfloat16] [--threads N] [--debug]
 
 Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` does not exist yet (or
 is empty, or holds a benchmark whose generation was interrupted), the benchmark of `--spec` is
@@ -11,7 +11,9 @@ written to. `--data` / `--extra-data` take GNM roots, the benchmark or real robo
 the upstream GNM scripts (RECON, SCAND, ...: frames + traj_data.pkl, no scene, depth or semantics;
 a single dataset folder `.../recon` works too); they are checked before the server starts. A missing
 or mismatched checkpoint, or a baseline one, does not stop the app: the page says what is off and
-why. Each browser tab gets its own `app.session.Session`.
+why. Each browser tab gets its own `app.session.Session` (which imports nothing of this module).
+The model runs on every core (`--threads`) at `--precision` (bfloat16 by default where the CPU has
+bfloat16 matrix units).
 
 Serving (issue 17): `--host` must be an address of this machine or a name resolving to one (checked
 before the server starts, IPv6 printed as `http://[::1]:8080`); a port in use is an error unless
@@ -38,6 +40,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from app.session import Session
+
 DEFAULT_CHECKPOINT = "checkpoints/navwm"
 DEFAULT_DATA = "data/benchmark"
 DEFAULT_SPEC = "scenes/benchmark.json"
@@ -58,15 +62,18 @@ class AppConfig:
     spec: Path = Path(DEFAULT_SPEC)
     generate_missing: bool = True  # generate the benchmark of `spec` into `data` when it is missing
     device: str = "cpu"
-    # torch CPU threads for the model. 1 by default: the model shares the cores with the websocket
-    # server's threads, and two OpenMP threads fighting them were slower here (teleop 8.7 vs 14.0
-    # frames/s, bench/app.py); 0 leaves torch's default.
-    threads: int = 1
+    # torch CPU threads for the model: every core by default (issue 15: the websocket work is off the
+    # model's hot path now, on viser's event loop and the tab's ui thread); 0 leaves torch's default.
+    threads: int = field(default_factory=lambda: os.cpu_count() or 1)
+    # "bfloat16" runs the networks under a bfloat16 autocast (Predictor(precision=)); the default is
+    # bfloat16 where the CPU has bfloat16 matrix units (AMX / AVX-512 BF16), else float32.
+    precision: str = field(default_factory=lambda: default_precision())
     allow_roots: tuple[Path, ...] = ()  # "Open GNM folder" may open folders inside these and the data roots
     next_free_port: bool = False  # a port in use moves to the next free one instead of being an error
     # Access token every new tab must enter; None: a random one when bound beyond loopback, none on it.
     token: str | None = None
     data_roots: tuple[Path, ...] = field(init=False)
+    checkpoint_roots: tuple[Path, ...] = field(init=False)  # where the checkpoint picker looks and may open
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
@@ -79,6 +86,11 @@ class AppConfig:
         self.extra_data = tuple(Path(p) for p in self.extra_data)
         self.allow_roots = tuple(Path(p).expanduser() for p in self.allow_roots)
         self.data_roots = tuple(dict.fromkeys([self.data, *self.extra_data]))
+        self.checkpoint_roots = tuple(dict.fromkeys([self.checkpoint.parent, *self.allow_roots]))
+        from navwm.inference import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"AppConfig: precision {self.precision!r} is not one of {', '.join(PRECISIONS)}")
         if self.token is not None and (not isinstance(self.token, str) or len(self.token) < 8):
             raise ValueError("AppConfig: token must be a string of at least 8 characters")
 
@@ -86,6 +98,15 @@ class AppConfig:
     def open_roots(self) -> tuple[Path, ...]:
         """Real paths under which "Open GNM folder" may open a folder."""
         return tuple(dict.fromkeys(Path(os.path.realpath(p.expanduser())) for p in (*self.data_roots, *self.allow_roots)))
+
+
+def default_precision(cpuinfo: str = "/proc/cpuinfo") -> str:
+    """"bfloat16" when the CPU lists bfloat16 matrix units (amx_bf16 or avx512_bf16 in its flags), else "float32"."""
+    try:
+        flags = Path(cpuinfo).read_text(errors="replace")
+    except OSError:
+        return "float32"
+    return "bfloat16" if ("amx_bf16" in flags or "avx512_bf16" in flags) else "float32"
 
 
 # --------------------------------------------------------------------------- serving checks
@@ -233,7 +254,7 @@ class ExplorerApp:
             import torch
 
             torch.set_num_threads(config.threads)
-        self.resources = Resources(config.checkpoint, device=config.device)
+        self.resources = Resources(config.checkpoint, device=config.device, precision=config.precision)
         self.sessions: dict[int, object] = {}
         self.gates: dict[int, tuple] = {}  # client id -> (token box, enter button) while a tab waits for the token
         self._lock = threading.Lock()
@@ -279,6 +300,18 @@ class ExplorerApp:
                           f"({', '.join(map(str, roots))}); start navwm-app with --allow-root DIR to add one")  # fmt: skip
         return p
 
+    def allowed_checkpoint(self, path: str) -> Path:
+        """`path` as a Path when its real location lies inside `config.checkpoint_roots`; Refused otherwise."""
+        from app.validate import Refused
+
+        p = Path(path).expanduser()
+        real = Path(os.path.realpath(p))
+        roots = tuple(Path(os.path.realpath(r)) for r in self.config.checkpoint_roots)
+        if not any(real == r or r in real.parents for r in roots):
+            raise Refused(f"Open checkpoint: {path} is outside the folders this server may open "
+                          f"({', '.join(map(str, roots))}); start navwm-app with --allow-root DIR to add one")  # fmt: skip
+        return p
+
     def _on_connect(self, client) -> None:
         if self.token is not None:
             self._gate(client)
@@ -316,8 +349,6 @@ class ExplorerApp:
         self.gates[client.client_id] = (box, enter)
 
     def _open_session(self, client) -> None:
-        from app.session import Session
-
         try:
             s = Session(self, client)
             s.start()
@@ -394,13 +425,16 @@ def parse_args(argv: list[str] | None) -> AppConfig:
     p.add_argument("--spec", default=DEFAULT_SPEC, help="benchmark spec used when --data must be generated")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
     p.add_argument("--device", default="cpu", help="torch device of the model")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads for the model (default 1; 0 = torch default)")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch CPU threads for the model (default: every core; 0 = torch default)")
+    p.add_argument("--precision", choices=("float32", "bfloat16"), default=None,
+                   help="network precision (default: bfloat16 where the CPU has AMX / AVX-512 BF16, else float32)")
     a = p.parse_args(argv)
     for root in a.allow_root:
         if not Path(root).expanduser().is_dir():
             raise ValueError(f"--allow-root {root}: not a folder")
     return AppConfig(host=a.host, port=a.port, checkpoint=a.checkpoint, data=a.data, extra_data=tuple(a.extra_data),
                      spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads,
+                     precision=a.precision or default_precision(),
                      allow_roots=tuple(a.allow_root), next_free_port=a.next_free_port, token=a.token)  # fmt: skip
 
 
@@ -423,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navwm-app: WARNING: {err} (serving the data views only)", file=sys.stderr)
     for w in app.resources.model_warnings:
         print(f"navwm-app: WARNING: checkpoint {cfg.checkpoint}: {w}", file=sys.stderr)
-    print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint}, data {', '.join(map(str, cfg.data_roots))})", flush=True)
+    print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint} at {cfg.precision}, {cfg.threads} threads, data {', '.join(map(str, cfg.data_roots))})", flush=True)
     if app.token is not None:
         print(f"navwm-app: access token (every new tab asks for it): {app.token}", flush=True)
     try:

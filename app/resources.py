@@ -1,8 +1,10 @@
 """Server-wide, thread-safe resources shared by every browser tab (DESIGN.md section 1).
 
-    Resources.predictor()        the NavWM `Predictor` from `--checkpoint`, loaded once; a missing or
-                                 mismatched checkpoint becomes `ModelUnavailable` with the reason,
-                                 and the app keeps serving the data views
+    Resources.model(path)        a `ModelEntry` per checkpoint folder (the checkpoint picker's, or
+                                 `--checkpoint` by default): the NavWM `Predictor`, loaded once at the
+                                 app's precision; a missing or mismatched checkpoint becomes
+                                 `ModelUnavailable` with the reason, and the app keeps serving the
+                                 data views. `Resources.predictor()` etc. are the default entry's
     Resources.root(path)         a `GNMRoot` per data folder (benchmark or any GNM folder); a folder
                                  that holds trajectories directly (`recon/<traj>/traj_data.pkl`) is
                                  opened as the one dataset of its parent (`resolve_data_folder`)
@@ -125,65 +127,113 @@ def web_mesh(scene: Scene) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=tri.reshape(-1, 3), faces=faces, vertex_colors=colors, process=False)
 
 
-class Resources:
-    def __init__(self, checkpoint: str | os.PathLike, device: str = "cpu", max_worlds: int = 6):
+class ModelEntry:
+    """One checkpoint folder: its `Predictor`, loaded once on first use, or the reason it cannot be
+    used (`error`); what it can do (`capabilities`) and what is off in it (`warnings`)."""
+
+    def __init__(self, checkpoint: str | os.PathLike, device: str = "cpu", precision: str = "float32"):
         self.checkpoint = Path(checkpoint)
         self.device = device
-        self.model_lock = FairLock()
+        self.precision = precision
         self._lock = threading.Lock()
         self._predictor = None
-        self._model_error: str | None = None
-        self.model_warnings: list[str] = []  # what is off in a checkpoint that loaded (validate.checkpoint_warnings)
+        self._error: str | None = None
+        self.warnings: list[str] = []  # what is off in a checkpoint that loaded (validate.checkpoint_warnings)
         self._caps: Capabilities | None = None
-        self._roots: dict[str, tuple[GNMRoot, list[str]]] = {}
-        self._trajs: dict[tuple[str, str, str], Trajectory] = {}
-        self._worlds: OrderedDict[tuple[str, int], World] = OrderedDict()
-        self._world_locks: dict[tuple[str, int], threading.Lock] = {}
-        self._max_worlds = max_worlds
 
-    # ------------------------------------------------------------------ model
-    def load_model(self) -> str | None:
+    def load(self) -> str | None:
         """Try to load the checkpoint once; returns None on success, else the error message."""
         from navwm.inference import Predictor
         from navwm.model.navwm import CheckpointError
 
         with self._lock:
-            if self._predictor is not None or self._model_error is not None:
-                return self._model_error
+            if self._predictor is not None or self._error is not None:
+                return self._error
             if not self.checkpoint.exists():
-                self._model_error = (
-                    f"checkpoint folder '{self.checkpoint}' does not exist: train one with navwm-train "
-                    "(see README) or start the app with --checkpoint <folder>"
-                )
-                return self._model_error
+                self._error = (f"checkpoint folder '{self.checkpoint}' does not exist: train one with navwm-train "
+                               "(see README) or start the app with --checkpoint <folder>")  # fmt: skip
+                return self._error
             try:
-                self._predictor = Predictor.from_pretrained(self.checkpoint, device=self.device)
+                self._predictor = Predictor.from_pretrained(self.checkpoint, device=self.device, precision=self.precision)
             except (CheckpointError, ValueError, OSError) as e:
                 why = "; ".join(config_section_warnings(self.checkpoint))  # what likely made it fail
-                self._model_error = f"checkpoint '{self.checkpoint}' cannot be used: {e}" + (f" ({why})" if why else "")
+                self._error = f"checkpoint '{self.checkpoint}' cannot be used: {e}" + (f" ({why})" if why else "")
             else:
                 install_cancel_hooks(self._predictor.model)  # a superseded plan stops between network calls
-                self.model_warnings = checkpoint_warnings(self.checkpoint, self._predictor.model)
-            return self._model_error
+                self.warnings = checkpoint_warnings(self.checkpoint, self._predictor.model)
+            return self._error
 
     @property
-    def model_error(self) -> str | None:
-        return self.load_model()
+    def error(self) -> str | None:
+        return self.load()
 
     def predictor(self):
-        err = self.load_model()
+        err = self.load()
         if err is not None:
             raise ModelUnavailable(err)
         return self._predictor
 
     def capabilities(self) -> Capabilities | None:
         """What the checkpoint can do; None when there is no usable checkpoint."""
-        if self.load_model() is not None:
+        if self.load() is not None:
             return None
         with self._lock:
             if self._caps is None:
                 self._caps = Capabilities.of(self._predictor)
             return self._caps
+
+
+class Resources:
+    def __init__(self, checkpoint: str | os.PathLike, device: str = "cpu", max_worlds: int = 6, precision: str = "float32",
+                 max_models: int = 4):  # fmt: skip
+        self.device = device
+        self.precision = precision
+        self.model_lock = FairLock()  # one for every checkpoint: they share the CPU cores
+        self._lock = threading.Lock()
+        self.default = ModelEntry(checkpoint, device, precision)
+        self._models: OrderedDict[str, ModelEntry] = OrderedDict({str(Path(os.path.realpath(checkpoint))): self.default})
+        self._max_models = max_models
+        self._roots: dict[str, tuple[GNMRoot, list[str]]] = {}
+        self._trajs: dict[tuple[str, str, str], Trajectory] = {}
+        self._worlds: OrderedDict[tuple[str, int], World] = OrderedDict()
+        self._world_locks: dict[tuple[str, int], threading.Lock] = {}
+        self._max_worlds = max_worlds
+
+    # ------------------------------------------------------------------ models
+    def model(self, checkpoint: str | os.PathLike | None = None) -> ModelEntry:
+        """The entry of a checkpoint folder (the --checkpoint one by default), shared by every tab; a
+        few are kept (the default always)."""
+        if checkpoint is None:
+            return self.default
+        key = str(Path(os.path.realpath(checkpoint)))
+        with self._lock:
+            entry = self._models.get(key)
+            if entry is None:
+                entry = self._models[key] = ModelEntry(checkpoint, self.device, self.precision)
+                for k in [k for k, e in self._models.items() if e is not self.default and e is not entry][: max(0, len(self._models) - self._max_models)]:
+                    del self._models[k]
+            return entry
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.default.checkpoint
+
+    def load_model(self) -> str | None:
+        return self.default.load()
+
+    @property
+    def model_error(self) -> str | None:
+        return self.default.error
+
+    @property
+    def model_warnings(self) -> list[str]:
+        return self.default.warnings
+
+    def predictor(self):
+        return self.default.predictor()
+
+    def capabilities(self) -> Capabilities | None:
+        return self.default.capabilities()
 
     # ------------------------------------------------------------------ data
     def _folder(self, path: str | os.PathLike) -> tuple[GNMRoot, list[str]]:
@@ -213,8 +263,8 @@ class Resources:
             if known is not None:
                 return known, (f"{root.root}: no data_config.yaml entry for '{dataset}': using its published "
                                f"metric_waypoint_spacing {known} m")  # fmt: skip
-            err = self.load_model()
-            sp = self._predictor.cfg.frames.spacing if err is None else 0.25
+            err = self.default.load()
+            sp = self.default.predictor().cfg.frames.spacing if err is None else 0.25
             return sp, f"{e}; using {sp} m per waypoint unit"
 
     def trajectory(self, root_path: str | os.PathLike, dataset: str, name: str) -> Trajectory:
@@ -328,5 +378,5 @@ def camera_and_note(traj: Trajectory, hfov_deg: float = 90.0) -> tuple[CameraInt
     return CameraIntrinsics.from_fov(w, h, hfov_deg), note
 
 
-__all__ = ["UPSTREAM_SPACINGS", "Capabilities", "GNMFormatError", "ModelUnavailable", "Resources", "World", "camera_and_note", "intrinsics_of",
+__all__ = ["UPSTREAM_SPACINGS", "Capabilities", "GNMFormatError", "ModelEntry", "ModelUnavailable", "Resources", "World", "camera_and_note", "intrinsics_of",
            "resolve_data_folder", "scene_ref", "web_mesh"]

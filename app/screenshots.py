@@ -38,12 +38,12 @@ def take(checkpoint: Path, data: Path, out: Path, chromium: str = "/usr/bin/chro
             (s,) = app.wait_for_sessions(1, timeout=120)
             s.worker.wait_idle(120)
             if dataset is not None:
-                if dataset not in s.dataset_dd.options:
-                    raise SystemExit(f"app.screenshots: no dataset {dataset!r} in {data} (have {list(s.dataset_dd.options)})")
-                s.dataset_dd.value = dataset
+                if dataset not in s.tabs.observe.dataset_dd.options:
+                    raise SystemExit(f"app.screenshots: no dataset {dataset!r} in {data} (have {list(s.tabs.observe.dataset_dd.options)})")
+                s.tabs.observe.dataset_dd.value = dataset
                 s.worker.wait_idle(120)
             if timestep:
-                s.t_slider.value = min(timestep, s.t_slider.max)
+                s.tabs.observe.t_slider.value = min(timestep, s.tabs.observe.t_slider.max)
                 s.worker.wait_idle(120)
 
             def shot(name: str, settle: float = 2.5) -> None:
@@ -60,15 +60,15 @@ def take(checkpoint: Path, data: Path, out: Path, chromium: str = "/usr/bin/chro
 
             shot("observe")
             page.get_by_role("tab", name="Plan").click()
-            s.frustums_cb.value = True
+            s.tabs.plan.frustums_cb.value = True
             page.get_by_role("button", name="Plan", exact=True).click()
             shot("plan")
             page.get_by_text("Candidate", exact=True).first.scroll_into_view_if_needed()
             shot("candidate", 1.0)
             page.get_by_role("tab", name="Rollout").click()
-            s.ro_mode.value = "closed loop (simulator)"
+            s.tabs.rollout.ro_mode.value = "closed loop (simulator)"
             for _ in range(4):
-                s.request_rollout("step")
+                s.tabs.rollout.request("step")
                 s.worker.wait_idle(120)
             shot("rollout")
             page.get_by_role("tab", name="Teleop").click()

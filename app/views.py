@@ -262,3 +262,46 @@ def mark_holes(frames: np.ndarray, visible: np.ndarray) -> np.ndarray:
     out = np.array(frames, dtype=np.uint8, copy=True)
     out[~np.asarray(visible, dtype=bool)] = HOLE_COLOUR
     return out
+
+
+def upscale(img: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W, 3) -> (factor H, factor W, 3), nearest neighbour: every model pixel stays a sharp block."""
+    f = max(1, int(factor))
+    return np.ascontiguousarray(np.repeat(np.repeat(np.asarray(img), f, axis=0), f, axis=1))
+
+
+def project_ground(points_m: np.ndarray, intr, camera_height: float) -> np.ndarray:
+    """Ground points (P, 2) in the robot frame at the camera (x forward, y left, metres, z = 0) ->
+    pixels (P, 2) (u right, v down) of the pinhole camera `intr` (navwm.camera.CameraIntrinsics)
+    mounted `camera_height` m above the floor looking straight ahead; NaN for points not in front."""
+    p = np.asarray(points_m, np.float64)
+    x = p[:, 0]
+    ok = x > 0.05
+    xs = np.where(ok, x, np.nan)
+    u = intr.cx + intr.fx * (-p[:, 1]) / xs
+    v = intr.cy + intr.fy * camera_height / xs
+    return np.stack([u, v], 1)
+
+
+def draw_paths(img: np.ndarray, paths_px: list[np.ndarray], colors: list, thickness: list[int]) -> np.ndarray:
+    """Polylines (each (P, 2) pixels, NaN = not visible) drawn over a copy of `img`."""
+    import cv2
+
+    out = np.ascontiguousarray(img.copy())
+    for pts, col, th in zip(paths_px, colors, thickness):
+        good = np.all(np.isfinite(pts), 1)
+        q = np.round(pts[good]).astype(np.int32)
+        if len(q) >= 2:
+            cv2.polylines(out, [q.reshape(-1, 1, 2)], False, tuple(int(c) for c in col), int(th), lineType=cv2.LINE_AA)
+    return out
+
+
+def candidate_legend_html(rows: list[tuple[tuple[int, int, int], str, bool]]) -> str:
+    """The candidates' legend in the panel: (colour, text, highlighted) per row; 3D labels are kept
+    for the chosen and the selected candidate only, so they never stack up in the scene."""
+    cells = "".join(
+        f'<div style="display:flex;align-items:center;gap:6px;{"font-weight:700;" if hi else ""}">'
+        f'<span style="display:inline-block;width:18px;height:6px;background:rgb{tuple(col)}"></span>{txt}</div>'
+        for col, txt, hi in rows
+    )
+    return f'<div style="font-size:12px;line-height:1.45">{cells}</div>'

@@ -45,23 +45,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         (s,) = app.wait_for_sessions(1, timeout=120)
         s.worker.wait_idle(120)
-        s.auto_cb.value = False
+        s.tabs.plan.auto_cb.value = False
         sent, received = [], []
         for i in range(a.runs):
-            s.seed_num.value = i + 1
+            s.tabs.plan.seed_num.value = i + 1
             t0 = time.perf_counter()
-            n0 = s.plan_count
-            s.plan_btn.value = False  # the click
+            n0 = s.tabs.plan.plan_count
+            s.tabs.plan.plan_btn.value = False  # the click
             s.worker.wait_idle(120)
-            assert s.plan_count == n0 + 1
+            assert s.tabs.plan.plan_count == n0 + 1
             time.sleep(0.3)  # let the socket drain
-            sent.append(s.last_plan_ms["sent"])
+            sent.append(s.tabs.plan.last_plan_ms["sent"])
             received.append(1e3 * (client.last_message_time - t0))
         k, n = s.plan.candidates.shape[:2]
-        s.request_teleop("reset")
+        s.tabs.teleop.request("reset")
         t0 = time.perf_counter()
         for _ in range(a.teleop):
-            s.request_teleop("forward")
+            s.tabs.teleop.request("forward")
             s.worker.wait_idle(60)
         fps = a.teleop / (time.perf_counter() - t0)
         fig = {

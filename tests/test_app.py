@@ -33,7 +33,7 @@ def assets(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(assets):
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"]))
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"], precision="float32"))
     yield app
     app.stop()
 
@@ -143,14 +143,14 @@ def test_connect_shows_scene_observation_and_plan(tab):
     assert {"/world/mesh", "/obs/robot", "/obs/future", "/plan/anchors", "/goal/marker"} <= n
     k = len(s.plan.candidates)
     assert {f"/plan/cand_{i}" for i in range(k)} <= n  # the K candidate curves
-    assert s.plan_count >= 1 and s.plan.chosen is not None  # auto-plan on connect, with a planner choice
+    assert s.tabs.plan.plan_count >= 1 and s.plan.chosen is not None  # auto-plan on connect, with a planner choice
     m = s.res.predictor().cfg.frames.context
-    assert s.obs_img.image.shape[1] == (m + 1) * (views.TILE_PX + views.PAD_PX) + views.PAD_PX  # context + current
+    assert s.tabs.observe.obs_img.image.shape[1] == (m + 1) * (views.TILE_PX + views.PAD_PX) + views.PAD_PX  # context + current
 
 
 def test_first_view_aims_the_camera_and_becomes_the_initial_camera(server, tab):
-    """The overview camera looks at the robot, and new pages / "Reset view" start from that view."""
-    look_at, position = tab._camera_target(tab.obs.pose)
+    """The chase camera looks at the robot from behind, and new pages / "Reset view" start from that view."""
+    look_at, position = tab.camera_target(tab.obs.pose)
     wait_until_true(lambda: np.allclose(tab.client.camera.position, position, atol=0.01))
     assert np.allclose(tab.client.camera.look_at, look_at, atol=0.01)
     assert np.allclose(server.server.initial_camera.position, position) and np.allclose(server.server.initial_camera.look_at, look_at)
@@ -161,73 +161,73 @@ def test_plan_button_uses_the_planner_and_sends_every_candidate(tab):
     from navwm.eval.planner import CEMConfig, PlannerConfig, make_plan
 
     s = tab
-    before = s.plan_count
-    s.seed_num.value = 3  # auto re-plan
-    press(s.plan_btn)
+    before = s.tabs.plan.plan_count
+    s.tabs.plan.seed_num.value = 3  # auto re-plan
+    press(s.tabs.plan.plan_btn)
     settle(s)
-    assert s.plan_count > before
+    assert s.tabs.plan.plan_count > before
     v = s.plan
     k, n = v.candidates.shape[:2]
     # All K x N imagined frames went to the page in the foresight image (64 px tiles).
-    assert s.foresight_img.image.shape[:2] == (k * 67 + 3, n * 67 + 3)
+    assert s.tabs.plan.foresight_img.image.shape[:2] == (k * 67 + 3, n * 67 + 3)
     assert all(f"/plan/imagined/c{i}_{j}" in nodes(s) for i in range(k) for j in range(n))
     # The app's scores are exactly what the evaluation planner computes for the same inputs.
     p = s.res.predictor()
     ref = make_plan(p, v.obs.context, v.obs.obs, v.goal.image, "foresight", v.obs.spacing,
-                    PlannerConfig(scorer=s.scorer_dd.value, top_k=int(s.k_slider.value), steps=int(s.steps_slider.value), seed=3),
+                    PlannerConfig(scorer=s.tabs.plan.scorer_dd.value, top_k=int(s.tabs.plan.k_slider.value), steps=int(s.tabs.plan.steps_slider.value), seed=3),
                     CEMConfig(), rng=np.random.default_rng(3))  # fmt: skip
     torch.testing.assert_close(torch.tensor(v.scores), torch.tensor(ref.scores), atol=1e-6, rtol=0)
-    assert v.chosen == ref.index and f"c{ref.index}" in s.why_md.content
-    assert s.last_plan_ms["sent"] > 0 and "ms / imagined frame" in s.latency_md.content
-    assert len(s.chart.figure.data[0].y) == k  # one score bar per candidate
+    assert v.chosen == ref.index and f"c{ref.index}" in s.tabs.plan.why_md.content
+    assert s.tabs.plan.last_plan_ms["sent"] > 0 and "chosen candidate's frames sent" in s.tabs.plan.latency_md.content and s.tabs.plan.last_plan_ms["chosen_sent"] <= s.tabs.plan.last_plan_ms["sent"]
+    assert len(s.tabs.plan.chart.figure.data[0].y) == k  # one score bar per candidate
     # Candidate panel: imagined, the depth warp it started from (issue 13), recorded, scene-at-pose,
     # depth and semantics rows, real and predicted.
-    s.cand_slider.value = (v.chosen + 1) % k
+    s.tabs.plan.cand_slider.value = (v.chosen + 1) % k
     settle(s)
     assert v.prior_frames is not None and v.prior_visible.shape == v.prior_frames.shape[:-1]
-    assert s.cand_img.image.shape[0] == 8 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
-    assert "ATE vs recorded path" in s.cand_md.content
+    assert s.tabs.plan.cand_img.image.shape[0] == 8 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+    assert "ATE vs recorded path" in s.tabs.plan.cand_md.content
 
 
 def test_top_k_and_policies(tab):
     s = tab
-    s.k_slider.value = 2
+    s.tabs.plan.k_slider.value = 2
     settle(s)
     assert np.isinf(s.plan.scores).sum() == len(s.plan.scores) - 2  # only the 2 most probable competed
     assert sum(name.startswith("/plan/cand_") for name in nodes(s)) == 2 + (s.plan.chosen not in np.argsort(-s.plan.probs)[:2])
-    s.policy_dd.value = "cem"
+    s.tabs.plan.policy_dd.value = "cem"
     settle(s)
-    assert s.plan.planner == "cem" and s.plan.frames.shape[1] == 1 and "cem" in s.why_md.content
-    s.policy_dd.value = "foresight"
-    s.k_slider.value = 4
+    assert s.plan.planner == "cem" and s.plan.frames.shape[1] == 1 and "cem" in s.tabs.plan.why_md.content
+    s.tabs.plan.policy_dd.value = "foresight"
+    s.tabs.plan.k_slider.value = 4
     settle(s)
 
 
 def test_goal_modes_and_bad_input(tab):
     s = tab
     tr = s.obs.traj
-    s.goal_offset.value = 60  # past the end of a short trajectory
+    s.tabs.observe.goal_offset.value = 60  # past the end of a short trajectory
     settle(s)
     assert "beyond the end" in s.messages[-1] and s.goal.index == len(tr) - 1
-    s.goal_dd.value = "no goal"
+    s.tabs.observe.goal_dd.value = "no goal"
     settle(s)
-    assert s.plan.chosen is None and "goal-free" in s.why_md.content and "/goal/marker" not in nodes(s)
+    assert s.plan.chosen is None and "goal-free" in s.tabs.plan.why_md.content and "/goal/marker" not in nodes(s)
     # Floor click: a ray straight down onto the next recorded position places the goal there.
-    s.goal_dd.value = "floor click"
+    s.tabs.observe.goal_dd.value = "floor click"
     x, y = tr.position[min(s.obs.t + 5, len(tr) - 1)]
-    s._guard(lambda: s.on_scene_click(np.array([x, y, 1.0]), np.array([0.0, 0.0, -1.0])))
+    s._guard(lambda: s.tabs.observe.on_scene_click(np.array([x, y, 1.0]), np.array([0.0, 0.0, -1.0])))
     settle(s)
     assert s.goal.label == "floor goal" and s.goal.image.shape == (32, 32, 3)
     torch.testing.assert_close(torch.tensor(s.goal.pose[:2]), torch.tensor([x, y]), atol=1e-4, rtol=0)
     assert "/goal/view" in nodes(s) and s.plan.chosen is not None
     # Open sky and walls give a clear message and leave the goal where it was.
-    s._guard(lambda: s.on_scene_click(np.array([-500.0, -500.0, 5.0]), np.array([0.0, 0.0, 1.0])))
+    s._guard(lambda: s.tabs.observe.on_scene_click(np.array([-500.0, -500.0, 5.0]), np.array([0.0, 0.0, 1.0])))
     assert "open sky" in s.messages[-1]
-    s._guard(lambda: s.on_scene_click(np.array([x, y, 1.0]), np.array([0.0, 0.0, 1.0])))  # up: the ceiling
+    s._guard(lambda: s.tabs.observe.on_scene_click(np.array([x, y, 1.0]), np.array([0.0, 0.0, 1.0])))  # up: the ceiling
     assert "not the floor" in s.messages[-1]
     torch.testing.assert_close(torch.tensor(s.goal.pose[:2]), torch.tensor([x, y]), atol=1e-4, rtol=0)
-    s.goal_dd.value = "later frame"
-    s.goal_offset.value = 8
+    s.tabs.observe.goal_dd.value = "later frame"
+    s.tabs.observe.goal_offset.value = 8
     settle(s)
 
 
@@ -237,40 +237,40 @@ def test_teleop_commands_and_reset(tab):
         for cb in s.commands[name]._impl.trigger_cb:  # what a hotkey press runs
             cb(None)
         settle(s)
-    assert s.teleop_steps == 3 and len(s.teleop.path) == 4
+    assert s.tabs.teleop.teleop_steps == 3 and len(s.tabs.teleop.teleop.path) == 4
     assert {"/teleop/path", "/teleop/robot"} <= nodes(s)
-    assert s.tele_img.image.shape[1] == 2 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX  # imagined | real
-    assert s.teleop.pose[0] > 1.5  # moved forward about two spacing units
+    assert s.tabs.teleop.tele_img.image.shape[1] == 2 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX  # imagined | real
+    assert s.tabs.teleop.teleop.pose[0] > 1.5  # moved forward about two spacing units
     for cb in s.commands["reset"]._impl.trigger_cb:
         cb(None)
     settle(s)  # callbacks only queue their handler on the tab's ui thread
-    assert s.teleop is None and "/teleop/path" not in nodes(s)
+    assert s.tabs.teleop.teleop is None and "/teleop/path" not in nodes(s)
 
 
 def test_rollouts_in_three_modes_and_export(tab):
     s = tab
-    s.ro_mode.value = "dataset replay"
+    s.tabs.rollout.ro_mode.value = "dataset replay"
     for _ in range(3):
-        press(s.ro_step_btn)
+        press(s.tabs.rollout.ro_step_btn)
         settle(s)
-    rec = s.rollout_log[-1]
+    rec = s.tabs.rollout.rollout_log[-1]
     assert rec["step"] == 3 and rec["ate"] == pytest.approx(0.0, abs=1e-9)  # replay is the recorded path
-    assert "ATE 0.000" in s.ro_md.content and {"/rollout/path", "/rollout/robot"} <= nodes(s)
+    assert "ATE 0.000" in s.tabs.rollout.ro_md.content and {"/rollout/path", "/rollout/robot"} <= nodes(s)
     for mode in ("imagined (paper)", "closed loop (simulator)"):
-        s.ro_mode.value = mode  # resets the rollout
+        s.tabs.rollout.ro_mode.value = mode  # resets the rollout
         settle(s)
-        assert s.rollout is None
-        press(s.ro_step_btn)
+        assert s.tabs.rollout.rollout is None
+        press(s.tabs.rollout.ro_step_btn)
         settle(s)
-        assert s.rollout.config.mode == {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop"}[mode]
-        assert s.rollout_log[-1]["chosen"] is not None and np.isfinite(s.rollout_log[-1]["distance_to_goal_m"])
-    press(s.ro_play_btn)
+        assert s.tabs.rollout.rollout.config.mode == {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop"}[mode]
+        assert s.tabs.rollout.rollout_log[-1]["chosen"] is not None and np.isfinite(s.tabs.rollout.rollout_log[-1]["distance_to_goal_m"])
+    press(s.tabs.rollout.ro_play_btn)
     settle(s)
-    assert s.rollout.done and not s.playing  # played to success or budget
-    video, js = s.export("gif")
+    assert s.tabs.rollout.rollout.done and not s.tabs.rollout.playing  # played to success or budget
+    video, js = s.tabs.rollout.export("gif")
     assert video[:4] == b"GIF8"
     rec = json.loads(js)
-    assert rec["kind"] == "rollout" and rec["mode"] == "closed_loop" and len(rec["steps"]) == len(s.rollout_log)
+    assert rec["kind"] == "rollout" and rec["mode"] == "closed_loop" and len(rec["steps"]) == len(s.tabs.rollout.rollout_log)
     assert {"candidates", "scores", "chosen", "pose"} <= set(rec["steps"][0]) and "plan" in rec
 
 
@@ -281,10 +281,10 @@ def test_two_tabs_keep_separate_state(server, tab):
         s2 = next(s for s in sessions if s is not tab)
         settle(s2)
         t1 = tab.obs.t
-        plans1 = tab.plan_count
-        s2.t_slider.value = min(t1 + 3, s2.t_slider.max)
+        plans1 = tab.tabs.plan.plan_count
+        s2.tabs.observe.t_slider.value = min(t1 + 3, s2.tabs.observe.t_slider.max)
         settle(s2)
-        assert s2.obs.t != t1 and tab.obs.t == t1 and tab.plan_count == plans1
+        assert s2.obs.t != t1 and tab.obs.t == t1 and tab.tabs.plan.plan_count == plans1
         assert s2.client.scene is not tab.client.scene and "/world/mesh" in nodes(s2)
     finally:
         other.close()
@@ -300,17 +300,17 @@ def test_missing_and_mismatched_checkpoint_keep_the_app_running(assets, tmp_path
     cfg["backbone"]["n_layers"] = 2  # the weights no longer match the config
     (bad / "config.json").write_text(json.dumps(cfg))
     for ckpt, expect in ((tmp_path / "nope", "does not exist"), (bad, "does not match")):
-        app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=assets["bench"]))
+        app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=assets["bench"], precision="float32"))
         client = HeadlessClient(app.url)
         try:
             (s,) = app.wait_for_sessions(1)
             settle(s)
             assert expect in s.status.content and "model unavailable" in s.status.content
             assert s.obs is not None and "/world/mesh" in nodes(s)  # the data views still work
-            press(s.plan_btn)
+            press(s.tabs.plan.plan_btn)
             settle(s)
             assert "cannot plan" in s.messages[-1]
-            s.request_teleop("forward")
+            s.tabs.teleop.request("forward")
             assert "cannot drive" in s.messages[-1]
         finally:
             client.close()
@@ -330,7 +330,7 @@ def failures(session) -> list[str]:
 @contextlib.contextmanager
 def open_app(ckpt, data, extra=()):
     """A fresh server on a free port with one connected headless tab -> (app, session)."""
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=data, extra_data=tuple(extra)))
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=data, extra_data=tuple(extra), precision="float32"))
     client = HeadlessClient(app.url)
     try:
         (s,) = app.wait_for_sessions(1)
@@ -379,8 +379,8 @@ def test_cli_accepts_real_robot_roots_and_never_writes_into_them(real, assets, t
 def test_real_robot_folder_from_extra_data(assets, real):
     up = real["up"]
     with open_app(assets["ckpt"], assets["bench"], extra=(up,)) as (app, s):
-        assert str(up) in s.root_dd.options  # --extra-data
-        s.root_dd.value = str(up)
+        assert str(up) in s.tabs.observe.root_dd.options  # --extra-data
+        s.tabs.observe.root_dd.value = str(up)
         settle(s)
         tr = s.obs.traj
         assert s.obs.world is None and tr.meta is None and tr.depth is None and tr.semantic is None
@@ -393,7 +393,7 @@ def test_real_robot_folder_from_extra_data(assets, real):
         assert (ground[:, :2].min(0) < tr.position.min(0)).all() and (ground[:, :2].max(0) > tr.position.max(0)).all()
         # A frame selection: the robot and the path follow the slider.
         t = len(tr) // 2
-        s.t_slider.value = t
+        s.tabs.observe.t_slider.value = t
         settle(s)
         assert s.obs.t == t and np.allclose(s.obs.pose, [*tr.position[t], tr.yaw[t]])
         assert {"/obs/past", "/obs/future"} <= nodes(s)
@@ -401,7 +401,7 @@ def test_real_robot_folder_from_extra_data(assets, real):
         md = s.data_notice.content
         assert s.data_notice.visible and "no 3D scene" in md
         assert "closed-loop rollout" in md and "floor-click goals" in md and "ground-truth depth and semantics" in md
-        assert "closed loop (simulator)" not in s.ro_mode.options and "floor click" not in s.goal_dd.options
+        assert "closed loop (simulator)" not in s.tabs.rollout.ro_mode.options and "floor click" not in s.tabs.observe.goal_dd.options
         # The plan: K candidates with their imagined frames and predicted depth / semantics.
         v = s.plan
         k, nh = v.candidates.shape[:2]
@@ -409,46 +409,46 @@ def test_real_robot_folder_from_extra_data(assets, real):
         assert v.frames.shape == (k, nh, 32, 32, 3) and v.depth is not None and v.sim_frames is None
         assert all(f"/plan/imagined/c{i}_{j}" in nodes(s) for i in range(k) for j in range(nh))
         # Candidate panel: imagined, depth warp, recorded, predicted depth, predicted semantics (no real labels, no scene).
-        assert s.cand_img.image.shape[0] == 5 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
-        assert "no depth and no semantics" in s.cand_md.content
+        assert s.tabs.plan.cand_img.image.shape[0] == 5 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        assert "no depth and no semantics" in s.tabs.plan.cand_md.content
         # A stale closed-loop request (e.g. a page that still shows the old option) is refused, not crashed.
-        s.ro_mode.value = "closed loop (simulator)"
-        press(s.ro_step_btn)
+        s.tabs.rollout.ro_mode.value = "closed loop (simulator)"
+        press(s.tabs.rollout.ro_step_btn)
         settle(s)
-        assert s.rollout is None and "no closed loop (simulator) rollout here" in s.messages[-1]
-        s.goal_dd.value = "floor click"
-        s._guard(lambda: s.on_scene_click(np.array([*tr.position[t], 1.0]), np.array([0.0, 0.0, -1.0])))
+        assert s.tabs.rollout.rollout is None and "no closed loop (simulator) rollout here" in s.messages[-1]
+        s.tabs.observe.goal_dd.value = "floor click"
+        s._guard(lambda: s.tabs.observe.on_scene_click(np.array([*tr.position[t], 1.0]), np.array([0.0, 0.0, -1.0])))
         assert "benchmark scene" in s.messages[-1]
-        s.goal_dd.value = "later frame"
+        s.tabs.observe.goal_dd.value = "later frame"
         settle(s)
         # Imagined-only rollout, replay and teleop still work.
-        s.ro_mode.value = "imagined (paper)"
-        press(s.ro_step_btn)
+        s.tabs.rollout.ro_mode.value = "imagined (paper)"
+        press(s.tabs.rollout.ro_step_btn)
         settle(s)
-        assert s.rollout.config.mode == "imagined" and s.rollout_log[-1]["chosen"] is not None
-        s.ro_mode.value = "dataset replay"
+        assert s.tabs.rollout.rollout.config.mode == "imagined" and s.tabs.rollout.rollout_log[-1]["chosen"] is not None
+        s.tabs.rollout.ro_mode.value = "dataset replay"
         for _ in range(2):
-            press(s.ro_step_btn)
+            press(s.tabs.rollout.ro_step_btn)
             settle(s)
-        assert s.rollout_log[-1]["step"] == 2 and s.rollout_log[-1]["ate"] == pytest.approx(0.0, abs=1e-9)
-        s.request_teleop("forward")
+        assert s.tabs.rollout.rollout_log[-1]["step"] == 2 and s.tabs.rollout.rollout_log[-1]["ate"] == pytest.approx(0.0, abs=1e-9)
+        s.tabs.teleop.request("forward")
         settle(s)
-        assert s.teleop_steps == 1 and "/teleop/robot" in nodes(s)
+        assert s.tabs.teleop.teleop_steps == 1 and "/teleop/robot" in nodes(s)
         assert not failures(s)
 
 
 def test_mixed_root_switches_per_trajectory(assets, real):
     with open_app(assets["ckpt"], real["mixed"]) as (app, s):
-        assert s.dataset_dd.value == real["mixed_ds"] and "robot_0" in s.traj_dd.options
-        scene_traj = next(n for n in s.traj_dd.options if n != "robot_0")
+        assert s.tabs.observe.dataset_dd.value == real["mixed_ds"] and "robot_0" in s.tabs.observe.traj_dd.options
+        scene_traj = next(n for n in s.tabs.observe.traj_dd.options if n != "robot_0")
         for name, has_scene in ((scene_traj, True), ("robot_0", False), (scene_traj, True)):
-            s.traj_dd.value = name
+            s.tabs.observe.traj_dd.value = name
             settle(s)
             n = nodes(s)
             assert (s.obs.world is not None) == has_scene
             assert ("/world/mesh" in n) == has_scene and ("/world/ground" in n) == (not has_scene)
-            assert ("closed loop (simulator)" in s.ro_mode.options) == has_scene
-            assert ("floor click" in s.goal_dd.options) == has_scene
+            assert ("closed loop (simulator)" in s.tabs.rollout.ro_mode.options) == has_scene
+            assert ("floor click" in s.tabs.observe.goal_dd.options) == has_scene
             assert s.data_notice.visible == (not has_scene)
             assert (s.plan.sim_frames is not None) == has_scene and s.plan.frames is not None
         assert not failures(s)
@@ -479,8 +479,8 @@ def test_feature_semantics_checkpoint_on_labelled_real_data(assets, tmp_path):
         assert s.obs.world is None and s.obs.spacing == UPSTREAM_SPACINGS["sacson"]
         assert v.semantic.shape == (*v.candidates.shape[:2], 6, 8, 8)  # (K, N, S, r, r)
         # imagined, depth warp, recorded, predicted depth, real depth, predicted features, real features
-        assert s.cand_img.image.shape[0] == 7 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
-        assert "principal components" in s.legend.content
+        assert s.tabs.plan.cand_img.image.shape[0] == 7 * (views.TILE_PX + views.PAD_PX) + views.PAD_PX
+        assert "principal components" in s.tabs.plan.legend.content
         assert s.data_notice.visible and "ground-truth" not in s.data_notice.content  # labelled: only the scene is missing
         assert not s.model_notice.visible and not failures(s)
 
@@ -493,37 +493,37 @@ def test_baseline_checkpoint_loads_with_missing_features_off(assets, real, kind)
     with open_app(ckpt, assets["bench"], extra=(real["up"],)) as (app, s):
         caps = s.res.capabilities()
         assert not caps.anchors and s.model_notice.visible and "baseline" in s.model_notice.content
-        assert s.plan_count >= 1 and not failures(s)  # the plan on connect was computed and drawn
+        assert s.tabs.plan.plan_count >= 1 and not failures(s)  # the plan on connect was computed and drawn
         assert "/plan/anchors" not in nodes(s)  # no codebook to draw
         v = s.plan
         if kind == "vint":  # no world model: the planner falls back to the head's own proposals
             assert "no world model" in s.model_notice.content and "no anchor codebook" in s.model_notice.content
-            assert "cem" not in s.policy_dd.options and s.scorer_dd.options == ("intent",) and s.scorer_dd.disabled
-            assert s.steps_slider.disabled and all(b.disabled for b in s.tele_btns.values())
+            assert "cem" not in s.tabs.plan.policy_dd.options and s.tabs.plan.scorer_dd.options == ("intent",) and s.tabs.plan.scorer_dd.disabled
+            assert s.tabs.plan.steps_slider.disabled and all(b.disabled for b in s.tabs.teleop.tele_btns.values())
             p = s.res.predictor()
             pred = p.predict(v.obs.context, v.obs.obs, v.goal.image, spacing=v.obs.spacing, imagine=False)
             assert v.planner == "foresight" and v.scorer == "intent" and v.chosen == 0 and v.frames is None
             np.testing.assert_allclose(v.candidates, pred.waypoints, atol=1e-6)  # (1, N, 3): the regressed path
-            assert v.candidates.shape[0] == 1 and "/plan/cand_0" in nodes(s) and "nothing imagined" in s.latency_md.content
-            s.request_teleop("forward")
-            assert s.teleop is None and "no world model" in s.messages[-1]
-            assert s.ro_mode.options == ("closed loop (simulator)", "dataset replay")  # no imagined rollout
-            press(s.ro_step_btn)  # closed loop on the benchmark scene, deciding by the proposals
+            assert v.candidates.shape[0] == 1 and "/plan/cand_0" in nodes(s) and "nothing imagined" in s.tabs.plan.latency_md.content
+            s.tabs.teleop.request("forward")
+            assert s.tabs.teleop.teleop is None and "no world model" in s.messages[-1]
+            assert s.tabs.rollout.ro_mode.options == ("closed loop (simulator)", "dataset replay")  # no imagined rollout
+            press(s.tabs.rollout.ro_step_btn)  # closed loop on the benchmark scene, deciding by the proposals
             settle(s)
-            assert s.rollout.config.mode == "closed_loop" and s.rollout_log[-1]["chosen"] == 0
-            s.root_dd.value = str(real["up"])  # real robot data + no world model: only replay is left
+            assert s.tabs.rollout.rollout.config.mode == "closed_loop" and s.tabs.rollout.rollout_log[-1]["chosen"] == 0
+            s.tabs.observe.root_dd.value = str(real["up"])  # real robot data + no world model: only replay is left
             settle(s)
-            assert s.ro_mode.options == ("dataset replay",) and s.plan.obs.world is None and s.plan.frames is None
+            assert s.tabs.rollout.ro_mode.options == ("dataset replay",) and s.plan.obs.world is None and s.plan.frames is None
         elif kind == "gmm":  # a full NavWM with the mixture head: everything but the anchors
             assert "no world model" not in s.model_notice.content and "gmm head" in s.model_notice.content
             assert v.frames is not None and v.frames.shape[:2] == v.candidates.shape[:2] and v.depth is not None
-            s.request_teleop("forward")
+            s.tabs.teleop.request("forward")
             settle(s)
-            assert s.teleop_steps == 1
+            assert s.tabs.teleop.teleop_steps == 1
         else:  # no trajectory head: only the CEM planner, which samples its own action sequences
-            assert s.policy_dd.options == ("cem",) and "no trajectory head" in s.model_notice.content
+            assert s.tabs.plan.policy_dd.options == ("cem",) and "no trajectory head" in s.model_notice.content
             assert v.planner == "cem" and v.chosen is not None and v.frames.shape[1] == 1
-            s.goal_dd.value = "no goal"
+            s.tabs.observe.goal_dd.value = "no goal"
             settle(s)
             assert s.plan is v and "no trajectory head" in s.messages[-1]  # nothing to plan without a goal, said so
         assert not failures(s)

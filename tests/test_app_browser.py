@@ -94,17 +94,17 @@ def test_plan_click_reaches_server_and_changes_foresight(browser, server):
     page, s = open_page(browser, server, 1)
     try:
         page.get_by_role("tab", name="Plan").click()
-        before_count = s.plan_count
-        before_img = s.foresight_img.image.copy()
+        before_count = s.tabs.plan.plan_count
+        before_img = s.tabs.plan.foresight_img.image.copy()
         srcs_before = page.eval_on_selector_all("img", "els => els.map(e => e.src)")
         # A new seed makes the world model imagine different frames.
         seed = page.get_by_label("Sampling seed")
         seed.fill("7")
         seed.press("Enter")
         page.get_by_role("button", name="Plan", exact=True).click()
-        wait_until(lambda: s.plan_count >= before_count + 1 and int(s.seed_num.value) == 7 and not s.worker.busy, 60, "the plan to finish")
-        assert s.last_plan_ms["sent"] > 0
-        assert not np.array_equal(before_img, s.foresight_img.image)
+        wait_until(lambda: s.tabs.plan.plan_count >= before_count + 1 and int(s.tabs.plan.seed_num.value) == 7 and not s.worker.busy, 60, "the plan to finish")
+        assert s.tabs.plan.last_plan_ms["sent"] > 0
+        assert not np.array_equal(before_img, s.tabs.plan.foresight_img.image)
         wait_until(lambda: page.eval_on_selector_all("img", "els => els.map(e => e.src)") != srcs_before, 30,
                    "the foresight image in the page to change")  # fmt: skip
     finally:
@@ -119,10 +119,10 @@ def test_hotkey_steers_the_teleop(browser, server):
         for _ in range(2):
             page.keyboard.press("i")
             wait_until(lambda: not s.worker.busy, 30, "the teleop step")
-        wait_until(lambda: s.teleop_steps == 2, 30, "two teleop steps from the I hotkey")
-        assert s.teleop.pose[0] > 1.5 and "/teleop/robot" in s.client.scene._handle_from_node_name
+        wait_until(lambda: s.tabs.teleop.teleop_steps == 2, 30, "two teleop steps from the I hotkey")
+        assert s.tabs.teleop.teleop.pose[0] > 1.5 and "/teleop/robot" in s.client.scene._handle_from_node_name
         page.keyboard.press("r")
-        wait_until(lambda: s.teleop is None, 10, "R to reset the teleop to reality")
+        wait_until(lambda: s.tabs.teleop.teleop is None, 10, "R to reset the teleop to reality")
     finally:
         page.close()
 
@@ -135,15 +135,15 @@ def test_two_pages_keep_separate_state(browser, server):
         p2.get_by_role("tab", name="Teleop").click()
         p2.mouse.click(300, 450)
         p2.keyboard.press("i")
-        wait_until(lambda: s2.teleop_steps == 1, 30, "the second page's teleop step")
-        assert s1.teleop_steps == 0 and s1.teleop is None  # the first page did not move
-        seed1 = int(s1.seed_num.value)
+        wait_until(lambda: s2.tabs.teleop.teleop_steps == 1, 30, "the second page's teleop step")
+        assert s1.tabs.teleop.teleop_steps == 0 and s1.tabs.teleop.teleop is None  # the first page did not move
+        seed1 = int(s1.tabs.plan.seed_num.value)
         p2.get_by_role("tab", name="Plan").click()
         box = p2.get_by_label("Sampling seed")
         box.fill(str(seed1 + 5))
         box.press("Enter")
-        wait_until(lambda: int(s2.seed_num.value) == seed1 + 5, 30, "the second page's seed")
-        assert int(s1.seed_num.value) == seed1  # GUI values are per tab too
+        wait_until(lambda: int(s2.tabs.plan.seed_num.value) == seed1 + 5, 30, "the second page's seed")
+        assert int(s1.tabs.plan.seed_num.value) == seed1  # GUI values are per tab too
     finally:
         p1.close()
         p2.close()

@@ -31,11 +31,22 @@ N_EVENTS = 1100  # tab A; tab B adds its own
 ANSWER_S = 2.0
 RSS_GROWTH_MB = 600
 
-SLIDERS = ("t_slider", "goal_offset", "goal_frame", "k_slider", "steps_slider", "seed_num", "cand_slider", "ro_execute")
-DROPDOWNS = ("root_dd", "dataset_dd", "split_dd", "traj_dd", "goal_dd", "goal_traj_dd", "policy_dd", "scorer_dd", "ro_mode")
+SLIDERS = ("t_slider", "goal_offset", "goal_frame", "k_slider", "steps_slider", "seed_num", "cand_slider", "ro_execute", "timeline",
+           "view_step")
+DROPDOWNS = ("root_dd", "dataset_dd", "split_dd", "traj_dd", "goal_dd", "goal_traj_dd", "policy_dd", "scorer_dd", "ro_mode",
+             "control_dd", "ckpt_dd", "other_dd")
 CHECKBOXES = ("frustums_cb", "auto_cb")
-BUTTONS = ("plan_btn", "root_btn", "ro_step_btn", "ro_play_btn", "ro_pause_btn", "ro_reset_btn", "tele_reset", "export_gif")
+BUTTONS = ("plan_btn", "root_btn", "ro_step_btn", "ro_play_btn", "ro_pause_btn", "ro_reset_btn", "tele_reset", "export_gif",
+           "compare_btn")
 WRONG_TYPES = (None, "abc", "12", float("nan"), float("inf"), [1, 2], {"a": 1}, b"\x00", 3.7, -2**70, True)
+
+
+def control(s, name: str):
+    """The GUI handle `name` of whichever panel of session `s` owns it (app/panels/)."""
+    for panel in vars(s.tabs).values():
+        if hasattr(panel, name):
+            return getattr(panel, name)
+    raise AttributeError(f"no panel of the session has a control {name!r}")
 
 
 def rss_mb() -> float:
@@ -76,7 +87,7 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
     sb = next(s for s in app.wait_for_sessions(2) if s is not sa)
     try:
         assert sa.wait_idle(60) and sb.wait_idle(60)
-        b_root, b_options = sb.root_dd.value, tuple(sb.root_dd.options)
+        b_root, b_options = sb.tabs.observe.root_dd.value, tuple(sb.tabs.observe.root_dd.options)
         rng = np.random.default_rng(SEED)
         paths = [str(hostile), str(hostile / "hostile"), str(hostile / "hostile" / names["codec"]), "/etc", "/proc/self",
                  "~", "x" * 5000, "", str(tmp_path / "allowed" / ".." / "bench"), str(bench)]  # fmt: skip
@@ -90,25 +101,25 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
         def a_event() -> None:
             r = rng.random()
             if r < 0.30:  # a slider far outside its page range (ints: what viser's cast lets through)
-                h = getattr(sa, SLIDERS[rng.integers(len(SLIDERS))])
+                h = control(sa, SLIDERS[rng.integers(len(SLIDERS))])
                 v = [int(rng.integers(-5, 70)), -1000000, -10, 0, 1, 100000, 10**9, 2**31, -(2**62)][rng.integers(9)]
                 ws(h, v)
             elif r < 0.50:  # a dropdown value the page never offered, or an offered one
-                h = getattr(sa, DROPDOWNS[rng.integers(len(DROPDOWNS))])
+                h = control(sa, DROPDOWNS[rng.integers(len(DROPDOWNS))])
                 opts = list(h.options)
                 v = [opts[rng.integers(len(opts))], "nope", "/etc", "", "../..", "💥" * 50, str(hostile), 7][rng.integers(8)]
                 ws(h, str(v))
             elif r < 0.55:
-                ws(getattr(sa, CHECKBOXES[rng.integers(2)]), bool(rng.integers(2)))
+                ws(control(sa, CHECKBOXES[rng.integers(2)]), bool(rng.integers(2)))
             elif r < 0.62:  # type a path (maybe hostile, maybe outside the allowed roots), then open it
-                ws(sa.root_text, paths[rng.integers(len(paths))])
-                ws(sa.root_btn, True)
+                ws(sa.tabs.observe.root_text, paths[rng.integers(len(paths))])
+                ws(sa.tabs.observe.root_btn, True)
             elif r < 0.74:  # buttons, held teleop keys, command-palette hotkeys
                 k = rng.integers(3)
                 if k == 0:
-                    ws(getattr(sa, BUTTONS[rng.integers(len(BUTTONS))]), True)
+                    ws(control(sa, BUTTONS[rng.integers(len(BUTTONS))]), True)
                 elif k == 1:
-                    btn = list(sa.tele_btns.values())[rng.integers(len(sa.tele_btns))]
+                    btn = list(sa.tabs.teleop.tele_btns.values())[rng.integers(len(sa.tabs.teleop.tele_btns))]
                     ca.send(encode(_messages.GuiButtonHoldMessage(uuid=btn._impl.uuid, frequency=8.0)))
                 else:
                     cmd = list(sa.commands.values())[rng.integers(len(sa.commands))]
@@ -126,7 +137,7 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
                 return
             else:  # a value of the wrong type straight into a handler (as if viser had not cast it)
                 name = (SLIDERS + DROPDOWNS + CHECKBOXES)[rng.integers(len(SLIDERS + DROPDOWNS + CHECKBOXES))]
-                h = getattr(sa, name)
+                h = control(sa, name)
                 assert sa.wait_idle(60)  # only this event's own handlers see the wrong type
                 typed = h._impl.value
                 h._impl.value = WRONG_TYPES[rng.integers(len(WRONG_TYPES))]
@@ -145,15 +156,15 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
             """Ordinary use of tab B, timed from the send to its visible answer."""
             before_events = sb.events
             if rng.random() < 0.7:
-                t_new = int(rng.integers(0, sb.t_slider.max + 1))
+                t_new = int(rng.integers(0, sb.tabs.observe.t_slider.max + 1))
                 if t_new == sb.obs.t:
-                    t_new = (t_new + 1) % (sb.t_slider.max + 1)
-                cb.send(encode(_messages.GuiUpdateMessage(uuid=sb.t_slider._impl.uuid, updates={"value": t_new})))
+                    t_new = (t_new + 1) % (sb.tabs.observe.t_slider.max + 1)
+                cb.send(encode(_messages.GuiUpdateMessage(uuid=sb.tabs.observe.t_slider._impl.uuid, updates={"value": t_new})))
                 b_answers.append(wait_for(lambda: sb.obs is not None and sb.obs.t == t_new, 30.0))
             else:
-                n = sb.plan_count
-                cb.send(encode(_messages.GuiUpdateMessage(uuid=sb.plan_btn._impl.uuid, updates={"value": True})))
-                b_answers.append(wait_for(lambda: sb.plan_count > n, 30.0))
+                n = sb.tabs.plan.plan_count
+                cb.send(encode(_messages.GuiUpdateMessage(uuid=sb.tabs.plan.plan_btn._impl.uuid, updates={"value": True})))
+                b_answers.append(wait_for(lambda: sb.tabs.plan.plan_count > n, 30.0))
             assert queued(sb, before_events)
             counts["b"] += 1
 
@@ -168,12 +179,12 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
         rss1 = rss_mb()
 
         # Tab A still works after all that: back to the benchmark, a valid timestep, a plan.
-        sa._later("root", sa._selecting(lambda: (sa._set(sa.root_dd, value=str(bench)), sa._on_root())))
-        sa._set(sa.auto_cb, value=True)
+        sa._later("root", sa._selecting(lambda: (sa._set(sa.tabs.observe.root_dd, value=str(bench)), sa.tabs.observe._on_root())))
+        sa._set(sa.tabs.plan.auto_cb, value=True)
         assert sa.wait_idle(60)
-        n = sa.plan_count
-        sa._plan_clicked()
-        assert sa.wait_idle(60) and sa.plan_count > n and sa.obs.traj.directory.parent.parent == bench
+        n = sa.tabs.plan.plan_count
+        sa.tabs.plan.clicked()
+        assert sa.wait_idle(60) and sa.tabs.plan.plan_count > n and sa.obs.traj.directory.parent.parent == bench
 
         total = counts["ws"] + counts["direct"] + counts["b"]
         summary = (f"fuzz: {total} events ({counts['ws']} websocket + {counts['direct']} direct on A, {counts['b']} on B) "
@@ -183,7 +194,7 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
         assert sa.errors == [] and sb.errors == [] and thread_errors == []
         assert max(b_answers) < ANSWER_S, sorted(b_answers)[-5:]
         # Isolation: B's folder list and messages know nothing of A's folders and bad values.
-        assert sb.root_dd.value == b_root and tuple(sb.root_dd.options) == b_options
+        assert sb.tabs.observe.root_dd.value == b_root and tuple(sb.tabs.observe.root_dd.options) == b_options
         assert not [m for m in sb.messages if "outside" in m or "not one of" in m or "hostile" in m]
         assert rss1 - rss0 < RSS_GROWTH_MB, (rss0, rss1)
         assert any("not one of" in m for m in sa.messages) and any("outside" in m for m in sa.messages)

@@ -156,63 +156,63 @@ def test_reads_refuse_pipes_at_once_and_time_out(tmp_path):
 def test_out_of_range_values_over_the_websocket_are_clamped_or_refused_in_the_tab(assets):
     with served(assets, n_tabs=1) as (app, (client,), (s,)):
         t = s.obs.t
-        send(client, s, s.steps_slider, 100000)  # the page's slider stops at 32
-        assert s.steps_slider.value == 32 and any("Flow steps 100000 is outside 1..32" in m for m in s.messages)
-        assert s.plan is not None and s.plan_count >= 2
-        send(client, s, s.goal_offset, -1000000)
-        assert s.goal.index == t + 1 and s.goal_offset.value == 1 and "outside 1..60" in " ".join(s.messages[-3:])
-        send(client, s, s.goal_offset, 12)
-        send(client, s, s.goal_offset, -10)  # used to become frame t - 10 = "frame -6" = frame T - 6
+        send(client, s, s.tabs.plan.steps_slider, 100000)  # the page's slider stops at 32
+        assert s.tabs.plan.steps_slider.value == 32 and any("Flow steps 100000 is outside 1..32" in m for m in s.messages)
+        assert s.plan is not None and s.tabs.plan.plan_count >= 2
+        send(client, s, s.tabs.observe.goal_offset, -1000000)
+        assert s.goal.index == t + 1 and s.tabs.observe.goal_offset.value == 1 and "outside 1..60" in " ".join(s.messages[-3:])
+        send(client, s, s.tabs.observe.goal_offset, 12)
+        send(client, s, s.tabs.observe.goal_offset, -10)  # used to become frame t - 10 = "frame -6" = frame T - 6
         assert s.goal.index == t + 1 and s.goal.label == f"frame {t + 1}"
-        send(client, s, s.ro_mode, "warp drive")  # not a rollout mode: was a KeyError
-        press_step = s.ro_step_btn
+        send(client, s, s.tabs.rollout.ro_mode, "warp drive")  # not a rollout mode: was a KeyError
+        press_step = s.tabs.rollout.ro_step_btn
         send(client, s, press_step, True)
-        assert s.ro_mode.value in s.rollout_modes(s.obs) and "warp drive" in " ".join(s.messages)
-        send(client, s, s.root_dd, "/etc")  # not an offered folder: never read
-        assert s.root_dd.value == str(assets["bench"]) and any("'/etc' is not one of" in m for m in s.messages)
-        send(client, s, s.t_slider, 10**9)
-        assert s.obs.t == len(s.obs.traj) - 1 and s.t_slider.value == s.obs.t
+        assert s.tabs.rollout.ro_mode.value in s.tabs.rollout.modes(s.obs) and "warp drive" in " ".join(s.messages)
+        send(client, s, s.tabs.observe.root_dd, "/etc")  # not an offered folder: never read
+        assert s.tabs.observe.root_dd.value == str(assets["bench"]) and any("'/etc' is not one of" in m for m in s.messages)
+        send(client, s, s.tabs.observe.t_slider, 10**9)
+        assert s.obs.t == len(s.obs.traj) - 1 and s.tabs.observe.t_slider.value == s.obs.t
         assert s.errors == []
 
 
 def test_hostile_files_give_messages_and_leave_the_view_consistent(assets):
     names = assets["names"]
     with served(assets, n_tabs=2) as (app, _clients, (s, other)):
-        before = (s.root_dd.value, tuple(s.root_dd.options), s.obs.traj.name, s.obs.t)
+        before = (s.tabs.observe.root_dd.value, tuple(s.tabs.observe.root_dd.options), s.obs.traj.name, s.obs.t)
         # A refused pickle in a folder opened by hand: the error shows, and every control goes back
         # to what the view shows (the dropdown used to stay on the new folder).
-        s.root_text.value = str(assets["allowed"] / "codec_root")
-        s.root_btn.value = False
+        s.tabs.observe.root_text.value = str(assets["allowed"] / "codec_root")
+        s.tabs.observe.root_btn.value = False
         settle(s)
         assert "codec_0/traj_data.pkl" in s.messages[-1] and "_codecs.encode" in s.messages[-1], s.messages[-1]
-        assert (s.root_dd.value, tuple(s.root_dd.options), s.obs.traj.name, s.obs.t) == before
+        assert (s.tabs.observe.root_dd.value, tuple(s.tabs.observe.root_dd.options), s.obs.traj.name, s.obs.t) == before
         # Outside the allowed roots nothing is read.
-        s.root_text.value = "/etc"
-        s.root_btn.value = False
+        s.tabs.observe.root_text.value = "/etc"
+        s.tabs.observe.root_btn.value = False
         settle(s)
-        assert "outside the folders this server may open" in s.messages[-1] and s.root_dd.value == before[0]
+        assert "outside the folders this server may open" in s.messages[-1] and s.tabs.observe.root_dd.value == before[0]
         # The hostile extra-data root: meta.json lists and absurd cameras show the trajectory with a note.
-        s.root_dd.value = str(assets["hostile"])
+        s.tabs.observe.root_dd.value = str(assets["hostile"])
         settle(s)
-        s.traj_dd.value = names["metalist"]
+        s.tabs.observe.traj_dd.value = names["metalist"]
         settle(s)
         assert s.obs.traj.name == names["metalist"] and s.obs.world is None  # no scene reference: a ground plane
-        s.traj_dd.value = names["bigcam"]
+        s.tabs.observe.traj_dd.value = names["bigcam"]
         settle(s)
         assert s.obs.traj.name == names["bigcam"] and s.obs.world is not None and any("camera unusable" in m for m in s.messages)
         assert s.plan is not None and s.plan.sim_frames.shape[-3:] == (32, 32, 3)  # rendered at the frames' size
         # A frame that is a named pipe: refused at once, the timestep stays where the view is.
-        s.traj_dd.value = names["pipe"]
+        s.tabs.observe.traj_dd.value = names["pipe"]
         settle(s)
         t0 = time.perf_counter()
-        s.t_slider.value = 3
+        s.tabs.observe.t_slider.value = 3
         settle(s)
         assert time.perf_counter() - t0 < 2.0 and any("not a regular file" in m for m in s.messages[-4:]) and s.obs.t != 3
-        assert s.t_slider.value == s.obs.t
+        assert s.tabs.observe.t_slider.value == s.obs.t
         for _ in range(40):  # more timestep events on the pipe frame: the other tab is not held up
-            s.t_slider.value = 3 if s.t_slider.value != 3 else 4
+            s.tabs.observe.t_slider.value = 3 if s.tabs.observe.t_slider.value != 3 else 4
         t0 = time.perf_counter()
-        other.t_slider.value = min(other.obs.t + 1, other.t_slider.max)
+        other.tabs.observe.t_slider.value = min(other.obs.t + 1, other.tabs.observe.t_slider.max)
         settle(other)
         assert time.perf_counter() - t0 < 2.0
         assert s.errors == [] and other.errors == []
