@@ -1,12 +1,16 @@
-"""Bench of the NavWM Explorer (issue 6): click on "Plan" -> all K candidates' imagined frames sent to
-the browser, and teleop frames per second. Targets: under 1.5 s, at least 10 frames/s.
+"""Bench of the NavWM Explorer (issues 6, 15): click on "Plan" -> the chosen candidate's frames sent to
+the browser, -> all K x N imagined frames sent, and teleop frames per second. Targets (issue 15): chosen
+first <= 200 ms, all frames <= 400 ms, teleop >= 25 frames/s.
 
     python bench/app.py [--checkpoint checkpoints/navwm] [--data data/benchmark] [--runs 5] [--teleop 20]
 
 Without a checkpoint folder it builds the tiny untrained one (and a tiny benchmark) in a temp folder
 and says so: then the numbers measure the app's overhead, not a trained model. "sent" is measured in
 the server (the click handler's start -> the last image queued and flushed to the websocket); "received"
-is when a headless websocket client (what a tab's socket is) got the last message of that plan.
+is when a headless websocket client (what a tab's socket is) got the last message of that plan;
+"chosen" is the server's time from the click to the chosen candidate's frames flushed to the websocket
+(navwm.explore.decide hands them over before the other candidates are decoded). The app runs at its
+defaults (every core, bfloat16 where the CPU supports it); --precision / --threads override them.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--teleop", type=int, default=20, help="teleop actions to time")
     p.add_argument("--json", default=None, help="also write the figures here")
+    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="default: the app's")
+    p.add_argument("--threads", type=int, default=None, help="default: the app's (every core)")
     a = p.parse_args(argv)
     ckpt, data, note = Path(a.checkpoint), Path(a.data), ""
     tmp = Path(tempfile.mkdtemp(prefix="navwm_bench_app_"))
@@ -40,13 +46,15 @@ def main(argv: list[str] | None = None) -> int:
         ckpt, note = make_tiny_checkpoint(tmp / "ckpt"), f"{a.checkpoint} missing: tiny untrained checkpoint"
     if not (data / "data_config.yaml").is_file():
         data, note = make_tiny_benchmark(tmp / "bench"), note + "; tiny benchmark"
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=data, generate_missing=False))
+    extra = {k: v for k, v in (("precision", a.precision), ("threads", a.threads)) if v is not None}
+    cfg = AppConfig(port=free_port(), checkpoint=ckpt, data=data, generate_missing=False, **extra)
+    app = ExplorerApp(cfg)
     client = HeadlessClient(app.url)
     try:
         (s,) = app.wait_for_sessions(1, timeout=120)
         s.worker.wait_idle(120)
         s.tabs.plan.auto_cb.value = False
-        sent, received = [], []
+        sent, received, chosen = [], [], []
         for i in range(a.runs):
             s.tabs.plan.seed_num.value = i + 1
             t0 = time.perf_counter()
@@ -56,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             assert s.tabs.plan.plan_count == n0 + 1
             time.sleep(0.3)  # let the socket drain
             sent.append(s.tabs.plan.last_plan_ms["sent"])
+            chosen.append(s.tabs.plan.last_plan_ms.get("chosen_sent", float("nan")))
             received.append(1e3 * (client.last_message_time - t0))
         k, n = s.plan.candidates.shape[:2]
         s.tabs.teleop.request("reset")
@@ -66,9 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         fps = a.teleop / (time.perf_counter() - t0)
         fig = {
             "checkpoint": str(ckpt), "note": note, "K": int(k), "N": int(n), "runs": a.runs,
+            "precision": cfg.precision, "threads": cfg.threads,
+            "plan_click_to_chosen_sent_ms_median": float(np.median(chosen)), "plan_chosen_sent_ms_all": [round(x, 1) for x in chosen],
             "plan_click_to_sent_ms_median": float(np.median(sent)), "plan_click_to_received_ms_median": float(np.median(received)),
             "plan_sent_ms_all": [round(x, 1) for x in sent], "teleop_frames_per_s": fps,
-            "targets": {"plan_s": 1.5, "teleop_fps": 10},
+            "targets": {"chosen_ms": 200, "all_ms": 400, "teleop_fps": 25},
         }  # fmt: skip
         print(json.dumps(fig, indent=1))
         if a.json:

@@ -184,7 +184,7 @@ def test_seeded_gui_fuzz_over_two_tabs(tmp_path, capfd):
         assert sa.wait_idle(60)
         n = sa.tabs.plan.plan_count
         sa.tabs.plan.clicked()
-        assert sa.wait_idle(60) and sa.tabs.plan.plan_count > n and sa.obs.traj.directory.parent.parent == bench
+        assert sa.wait_idle(60) and sa.tabs.plan.plan_count > n and sa.obs.traj.directory.parent.parent == bench, sa.messages[-6:]
 
         total = counts["ws"] + counts["direct"] + counts["b"]
         summary = (f"fuzz: {total} events ({counts['ws']} websocket + {counts['direct']} direct on A, {counts['b']} on B) "

@@ -139,7 +139,10 @@ class PlanPanel:
 
     def maybe_replan(self) -> None:
         s = self.s
-        if s._flag(self.auto_cb) and s.model.error is None and s.obs is not None:
+        if s.model.error is not None or tuple(self.policy_dd.options) == ("unavailable",):
+            return
+        self.settings()  # every change is checked as it comes in: a refused value goes back at once, re-planned or not
+        if s._flag(self.auto_cb) and s.obs is not None:
             self.request(time.perf_counter())
 
     def request(self, t_click: float, force: bool = False) -> Ticket | None:
@@ -346,10 +349,10 @@ class PlanPanel:
         imag = view.frames[k, min(j - 1, view.frames.shape[1] - 1)] if view.frames is not None and (view.ready is None or view.ready[k]) else blank
         tiles.append(views.upscale(views.as_tile(imag, size), f))
         tr, t = o.traj, o.t
-        if view.sim_frames is not None:
+        if view.sim_frames is not None:  # the scene rendered at the candidate's pose
             real = view.sim_frames[k, j - 1]
-        elif t + j < len(tr) and view.chosen is None or (t + j < len(tr) and o.world is None):
-            real = self.s.res.frame(tr.frames[t + j])  # the recording (no scene to render the candidate's pose)
+        elif t + j < len(tr):  # no scene to render the candidate's pose: the recording j steps on
+            real = self.s.res.frame(tr.frames[t + j])
         else:
             real = blank
         tiles.append(views.upscale(views.as_tile(real, size), f))
