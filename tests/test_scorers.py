@@ -206,3 +206,22 @@ def test_planner_runs_the_foresight_scorer_and_names_what_is_missing():
     # A goal image of another size than the observation's and the model's is refused, naming it.
     with pytest.raises(P.PlannerError, match="goal image of size 12x10"):
         P.plan(ForesightStub(DistanceCritic(), w), img[None], img, np.zeros((10, 12, 3), np.uint8), config=P.PlannerConfig(scorer="foresight"))
+
+
+def test_shipped_checkpoint_plans_with_its_critic_and_weights():
+    from pathlib import Path
+
+    from navwm.inference import Predictor
+
+    folder = Path(__file__).resolve().parents[1] / "checkpoints" / "navwm"
+    assert sum(f.stat().st_size for f in (folder / "critic").iterdir()) < 2 * 2**20  # the critic ships small
+    p = Predictor.from_pretrained(folder)
+    assert p.critic is not None and p.foresight_weights is not None
+    assert p.foresight_weights.chosen_on["split"] == "val" and p.foresight_weights.chosen_on["carve"]["source_split"] == "train"
+    s, m = p.cfg.frames.image_size, p.cfg.frames.context
+    frames = np.random.default_rng(0).integers(0, 255, (m + 2, s, s, 3), dtype=np.uint8)
+    r = P.plan(p, frames[:m], frames[m], frames[m + 1], config=P.PlannerConfig(scorer="foresight"))
+    k = p.cfg.trajectory.num_anchors
+    assert r.scores.shape == (k,) and np.isfinite(r.scores).all() and r.scorer == "foresight"
+    with pytest.raises(P.PlannerError, match="goal image of size 32x32"):
+        P.plan(p, frames[:m], frames[m], np.zeros((32, 32, 3), np.uint8), config=P.PlannerConfig(scorer="foresight"))
