@@ -52,7 +52,7 @@ from navwm.data.gnm import GNMFormatError
 CAMERA_MODES = ("chase", "bird's-eye", "free")
 REAIM_DELAYS_S = (1.5, 4.0, 8.0)  # re-aim the first view after these delays if the page moved its camera
 # Chase camera: behind and above the robot, looking a little ahead (metres), as driving viewers do.
-CHASE_BACK_M, CHASE_UP_M, CHASE_AHEAD_M = 3.2, 2.4, 2.0
+CHASE_BACK_M, CHASE_UP_M, CHASE_AHEAD_M = 2.6, 3.4, 2.0  # steep enough to see over shelves and desks
 BIRD_UP_M = 14.0
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from app.main import AppConfig, ExplorerApp
-from app.session import GROUND_RGB
+from app.state import GROUND_RGB
 from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint, make_upstream_folder
 
 pytestmark = pytest.mark.browser
@@ -185,3 +185,97 @@ def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server,
             raise AssertionError(f"{e}; the page as it was: {tmp_path / 'page.png'}") from None
     finally:
         page.close()
+
+
+# ------------------------------------------------------------------------------------ second edition (issue 16)
+def scene_region(page) -> np.ndarray:
+    """The canvas pixels right of the first-person view panel (docked left) and left of the controls."""
+    img = canvas_pixels(page)
+    h, w = img.shape[:2]
+    return img[int(0.05 * h) : int(0.95 * h), int(0.33 * w) : int(0.63 * w)]
+
+
+def colour_present(region: np.ndarray, rgb, tol: int = 40, share: float = 0.0005) -> bool:
+    d = np.abs(region.astype(int) - np.asarray(rgb, int)).max(-1)
+    return (d <= tol).mean() >= share
+
+
+def test_first_view_shows_the_robot_and_the_candidates(browser, server, tmp_path):
+    from app.state import CHOSEN_RGB, ROBOT_RGB
+
+    page, s = open_page(browser, server, 1)
+    try:
+        wait_until(lambda: s.plan is not None and s.plan.chosen is not None, 60, "the first plan")
+
+        def shown() -> bool:
+            region = scene_region(page)
+            return colour_present(region, ROBOT_RGB) and colour_present(region, CHOSEN_RGB)
+
+        try:
+            wait_until(shown, 90, "the robot (yellow) and the chosen candidate (orange-red) in the scene region")
+        except AssertionError as e:
+            page.screenshot(path=str(tmp_path / "first.png"))
+            raise AssertionError(f"{e}; the page: {tmp_path / 'first.png'}") from None
+        page.get_by_text("First-person view").first.wait_for(timeout=30_000)
+    finally:
+        page.close()
+
+
+def test_chase_camera_follows_a_rollout(browser, server):
+    page, s = open_page(browser, server, 1)
+    try:
+        page.get_by_role("tab", name="Rollout").click()
+        start = np.asarray(s.client.camera.position, float).copy()
+        for _ in range(3):
+            s.tabs.rollout.request("step")
+            wait_until(lambda: not s.worker.busy, 60, "a rollout step")
+        pose = s.tabs.rollout.rollout.pose
+        _, want = s.camera_target(pose)
+        wait_until(lambda: np.allclose(s.client.camera.position, want, atol=0.05), 30, "the page's camera behind the rollout's robot")
+        assert np.linalg.norm(want - start) > 0.05
+    finally:
+        page.close()
+
+
+def test_checkpoint_picker_and_compare_mode_in_the_page(browser, server, tmp_path_factory):
+    page, s = open_page(browser, server, 1)
+    try:
+        page.get_by_role("tab", name="Models").click()
+        page.get_by_text("Compare with").first.wait_for(timeout=30_000)
+        page.get_by_role("button", name="Compare", exact=True).click()
+        wait_until(lambda: s.tabs.models.compare_view is not None and not s.worker.busy, 90, "the comparison")
+        assert any(n.startswith("/compare/cand_") for n in s.client.scene._handle_from_node_name)
+        page.get_by_text("choose the same path").or_(page.get_by_text("choose different paths")).first.wait_for(timeout=30_000)
+    finally:
+        page.close()
+
+
+def test_exported_page_opens_without_the_server(browser, server, tmp_path):
+    from app.state import ROBOT_RGB
+
+    page, s = open_page(browser, server, 1)
+    try:
+        for _ in range(2):
+            s.tabs.rollout.request("step")
+            wait_until(lambda: not s.worker.busy, 60, "a rollout step")
+        html = s.tabs.rollout.export_page()
+    finally:
+        page.close()
+    out = tmp_path / "recording.html"
+    out.write_bytes(html)
+    ctx = browser.new_context(viewport=VIEWPORT, offline=True)  # no network: nothing can come from a server
+    p = ctx.new_page()
+    errors: list[str] = []
+    p.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        p.goto(out.as_uri())
+        p.locator("canvas").first.wait_for(timeout=60_000)
+
+        def drawn() -> bool:
+            img = canvas_pixels(p).reshape(-1, 3).astype(int)
+            return img.std() > 15 and colour_present(img.reshape(1, -1, 3), (255, 140, 0), share=0.0002)
+
+        wait_until(drawn, 90, "the recorded rollout (orange path) drawn by the standalone page")
+        assert not errors, errors
+    finally:
+        ctx.close()
