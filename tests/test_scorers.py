@@ -125,6 +125,13 @@ def test_foresight_combines_progress_safety_and_intent():
     assert int(np.argmax(s)) == 2
     expect = S.score("progress", inp) + 20.0 * S.score("safety", inp) + np.log(probs)
     np.testing.assert_allclose(s, expect, rtol=1e-12)
+    # Beyond the trust radius (the critic puts the goal farther than R steps) progress does not count.
+    d0 = float(DistanceCritic().route_distance(o[None], g[None])[0])
+    far_trust = S.ForesightWeights(progress=1.0, safety=0.0, intent=1.0, trust_steps=0.5 * d0, chosen_on={"split": "x"})
+    np.testing.assert_allclose(S.score("foresight", S.ScoreInputs(**{**inp.__dict__, "weights": far_trust})), np.log(probs), rtol=1e-12)
+    near_trust = S.ForesightWeights(progress=1.0, safety=0.0, intent=1.0, trust_steps=2.0 * d0, chosen_on={"split": "x"})
+    np.testing.assert_allclose(S.score("foresight", S.ScoreInputs(**{**inp.__dict__, "weights": near_trust})),
+                               S.score("progress", inp) + np.log(probs), rtol=1e-12)
     # With the intent prior alone the most probable candidate wins: the terms really decide.
     only_intent = S.ForesightWeights(progress=0.0, safety=0.0, intent=1.0, chosen_on={"split": "x"})
     assert int(np.argmax(S.score("foresight", S.ScoreInputs(probs=probs, weights=only_intent)))) == 0
@@ -134,6 +141,8 @@ def test_weights_file_round_trip_and_refusals(tmp_path):
     w = S.ForesightWeights(progress=0.5, safety=2.0, intent=1.0, chosen_on={"split": "val (training scenes)", "samples": 10})
     f = w.save(tmp_path / "w.json")
     assert S.ForesightWeights.load(f) == w
+    w10 = S.ForesightWeights(progress=0.5, trust_steps=10.0, chosen_on={"split": "val"})
+    assert S.ForesightWeights.load(w10.save(tmp_path / "w10.json")) == w10
     d = json.loads(f.read_text())
     d["scorer"] = "latent_intent"
     (tmp_path / "other.json").write_text(json.dumps(d))
@@ -225,3 +234,23 @@ def test_shipped_checkpoint_plans_with_its_critic_and_weights():
     assert r.scores.shape == (k,) and np.isfinite(r.scores).all() and r.scorer == "foresight"
     with pytest.raises(P.PlannerError, match="goal image of size 32x32"):
         P.plan(p, frames[:m], frames[m], np.zeros((32, 32, 3), np.uint8), config=P.PlannerConfig(scorer="foresight"))
+
+
+def test_weight_grid_search_on_saved_terms():
+    from navwm.eval.choose_weights import grid_search
+
+    # Two candidates per sample, the prior prefers 0. Where the critic puts the goal near (d0 = 3) the
+    # true path is candidate 1 and progress points at it; where it is far (d0 = 50) the prior is right
+    # (candidate 0) and progress is noise. Only a trust radius below 50 gets both halves right.
+    rng = np.random.default_rng(0)
+    s = 40
+    gt = np.zeros((s, N, 3))
+    near = np.arange(s) % 2 == 0
+    off = np.full((s, N, 3), 2.0)
+    wp = np.where(near[:, None, None, None], np.stack([off, gt], 1), np.stack([gt, off], 1))  # (S, 2, N, 3)
+    progress = np.where(near[:, None], [[0.0, 5.0]], rng.normal(0, 5, (s, 2)))
+    terms = {"progress": progress, "safety": np.zeros((s, 2)), "intent": np.log(np.tile([[0.7, 0.3]], (s, 1))), "d0": np.where(near, 3.0, 50.0)}
+    res = grid_search(terms, wp, gt, np.exp(terms["intent"]))
+    b = res["best"]
+    assert b["progress"] > 0 and b["trust_steps"] < 50 and b["ate"] == 0.0 < res["intent_only"]["ate"]
+    assert res["intent_only"]["leaves_top1"] == 0.0

@@ -8,6 +8,7 @@ Two halves, so metrics can be recomputed without the model:
             gt (S, N, 3), spacing (S,)                the recorded future (spacing units), metres/unit
             scores_<scorer> (S, K)                    every registry scorer's score (navwm.eval.scorers) of every
                                                       candidate, for the scorers the checkpoint can run
+            critic_obs_distance (S,)                  with a critic: its steps from the current frame to the goal
             sampled (S,)                              a candidate drawn by intent probability
             foresight (S, N, h, w, 3) uint8           imagined frames of the candidate that follows the
                                                       recorded path (the CDiT conditioned on gt)
@@ -161,6 +162,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     if has_traj:
         rec.update(waypoints=[], probs=[], sampled=[])
         rec.update({f"scores_{s}": [] for s in run_scorers})
+        if "progress" in run_scorers:
+            rec["critic_obs_distance"] = []
     if has_wm:
         rec["foresight"] = []
     for i in idx:
@@ -192,6 +195,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
             inputs = score_inputs(shared or predictor, pred, goal_lat, goal_frame, enc_s if plans else None, weights)
             for s in run_scorers:
                 rec[f"scores_{s}"].append(scoring.score(s, inputs))
+            if "progress" in run_scorers:  # the critic's steps from the current frame to the goal (its trust radius)
+                rec["critic_obs_distance"].append(scoring.critic_distances(shared.critic, pred.latents[:, :1], goal_lat, inputs.obs_latent)[1])
         if has_wm:
             gt_wp = item["waypoints"].to(predictor.device)[None, None]  # (1, 1, N, 3)
             gen = torch.Generator(device=predictor.device).manual_seed(cfg.seed + int(i))

@@ -13,8 +13,9 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
     safety         reasoning                     -max(0, d_safe - min_n c_kn) / d_safe: c_kn the clearance (m) in the
                                                  robot's footprint of world reasoning's depth / semantics at pose n
                                                  (`footprint_clearance`), d_safe = radius + one step
-    foresight      world model, reasoning,       w_p progress_k + w_s safety_k + w_i log p_k, the weights from a
-                   intent, critic                `ForesightWeights` file chosen on the validation split carved
+    foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k, the
+                   intent, critic                weights and the critic's trust radius R (steps) from a
+                                                 `ForesightWeights` file chosen on the validation split carved
                                                  from the TRAINING scenes (navwm-choose-weights)
 
 `Scorer` records the needs, so callers check a checkpoint can run a scorer before imagining
@@ -124,6 +125,9 @@ class ForesightWeights:
     progress: float = 1.0  # per step of predicted goal progress
     safety: float = 1.0  # per unit of the safety term (in [-1, 0])
     intent: float = 1.0  # per nat of intent log-probability
+    # Goal progress counts only while the critic puts the goal within this many steps of the current
+    # frame: it ranks frames well near the goal and barely above chance 30+ steps away.
+    trust_steps: float = math.inf
     scorer: str = "foresight"
     chosen_on: dict = field(default_factory=dict)  # the split record (navwm.data.validation.Carve.describe) and the objective
 
@@ -132,6 +136,8 @@ class ForesightWeights:
             v = getattr(self, t)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ScorerError(f"ForesightWeights.{t} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.trust_steps, (int, float)) and self.trust_steps > 0):
+            raise ScorerError(f"ForesightWeights.trust_steps must be a positive number of steps (inf: always), got {self.trust_steps!r}")
         if self.scorer != "foresight":
             raise ScorerError(f"ForesightWeights are the 'foresight' scorer's, got scorer {self.scorer!r}")
 
@@ -139,7 +145,7 @@ class ForesightWeights:
         from navwm.data.gnm import atomic_write_text
 
         d = {"type": WEIGHTS_TYPE, "scorer": self.scorer, "weights": {t: float(getattr(self, t)) for t in WEIGHT_TERMS},
-             "chosen_on": self.chosen_on}  # fmt: skip
+             "trust_steps": None if math.isinf(self.trust_steps) else float(self.trust_steps), "chosen_on": self.chosen_on}  # fmt: skip
         atomic_write_text(Path(path), json.dumps(d, indent=1, sort_keys=True))
         return Path(path)
 
@@ -159,7 +165,8 @@ class ForesightWeights:
             raise ScorerError(f"{path}: weights must name exactly {WEIGHT_TERMS}, got {sorted(w) if isinstance(w, dict) else w!r}")
         if not (d.get("chosen_on") or {}).get("split"):
             raise ScorerError(f"{path}: the file does not say which split chose the weights ('chosen_on.split')")
-        return cls(**{t: w[t] for t in WEIGHT_TERMS}, chosen_on=d["chosen_on"])
+        trust = d.get("trust_steps")
+        return cls(**{t: w[t] for t in WEIGHT_TERMS}, trust_steps=math.inf if trust is None else trust, chosen_on=d["chosen_on"])
 
 
 # --------------------------------------------------------------------------- the scorers
@@ -253,7 +260,10 @@ def score_foresight(inp: ScoreInputs) -> np.ndarray:
     (w,) = _need(inp, "foresight", "weights")
     total = w.intent * score_intent(inp)
     if w.progress > 0:
-        total = total + w.progress * score_progress(inp)
+        lat, goal, critic = _need(inp, "foresight", "latents", "goal_latent", "critic")
+        d, d0 = critic_distances(critic, lat, goal, inp.obs_latent)
+        if math.isinf(w.trust_steps) or (d0 is not None and d0 <= w.trust_steps):
+            total = total + w.progress * ((d0 if d0 is not None else 0.0) - d.mean(1))
     if w.safety > 0:
         total = total + w.safety * score_safety(inp)
     return total
