@@ -282,6 +282,19 @@ class Predictor:
         return depth.cpu().numpy(), semantic
 
     @torch.no_grad()
+    def reason_current(self, enc: Encoded) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """World reasoning's current-frame maps of an encoded state (batch 1): depth (r, r) metres (+inf
+        where the semantics say sky) and class ids (r, r) (None in feature mode); None without
+        reasoning.current_frame."""
+        if not self.has_reasoning or not self.cfg.reasoning.current_frame:
+            return None
+        with self.autocast():
+            depth, sem = self.model.reason_current(enc)
+        depth = enc.prior_depth if enc.prior_depth is not None else depth  # the prior's map marks the sky
+        cls = sem.float().argmax(1)[0].to(torch.uint8).cpu().numpy() if self.cfg.reasoning.semantic_mode == "classes" else None
+        return depth[0].float().cpu().numpy(), cls
+
+    @torch.no_grad()
     def goal_distance(self, latents: torch.Tensor, goal_latents: torch.Tensor) -> np.ndarray:
         """The critic's steps from frames to goals: latents (P, C, h, w), goal_latents (C, h, w) (one goal
         for all) or (P, C, h, w) (one per frame) -> (P,)."""

@@ -40,6 +40,9 @@ class StubPredictor:
     def network_modules(self):
         return {}
 
+    def reason_current(self, enc):
+        return None  # no current-frame maps: safety falls back to the future-pose maps
+
     def encode(self, context, obs, goal=None):
         return SimpleNamespace(obs_latent=torch.zeros(1, C, H, H))
 

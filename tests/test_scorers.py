@@ -78,6 +78,33 @@ def test_a_candidate_into_a_wall_loses_the_safety_term():
     assert s[1] == pytest.approx(-(d_safe - 0.15) / d_safe)
 
 
+def test_path_clearance_sweeps_candidates_through_the_current_frames_obstacles():
+    """A wall 1.0 m ahead in the CURRENT frame: the straight candidate driving 1.2 m into it loses,
+    one that stops short or turns away keeps a full score; the sky and the floor are never obstacles."""
+    z, sem = wall_view(1.0)
+    pts = S.obstacle_points(z, sem, GEO)
+    assert len(pts) and np.allclose(pts[:, 0], 1.0) and np.all(np.abs(pts[:, 1]) <= 1.0 * (1 + 1 / R))  # (forward, left)
+    fz, fs = free_view()
+    assert len(S.obstacle_points(fz, fs, GEO)) == 0  # floor + sky only
+    sp = 0.25
+    n = np.arange(1, N + 1)[:, None]
+    straight = np.concatenate([1.2 / sp * n / N, 0 * n, 0 * n], 1)  # (N, 3) spacing units: ends 0.2 m past the wall
+    short = np.concatenate([0.2 / sp * n / N, 0 * n, 0 * n], 1)  # ends 0.8 m before it
+    # Turns away: sideways more than the wall's half width (tan 45 deg x 1 m) before reaching it.
+    away = np.concatenate([0.5 / sp * n / N, 2.0 / sp * n / N, 0 * n], 1)
+    wp = np.stack([straight, short, away])  # (3, N, 3)
+    c = S.path_clearance(pts, wp[..., :2] * sp, GEO)
+    assert c[0] < 0.1 and c[1] == pytest.approx(0.8, abs=0.01) and c[2] > GEO.radius + sp
+    inp = S.ScoreInputs(current_depth=z, current_semantic=sem, waypoints=wp, spacing=sp, geometry=GEO)
+    s = S.score("safety", inp)
+    assert s[0] < -0.8 and s[1] == 0.0 and s[2] == 0.0
+    # Without the current-frame maps, the future-pose maps decide (the fallback).
+    with pytest.raises(S.ScorerError, match="depth"):
+        S.score("safety", S.ScoreInputs(spacing=sp, geometry=GEO))
+    with pytest.raises(S.ScorerError, match=r"\(K, N, 2\) metres"):
+        S.path_clearance(pts, np.zeros((3, 2)), GEO)
+
+
 class DistanceCritic:
     """A critic whose distance is exactly 10 x the mean squared latent distance (steps)."""
 
@@ -184,6 +211,9 @@ class ForesightStub:
 
     def network_modules(self):
         return {}
+
+    def reason_current(self, enc):
+        return None  # no current-frame maps: safety falls back to the future-pose maps
 
     def encode(self, context, obs, goal=None):
         return SimpleNamespace(obs_latent=self.obs_latent[None])

@@ -281,9 +281,12 @@ def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=Non
     sem = pred.semantic if pred.semantic is not None and pred.semantic.ndim == 4 else None  # feature mode: height decides alone
     fc = predictor.cfg.frames
     geo = scoring.FootprintGeometry(hfov_deg=fc.hfov_deg, camera_height=fc.camera_height)
+    current = predictor.reason_current(enc) if enc is not None else None  # ((r, r), (r, r)) or None
     return ScoreInputs(latents=pred.latents, frames=pred.frames, goal_latent=goal_latent, goal_frame=goal_frame, probs=pred.probs,
                        obs_latent=enc.obs_latent[0] if enc is not None else None, depth=pred.depth, semantic=sem, spacing=pred.spacing,
-                       critic=predictor.critic, weights=weights, intent_weight=intent_weight, geometry=geo)  # fmt: skip
+                       critic=predictor.critic, weights=weights, intent_weight=intent_weight, geometry=geo,
+                       current_depth=current[0] if current else None, current_semantic=current[1] if current else None,
+                       waypoints=pred.waypoints)  # fmt: skip
 
 
 def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None) -> PlanResult:

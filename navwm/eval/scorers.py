@@ -10,9 +10,11 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
     intent         intent                        log p_k: no imagination at all
     progress       world model, critic           D(z_obs, g) - mean_n D(z_kn, g): steps of goal progress the critic
                                                  (navwm.model.critic route_distance, steps) reads along the imagined frames
-    safety         reasoning                     -max(0, d_safe - min_n c_kn) / d_safe: c_kn the clearance (m) in the
-                                                 robot's footprint of world reasoning's depth / semantics at pose n
-                                                 (`footprint_clearance`), d_safe = radius + one step
+    safety         reasoning                     -max(0, d_safe - c_k) / d_safe, d_safe = radius + one step: c_k the
+                                                 clearance (m) of candidate k's swept path from the obstacles of
+                                                 world reasoning's CURRENT-frame depth / semantics lifted to 3D
+                                                 (`path_clearance`); without those, the smallest forward
+                                                 clearance of its future-pose maps (`footprint_clearance`)
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k, the
                    intent, critic                weights and the critic's trust radius R (steps) from a
                                                  `ForesightWeights` file chosen on the validation split carved
@@ -63,6 +65,11 @@ class ScoreInputs:
     weights: "ForesightWeights | None" = None
     intent_weight: float = 1.0  # w of latent_intent
     geometry: "FootprintGeometry | None" = None
+    # World reasoning's current-frame maps (the depth the geometric prior warps by) and the candidates:
+    # the safety term sweeps each candidate's path through the obstacles they show.
+    current_depth: np.ndarray | None = None  # (r, r) metres, z-depth; inf = sky, <= 0 invalid
+    current_semantic: np.ndarray | None = None  # (r, r) class ids
+    waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -110,6 +117,51 @@ def footprint_clearance(depth: np.ndarray, semantic: np.ndarray | None, geo: Foo
         obstacle &= ~walk
     z = np.where(obstacle, d, np.inf).reshape(*d.shape[:-2], -1).min(-1)
     return np.minimum(z, geo.max_range)
+
+
+def obstacle_points(depth: np.ndarray, semantic: np.ndarray | None, geo: FootprintGeometry) -> np.ndarray:
+    """Obstacles of one depth map (r, r) (z-depth metres, inf = sky, <= 0 invalid) in the robot frame:
+    (M, 2) (forward, left) metres of the pixels at a height in (min_height, max_height), within
+    max_range, and (with semantics (r, r)) not of a WALKABLE class."""
+    d = np.asarray(depth, np.float64)
+    if d.ndim != 2 or d.shape[0] != d.shape[1]:
+        raise ScorerError(f"obstacle_points: depth must be one square (r, r) map, got shape {d.shape}")
+    r = d.shape[-1]
+    f = r / (2.0 * math.tan(math.radians(geo.hfov_deg) / 2.0))
+    c = (np.arange(r) + 0.5 - r / 2.0) / f  # (r,) normalised image coordinate
+    ok = np.isfinite(d) & (d > 0) & (d <= geo.max_range)
+    dz = np.where(ok, d, 0.0)
+    right = c[None, :] * dz  # (r, r)
+    height = geo.camera_height - c[:, None] * dz  # image rows grow downwards
+    ok &= (height > geo.min_height) & (height < geo.max_height)
+    if semantic is not None:
+        sem = np.asarray(semantic)
+        if sem.shape != d.shape:
+            raise ScorerError(f"obstacle_points: semantic {sem.shape} must match depth {d.shape}")
+        ok &= ~np.isin(sem, [CLASS_ID[n] for n in WALKABLE_CLASSES])
+    return np.stack([dz[ok], -right[ok]], -1)  # (M, 2): forward = z, left = -right
+
+
+def path_clearance(points: np.ndarray, waypoints_m: np.ndarray, geo: FootprintGeometry, samples_per_step: int = 4) -> np.ndarray:
+    """Clearance (K,) metres of candidate paths from obstacle points (M, 2) (forward, left).
+
+    waypoints_m (K, N, 2) metres in the current robot frame; each path starts at the origin and is
+    sampled `samples_per_step` times per segment; the clearance is the smallest distance from a sample
+    to a point, max_range without points. Obstacles outside the camera's view are unknown, so a path
+    that turns out of view is only checked against what the current frame shows."""
+    wp = np.asarray(waypoints_m, np.float64)
+    if wp.ndim != 3 or wp.shape[-1] != 2:
+        raise ScorerError(f"path_clearance: waypoints must be (K, N, 2) metres, got shape {wp.shape}")
+    k = wp.shape[0]
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return np.full(k, geo.max_range)
+    path = np.concatenate([np.zeros((k, 1, 2)), wp], 1)  # (K, N+1, 2)
+    t = (np.arange(samples_per_step) + 1.0) / samples_per_step  # (S,) along each segment, the start excluded
+    seg = path[:, :-1, None] + (path[:, 1:, None] - path[:, :-1, None]) * t[None, None, :, None]  # (K, N, S, 2)
+    seg = seg.reshape(k, -1, 2)  # (K, N*S, 2)
+    dist = np.sqrt(((seg[:, :, None, :] - pts[None, None]) ** 2).sum(-1))  # (K, N*S, M)
+    return np.minimum(dist.min(axis=(1, 2)), geo.max_range)
 
 
 # --------------------------------------------------------------------------- weights file
@@ -248,11 +300,19 @@ def score_progress(inp: ScoreInputs) -> np.ndarray:
 
 
 def score_safety(inp: ScoreInputs) -> np.ndarray:
-    (depth,) = _need(inp, "safety", "depth")
     geo = inp.geometry or FootprintGeometry()
     spacing = inp.spacing if inp.spacing is not None else 0.25
-    c = footprint_clearance(depth, inp.semantic, geo)  # (K, N) metres
     d_safe = geo.radius + spacing  # the body ahead of the camera plus one more step
+    if inp.current_depth is not None and inp.waypoints is not None:
+        # The current frame's predicted depth swept along each path: measured on 24 test samples it is
+        # within 4 cm (seen) / 7 cm (unseen) of the recorded depth below 2 m, while the maps world
+        # reasoning predicts AT future poses put walls 0.8 m away at 2.5-5 m (the term never fired).
+        wp = np.asarray(inp.waypoints, np.float64)[..., :2] * spacing  # (K, N, 2) metres
+        c = path_clearance(obstacle_points(inp.current_depth, inp.current_semantic, geo), wp, geo)  # (K,)
+        # Clearance from the path's centre line: the body's radius is inside it already.
+        return -np.maximum(0.0, d_safe - c) / d_safe
+    (depth,) = _need(inp, "safety", "depth")
+    c = footprint_clearance(depth, inp.semantic, geo)  # (K, N) metres
     return -np.maximum(0.0, d_safe - c.min(1)) / d_safe
 
 
