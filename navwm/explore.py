@@ -298,38 +298,3 @@ def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing
     d.explanation = why_not
     _finish(d, imagined, on_chosen, clock)
     return d
-
-
-def user_step(state, action, seed: int = 0):
-    """Advance a rollout (navwm.eval.rollout.RolloutState) by one waypoint the user commands instead
-    of the policy: action (dx, dy, dyaw) in spacing units / radians in the robot's current frame.
-    Closed loop renders the new view from the scene (under the contact model), an imagined rollout
-    has the world model imagine it from what the agent saw last. Replay follows its recording only."""
-    from navwm.eval import rollout as ro
-    from navwm.geometry import to_local, to_world
-
-    st, d = state, state.data
-    if st.done:
-        return st
-    if st.config.mode == "replay":
-        raise ValueError("a replay follows its recording: switch to user control in an imagined or closed-loop rollout")
-    a = np.asarray(action, np.float64)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"a user action is (dx, dy, dyaw) with finite values, got {action!r}")
-    xy, yaw = to_world(a[None, :2] * d.spacing, a[2:3], st.pose[:2], float(st.pose[2]))
-    new = np.array([xy[0, 0], xy[0, 1], yaw[0]])
-    st.last_plan = None
-    st.decisions += 1
-    if st.config.mode == "closed_loop":
-        new = ro._contact_step(st, new)
-        if new is None:
-            return st
-        st.history.append(ro._render(st, new))
-    else:
-        ctx, obs = ro._model_inputs(st)
-        enc = st.predictor.encode(ctx, obs)
-        rel_xy, rel_yaw = to_local(new[None, :2], new[2:3], st.pose[:2], float(st.pose[2]))
-        rel = np.array([[rel_xy[0, 0] / d.spacing, rel_xy[0, 1] / d.spacing, rel_yaw[0]]])
-        st.history.append(st.predictor.imagine_poses(enc, rel, d.spacing, steps=st.config.planner.steps, seed=seed)[0])
-    ro._advance(st, new)
-    return st

@@ -4,6 +4,7 @@ expert reaches a goal behind a wall, imagined and replay modes run on a tiny mod
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -59,6 +60,7 @@ class StraightStub:
         self.has_trajectory, self.has_world_model, self.has_reasoning, self.critic = True, False, False, None
         self.device = torch.device("cpu")
         self.network_modules = dict  # no network: a decision's cost counts nothing
+        self.reason_current = lambda enc: None  # no current-frame maps
         self.seen: list[np.ndarray] = []
 
     def encode(self, context, obs, goal=None):
@@ -172,6 +174,62 @@ def test_imagined_and_replay_modes_on_a_tiny_model(scene):
     rep = R.run_rollout(data, None, R.RolloutConfig(mode="replay"))
     assert rep["success"] and rep["steps"] == data.length - 1  # within 0.5 m one step before the goal
     torch.testing.assert_close(torch.tensor([rep["ate"], rep["rpe"]], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), atol=1e-9, rtol=0)
+
+
+def test_user_steps_and_switching_between_imagination_and_reality(scene):
+    """DIAMOND's play mode on a rollout: the user drives one waypoint (imagined by the world model,
+    then rendered by the scene), and the rollout switches between imagination and reality at the
+    same pose; path, steps and budget carry on through the switches."""
+    torch.manual_seed(0)
+    m = NavWM(preset("tiny"))
+    m.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
+    pred = Predictor(m.eval())
+    data = episode(scene, (0.0, 0.0, 0.0), (3.0, 0.0, 0.0))
+    real = Renderer(scene)
+
+    def seen_for_real(pose):
+        return real.render(np.asarray(pose)[None], INTR, scene.camera_height).rgb[0]
+
+    st = R.start_rollout(data, pred, R.RolloutConfig(mode="imagined", policy="foresight", seed=5))
+    n0, budget = len(st.history), st.budget
+    # The oracle of a user step in imagination: the world model imagining that one pose from the same frames.
+    ctx, obs = R._model_inputs(st)
+    want = pred.imagine_poses(pred.encode(ctx, obs), np.array([[1.0, 0.0, 0.0]]), SPACING, steps=st.config.planner.steps, seed=5)[0]
+    R.user_step(st, (1.0, 0.0, 0.0))
+    assert st.last_plan is None and st.steps == 1 and st.decisions == 1 and len(st.history) == n0 + 1
+    np.testing.assert_allclose(st.pose, [SPACING, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_array_equal(st.history[-1], want)
+    # To reality at the same pose: the newest view becomes the scene's, nothing else moves.
+    R.switch_mode(st, "closed_loop")
+    assert st.config.mode == "closed_loop" and st.switches == [(1, "closed_loop")] and len(st.history) == n0 + 1
+    np.testing.assert_array_equal(st.history[-1], seen_for_real(st.pose))
+    R.user_step(st, (1.0, 0.0, 0.0))
+    np.testing.assert_array_equal(st.history[-1], seen_for_real(st.pose))
+    R.step(st)  # the policy decides on the real view and the scene renders what it reaches
+    np.testing.assert_array_equal(st.history[-1], seen_for_real(st.pose))
+    # Back to imagination: the next view is the planner's own imagination again.
+    R.switch_mode(st, "imagined")
+    R.switch_mode(st, "imagined")  # the same mode: nothing happens
+    assert st.switches == [(1, "closed_loop"), (3, "imagined")]
+    R.step(st)
+    np.testing.assert_array_equal(st.history[-1], st.last_plan.frames[st.last_plan.index, 0])
+    assert st.steps == 4 and len(st.path) == 5 and st.budget == budget and st.collisions == 0
+    # What cannot switch, and what a user step refuses.
+    with pytest.raises(ValueError, match="mode must be one of"):
+        R.switch_mode(st, "replay")
+    with pytest.raises(ValueError, match="dx, dy, dyaw"):
+        R.user_step(st, (1.0, float("nan"), 0.0))
+    rep = R.start_rollout(data, None, R.RolloutConfig(mode="replay"))
+    with pytest.raises(ValueError, match="recording"):
+        R.switch_mode(rep, "imagined")
+    with pytest.raises(ValueError, match="recording"):
+        R.user_step(rep, (1.0, 0.0, 0.0))
+    no_scene = R.start_rollout(dataclasses.replace(data, scene=None), pred, R.RolloutConfig(mode="imagined"))
+    with pytest.raises(ValueError, match="scene"):
+        R.switch_mode(no_scene, "closed_loop")
+    stub = R.start_rollout(data, StraightStub(), R.RolloutConfig(mode="closed_loop", policy="intent"))
+    with pytest.raises(ValueError, match="world model"):
+        R.switch_mode(stub, "imagined")
 
 
 def test_rollout_config_validation():

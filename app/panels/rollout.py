@@ -4,8 +4,10 @@ Every step of a rollout (imagined, closed loop, replay) is recorded: the pose, t
 saw, who was in control, and the decision (all candidates in the world, scores, the chosen one, its
 imagined frames, the explanation). The timeline slider scrubs any recorded step; stepping on from a
 scrubbed step continues from the live end. Control switches between the policy and the user in the
-middle of a rollout (`navwm.explore.user_step`: the user's waypoint is rendered from the scene in
-closed loop, imagined by the world model in an imagined rollout). Exports: GIF / MP4 + JSON, and a
+middle of a rollout (`navwm.eval.rollout.user_step`: the user's waypoint is rendered from the scene in
+closed loop, imagined by the world model in an imagined rollout), and between imagination and
+reality at the same pose ("Views from", `navwm.eval.rollout.switch_mode`: the world model imagines
+the next views, or the scene renders them; the pose, path and metrics go on). Exports: GIF / MP4 + JSON, and a
 standalone HTML page of the recording through viser's own scene serialization (app/export.py).
 """
 
@@ -22,11 +24,11 @@ from app.state import CHOSEN_RGB, PATH_Z, ROBOT_RGB, Observation
 from app.worker import Ticket
 from navwm.eval import planner as planning
 from navwm.eval import rollout as ro
-from navwm.explore import user_step
 from navwm.geometry import to_world
 
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 CONTROLS = ("policy", "user")
+VIEWS = {"imagination": "imagined", "reality": "closed_loop"}  # "Views from" -> the rollout mode that makes them
 USER_ACTIONS = {"forward": (1.0, 0.0, 0.0), "left": (0.6, 0.0, 0.35), "right": (0.6, 0.0, -0.35)}
 EXECUTE = (1, 8)
 
@@ -45,6 +47,9 @@ class RolloutPanel:
             self.ro_execute = gui.add_slider("Waypoints per decision", *EXECUTE, 1, 1)
             self.control_dd = gui.add_dropdown("Control", CONTROLS, initial_value="policy")
             self.control_dd.on_update(cb("control", self._on_control))
+            self.views_dd = gui.add_dropdown("Views from", tuple(VIEWS), initial_value="imagination",
+                                             hint="switch mid-rollout, at the same pose: the world model imagines the next views, or the scene renders them")  # fmt: skip
+            self.views_dd.on_update(cb("views", self._on_views))
             self.ro_step_btn = gui.add_button("Step", icon=viser.Icon.PLAYER_SKIP_FORWARD)
             self.ro_step_btn.on_click(cb("rollout-step", lambda: self.request("step")))
             self.ro_play_btn = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
@@ -85,7 +90,21 @@ class RolloutPanel:
         return tuple(out)
 
     def apply_observation(self, o: Observation) -> None:
-        self.s._set(self.ro_mode, options=self.modes(o))
+        s = self.s
+        s._set(self.ro_mode, options=self.modes(o))
+        # Both kinds of views need the scene (reality) and a world model (imagination).
+        both = all(label in self.modes(o) for label in ("imagined (paper)", "closed loop (simulator)"))
+        self.views_dd.disabled = not both
+        self._sync_views()
+
+    def _sync_views(self) -> None:
+        """"Views from" shows where the live rollout's (else the chosen mode's) next views come from."""
+        s = self.s
+        label = self.ro_mode.value
+        mode = self.rollout.config.mode if self.rollout is not None else ROLLOUT_MODES.get(label) if isinstance(label, str) else None
+        views = {m: v for v, m in VIEWS.items()}.get(mode)
+        if views is not None:
+            s._set(self.views_dd, value=views)
 
     def apply_model(self, caps) -> None:
         if self.s.obs is not None:
@@ -138,6 +157,45 @@ class RolloutPanel:
             b.visible = user
         self.s.say(f"rollout control: {'user (the user: buttons move the robot one waypoint)' if user else 'policy'}")
 
+    def _on_views(self) -> None:
+        """Switch the live rollout between imagination and reality at its current pose (on the model
+        worker, after a step in flight); without one, choose the mode the next rollout starts in."""
+        s = self.s
+        mode = VIEWS[s._pick(self.views_dd, tuple(VIEWS))]
+        st = self.rollout
+        if st is None or st.done:
+            label = {m: lab for lab, m in ROLLOUT_MODES.items()}[mode]
+            if s.obs is not None and label not in self.modes(s.obs):
+                self._sync_views()
+                raise ValueError(f"no {label} rollout here: " + ("this trajectory has no 3D scene (real robot data)" if mode == "closed_loop"
+                                                                 else "this checkpoint has no world model"))  # fmt: skip
+            s._set(self.ro_mode, value=label)
+            self.reset()
+            return
+        if st.config.mode == mode:
+            return
+        resume = self.playing
+        s.worker.submit("rollout", lambda ticket: self._switch(ticket, st, mode, resume))
+
+    def _switch(self, ticket: Ticket, st, mode: str, resume: bool) -> None:
+        s = self.s
+        before = st.history[-1]
+        with s.res.model_lock:
+            ro.switch_mode(st, mode)
+        if not s.worker.is_current(ticket) or st is not self.rollout:
+            return
+        with s.lock:
+            label = {m: lab for lab, m in ROLLOUT_MODES.items()}[mode]
+            s._set(self.ro_mode, value=label)  # the live mode, without a reset
+            self._sync_views()
+            if mode == "closed_loop":  # what the agent imagined here, and what is really there
+                self.ro_img.image = views.grid([[before, st.history[-1]]], [f"step {st.steps}: imagined | real at the same pose"])
+            s.say(f"rollout: views from {'reality (the scene renders them)' if mode == 'closed_loop' else 'imagination (the world model)'} "
+                  f"from step {st.steps} on, at the same pose")  # fmt: skip
+        if resume:
+            self.playing = True
+            self._job(ticket)
+
     def reset(self) -> None:
         s = self.s
         self.playing = False
@@ -146,6 +204,7 @@ class RolloutPanel:
         s.client.scene.remove_by_name("/rollout")
         s._set(self.timeline, max=1, value=0)
         self.timeline.disabled = True
+        self._sync_views()
         self.ro_md.content = "_no rollout: Step or Play starts one from the chosen observation toward the goal_"
 
     def _start(self):
@@ -178,7 +237,7 @@ class RolloutPanel:
             t0 = time.perf_counter()
             with s.res.model_lock:
                 if user_action is not None:
-                    user_step(st, user_action, seed=st.config.seed + st.steps)
+                    ro.user_step(st, user_action)
                 else:
                     ro.step(st)
             dt = time.perf_counter() - t0
@@ -197,7 +256,7 @@ class RolloutPanel:
 
     def _record(self, st, dt: float, control: str) -> dict:
         summary = ro.summarize(st)
-        rec = {"step": st.steps, "decision": st.decisions, "control": control, "pose": st.pose.copy(), "frame": st.history[-1],
+        rec = {"step": st.steps, "decision": st.decisions, "control": control, "mode": st.config.mode, "pose": st.pose.copy(), "frame": st.history[-1],
                "ate": summary["ate"], "rpe": summary["rpe"], "distance_to_goal_m": summary["final_distance_m"],
                "success": summary["success"], "collisions": summary["collisions"], "done": st.done,
                "reason": summary["reason"], "decision_ms": 1e3 * dt, "path": np.stack(st.path)}  # fmt: skip
@@ -260,7 +319,7 @@ class RolloutPanel:
                                                  for k, v in enumerate(sc) if np.isfinite(v))  # fmt: skip
         self.ro_md.content = (
             f"**{st.config.mode}** · recorded step {i} of {len(self.rollout_log) - 1} (robot step {rec['step']} / budget {st.budget}) · "
-            f"control: {rec['control']} · {status}\n\n"
+            f"control: {rec['control']} · views from {'reality' if rec.get('mode') == 'closed_loop' else 'imagination' if rec.get('mode') == 'imagined' else 'the recording'} · {status}\n\n"
             f"ATE {f(rec['ate'])} · RPE {f(rec['rpe'])} (spacing units) · distance to goal {rec['distance_to_goal_m']:.2f} m · "
             f"collisions {rec['collisions']} · {rec['decision_ms']:.0f} ms / decision" + scores
             + (f"\n\n{rec['explanation']}" if rec.get("explanation") else "")

@@ -32,13 +32,16 @@ through the whole horizon (N times fewer decisions).
 
 Stepping API (what the app drives): `start_rollout(data, predictor, config) -> RolloutState`,
 `step(state)` performs one decision (and its executed waypoints), `summarize(state)` gives the
-metrics; `run_rollout` does all three. Rollout ATE / RPE (navwm.eval.metrics) compare executed
+metrics; `run_rollout` does all three. Interactive use (the explorer): `user_step(state, action)`
+moves one waypoint the user commands instead of the policy, and `switch_mode(state, mode)` goes on
+in imagination or in the simulator from the pose reached (DIAMOND's play mode has both switches). Rollout ATE / RPE (navwm.eval.metrics) compare executed
 position i with recorded position start + i (held at the goal past its end), in the start frame,
 in waypoint-spacing units.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -56,6 +59,7 @@ from navwm.eval.planner import POLICIES, CEMConfig, PlannerConfig, PlanResult, m
 from navwm.geometry import to_local, to_world
 
 MODES = ("imagined", "closed_loop", "replay")
+SWITCHABLE = ("imagined", "closed_loop")  # the modes `switch_mode` moves between (replay follows its recording)
 COLLISION_POLICIES = ("count", "stop")
 EXPERT = "expert"  # the privileged expert's policy name (navwm.robot.expert)
 ROLLOUT_POLICIES = (*POLICIES, EXPERT)
@@ -177,6 +181,7 @@ class RolloutState:
     # Goal source hook: (state, observation (S, S, 3)) -> the goal image of this decision. None: the
     # episode's goal frame (single-goal mode); navwm.eval.topological gives the subgoal of a route graph.
     goal_provider: object | None = None
+    switches: list[tuple[int, str]] = field(default_factory=list)  # (steps, mode) of each `switch_mode`
 
     @property
     def goal_distance(self) -> float:
@@ -195,17 +200,13 @@ def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | Non
     if cfg.mode == "closed_loop":
         if data.scene is None or (data.intrinsics is None and cfg.policy != EXPERT):
             raise ValueError(f"episode {data.id}: closed loop needs the scene and camera intrinsics")
-        from navwm.eval.contact import ContactModel
-
-        contact = ContactModel(data.scene.occupancy)
+        contact = _contact_model(data)
         if cfg.policy == EXPERT:
             from navwm.robot.expert import PrivilegedExpert
 
             expert = PrivilegedExpert(data.scene.occupancy, data.start_pose[:2], data.goal_pose[:2])
         else:
-            from navwm.render import Renderer
-
-            renderer = Renderer(data.scene)
+            renderer = _renderer(data)
     if cfg.mode == "replay" and data.recorded_frames is None:
         raise ValueError(f"episode {data.id}: replay needs the recorded frames")
     budget = data.length if cfg.mode == "replay" else int(math.ceil(cfg.budget_factor * data.length))
@@ -215,6 +216,18 @@ def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | Non
                       goal_provider=goal_provider)  # fmt: skip
     _check_success(st)
     return st
+
+
+def _contact_model(data: EpisodeData):
+    from navwm.eval.contact import ContactModel
+
+    return ContactModel(data.scene.occupancy)
+
+
+def _renderer(data: EpisodeData):
+    from navwm.render import Renderer
+
+    return Renderer(data.scene)
 
 
 def _check_success(st: RolloutState) -> None:
@@ -315,6 +328,76 @@ def _advance(st: RolloutState, new: np.ndarray) -> None:
     st.path.append(new.copy())
     st.steps += 1
     _check_success(st)
+
+
+def user_step(state: RolloutState, action, seed: int | None = None) -> RolloutState:
+    """Advance by one waypoint the user commands instead of the policy: `action` (3,) = (dx, dy,
+    dyaw) in spacing units / radians in the robot's current frame. Closed loop renders the new view
+    from the scene (under the contact model, as `step` does); an imagined rollout has the world
+    model imagine it from what the agent saw last (`seed`: its noise, default config.seed + steps).
+    It counts as a decision without a plan (`last_plan` None). A replay follows its recording only:
+    refused (ValueError), as are the expert's rollouts (it drives itself)."""
+    st, d = state, state.data
+    if st.done:
+        return st
+    if st.config.mode == "replay":
+        raise ValueError("a replay follows its recording: switch to user control in an imagined or closed-loop rollout")
+    if st.config.policy == EXPERT:
+        raise ValueError("the privileged expert drives itself: no user control in its rollouts")
+    a = np.asarray(action, np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"a user action is (dx, dy, dyaw) with finite values, got {action!r}")
+    t0 = time.perf_counter()
+    xy, yaw = to_world(a[None, :2] * d.spacing, a[2:3], st.pose[:2], float(st.pose[2]))  # (1, 2), (1,)
+    new = np.array([xy[0, 0], xy[0, 1], yaw[0]])
+    st.last_plan = None
+    st.decisions += 1
+    if st.config.mode == "closed_loop":
+        new = _contact_step(st, new)
+        if new is None:
+            st.wall_s += time.perf_counter() - t0
+            return st
+        st.history.append(_render(st, new))
+    else:
+        ctx, obs = _model_inputs(st)
+        enc = st.predictor.encode(ctx, obs)
+        rel = a[None].copy()  # (1, 3) the commanded pose in the current robot frame, spacing units
+        seed = st.config.seed + st.steps if seed is None else seed
+        st.history.append(st.predictor.imagine_poses(enc, rel, d.spacing, steps=st.config.planner.steps, seed=seed)[0])
+    _advance(st, new)
+    st.wall_s += time.perf_counter() - t0
+    return st
+
+
+def switch_mode(state: RolloutState, mode: str) -> RolloutState:
+    """Go on in `mode` ("imagined" or "closed_loop", SWITCHABLE) from the pose the rollout has
+    reached: DIAMOND's play-mode switch between the world model and the real environment.
+
+    To closed loop: the agent's newest observation becomes what the scene shows at the current pose
+    (the frames before it stay its context), and the contact model applies from there on; a pose an
+    imagined rollout drifted into an obstacle slides out of it at the next step or counts a contact.
+    To imagined: the world model imagines on from the frames seen so far (the newest real ones).
+    Path, step budget, metrics and contacts carry on; `state.switches` records (steps, mode). The
+    same mode is a no-op. Needs the scene and intrinsics (closed loop) or a world model (imagined)."""
+    st, d = state, state.data
+    if mode not in SWITCHABLE:
+        raise ValueError(f"switch_mode: mode must be one of {SWITCHABLE}, got {mode!r}")
+    if st.config.mode not in SWITCHABLE:
+        raise ValueError(f"a {st.config.mode} rollout cannot switch (it follows its recording)")
+    if mode == st.config.mode or st.done:
+        return st
+    if mode == "closed_loop":
+        if d.scene is None or d.intrinsics is None:
+            raise ValueError(f"episode {d.id}: reality needs the scene and camera intrinsics (real robot data has none)")
+        st.contact = st.contact or _contact_model(d)
+        st.renderer = st.renderer or _renderer(d)
+    elif st.predictor is None or getattr(st.predictor.model, "world_model", None) is None:
+        raise ValueError("imagination needs a checkpoint with a world model (world_model.enabled = false here)")
+    st.config = dataclasses.replace(st.config, mode=mode)
+    if mode == "closed_loop":
+        st.history[-1] = _render(st, st.pose)  # the same pose, seen for real
+    st.switches.append((st.steps, mode))
+    return st
 
 
 def _expert_step(st: RolloutState) -> None:
