@@ -267,6 +267,11 @@ class ExplorerApp:
             self.server.stop()
             raise ValueError(f"--port {port} on {config.host} was taken while the server started; try again")
         self.server.gui.configure_theme(dark_mode=False, show_logo=False, control_width="large", brand_color=(40, 110, 200))
+        # The controls dock right (after configure_theme, which resets the main panel's placement), so
+        # nothing floats over the 3D view: the canvas is exactly the visible scene between the docked
+        # first-person view (left) and the controls, and the chase camera's look-at, at the canvas
+        # centre, is the centre of what the user sees (a floating panel covered the robot).
+        self.server.gui.main_panel.dock_right()
         self.server.scene.set_up_direction("+z")
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)

@@ -127,8 +127,13 @@ def make_tiny_benchmark(out: str | Path, spec: dict | None = None) -> Path:
 
 
 def make_tiny_checkpoint(out: str | Path, seed: int = 0, head: str | None = None, world_model: bool = True,
-                         reasoning: bool = True, trajectory: bool = True, semantic_features: int = 0) -> Path:  # fmt: skip
+                         reasoning: bool = True, trajectory: bool = True, semantic_features: int = 0,
+                         reach_anchors: bool = False) -> Path:  # fmt: skip
     """An untrained tiny NavWM saved with save_pretrained; the anchor head gets a spread-out codebook.
+
+    `reach_anchors`: the anchor head's waypoint regressor is set by hand to run straight from the
+    robot to each candidate's target (anchor + offset), so the candidates fan out ~1 m ahead like
+    a trained model's (an untrained regressor's are ~0 m long: nothing to see in a screenshot).
 
     `head` ("anchor", "gmm", "diffusion", "regression"), `world_model`, `reasoning` and `trajectory`
     build the baselines as `navwm-train --head / --baseline / --no-*` do (e.g. ViNT-like:
@@ -160,7 +165,32 @@ def make_tiny_checkpoint(out: str | Path, seed: int = 0, head: str | None = None
         k = model.trajectory.anchors.shape[0]
         ang = np.linspace(-0.8, 0.8, k)
         model.set_anchors(np.stack([4.0 * np.cos(ang), 4.0 * np.sin(ang)], 1))  # (K, 2) fan ahead, spacing units
+        if reach_anchors:
+            _reach_anchors(model.trajectory)
     return model.save_pretrained(out)
+
+
+def _reach_anchors(head, bias: float = 10.0) -> None:
+    """Make an AnchorTrajectoryHead's `traj` MLP (Linear, GELU, Linear, GELU, Linear) map its target
+    input t / s (the last two of its inputs) to waypoints n = 1..N at (n / N) t with heading 0: the
+    target rides through both GELUs on a +`bias` offset (GELU(x) = x within 1e-20 there) that the
+    last layer takes off again; the scene features get zero weight."""
+    import torch
+
+    l1, l2, l3 = head.traj[0], head.traj[2], head.traj[4]
+    n, s = head.horizon, head.anchor_scale
+    with torch.no_grad():
+        for layer in (l1, l2, l3):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        for i in range(2):  # x, y
+            l1.weight[i, l1.in_features - 2 + i] = 1.0
+            l1.bias[i] = bias
+            l2.weight[i, i] = 1.0
+            for j in range(n):
+                w = (j + 1) / n * s  # feature = (j + 1) / N * target, target = s * (h - bias)
+                l3.weight[4 * j + i, i] = w
+                l3.bias[4 * j + i] = -w * bias
 
 
 def make_upstream_folder(out: str | Path, bench: str | Path, dataset: str = "recon", limit: int | None = None,

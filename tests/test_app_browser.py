@@ -52,26 +52,37 @@ def browser():
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     d = tmp_path_factory.mktemp("app_browser")
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=make_tiny_benchmark(d / "bench")))
+    # Candidates that reach their anchors (~1 m ahead): an untrained head's are ~0 m, invisible in 3D.
+    ckpt = make_tiny_checkpoint(d / "ckpt", reach_anchors=True)
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=ckpt, data=make_tiny_benchmark(d / "bench")))
     yield app
     app.stop()
 
 
-def open_page(browser, app, n_expected: int):
+def open_page(browser, app, n_expected: int, timeout: float = 180.0):
+    """A new page on `app` and its session (the `n_expected`-th). The waits are long: software WebGL
+    on a loaded 2-core machine takes tens of seconds to lay out a second page beside a first."""
     page = browser.new_page(viewport=VIEWPORT)
-    page.goto(app.url)
-    sessions = app.wait_for_sessions(n_expected, timeout=60)
+    page.set_default_timeout(1e3 * timeout)
+    page.goto(app.url, timeout=1e3 * timeout)
+    sessions = app.wait_for_sessions(n_expected, timeout=timeout)
     session = max(sessions, key=lambda s: s.client.client_id)  # the newest tab
-    assert session.worker.wait_idle(60)
-    page.get_by_role("tab", name="Observe").wait_for(timeout=30_000)
+    assert session.worker.wait_idle(timeout)
+    page.get_by_role("tab", name="Observe").wait_for(timeout=1e3 * timeout)
     return page, session
 
 
-def canvas_pixels(page) -> np.ndarray:
+def png_pixels(png: bytes) -> np.ndarray:
     import cv2
 
-    png = page.locator("canvas").first.screenshot()
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """What the page shows over the 3D canvas (RGB). A clip of the page screenshot rather than an
+    element screenshot, which waits for the canvas to be "stable" and timed out on a busy machine."""
+    box = page.locator("canvas").first.bounding_box()
+    return png_pixels(page.screenshot(clip=box))
 
 
 def test_page_connects_and_canvas_draws_the_scene(browser, server):
@@ -118,31 +129,39 @@ def test_hotkey_steers_the_teleop(browser, server):
         page.mouse.click(300, 450)  # focus the page, not an input
         for _ in range(2):
             page.keyboard.press("i")
-            wait_until(lambda: not s.worker.busy, 30, "the teleop step")
-        wait_until(lambda: s.tabs.teleop.teleop_steps == 2, 30, "two teleop steps from the I hotkey")
+            wait_until(lambda: not s.worker.busy, 120, "the teleop step")
+        wait_until(lambda: s.tabs.teleop.teleop_steps == 2, 120, "two teleop steps from the I hotkey")
         assert s.tabs.teleop.teleop.pose[0] > 1.5 and "/teleop/robot" in s.client.scene._handle_from_node_name
         page.keyboard.press("r")
-        wait_until(lambda: s.tabs.teleop.teleop is None, 10, "R to reset the teleop to reality")
+        wait_until(lambda: s.tabs.teleop.teleop is None, 60, "R to reset the teleop to reality")
     finally:
         page.close()
 
 
 def test_two_pages_keep_separate_state(browser, server):
+    # Two pages of software WebGL on a shared 2-core machine: every wait is long (open_page's too),
+    # and each step waits for its own effect rather than for a fixed delay.
     p1, s1 = open_page(browser, server, 1)
     p2, s2 = open_page(browser, server, 2)
     try:
         assert s1 is not s2
         p2.get_by_role("tab", name="Teleop").click()
-        p2.mouse.click(300, 450)
-        p2.keyboard.press("i")
-        wait_until(lambda: s2.tabs.teleop.teleop_steps == 1, 30, "the second page's teleop step")
+        for attempt in range(3):  # a key pressed while the busy page was still laying out can be lost: press again
+            p2.mouse.click(300, 450)
+            p2.keyboard.press("i")
+            try:
+                wait_until(lambda: s2.tabs.teleop.teleop_steps >= 1, 60, "the second page's teleop step")
+                break
+            except AssertionError:
+                if attempt == 2:
+                    raise
         assert s1.tabs.teleop.teleop_steps == 0 and s1.tabs.teleop.teleop is None  # the first page did not move
         seed1 = int(s1.tabs.plan.seed_num.value)
         p2.get_by_role("tab", name="Plan").click()
         box = p2.get_by_label("Sampling seed")
         box.fill(str(seed1 + 5))
         box.press("Enter")
-        wait_until(lambda: int(s2.tabs.plan.seed_num.value) == seed1 + 5, 30, "the second page's seed")
+        wait_until(lambda: int(s2.tabs.plan.seed_num.value) == seed1 + 5, 120, "the second page's seed")
         assert int(s1.tabs.plan.seed_num.value) == seed1  # GUI values are per tab too
     finally:
         p1.close()
@@ -189,33 +208,62 @@ def test_real_robot_data_draws_a_ground_plane_and_says_why(browser, real_server,
 
 # ------------------------------------------------------------------------------------ second edition (issue 16)
 def scene_region(page) -> np.ndarray:
-    """The canvas pixels right of the first-person view panel (docked left) and left of the controls."""
-    img = canvas_pixels(page)
-    h, w = img.shape[:2]
-    return img[int(0.05 * h) : int(0.95 * h), int(0.33 * w) : int(0.63 * w)]
+    """What the user sees of the 3D scene (RGB): the page from the canvas's left edge (right of the
+    docked first-person view) to the control panel's left edge (its tab row, less the padding),
+    below the top fifth (where viser's "software WebGL" notification sits in headless Chromium)."""
+    canvas = page.locator("canvas").first.bounding_box()
+    right = min(canvas["x"] + canvas["width"], page.get_by_role("tab", name="Observe").bounding_box()["x"] - 16)
+    top = canvas["y"] + 0.2 * canvas["height"]
+    clip = {"x": canvas["x"], "y": top, "width": right - canvas["x"], "height": canvas["y"] + canvas["height"] - top}
+    return png_pixels(page.screenshot(clip=clip))
+
+
+def colour_mask(region: np.ndarray, rgb, tol: int = 40) -> np.ndarray:
+    return np.abs(region.astype(int) - np.asarray(rgb, int)).max(-1) <= tol
 
 
 def colour_present(region: np.ndarray, rgb, tol: int = 40, share: float = 0.0005) -> bool:
-    d = np.abs(region.astype(int) - np.asarray(rgb, int)).max(-1)
-    return (d <= tol).mean() >= share
+    return colour_mask(region, rgb, tol).mean() >= share
+
+
+def hue_mask(region: np.ndarray, rgb, hue_tol: int = 4) -> np.ndarray:
+    """Pixels of the hue of `rgb` (within `hue_tol` OpenCV units of 2 degrees), saturated and bright:
+    a lit, shaded sphere keeps its hue but not its RGB (the yellow robot renders near (247, 232, 141))."""
+    import cv2
+
+    hsv = cv2.cvtColor(region, cv2.COLOR_RGB2HSV).astype(int)  # H in 0..179
+    want = int(cv2.cvtColor(np.uint8([[rgb]]), cv2.COLOR_RGB2HSV)[0, 0, 0])
+    dh = np.abs(hsv[..., 0] - want)
+    return (np.minimum(dh, 180 - dh) <= hue_tol) & (hsv[..., 1] >= 90) & (hsv[..., 2] >= 150)
 
 
 def test_first_view_shows_the_robot_and_the_candidates(browser, server, tmp_path):
+    """The first view frames the robot in the middle of the visible scene, its candidates around
+    it: nothing floats over the 3D view (the controls are docked), so the chase camera's look-at is
+    the centre of what the user sees."""
     from app.state import CHOSEN_RGB, ROBOT_RGB
 
     page, s = open_page(browser, server, 1)
     try:
-        wait_until(lambda: s.plan is not None and s.plan.chosen is not None, 60, "the first plan")
+        wait_until(lambda: s.plan is not None and s.plan.chosen is not None, 120, "the first plan")
+        # The test checkpoint's candidates have a length a screenshot can show (> 0.5 m).
+        assert np.linalg.norm(s.plan.world_xy[s.plan.chosen, -1] - s.obs.pose[:2]) > 0.5
+        seen: dict = {}
 
         def shown() -> bool:
             region = scene_region(page)
-            return colour_present(region, ROBOT_RGB) and colour_present(region, CHOSEN_RGB)
+            robot = hue_mask(region, ROBOT_RGB)
+            cols = np.nonzero(robot)[1]
+            seen.update(width=region.shape[1], robot=robot.mean(), chosen=colour_mask(region, CHOSEN_RGB).mean(),
+                        robot_x=float(cols.mean() / region.shape[1]) if len(cols) else None)  # fmt: skip
+            centred = seen["robot_x"] is not None and 0.25 <= seen["robot_x"] <= 0.75
+            return robot.mean() >= 0.0005 and centred and seen["chosen"] >= 0.0005
 
         try:
-            wait_until(shown, 90, "the robot (yellow) and the chosen candidate (orange-red) in the scene region")
+            wait_until(shown, 120, "the robot (yellow) in the middle of the visible scene and the chosen candidate (orange-red) beside it")
         except AssertionError as e:
             page.screenshot(path=str(tmp_path / "first.png"))
-            raise AssertionError(f"{e}; the page: {tmp_path / 'first.png'}") from None
+            raise AssertionError(f"{e}: {seen}; the page: {tmp_path / 'first.png'}") from None
         page.get_by_text("First-person view").first.wait_for(timeout=30_000)
     finally:
         page.close()

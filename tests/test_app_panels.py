@@ -195,6 +195,64 @@ def test_recording_scrubs_back_to_the_first_decision_and_switches_control(tab):
     assert s.errors == []
 
 
+def test_a_click_on_a_candidate_in_3d_selects_it_and_moves_its_label(tab):
+    """viser has no hover events: each candidate's end knob and imagined frames take clicks instead."""
+    s = tab
+    settle(s)
+    v = s.plan
+    other = next(k for k in s.tabs.plan.shown(v) if k != v.chosen)
+    knob = s.client.scene._handle_from_node_name[f"/plan/end_{other}"]
+    assert knob._impl.click_cb, "the candidate's knob takes no clicks"
+    knob._impl.click_cb[0].callback(None)  # what viser calls when the page reports a click on the node
+    settle(s)
+    assert int(s.tabs.plan.cand_slider.value) == other
+    assert {n for n in nodes(s) if n.startswith("/plan/label_")} == {f"/plan/label_{v.chosen}", f"/plan/label_{other}"}
+    frustum = s.client.scene._handle_from_node_name[f"/plan/imagined/c{v.chosen}_0"]
+    frustum._impl.click_cb[0].callback(None)
+    settle(s)
+    assert int(s.tabs.plan.cand_slider.value) == v.chosen and s.errors == []
+
+
+def test_a_rollout_switches_between_imagination_and_reality_at_the_same_pose(tab):
+    s = tab
+    ro = s.tabs.rollout
+    ro.request("reset")
+    s._set(ro.ro_mode, value="imagined (paper)")
+    ro.views_dd.value = "imagination"
+    settle(s)
+    assert not ro.views_dd.disabled  # a benchmark scene and a world model: both kinds of views
+    for _ in range(2):
+        ro.ro_step_btn.value = False
+        settle(s)
+    pose = ro.rollout.pose.copy()
+    ro.views_dd.value = "reality"
+    settle(s)
+    st = ro.rollout
+    assert st.config.mode == "closed_loop" and st.switches == [(2, "closed_loop")] and ro.ro_mode.value == "closed loop (simulator)"
+    np.testing.assert_array_equal(st.pose, pose)  # the same pose
+    o = s.obs
+    from app.resources import intrinsics_of
+
+    real = o.world.renderer.render(pose, intrinsics_of(o.traj)).rgb[0]
+    np.testing.assert_array_equal(st.history[-1], real)
+    ro.ro_step_btn.value = False
+    settle(s)
+    assert len(ro.rollout_log) == 3 and [r["mode"] for r in ro.rollout_log] == ["imagined", "imagined", "closed_loop"]
+    assert "views from reality" in ro.ro_md.content
+    ro.views_dd.value = "imagination"
+    settle(s)
+    ro.ro_step_btn.value = False
+    settle(s)
+    assert ro.rollout_log[-1]["mode"] == "imagined" and ro.rollout is st and s.errors == []
+    # Without a live rollout the switch picks the mode the next one starts in.
+    ro.request("reset")
+    ro.views_dd.value = "reality"
+    settle(s)
+    assert ro.ro_mode.value == "closed loop (simulator)" and ro.rollout is None
+    s._set(ro.ro_mode, value="imagined (paper)")
+    ro.request("reset")
+
+
 def test_bfloat16_app_plans_like_float32(assets):
     """The precision switch: both settings plan, and agree on the candidates within bfloat16's tolerance."""
     out = {}

@@ -5,7 +5,8 @@ on the current observation and goal, drawn as it arrives.
 its frames are decoded: its path, frustums and the large first-person view go to the page first
 (`_show_first`), everything else (the other candidates, their frames, what the scene shows at their
 poses) after. In 3D only the chosen and the selected candidate carry a label; the others are in the
-legend of the panel. The first-person view (a viser panel of its own, docked left, three sizes) shows
+legend of the panel; a click on a candidate's end knob or imagined frames selects it (its label
+moves there). The first-person view (a viser panel of its own, docked left, three sizes) shows
 the observation with every candidate's path projected into it (the robot camera's pinhole model),
 the selected candidate's imagined frame, the scene (or the recording) at the same pose, the warp
 prior and predicted depth / semantics, upscaled nearest-neighbour so model pixels stay sharp.
@@ -262,6 +263,11 @@ class PlanPanel:
         pts = np.concatenate([o.pose[None, :2], view.world_xy[k]], axis=0)  # (N+1, 2)
         pts3 = np.concatenate([pts, np.full((len(pts), 1), PATH_Z + 0.01 * chosen)], axis=1)
         scene.add_spline_catmull_rom(f"/plan/cand_{k}", pts3, color=col, thickness=0.09 if chosen else 0.04)
+        # A clickable knob at the candidate's end (viser splines take no clicks, spheres and frustums
+        # do; viser 1.1 has no hover events): a click selects the candidate, and its label moves there.
+        knob = scene.add_icosphere(f"/plan/end_{k}", radius=0.08 if chosen else 0.06, color=col, position=tuple(pts3[-1]))
+        if scene is s.client.scene:
+            knob.on_click(self._clicked_candidate(k))
         if label:
             scene.add_label(f"/plan/label_{k}", view.label(k), position=tuple(pts3[-1] + [0, 0, 0.25]))
         if s._flag(self.frustums_cb) and view.frames is not None and (view.ready is None or view.ready[k]):
@@ -270,9 +276,23 @@ class PlanPanel:
             for j in range(f):
                 jj = j if f == n else n - 1  # CEM: end frames only
                 x, y = view.world_xy[k, jj]
-                scene.add_camera_frustum(f"/plan/imagined/c{k}_{j}", fov=np.deg2rad(k_int.vfov_deg), aspect=k_int.width / k_int.height,
-                                         scale=0.18, image=view.frames[k, j], color=col, wxyz=views.camera_wxyz(view.world_yaw[k, jj]),
-                                         position=(x, y, s.camera_height(o)))  # fmt: skip
+                fr = scene.add_camera_frustum(f"/plan/imagined/c{k}_{j}", fov=np.deg2rad(k_int.vfov_deg), aspect=k_int.width / k_int.height,
+                                              scale=0.18, image=view.frames[k, j], color=col, wxyz=views.camera_wxyz(view.world_yaw[k, jj]),
+                                              position=(x, y, s.camera_height(o)))  # fmt: skip
+                if scene is s.client.scene:
+                    fr.on_click(self._clicked_candidate(k))
+
+    def _clicked_candidate(self, k: int):
+        """The click callback of candidate `k`'s knob and frustums (queued on the tab's ui thread)."""
+        return lambda _event: self.s._later("candidate", lambda: self.pick(k))
+
+    def pick(self, k: int) -> None:
+        """Select candidate `k` (a click in 3D): the slider, its label, the inspector and the large view follow."""
+        view = self.s.plan
+        if view is None or not 0 <= k < len(view.candidates):
+            return  # a click on a knob of a plan that has been replaced meanwhile
+        self.s._set(self.cand_slider, value=int(k))
+        self._on_candidate()
 
     def selected(self, view: PlanView) -> int:
         return self.s._int(self.cand_slider, 0, len(view.candidates) - 1, fix=False)
@@ -436,7 +456,8 @@ class PlanPanel:
                     rows.append(list(views.colorize_features(maps)))
                     labels.append(name)
         self.cand_img.image = views.grid(rows, labels) if rows else views.blank_tile(text="nothing")
-        lines = [f"**{view.label(k)}**" + (" · **chosen by the planner**" if k == view.chosen else "")]
+        label = view.label(k).replace("*", "\\*")  # the chosen one's "* " marker is not markdown emphasis
+        lines = [f"**{label}**" + (" · **chosen by the planner**" if k == view.chosen else "")]
         if have_future:
             gt = future_waypoints(tr.position, tr.yaw, t, n, o.spacing)
             err = float(ate(view.candidates[k], gt))
