@@ -12,8 +12,9 @@ the upstream GNM scripts (RECON, SCAND, ...: frames + traj_data.pkl, no scene, d
 a single dataset folder `.../recon` works too); they are checked before the server starts. A missing
 or mismatched checkpoint, or a baseline one, does not stop the app: the page says what is off and
 why. Each browser tab gets its own `app.session.Session` (which imports nothing of this module).
-The model runs on every core (`--threads`) at `--precision` (bfloat16 by default where the CPU has
-bfloat16 matrix units).
+The model runs on all cores but one (`--threads`; the last core serves the websocket, encodes the
+images and renders the scene) at `--precision` (bfloat16 by default where the CPU has bfloat16
+matrix units).
 
 Serving (issue 17): `--host` must be an address of this machine or a name resolving to one (checked
 before the server starts, IPv6 printed as `http://[::1]:8080`); a port in use is an error unless
@@ -50,6 +51,11 @@ NEXT_FREE_PORTS = 100  # --next-free-port tries this many ports after --port
 MAX_TOKEN_TRIES = 20  # wrong tokens a tab may enter before its box is switched off
 
 
+def default_threads() -> int:
+    """Torch threads of the app's model: all cores but one (at least one)."""
+    return max(1, (os.cpu_count() or 1) - 1)
+
+
 @dataclass
 class AppConfig:
     """Where the app serves and what it loads; validated on construction."""
@@ -62,9 +68,10 @@ class AppConfig:
     spec: Path = Path(DEFAULT_SPEC)
     generate_missing: bool = True  # generate the benchmark of `spec` into `data` when it is missing
     device: str = "cpu"
-    # torch CPU threads for the model: every core by default (issue 15: the websocket work is off the
-    # model's hot path now, on viser's event loop and the tab's ui thread); 0 leaves torch's default.
-    threads: int = field(default_factory=lambda: os.cpu_count() or 1)
+    # torch CPU threads for the model: all cores but one by default, which serves the websocket,
+    # encodes images and renders (on 2 cores, bench/app.py: teleop 18.8 frames/s with 1 torch thread,
+    # 11.3 with 2; Plan -> all frames sent 568 vs 511 ms); 0 leaves torch's default.
+    threads: int = field(default_factory=lambda: default_threads())
     # "bfloat16" runs the networks under a bfloat16 autocast (Predictor(precision=)); the default is
     # bfloat16 where the CPU has bfloat16 matrix units (AMX / AVX-512 BF16), else float32.
     precision: str = field(default_factory=lambda: default_precision())
@@ -430,7 +437,7 @@ def parse_args(argv: list[str] | None) -> AppConfig:
     p.add_argument("--spec", default=DEFAULT_SPEC, help="benchmark spec used when --data must be generated")
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
     p.add_argument("--device", default="cpu", help="torch device of the model")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch CPU threads for the model (default: every core; 0 = torch default)")
+    p.add_argument("--threads", type=int, default=default_threads(), help="torch CPU threads for the model (default: all cores but one; 0 = torch default)")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default=None,
                    help="network precision (default: bfloat16 where the CPU has AMX / AVX-512 BF16, else float32)")
     a = p.parse_args(argv)

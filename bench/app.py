@@ -10,7 +10,7 @@ the server (the click handler's start -> the last image queued and flushed to th
 is when a headless websocket client (what a tab's socket is) got the last message of that plan;
 "chosen" is the server's time from the click to the chosen candidate's frames flushed to the websocket
 (navwm.explore.decide hands them over before the other candidates are decoded). The app runs at its
-defaults (every core, bfloat16 where the CPU supports it); --precision / --threads override them.
+defaults (all cores but one, bfloat16 where the CPU supports it); --precision / --threads override them.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--teleop", type=int, default=20, help="teleop actions to time")
     p.add_argument("--json", default=None, help="also write the figures here")
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="default: the app's")
-    p.add_argument("--threads", type=int, default=None, help="default: the app's (every core)")
+    p.add_argument("--threads", type=int, default=None, help="default: the app's (all cores but one)")
     a = p.parse_args(argv)
     ckpt, data, note = Path(a.checkpoint), Path(a.data), ""
     tmp = Path(tempfile.mkdtemp(prefix="navwm_bench_app_"))
