@@ -10,7 +10,18 @@ import pytest
 import torch
 from torch import nn
 
-from navwm.model.vae import DiagonalGaussian, DiffusersVAE, KLAutoencoder, VAEConfig
+from navwm.model.vae import (
+    DiagonalGaussian,
+    DiffusersVAE,
+    KLAutoencoder,
+    PatchDiscriminator,
+    VAEConfig,
+    gradient_l1,
+    hinge_d_loss,
+    hinge_g_loss,
+    laplacian_l1,
+    laplacian_pyramid,
+)
 
 TINY = VAEConfig(base_channels=8, channel_mults=(1, 2), num_res_blocks=1)
 
@@ -108,6 +119,61 @@ def test_bad_inputs_and_config_raise():
         VAEConfig(scaling_factor=0.0)
     assert VAEConfig(channel_mults=[1, 2]).channel_mults == (1, 2)
     assert VAEConfig().downsample_factor == 4
+    for bad in ({"lap_weight": -1.0}, {"lap_levels": 0}, {"decoder_channels": 0}, {"decoder_res_blocks": -1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            VAEConfig(**bad)
+
+
+def test_gradient_and_laplacian_losses_are_zero_for_identical_images_and_positive_otherwise():
+    x = _images(b=2, hw=16)
+    for fn in (gradient_l1, lambda p, t: laplacian_l1(p, t, 3)):
+        assert float(fn(x, x)) == 0.0
+        # A constant offset changes no gradient and no band-pass level (the low-pass residual is left out).
+        torch.testing.assert_close(fn(x + 0.1, x), torch.zeros(()), atol=1e-6, rtol=0.0)
+        assert float(fn(x, _images(b=2, hw=16, seed=1))) > 0.0
+        # A blur loses fine detail: it is penalised.
+        blur = torch.nn.functional.avg_pool2d(x, 3, stride=1, padding=1, count_include_pad=False)
+        assert float(fn(blur, x)) > 0.01
+    # Closed form of the gradient L1 for a horizontal ramp against a flat image: |dx| = 1/15 on
+    # every horizontal difference, 0 vertically.
+    ramp = torch.linspace(0.0, 1.0, 16)[None, None, None, :].expand(1, 3, 16, 16)
+    torch.testing.assert_close(gradient_l1(ramp, torch.zeros_like(ramp)), torch.tensor(0.5 / 15), atol=1e-6, rtol=0.0)
+    # The pyramid's bands and low-pass residual rebuild the image.
+    bands = laplacian_pyramid(x, 2)
+    assert [tuple(b.shape) for b in bands] == [(2, 3, 16, 16), (2, 3, 8, 8)]
+    low = torch.nn.functional.avg_pool2d(x, 4)
+    up = lambda z: torch.nn.functional.interpolate(z, scale_factor=2.0, mode="bilinear", align_corners=False)  # noqa: E731
+    torch.testing.assert_close(bands[0] + up(bands[1] + up(low)), x, atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="divisible"):
+        laplacian_pyramid(torch.rand(1, 3, 12, 12), 3)
+
+
+def test_hinge_losses_signs():
+    big = torch.full((2, 1, 3, 3), 2.0)
+    # A discriminator that scores real >= 1 and fake <= -1 has nothing left to learn.
+    assert float(hinge_d_loss(big, -big)) == 0.0
+    # Fooled (real scored fake, fake scored real): 0.5 * (3 + 3).
+    assert float(hinge_d_loss(-big, big)) == 3.0
+    # Undecided (all zeros): 0.5 * (1 + 1).
+    assert float(hinge_d_loss(torch.zeros(2, 1, 3, 3), torch.zeros(2, 1, 3, 3))) == 1.0
+    # The generator gains (its loss falls) as its fakes are scored more real.
+    assert float(hinge_g_loss(big)) == -2.0 and float(hinge_g_loss(-big)) == 2.0
+    d = PatchDiscriminator(channels=8, layers=2)
+    assert d(torch.rand(2, 3, 64, 64)).shape == (2, 1, 14, 14)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in d.modules())
+
+
+def test_decoder_capacity_keeps_the_latent_shape_and_the_default_keys():
+    wide = KLAutoencoder(VAEConfig(decoder_channels=48, decoder_res_blocks=2))
+    x = torch.rand(1, 3, 64, 64)
+    z = wide.encode(x).mode()
+    assert z.shape == (1, 4, 16, 16) and wide.decode(z).shape == (1, 3, 64, 64)
+    base = KLAutoencoder(VAEConfig())
+    assert sum(p.numel() for p in wide.parameters()) > sum(p.numel() for p in base.parameters())
+    # Encoders are identical; the defaults keep the module names of checkpoints written before the option.
+    enc = {k: v.shape for k, v in base.state_dict().items() if not k.startswith(("decoder", "dec_", "post_quant"))}
+    assert enc == {k: v.shape for k, v in wide.state_dict().items() if k in enc}
+    assert KLAutoencoder(VAEConfig(decoder_channels=32, decoder_res_blocks=1)).state_dict().keys() == base.state_dict().keys()
 
 
 def test_diffusers_vae_without_diffusers_raises_a_clear_error(monkeypatch, tmp_path):

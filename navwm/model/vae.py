@@ -2,8 +2,10 @@
 
 The paper encodes frames with the pretrained Stable Diffusion VAE. Its weights cannot be
 downloaded here, so `KLAutoencoder` is a small convolutional KL-regularised autoencoder of the same
-kind (LDM "AutoencoderKL" without attention or discriminator) trained on the benchmark frames:
-64x64x3 images -> 16x16x4 latents with the default two downsampling levels. `DiffusersVAE` keeps
+kind (LDM "AutoencoderKL" without attention) trained on the benchmark frames: 64x64x3 images ->
+16x16x4 latents with the default two downsampling levels. LDM's autoencoders are also trained
+against a PatchGAN discriminator after a warm-up; `PatchDiscriminator` and the hinge losses below
+are that option (used by navwm.train.vae; the discriminator never leaves training). `DiffusersVAE` keeps
 the path open for users who hold a diffusers `AutoencoderKL` in a local folder; both expose the
 same `encode_scaled` / `decode_scaled` API, which is all the world model uses.
 
@@ -36,8 +38,13 @@ class VAEConfig:
 
     Every entry of `channel_mults` is one resolution level that ends with a 2x downsampling, so
     the downsampling factor is 2 ** len(channel_mults). KL is weighted like LDM (sum over latent
-    elements vs. per-pixel reconstruction), and `edge_weight` adds an L1 term on image gradients
-    that keeps decoded frames sharp without a perceptual network.
+    elements vs. per-pixel reconstruction), `edge_weight` adds an L1 term on image gradients and
+    `lap_weight` an L1 term on the Laplacian-pyramid bands of the error (`lap_levels` band-pass
+    levels), both to keep decoded frames sharp without a perceptual network.
+
+    `decoder_channels` / `decoder_res_blocks` widen / deepen the decoder alone (None: the
+    encoder's `base_channels` / `num_res_blocks`): more decoder capacity at the same latent shape,
+    which is what the world model depends on.
     """
 
     in_channels: int = 3
@@ -47,6 +54,10 @@ class VAEConfig:
     num_res_blocks: int = 1
     kl_weight: float = 1e-6
     edge_weight: float = 0.5
+    lap_weight: float = 0.0
+    lap_levels: int = 3
+    decoder_channels: int | None = None
+    decoder_res_blocks: int | None = None
     scaling_factor: float = 1.0
 
     def __post_init__(self) -> None:
@@ -59,7 +70,13 @@ class VAEConfig:
             raise ValueError(f"VAEConfig.channel_mults must be a non-empty tuple of ints >= 1, got {self.channel_mults}")
         if self.num_res_blocks < 0:
             raise ValueError(f"VAEConfig.num_res_blocks must be >= 0, got {self.num_res_blocks}")
-        for name in ("kl_weight", "edge_weight"):
+        if self.decoder_channels is not None and int(self.decoder_channels) < 1:
+            raise ValueError(f"VAEConfig.decoder_channels must be None or >= 1, got {self.decoder_channels}")
+        if self.decoder_res_blocks is not None and int(self.decoder_res_blocks) < 0:
+            raise ValueError(f"VAEConfig.decoder_res_blocks must be None or >= 0, got {self.decoder_res_blocks}")
+        if int(self.lap_levels) < 1:
+            raise ValueError(f"VAEConfig.lap_levels must be >= 1, got {self.lap_levels}")
+        for name in ("kl_weight", "edge_weight", "lap_weight"):
             if not float(getattr(self, name)) >= 0.0:
                 raise ValueError(f"VAEConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not (math.isfinite(self.scaling_factor) and self.scaling_factor > 0.0):
@@ -68,6 +85,14 @@ class VAEConfig:
     @property
     def downsample_factor(self) -> int:
         return 2 ** len(self.channel_mults)
+
+    @property
+    def decoder_base(self) -> int:
+        return self.base_channels if self.decoder_channels is None else int(self.decoder_channels)
+
+    @property
+    def decoder_blocks(self) -> int:
+        return self.num_res_blocks if self.decoder_res_blocks is None else int(self.decoder_res_blocks)
 
 
 def _groups(channels: int) -> int:
@@ -82,6 +107,75 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     """The conv stacks run channels-last on CPU: oneDNN's native layout, measured 1.2-1.5x faster for
     the decoder in float32 and more under a bfloat16 autocast. Outputs go back to the usual layout."""
     return x.contiguous(memory_format=torch.channels_last) if x.device.type == "cpu" else x
+
+
+def gradient_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Scalar L1 distance of image gradients: 0.5 * (mean |dx pred - dx target| + mean |dy pred -
+    dy target|) with forward differences dx = I[..., x+1] - I[..., x]; images (B, C, H, W).
+    0 iff pred - target is constant over each image plane."""
+    gx = (pred[..., :, 1:] - pred[..., :, :-1]) - (target[..., :, 1:] - target[..., :, :-1])  # (B, C, H, W-1)
+    gy = (pred[..., 1:, :] - pred[..., :-1, :]) - (target[..., 1:, :] - target[..., :-1, :])  # (B, C, H-1, W)
+    return 0.5 * (gx.abs().mean() + gy.abs().mean())
+
+
+def laplacian_pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """Band-pass levels of x (B, C, H, W): [x - up(down(x)), the same of down(x), ...] (`levels`
+    of them, finest first; the low-pass residual is left out). down = 2x2 average pooling, up =
+    bilinear 2x upsampling, so every band of a constant image is 0; H and W must be divisible by
+    2 ** levels."""
+    if x.shape[-2] % 2**levels or x.shape[-1] % 2**levels:
+        raise ValueError(f"laplacian_pyramid: image size {tuple(x.shape[-2:])} is not divisible by 2 ** {levels}")
+    bands = []
+    for _ in range(levels):
+        low = F.avg_pool2d(x, 2)  # (B, C, H/2, W/2)
+        bands.append(x - F.interpolate(low, scale_factor=2.0, mode="bilinear", align_corners=False))  # (B, C, H, W)
+        x = low
+    return bands
+
+
+def laplacian_l1(pred: torch.Tensor, target: torch.Tensor, levels: int = 3) -> torch.Tensor:
+    """Scalar mean over the `levels` bands of `laplacian_pyramid(pred - target)` of the band's mean
+    absolute value (the pyramid is linear, so this is the L1 distance of the two pyramids): every
+    band, fine texture included, weighs as much as the others, whatever its energy. Images (B, C,
+    H, W); 0 where pred - target is constant over each image plane (and for a few smooth ramps the
+    coarsest level passes), positive for any loss of fine detail."""
+    return torch.stack([b.abs().mean() for b in laplacian_pyramid(pred - target, levels)]).mean()
+
+
+class PatchDiscriminator(nn.Module):
+    """PatchGAN discriminator (pix2pix / LDM's NLayerDiscriminator with GroupNorm instead of
+    BatchNorm, so it has no running statistics): images (B, 3, H, W) in [0, 1] -> real-vs-fake
+    logits per overlapping patch (B, 1, H/4 - 2, W/4 - 2) for the default two stride-2 layers.
+    Every patch of a 64 x 64 frame sees a 34 x 34 window."""
+
+    def __init__(self, channels: int = 32, layers: int = 2, in_channels: int = 3):
+        super().__init__()
+        if channels < 1 or layers < 1:
+            raise ValueError(f"PatchDiscriminator needs channels >= 1 and layers >= 1, got {channels}, {layers}")
+        mods: list[nn.Module] = [nn.Conv2d(in_channels, channels, 4, stride=2, padding=1), nn.LeakyReLU(0.2)]
+        c = channels
+        for i in range(1, layers + 1):
+            c_out = channels * min(2**i, 8)
+            stride = 2 if i < layers else 1
+            mods += [nn.Conv2d(c, c_out, 4, stride=stride, padding=1), nn.GroupNorm(_groups(c_out), c_out), nn.LeakyReLU(0.2)]
+            c = c_out
+        mods.append(nn.Conv2d(c, 1, 4, stride=1, padding=1))
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(_channels_last(x * 2.0 - 1.0)).contiguous()  # (B, 1, h', w')
+
+
+def hinge_d_loss(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> torch.Tensor:
+    """Discriminator hinge loss 0.5 * (mean relu(1 - D(real)) + mean relu(1 + D(fake))): 0 once
+    every real patch scores >= 1 and every fake patch <= -1, positive otherwise."""
+    return 0.5 * (F.relu(1.0 - real_logits).mean() + F.relu(1.0 + fake_logits).mean())
+
+
+def hinge_g_loss(fake_logits: torch.Tensor) -> torch.Tensor:
+    """Generator's adversarial loss -mean D(fake): falls as the discriminator scores the
+    reconstructions as more real."""
+    return -fake_logits.mean()
 
 
 class ResBlock(nn.Module):
@@ -152,14 +246,18 @@ class KLAutoencoder(nn.Module):
         # Decoder mirrors it: per level [nearest 2x upsample + conv to the level width, res
         # blocks]. Narrowing in the upsampling conv (not after it) halves the cost of the
         # full-resolution layers, which dominate decode time.
+        # Its widths follow `decoder_base` (the same module names at every width, so checkpoints
+        # written before the option load unchanged).
+        dec_widths = [cfg.decoder_base * m for m in cfg.channel_mults]
+        c = dec_widths[-1]
         self.post_quant = nn.Conv2d(cfg.latent_channels, cfg.latent_channels, 1)
         self.dec_in = nn.Conv2d(cfg.latent_channels, c, 3, padding=1)
         dec: list[nn.Module] = [ResBlock(c, c)]
-        for w in reversed(widths):
+        for w in reversed(dec_widths):
             dec.append(nn.Upsample(scale_factor=2.0, mode="nearest"))
             dec.append(nn.Conv2d(c, w, 3, padding=1))
             c = w
-            for _ in range(cfg.num_res_blocks):
+            for _ in range(cfg.decoder_blocks):
                 dec.append(ResBlock(c, c))
         self.decoder = nn.Sequential(*dec)
         self.dec_norm = nn.GroupNorm(_groups(c), c)
@@ -219,22 +317,29 @@ class KLAutoencoder(nn.Module):
     def loss(self, x: torch.Tensor, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Scalar losses for images x (B, 3, H, W) in [0, 1].
 
-        recon = L1 + MSE + edge_weight * L1 of horizontal/vertical image differences, all means
+        recon = L1 + MSE + edge_weight * `gradient_l1` + lap_weight * `laplacian_l1`, all means
                 per pixel element;
         kl    = KL(q || N(0, I)) summed over latent elements, averaged over the batch and divided
                 by the pixel elements per image (so `kl_weight` keeps LDM's balance of a summed
                 reconstruction and a summed KL);
         total = recon + kl_weight * kl.
         """
+        return self.loss_and_reconstruction(x, generator)[0]
+
+    def loss_and_reconstruction(
+        self, x: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """`loss` and the unclamped sampled reconstruction x_hat (B, 3, H, W) it scored (the
+        adversarial term of navwm.train.vae scores the same x_hat)."""
         post = self.encode(x)
         x_hat = self._decode_unbounded(post.sample(generator))  # (B, 3, H, W)
         recon = (x_hat - x).abs().mean() + (x_hat - x).pow(2).mean()
         if self.config.edge_weight > 0.0:
-            gx = (x_hat[..., :, 1:] - x_hat[..., :, :-1]) - (x[..., :, 1:] - x[..., :, :-1])  # (B, 3, H, W-1)
-            gy = (x_hat[..., 1:, :] - x_hat[..., :-1, :]) - (x[..., 1:, :] - x[..., :-1, :])  # (B, 3, H-1, W)
-            recon = recon + self.config.edge_weight * 0.5 * (gx.abs().mean() + gy.abs().mean())
+            recon = recon + self.config.edge_weight * gradient_l1(x_hat, x)
+        if self.config.lap_weight > 0.0:
+            recon = recon + self.config.lap_weight * laplacian_l1(x_hat, x, self.config.lap_levels)
         kl = post.kl().mean() / float(x[0].numel())
-        return {"recon": recon, "kl": kl, "total": recon + self.config.kl_weight * kl}
+        return {"recon": recon, "kl": kl, "total": recon + self.config.kl_weight * kl}, x_hat
 
     # ---- scaled latents for the world model ---------------------------------------------
     def encode_scaled(

@@ -5,6 +5,12 @@ A VAE checkpoint is a folder: `config.json` (type "navwm-vae", version, the `VAE
 (`navwm.train.trainer.Trainer`): `VAETrainable` adapts the autoencoder to its protocol, and
 `FrameSource` serves random frames of the train split from memory. After training, the latent
 scaling factor is set to 1 / std of the training latents and written into the exported config.
+
+`AdversarialConfig` (off by default) adds LDM's adversarial term: a `PatchDiscriminator` trained
+with the hinge loss from step `start` on, and the generator loss -D(x_hat) weighted against the
+reconstruction (adaptively, as LDM's autoencoder: weight * |grad rec| / |grad adv| at the decoder's
+last layer). The discriminator lives in `VAETrainable`, not in the autoencoder: the exported VAE
+has the same keys as one trained without it, and its adversarial config goes to train_info.json.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from navwm.io import atomic_directory
-from navwm.model.vae import KLAutoencoder, VAEConfig
+from navwm.model.vae import KLAutoencoder, PatchDiscriminator, VAEConfig, hinge_d_loss, hinge_g_loss
 
 VAE_TYPE = "navwm-vae"
 VAE_VERSION = 1
@@ -65,20 +71,81 @@ def load_vae(path: str | os.PathLike) -> KLAutoencoder:
     return vae.eval()
 
 
-class VAETrainable(nn.Module):
-    """Adapts `KLAutoencoder` to the trainer protocol: forward(batch, stage) -> (loss, logs)."""
+@dataclasses.dataclass(frozen=True)
+class AdversarialConfig:
+    """The optional adversarial term of VAE training (LDM's autoencoder recipe, without LPIPS).
 
-    def __init__(self, vae: KLAutoencoder):
+    weight    0 = off; else the generator term is weight * lambda * -mean D(x_hat), lambda =
+              |d recon / d w_last| / (|d adv / d w_last| + 1e-4) (clamped to [0, 1e4]) with
+              `adaptive`, 1 without; w_last = the decoder's output conv weight
+    start     the optimisation step (0-based) from which the discriminator trains and the term is
+              added: a warm-up on the reconstruction alone first, as LDM does
+    channels, layers   `PatchDiscriminator` size
+    """
+
+    weight: float = 0.0
+    start: int = 0
+    adaptive: bool = True
+    channels: int = 32
+    layers: int = 2
+
+    def __post_init__(self) -> None:
+        if not (float(self.weight) >= 0.0 and self.start >= 0 and self.channels >= 1 and self.layers >= 1):
+            raise ValueError(f"AdversarialConfig needs weight >= 0, start >= 0, channels >= 1, layers >= 1: {self}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.weight > 0.0
+
+
+class VAETrainable(nn.Module):
+    """Adapts `KLAutoencoder` to the trainer protocol: forward(batch, stage) -> (loss, logs).
+
+    With an enabled `AdversarialConfig` it also owns the discriminator. The trainer makes one
+    backward pass and one optimizer step over all parameters, so the two players are separated in
+    the graph: the discriminator's hinge loss sees x_hat detached (no gradient to the VAE), and the
+    generator term runs the discriminator with detached weights (no gradient to it). The clipping of
+    the trainer's joint gradient norm couples them only through its scale, which Adam mostly
+    normalises away. `step` counts training forwards (a buffer: resumes restore it) for `start`.
+    """
+
+    def __init__(self, vae: KLAutoencoder, adversarial: AdversarialConfig | None = None):
         super().__init__()
         self.vae = vae
         self.config = VAEConfigFile(vae.config)
+        self.adversarial = adversarial if adversarial is not None else AdversarialConfig()
+        adv = self.adversarial
+        self.disc = PatchDiscriminator(adv.channels, adv.layers, vae.config.in_channels) if adv.enabled else None
+        self.register_buffer("step", torch.zeros((), dtype=torch.long))
 
     def forward(self, batch: dict[str, torch.Tensor], stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
         gen = torch.Generator().manual_seed(int(batch["seed"]))
-        out = self.vae.loss(batch["images"], generator=gen)
-        return out["total"], {k: float(v.detach()) for k, v in out.items()}
+        x = batch["images"]  # (B, 3, H, W)
+        out, x_hat = self.vae.loss_and_reconstruction(x, generator=gen)
+        total = out["total"]
+        if self.disc is not None and self.training and int(self.step) >= self.adversarial.start:
+            frozen = {k: v.detach() for k, v in self.disc.named_parameters()}
+            g_loss = hinge_g_loss(torch.func.functional_call(self.disc, frozen, (x_hat,)))
+            lam = self._adaptive_weight(out["recon"], g_loss) if self.adversarial.adaptive else torch.ones(())
+            d_loss = hinge_d_loss(self.disc(x), self.disc(x_hat.detach()))
+            total = total + self.adversarial.weight * lam * g_loss + d_loss
+            out = {**out, "adv_g": g_loss, "adv_d": d_loss, "adv_lambda": lam}
+        if self.training:
+            self.step += 1
+        out["total"] = total
+        return total, {k: float(v.detach()) for k, v in out.items()}
+
+    def _adaptive_weight(self, recon: torch.Tensor, g_loss: torch.Tensor) -> torch.Tensor:
+        """LDM's lambda: |d recon / d w| / (|d g_loss / d w| + 1e-4) at the decoder's last conv
+        weight w, clamped to [0, 1e4], detached (a scalar that balances the two gradients)."""
+        w = self.vae.dec_out.weight
+        g_rec = torch.autograd.grad(recon, w, retain_graph=True)[0]
+        g_adv = torch.autograd.grad(g_loss, w, retain_graph=True)[0]
+        return (g_rec.norm() / (g_adv.norm() + 1e-4)).clamp(0.0, 1e4).detach()
 
     def save_pretrained(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
+        if self.adversarial.enabled:
+            extra = {**(extra or {}), "adversarial": dataclasses.asdict(self.adversarial)}
         return save_vae(self.vae, path, extra)
 
 
@@ -165,6 +232,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ckpt-every", type=int, default=200)
     p.add_argument("--stop-after", type=int, default=None)
     p.add_argument("--threads", type=int, default=0)
+    g = p.add_argument_group("sharper decoding (defaults: the shipped recipe)")
+    g.add_argument("--edge-weight", type=float, default=None, help="L1 on image gradients (default: the preset's VAEConfig.edge_weight)")
+    g.add_argument("--lap-weight", type=float, default=None, help="L1 on the Laplacian-pyramid bands of the error (default: the preset's, 0)")
+    g.add_argument("--decoder-channels", type=int, default=None, help="decoder base width (default: the encoder's)")
+    g.add_argument("--decoder-res-blocks", type=int, default=None, help="res blocks per decoder level (default: the encoder's)")
+    g.add_argument("--adv-weight", type=float, default=0.0, help="adversarial (PatchGAN, hinge) term weight; 0 = off")
+    g.add_argument("--adv-start", type=int, default=0, help="step from which the discriminator trains and the term is added")
+    g.add_argument("--adv-fixed", action="store_true", help="use --adv-weight as is, without LDM's adaptive balancing")
+    g.add_argument("--disc-channels", type=int, default=32)
+    g.add_argument("--disc-layers", type=int, default=2)
     a = p.parse_args(argv)
     if a.from_checkpoint is not None:
         out = extract_vae(a.from_checkpoint, Path(a.out) / "final")
@@ -177,9 +254,16 @@ def main(argv: list[str] | None = None) -> int:
     cfg = preset(a.preset)
     frames = load_split_frames(a.data, "train", cfg.frames.image_size)
     torch.manual_seed(a.seed)
-    vae = KLAutoencoder(dataclasses.replace(cfg.vae, scaling_factor=1.0))
+    over = {k: v for k, v in (("edge_weight", a.edge_weight), ("lap_weight", a.lap_weight), ("decoder_channels", a.decoder_channels),
+                               ("decoder_res_blocks", a.decoder_res_blocks)) if v is not None}  # fmt: skip
+    try:
+        vcfg = dataclasses.replace(cfg.vae, scaling_factor=1.0, **over)
+        adv = AdversarialConfig(weight=a.adv_weight, start=a.adv_start, adaptive=not a.adv_fixed, channels=a.disc_channels, layers=a.disc_layers)
+    except ValueError as e:
+        p.error(str(e))
+    vae = KLAutoencoder(vcfg)
     tc = TrainConfig(run_dir=a.out, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, stop_after=a.stop_after, ema_decay=0.99)
-    trainer = Trainer(VAETrainable(vae), FrameSource(frames, seed=a.seed), tc)
+    trainer = Trainer(VAETrainable(vae, adv), FrameSource(frames, seed=a.seed), tc)
     out = trainer.fit()
     if out is None:
         return 0
