@@ -341,7 +341,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
     # What ran, from the files (several navwm-eval calls may have filled this folder with different arguments).
     n_off = {g: sorted({r["samples"] for r in off_g[g].values()}) for g in GROUPS if off_g[g]}
     fs = [r for r in runs if r["policy"] == "foresight" and r["kind"] == "main"]
-    md.append(f"Data: `{run_args.get('data', '?')}`. Rollouts: {_protocol(runs)}"
+    md.append(f"Data: `{run_args.get('data', '?')}`; network precision of the last call: {run_args.get('precision', 'float32')}. Rollouts: {_protocol(runs)}"
               + (f"; foresight scorer of the main rollouts: {_values(fs, 'scorer')}" if fs else "") + ". "
               + (f"Offline samples per checkpoint: {'; '.join(f'{g} {v}' for g, v in n_off.items())}. " if n_off else "")
               + "ATE / RPE in waypoint-spacing units, AOE / MAOE in degrees, APD in spacing units, PSNR in dB; SR = fraction of "
