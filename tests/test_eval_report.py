@@ -168,3 +168,30 @@ def test_single_trajectory_heads_get_no_planner_row():
     assert report._planned({"meta": meta | {"num_candidates": 8}})
     assert not report._planned({"meta": meta | {"num_candidates": 1}})
     assert not report._planned({"meta": meta | {"planned": False, "num_candidates": 8}})
+
+
+def test_topological_mode_runs_in_the_suite_and_is_reported(bench, tmp_path):
+    """navwm-eval --topological: the closed loop with the subgoal graph needs the checkpoint's critic;
+    its rows stand in Table 2 beside the single-goal ones, and a checkpoint without a critic is skipped."""
+    import shutil
+
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    base, data, _, ck = bench
+    folder = tmp_path / "navwm_critic"
+    shutil.copytree(ck["navwm"], folder)
+    cfg = NavWM.from_pretrained(folder).config
+    torch.manual_seed(0)
+    GoalDistanceCritic(CriticConfig(latent_channels=cfg.vae.latent_channels, latent_size=cfg.latent_size, channels=(8, 8))).save_pretrained(folder / "critic")
+    out = tmp_path / "report"
+    argv = ["--ckpt", f"navwm={folder}", "--ckpt", f"plain={ck['navwm']}", "--data", str(data), "--episodes", str(base / "episodes.json"),
+            "--out", str(out), "--offline-groups", "", "--max-episodes", "1", "--modes", "closed_loop", "--policies", "intent",
+            "--topological", "--budget-factor", "1.0", "--threads", "1"]  # fmt: skip
+    assert report.main(argv) == 0
+    files = sorted(p.name for p in (out / "rollouts").glob("*topological*"))
+    assert files == ["navwm__topological__closed_loop__intent.json"], files  # "plain" has no critic/
+    run = json.loads((out / "rollouts" / files[0]).read_text())
+    assert run["kind"] == "topological" and all(e["goal_mode"] == "topological" and e["graph_nodes"] >= 2 for e in run["episodes"])
+    closed = (out / "report.md").read_text().split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
+    assert "| navwm + intent, topological graph (critic picks the subgoal) |" in closed
+    assert "| navwm + intent |" in closed and "| plain + intent |" in closed

@@ -128,7 +128,7 @@ def run_suite(args) -> Path:
     episodes = load_episodes(args.episodes, limit=args.max_episodes)
     ctx = max((i["context"] for i in info.values()), default=EpisodeSpec().context)
     modes = [m for m in args.modes.split(",") if m]
-    need_scene = "closed_loop" in modes or args.expert
+    need_scene = "closed_loop" in modes or args.expert or args.topological
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed)
@@ -155,6 +155,27 @@ def run_suite(args) -> Path:
                 continue  # nothing to imagine the next observation with
             for pol in _policies_for(info[name], policies):
                 rollouts(name, "main", mode, pol, data)
+    if args.topological:
+        # The deployment mode of ViNT / NoMaD (navwm.eval.topological): a graph of subgoal images along
+        # the recorded route, the checkpoint's critic choosing the next subgoal; closed loop, same episodes.
+        from navwm.eval.topological import TopoConfig, topological_rollout
+
+        for name, p in predictors.items():
+            if p.critic is None or not info[name]["ap"]:
+                print(f"navwm-eval: {name}: no critic/ (or no proposals), so no topological rollouts", flush=True)
+                continue
+            for pol in [q for q in _policies_for(info[name], policies) if q != "cem"]:
+                t0 = time.perf_counter()
+                rc = RolloutConfig(mode="closed_loop", policy=pol, execute=args.execute, budget_factor=args.budget_factor, planner=pcfg,
+                                   cem=ccfg, seed=args.seed)  # fmt: skip
+                res = [topological_rollout(d, p, rc, TopoConfig()) for d in data]
+                tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
+                _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
+                                                               "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
+                                                               "execute": args.execute, "budget_factor": args.budget_factor,
+                                                               "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
+                sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
+                print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
     if args.expert:
         # The ceiling: A* with the map on the same episodes, contact model and step budget (no model).
         t0 = time.perf_counter()
@@ -395,7 +416,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             md += [f"### Foresight per horizon step ({GROUP_TITLE[group]})", "", _table(head, hrows), ""]
 
     # Table 2.
-    main = [r for r in runs if r["kind"] in ("main", "replay", EXPERT)]
+    main = [r for r in runs if r["kind"] in ("main", "replay", EXPERT, "topological")]
     for mode in MODES:
         mine = [r for r in main if r["mode"] == mode]
         if not mine:
@@ -405,6 +426,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             label = r["checkpoint"] if r["policy"] == "replay" else f"{r['checkpoint']} + {r['policy']}" + (f" ({r['scorer']})" if r["policy"] in ("foresight", "cem") else "")
             if r["policy"] == EXPERT:
                 label = "privileged expert (A* with the map): the ceiling"
+            if r["kind"] == "topological":
+                label += ", topological graph (critic picks the subgoal)"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -663,6 +686,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default="imagined,closed_loop", help=f"rollout modes, comma-separated, from {MODES[:2]}")
     p.add_argument("--policies", default="sample,foresight,cem", help="policies: sample, intent, foresight, cem")
     p.add_argument("--replay", action="store_true", help="also run the recorded-path replay (oracle check)")
+    p.add_argument("--topological", action="store_true",
+                   help="also run the closed loop in the topological mode (subgoal graph along the route; needs the checkpoint's critic/)")
     p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
     p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS, help="foresight scorer of the main runs")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
