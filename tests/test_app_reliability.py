@@ -283,6 +283,8 @@ def test_cli_port_in_use_is_an_error_and_debug_shows_the_traceback(assets, capsy
 def test_ipv6_loopback_serves_at_a_bracketed_url(assets):
     from app.main import _bind_error
 
+    # A capability of the host, not of the code: containers without an IPv6 loopback cannot bind ::1
+    # at all (this machine and CI have one, so the test runs there).
     if not socket.has_ipv6 or _bind_error("::1", 0) is not None:
         pytest.skip("no IPv6 loopback on this machine")
     with served(assets, host="::1") as (app, _, (s,)):
