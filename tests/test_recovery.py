@@ -4,6 +4,7 @@ writes them deterministically beside unchanged nominal routes."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -143,3 +144,19 @@ def test_shipped_spec_has_a_recovery_share_of_20_to_30_percent():
     for p in (6, 7, 8, 10):
         n = spec.recovery_routes(p)
         assert 0.2 <= n / (n + p) <= 0.3, (p, n)
+
+
+def test_episodes_start_on_nominal_routes_unless_recovery_is_asked_for(generated):
+    """Closed-loop episodes are cut from the recorded expert routes; the recovery recordings of the
+    test scenes (which start in contact) only with EpisodeSpec(recovery=True)."""
+    from navwm.eval import episodes as E
+
+    _, out = generated
+    spec = E.EpisodeSpec(min_len=4, max_len=8, context=1)
+    nominal = E.make_episodes(out, spec)
+    both = E.make_episodes(out, dataclasses.replace(spec, recovery=True))
+    assert nominal and not any("_rec" in e.traj for e in nominal)
+    assert any("_rec" in e.traj for e in both)
+    assert [e for e in both if "_rec" not in e.traj] == nominal
+    tr = GNMRoot(out).load_trajectory("navwm_office", next(e.traj for e in both if "_rec" in e.traj))
+    assert E.is_recovery(tr)

@@ -53,6 +53,10 @@ class EpisodeSpec:
     context: int = 4  # recorded frames needed before the start (the largest model context served)
     per_trajectory: int = 1
     seed: int = 0
+    # Recovery recordings (issue 14: starts off the route, facing a wall or a corner) are training
+    # data; an episode starts on a recorded expert route, as ViNT / NoMaD deployments do, so they are
+    # left out unless asked for (a harder protocol that starts every such episode in contact).
+    recovery: bool = False
 
     def __post_init__(self):
         if not 1 <= self.min_len <= self.max_len:
@@ -106,6 +110,12 @@ def family_group(dataset: str, traj: Trajectory, unseen: tuple[str, ...] = ()) -
     return ("unseen" if dataset in unseen else "seen"), None, None
 
 
+def is_recovery(traj: Trajectory) -> bool:
+    """Whether a trajectory is a recovery recording of navwm-generate (its meta.json route says so)."""
+    route = (traj.meta or {}).get("route")
+    return isinstance(route, dict) and bool(route.get("recovery"))
+
+
 def cut_episodes(traj: Trajectory, spacing: float, group: str, spec: EpisodeSpec, family=None, scene_seed=None) -> list[Episode]:
     """Deterministic episodes of one trajectory (none when it is too short)."""
     t = len(traj)
@@ -141,6 +151,8 @@ def make_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, spli
         sp = gnm.spacing(ds)
         for name in gnm.traj_names(ds, split):
             tr = gnm.load_trajectory(ds, name)
+            if not spec.recovery and is_recovery(tr):
+                continue
             group, fam, seed = family_group(ds, tr, unseen)
             eps += cut_episodes(tr, sp, group, spec, fam, seed)
     eps = [e for g in GROUPS for e in eps if e.group == g]  # seen first, as load_episodes returns them
@@ -227,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-trajectory", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unseen", default="", help="comma-separated datasets without scene meta to count as unseen")
+    p.add_argument("--recovery", action="store_true", help="also cut episodes from recovery recordings (they start in contact)")
     p.add_argument("--max-per-group", type=int, default=None)
     p.add_argument("--min-per-group", type=int, default=MIN_PER_GROUP,
                    help="raise --per-trajectory until every group has this many episodes (0: take --per-trajectory as given)")
@@ -237,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"python -m navwm.eval.episodes: error: {out} exists; rollout numbers are tied to it (write a new file, or --overwrite "
               "once the data it was cut from changed)", file=sys.stderr)  # fmt: skip
         return 2
-    spec = EpisodeSpec(a.min_len, a.max_len, a.context, a.per_trajectory, a.seed)
+    spec = EpisodeSpec(a.min_len, a.max_len, a.context, a.per_trajectory, a.seed, a.recovery)
     unseen = tuple(s for s in a.unseen.split(",") if s)
     try:
         if a.min_per_group > 0:
