@@ -176,3 +176,23 @@ def test_depth_scale_from_odometry_recovers_metric_depth(static_scene):
     assert abs(math.log(s * 0.3)) < math.log(1.25), s
     with pytest.raises(ValueError, match="translation"):
         estimate_depth_scale(img_a, img_b, relative, torch.tensor([0.0, 0.0, 0.3]), k)
+
+
+def test_lanczos_resampling_is_exact_at_integer_shifts_and_keeps_more_texture_than_bilinear():
+    from navwm.model.warp import lanczos_sample
+
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(2, 3, 12, 12, generator=g)
+    v, u = torch.meshgrid(torch.arange(12.0) + 0.5, torch.arange(12.0) + 0.5, indexing="ij")
+    u, v = u.expand(2, -1, -1), v.expand(2, -1, -1)
+    assert torch.allclose(lanczos_sample(src, u, v), src, atol=1e-6)
+    shifted = lanczos_sample(src, u + 1.0, v)  # one pixel to the right, border-clamped at the edge
+    assert torch.allclose(shifted[..., :-1], src[..., 1:], atol=1e-6)
+    assert torch.allclose(shifted[..., -1], src[..., -1], atol=1e-6)
+    # At a half-pixel shift every kernel smooths; Lanczos keeps more gradient energy than bilinear.
+    half = lanczos_sample(src, u + 0.5, v)[..., 2:-2, 2:-2]
+    grid = torch.stack([(u + 0.5) / 12 * 2 - 1, v / 12 * 2 - 1], -1)
+    lin = torch.nn.functional.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=False)[..., 2:-2, 2:-2]
+    energy = lambda x: (x.diff(dim=-1) ** 2).sum()  # noqa: E731
+    assert energy(half) > 1.3 * energy(lin)
+    assert torch.isfinite(half).all()

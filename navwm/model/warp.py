@@ -230,6 +230,36 @@ def close_depth_cracks(depth: torch.Tensor, radius: int = 2) -> torch.Tensor:
     return torch.where(depth > 0, depth, near)
 
 
+LANCZOS_A = 3  # lobes of the Lanczos kernel (6 x 6 taps)
+
+
+def lanczos_sample(src: torch.Tensor, us: torch.Tensor, vs: torch.Tensor, a: int = LANCZOS_A) -> torch.Tensor:
+    """Separable Lanczos-`a` resampling of `src` (B, C, H, W) at pixel positions (us, vs) (B, h, w)
+    (pixel centres at i + 0.5, as `backward_sample` computes them), border-clamped, weights
+    normalised per axis. Keeps more of a frame's fine texture than bicubic at fractional shifts
+    (issue 13's sharpness); overshoots like it (callers clamp)."""
+    b, c, hs, ws = src.shape
+    x, y = us - 0.5, vs - 0.5  # continuous index coordinates
+    x0, y0 = torch.floor(x), torch.floor(y)
+    offs = torch.arange(-a + 1, a + 1, device=src.device, dtype=src.dtype)  # (2a,)
+
+    def taps(p, p0, size):
+        idx = p0[..., None] + offs  # (B, h, w, 2a)
+        d = (p[..., None] - idx).abs()
+        wgt = torch.where(d < a, torch.sinc(d) * torch.sinc(d / a), torch.zeros_like(d))
+        wgt = wgt / wgt.sum(-1, keepdim=True).clamp_min(1e-8)
+        return idx.clamp(0, size - 1).long(), wgt
+
+    ix, wx = taps(x, x0, ws)
+    iy, wy = taps(y, y0, hs)
+    n = 2 * a
+    flat = src.reshape(b, c, hs * ws)
+    lin = (iy[..., :, None] * ws + ix[..., None, :]).reshape(b, -1)  # (B, h*w*n*n)
+    vals = torch.gather(flat, 2, lin[:, None, :].expand(b, c, -1)).reshape(b, c, *us.shape[1:], n, n)
+    wgt = (wy[..., :, None] * wx[..., None, :])[:, None]  # (B, 1, h, w, n, n)
+    return (vals * wgt).sum((-1, -2))
+
+
 def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch.Tensor, rel_pose: torch.Tensor, intrinsics: Any,
                     occlusion_tolerance: float = 0.1, mode: str = "bilinear") -> Warp:
     """Backward warp: each target pixel with a depth (tgt_depth (B, 1, H, W): 0 = unknown, inf = sky) is
@@ -257,7 +287,10 @@ def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch
     inside = (us >= 0) & (us <= w) & (vs >= 0) & (vs <= h)
     grid = torch.stack([us / w * 2 - 1, vs / h * 2 - 1], -1).reshape(b, h, w, 2)  # align_corners=False convention
     grid = torch.where(torch.isfinite(grid), grid, torch.zeros_like(grid))
-    out = F.grid_sample(src.float(), grid, mode=mode, padding_mode="border", align_corners=False)  # (B, C, H, W)
+    if mode == "lanczos":
+        out = lanczos_sample(src.float(), us.reshape(b, h, w), vs.reshape(b, h, w))
+    else:
+        out = F.grid_sample(src.float(), grid, mode=mode, padding_mode="border", align_corners=False)  # (B, C, H, W)
     ok = (finite | sky) & front & inside
     # Occlusion test against the current frame's depth: the point was hidden at time t if even the
     # farthest depth of the current frame's 3 x 3 neighbourhood where it lands is nearer than it (a
@@ -293,8 +326,8 @@ def warp_image(image: torch.Tensor, depth: torch.Tensor, rel_pose: torch.Tensor,
     splat = forward_warp(depth.new_zeros(b, 1, h, w), depth, rel_pose, intrinsics, values=False, **kwargs)
     tgt = close_depth_cracks(splat.depth, crack_radius) if crack_radius > 0 else splat.depth
     wp = backward_sample(image, depth, tgt, rel_pose, intrinsics, mode=mode)
-    if mode == "bicubic":
-        wp.warped = wp.warped.clamp(0.0, 1.0)  # cubic overshoot
+    if mode in ("bicubic", "lanczos"):
+        wp.warped = wp.warped.clamp(0.0, 1.0)  # overshoot of the cubic / Lanczos kernels
     if fill:
         wp.warped = fill_holes(wp.warped, wp.visible).clamp(0.0, 1.0)
     return wp
