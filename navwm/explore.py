@@ -1,7 +1,7 @@
 """One decision of the explorer on a NavWM checkpoint, staged so the chosen candidate is ready first
 (issue 16 item 5: the app holds no model logic; issue 15: encode once, decode only what is shown).
 
-    decide(predictor, context, obs, goal, settings, spacing, on_chosen=None) -> Decision
+    decide(predictor, context, obs, goal, settings, spacing, on_chosen=None, encoded=None, late_reasoning=False) -> Decision
 
 A decision is the visual-foresight planner of paper section 3.5 (navwm.eval.planner.plan), one of
 the raw policies (sample / intent, `policy_plan`), the CEM comparison point (`cem_plan`), or, without
@@ -20,6 +20,12 @@ Order of work for the proposal-based planners, each network part run once per de
                   get the decoded last frame of every candidate only
     decode        the chosen candidate's N frames, then `on_chosen(decision)`, then the other
                   (K - 1) x N frames
+
+Two options for a caller that shows the decision as it arrives (the explorer), neither of which
+changes a number: `encoded` hands in `encode_decision`'s result for these very images (the app
+encodes an observation when it is selected, and re-plans of it with other settings skip the VAE),
+and `late_reasoning` runs world reasoning after `on_chosen` when the scorer does not read it (the
+depth / semantics then arrive with the other candidates' frames).
 
 `foresight_plan` is that pipeline for the foresight planner; `navwm.eval.planner.plan` (which
 decodes every frame before it chooses) is its oracle: tests/test_explore.py asserts equal choice,
@@ -183,9 +189,11 @@ class _Imagined:
 
 
 def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, settings: Settings, spacing: float,
-                   on_chosen: Callable[[Decision], None] | None = None, reason: bool = True, clock: _Clock | None = None) -> Decision:  # fmt: skip
+                   on_chosen: Callable[[Decision], None] | None = None, reason: bool = True, clock: _Clock | None = None,
+                   late_reasoning: bool = False) -> Decision:  # fmt: skip
     """The visual-foresight planner on an encoded state, chosen candidate decoded first (see the module
-    docstring); raises navwm.eval.planner.PlannerError for what the checkpoint cannot run."""
+    docstring); raises navwm.eval.planner.PlannerError for what the checkpoint cannot run. With
+    `late_reasoning`, reasoning the scorer does not read runs after `on_chosen`."""
     clock = clock or _Clock()
     sc = scoring.get(settings.scorer)
     if not predictor.has_trajectory:
@@ -201,7 +209,8 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
                                     critic=predictor.critic is not None, reasoning=predictor.has_reasoning)  # fmt: skip
     if missing:
         raise planning.PlannerError(f"scorer {settings.scorer!r} needs {', '.join(missing)}, which this checkpoint lacks")
-    d, imagined = _proposals(predictor, enc, settings, spacing, reason or sc.needs_reasoning, clock)
+    late = late_reasoning and reason and not sc.needs_reasoning
+    d, imagined = _proposals(predictor, enc, settings, spacing, (reason or sc.needs_reasoning) and not late, clock)
     pred = Prediction(waypoints=d.candidates, probs=d.probs, targets=d.candidates[:, -1, :2], anchors=d.anchors, spacing=spacing,
                       latents=imagined.lat if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
     if sc.needs_world_model:
@@ -214,7 +223,7 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
     d.planner, d.scorer = "foresight", settings.scorer
     d.explanation = planning.explain("foresight", settings.scorer, d.chosen, d.scores, d.candidates, spacing, d.probs)
     clock.lap("score")
-    _finish(d, imagined, on_chosen, clock)
+    _finish(d, imagined, on_chosen, clock, (predictor, enc) if late else None)
     return d
 
 
@@ -236,15 +245,23 @@ def _proposals(predictor: Predictor, enc: Encoded, settings: Settings, spacing: 
         lat, prior = predictor.imagine_latents(enc, wp[None], spacing, settings.steps, gen)
         imagined = _Imagined(predictor, d, lat[0], prior)
         clock.lap("imagine")
-    if reason and predictor.has_reasoning:
-        with predictor.autocast():
-            d.depth, d.semantic = predictor.reason_candidates(enc, wp)
-        clock.lap("reason")
+    if reason:
+        _reason(predictor, enc, d, clock)
     return d, imagined
 
 
-def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock) -> None:
-    """Decode the first candidate, hand the decision to `on_chosen`, then decode the others."""
+def _reason(predictor: Predictor, enc: Encoded, d: Decision, clock: _Clock) -> None:
+    """World reasoning's depth / semantics at every candidate's future poses, into `d`."""
+    if predictor.has_reasoning:
+        wp = torch.as_tensor(np.asarray(d.candidates, np.float32), device=predictor.device)
+        with predictor.autocast():
+            d.depth, d.semantic = predictor.reason_candidates(enc, wp)
+        clock.lap("reason")
+
+
+def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock, late_reason: tuple | None = None) -> None:
+    """Decode the first candidate, hand the decision to `on_chosen`, then decode the others (and
+    reason about them, when `late_reason` = (predictor, encoded state) says that is still to do)."""
     if imagined is not None:
         imagined.decode([d.first])
         clock.lap("decode_chosen")
@@ -255,25 +272,36 @@ def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock)
     if imagined is not None:
         imagined.decode(range(len(d.candidates)))
         clock.lap("decode_rest")
+    if late_reason is not None:
+        _reason(*late_reason, d, clock)
     d.timings_ms = dict(clock.ms)
 
 
 def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing: float | None = None,
-           on_chosen: Callable[[Decision], None] | None = None, rng: np.random.Generator | None = None) -> Decision:  # fmt: skip
+           on_chosen: Callable[[Decision], None] | None = None, rng: np.random.Generator | None = None,
+           encoded: tuple[Encoded, torch.Tensor | None] | None = None, late_reasoning: bool = False) -> Decision:  # fmt: skip
     """One decision for (context (M, H, W, 3), obs (H, W, 3), goal (H, W, 3) or None) images.
 
+    `encoded`: `encode_decision(predictor, context, obs, goal)` of these very images, if the caller
+    has it (the VAE is then skipped; nothing else changes). `late_reasoning`: the candidates' depth /
+    semantics are made after `on_chosen` unless the scorer reads them (see the module docstring).
     A planner the checkpoint cannot run (PlannerError) falls back to the goal-free proposals, the
     explanation says why; a checkpoint without a trajectory head then raises ValueError.
     """
     sp = float(spacing if spacing is not None else predictor.cfg.frames.spacing)
     clock = _Clock()
-    enc, goal_latent = encode_decision(predictor, context, obs, goal)
+    if encoded is not None:
+        enc, goal_latent = encoded
+        if (goal_latent is None) != (goal is None):
+            raise ValueError("decide: `encoded` must be encode_decision of the same images (a goal latent exactly when there is a goal)")
+    else:
+        enc, goal_latent = encode_decision(predictor, context, obs, goal)
     clock.lap("encode")
     why_not = "no goal image: the planner needs one, so these are the model's goal-free proposals ranked by intent"
     if goal is not None:
         try:
             if settings.policy == "foresight":
-                return foresight_plan(predictor, enc, goal_latent, goal, obs, settings, sp, on_chosen, clock=clock)
+                return foresight_plan(predictor, enc, goal_latent, goal, obs, settings, sp, on_chosen, clock=clock, late_reasoning=late_reasoning)
             if settings.policy == "cem":
                 cfg = planning.CEMConfig(scorer=settings.cem_scorer, steps=settings.steps, seed=settings.seed)
                 res = planning.cem_plan(predictor, context, obs, goal, sp, cfg, encoded=enc)
@@ -286,15 +314,15 @@ def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing
             res = planning.policy_plan(predictor, context, obs, goal, settings.policy, sp, rng or np.random.default_rng(settings.seed),
                                        settings.top_k, encoded=enc)  # fmt: skip
             clock.lap("propose")
-            d, imagined = _proposals(predictor, enc, settings, sp, True, clock, res.candidates, res.probs)
+            d, imagined = _proposals(predictor, enc, settings, sp, not late_reasoning, clock, res.candidates, res.probs)
             d.planner, d.chosen, d.scores, d.scorer, d.explanation = res.planner, res.index, res.scores, res.scorer, res.explanation
-            _finish(d, imagined, on_chosen, clock)
+            _finish(d, imagined, on_chosen, clock, (predictor, enc) if late_reasoning else None)
             return d
         except planning.PlannerError as e:
             why_not = f"{settings.policy} planner cannot run on this checkpoint: {e}"
     if not predictor.has_trajectory:
         raise ValueError(f"nothing to show: {why_not}; this checkpoint has no trajectory head, so there are no goal-free proposals")
-    d, imagined = _proposals(predictor, enc, settings, sp, True, clock)
+    d, imagined = _proposals(predictor, enc, settings, sp, not late_reasoning, clock)
     d.explanation = why_not
-    _finish(d, imagined, on_chosen, clock)
+    _finish(d, imagined, on_chosen, clock, (predictor, enc) if late_reasoning else None)
     return d

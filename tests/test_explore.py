@@ -77,3 +77,52 @@ def test_settings_are_validated():
         Settings(policy="teleport")
     with pytest.raises(ValueError, match="top_k"):
         Settings(top_k=0)
+
+
+def _same(a, b) -> None:
+    """Two decisions are the same, bit for bit (choice, scores, candidates, frames, reasoning, prior)."""
+    assert (a.planner, a.chosen, a.explanation) == (b.planner, b.chosen, b.explanation)
+    for name in ("candidates", "probs", "scores", "frames", "ready", "depth", "semantic", "prior_frames", "prior_visible"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize("policy,goal_free", [("foresight", False), ("intent", False), ("foresight", True)])
+def test_handed_in_encoding_and_late_reasoning_change_nothing(predictor, policy, goal_free):
+    """The explorer's fast path (issue 15: the observation encoded once when selected, reasoning after
+    the chosen candidate is out) gives the very decision of the plain call; on_chosen then sees the
+    chosen frames without depth / semantics, which arrive with the others."""
+    ctx, obs, goal = images(predictor, 4)
+    goal = None if goal_free else goal
+    st = Settings(policy=policy, scorer="latent_intent", top_k=5, steps=2, seed=7)
+    ref = decide(predictor, ctx, obs, goal, st)
+    seen = []
+    enc = encode_decision(predictor, ctx, obs, goal)
+    fast = decide(predictor, ctx, obs, goal, st, encoded=enc, late_reasoning=True, on_chosen=lambda d: seen.append(d.depth))
+    _same(fast, ref)
+    assert seen == [None] and fast.depth is not None and "reason" in fast.timings_ms
+    again = decide(predictor, ctx, obs, goal, st, encoded=enc)  # the handed-in state is not changed by a decision
+    _same(again, ref)
+
+
+def test_handed_in_encoding_must_match_the_goal(predictor):
+    ctx, obs, goal = images(predictor, 5)
+    with pytest.raises(ValueError, match="encode_decision of the same images"):
+        decide(predictor, ctx, obs, goal, Settings(steps=1), encoded=encode_decision(predictor, ctx, obs, None))
+
+
+def test_late_reasoning_is_kept_when_the_scorer_reads_it(predictor):
+    """A scorer that reads depth / semantics gets them before choosing, late_reasoning or not."""
+    from navwm.eval import scorers as scoring
+
+    name = next((n for n in scoring.SCORERS if scoring.get(n).needs_reasoning and not scoring.missing_needs(
+        n, world_model=predictor.has_world_model, intent=True, critic=predictor.critic is not None,
+        reasoning=predictor.has_reasoning) and n != "foresight"), None)  # fmt: skip
+    if name is None:
+        pytest.skip("no scorer that reads reasoning runs on the tiny checkpoint")
+    ctx, obs, goal = images(predictor, 6)
+    seen = []
+    d = decide(predictor, ctx, obs, goal, Settings(scorer=name, steps=1), late_reasoning=True, on_chosen=lambda d: seen.append(d.depth))
+    assert seen[0] is not None and d.planner == "foresight"
