@@ -10,6 +10,7 @@ Shapes: H x W images, K candidates, N horizon steps.
 
 from __future__ import annotations
 
+import functools
 import html
 import json
 import math
@@ -177,7 +178,32 @@ def camera_wxyz(yaw: float) -> np.ndarray:
 
 
 def score_figure(scores: np.ndarray | None, probs: np.ndarray, chosen: int | None, scorer: str):
-    """Plotly bar chart: planner score per candidate (chosen one highlighted) and intent probability."""
+    """Plotly bar chart: planner score per candidate (chosen one highlighted) and intent probability.
+
+    Built as a plain dict around a layout resolved once, and handed to plotly unvalidated: plotly's
+    validation (the template above all) took ~15 ms of a plan on this machine, the dict ~1 ms.
+    `score_figure_checked` is the validated oracle; tests assert both give the same JSON."""
+    import plotly.graph_objects as go
+
+    k = len(probs)
+    names = [f"c{i}" for i in range(k)]
+    data = []
+    if scores is not None:
+        colors = ["#e4572e" if i == chosen else "#4c78a8" for i in range(k)]
+        data.append({"marker": {"color": colors}, "name": f"score ({scorer})", "x": names, "y": np.asarray(scores, float).tolist(), "type": "bar"})
+    data.append({"marker": {"color": "#54a24b", "size": 8}, "mode": "markers+lines", "name": "intent p", "x": list(names),
+                 "y": np.asarray(probs, float).tolist(), "yaxis": "y2", "type": "scatter"})  # fmt: skip
+    return go.Figure({"data": data, "layout": json.loads(_score_layout_json())}, _validate=False)
+
+
+@functools.lru_cache(maxsize=1)
+def _score_layout_json() -> str:
+    """The score chart's layout, template included, as plotly resolves it (once per process)."""
+    return json.dumps(json.loads(score_figure_checked(None, np.zeros(1), None, "").to_json())["layout"])
+
+
+def score_figure_checked(scores: np.ndarray | None, probs: np.ndarray, chosen: int | None, scorer: str):
+    """`score_figure` through plotly's validating constructors (the oracle of the fast one)."""
     import plotly.graph_objects as go
 
     k = len(probs)

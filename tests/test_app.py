@@ -107,6 +107,15 @@ def test_feature_maps_to_colours():
         views.colorize_features(np.zeros((4, 4, 3)))
 
 
+@pytest.mark.parametrize("scores,probs,chosen", [(np.array([1.0, -np.inf, 0.5]), np.array([0.2, 0.5, 0.3]), 0),
+                                                 (None, np.zeros(1), None), (np.array([np.nan, 2.0]), np.array([0.4, 0.6]), None)])
+def test_score_chart_fast_path_equals_plotlys_validated_figure(scores, probs, chosen):
+    """The unvalidated score chart (issue 15: ~1 ms instead of ~15) sends the JSON plotly's checked one does."""
+    fast, checked = views.score_figure(scores, probs, chosen, "latent"), views.score_figure_checked(scores, probs, chosen, "latent")
+    assert json.loads(fast.to_json()) == json.loads(checked.to_json())
+    assert len(fast.data) == len(checked.data) and list(fast.data[-1].y) == list(checked.data[-1].y)
+
+
 def test_worker_newer_request_supersedes_older():
     w = LatestWorker("t")
     gate, ran = threading.Event(), []
