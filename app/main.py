@@ -2,7 +2,8 @@
 
     navwm-app [--host 127.0.0.1] [--port 8080] [--next-free-port] [--checkpoint checkpoints/navwm]
               [--data data/benchmark] [--extra-data <GNM root> ...] [--allow-root DIR ...]
-              [--token TOKEN] [--spec scenes/benchmark.json] [--precision float32|bfloat16] [--threads N] [--debug]
+              [--token TOKEN] [--spec scenes/benchmark.json] [--precision float32|bfloat16] [--threads N]
+              [--plan-threads N] [--debug]
 
 Starts a viser server, prints its URL and serves until Ctrl-C. When `--data` does not exist yet (or
 is empty, or holds a benchmark whose generation was interrupted), the benchmark of `--spec` is
@@ -13,7 +14,7 @@ a single dataset folder `.../recon` works too); they are checked before the serv
 or mismatched checkpoint, or a baseline one, does not stop the app: the page says what is off and
 why. Each browser tab gets its own `app.session.Session` (which imports nothing of this module).
 The model runs on all cores but one (`--threads`; the last core serves the websocket, encodes the
-images and renders the scene) at `--precision` (bfloat16 by default where the CPU has bfloat16
+images and renders the scene), a plan's networks on all cores (`--plan-threads`), at `--precision` (bfloat16 by default where the CPU has bfloat16
 matrix units).
 
 Serving (issue 17): `--host` must be an address of this machine or a name resolving to one (checked
@@ -49,6 +50,11 @@ DEFAULT_SPEC = "scenes/benchmark.json"
 RESOLVE_TIMEOUT_S = 5.0
 NEXT_FREE_PORTS = 100  # --next-free-port tries this many ports after --port
 MAX_TOKEN_TRIES = 20  # wrong tokens a tab may enter before its box is switched off
+# Python's GIL hand-over interval (default 5 ms). The model worker gives the GIL up at every torch
+# op; a websocket or drawing thread that takes it then kept it for up to a whole interval, so the
+# worker waited for it op after op (issue 15, quiet 2-core machine, bench/app.py-like run: plan ->
+# all frames 405 vs 445 ms, teleop 21.9 vs 20.2 frames/s at 0.5 ms).
+GIL_SWITCH_S = 5e-4
 
 
 def default_threads() -> int:
@@ -72,6 +78,10 @@ class AppConfig:
     # encodes images and renders (on 2 cores, bench/app.py: teleop 18.8 frames/s with 1 torch thread,
     # 11.3 with 2; Plan -> all frames sent 568 vs 511 ms); 0 leaves torch's default.
     threads: int = field(default_factory=lambda: default_threads())
+    # torch threads of a plan's networks (all cores by default; 0 = as `threads`): the model worker
+    # switches to them for the plan alone (app.scheduling.torch_threads says why not throughout).
+    plan_threads: int = field(default_factory=lambda: os.cpu_count() or 1)
+    gil_switch_s: float = GIL_SWITCH_S  # sys.setswitchinterval of the app's process
     # "bfloat16" runs the networks under a bfloat16 autocast (Predictor(precision=)); the default is
     # bfloat16 where the CPU has bfloat16 matrix units (AMX / AVX-512 BF16), else float32.
     precision: str = field(default_factory=lambda: default_precision())
@@ -89,6 +99,10 @@ class AppConfig:
             raise ValueError("AppConfig: host must not be empty")
         if not isinstance(self.threads, int) or self.threads < 0:
             raise ValueError(f"AppConfig: threads {self.threads!r} must be an integer >= 0")
+        if not isinstance(self.plan_threads, int) or self.plan_threads < 0:
+            raise ValueError(f"AppConfig: plan_threads {self.plan_threads!r} must be an integer >= 0")
+        if not isinstance(self.gil_switch_s, (int, float)) or not 1e-6 <= self.gil_switch_s <= 1.0:
+            raise ValueError(f"AppConfig: gil_switch_s {self.gil_switch_s!r} must be seconds in [1e-6, 1]")
         self.checkpoint, self.data, self.spec = Path(self.checkpoint), Path(self.data), Path(self.spec)
         self.extra_data = tuple(Path(p) for p in self.extra_data)
         self.allow_roots = tuple(Path(p).expanduser() for p in self.allow_roots)
@@ -257,6 +271,7 @@ class ExplorerApp:
         from app.resources import Resources
 
         self.config = config
+        sys.setswitchinterval(config.gil_switch_s)
         if config.threads > 0:
             import torch
 
@@ -438,6 +453,8 @@ def parse_args(argv: list[str] | None) -> AppConfig:
     p.add_argument("--no-generate", action="store_true", help="fail instead of generating a missing benchmark")
     p.add_argument("--device", default="cpu", help="torch device of the model")
     p.add_argument("--threads", type=int, default=default_threads(), help="torch CPU threads for the model (default: all cores but one; 0 = torch default)")
+    p.add_argument("--plan-threads", type=int, default=os.cpu_count() or 1,
+                   help="torch CPU threads while a plan's networks run (default: all cores; 0 = as --threads)")
     p.add_argument("--precision", choices=("float32", "bfloat16"), default=None,
                    help="network precision (default: bfloat16 where the CPU has AMX / AVX-512 BF16, else float32)")
     a = p.parse_args(argv)
@@ -445,7 +462,7 @@ def parse_args(argv: list[str] | None) -> AppConfig:
         if not Path(root).expanduser().is_dir():
             raise ValueError(f"--allow-root {root}: not a folder")
     return AppConfig(host=a.host, port=a.port, checkpoint=a.checkpoint, data=a.data, extra_data=tuple(a.extra_data),
-                     spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads,
+                     spec=a.spec, generate_missing=not a.no_generate, device=a.device, threads=a.threads, plan_threads=a.plan_threads,
                      precision=a.precision or default_precision(),
                      allow_roots=tuple(a.allow_root), next_free_port=a.next_free_port, token=a.token)  # fmt: skip
 
@@ -469,7 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navwm-app: WARNING: {err} (serving the data views only)", file=sys.stderr)
     for w in app.resources.model_warnings:
         print(f"navwm-app: WARNING: checkpoint {cfg.checkpoint}: {w}", file=sys.stderr)
-    print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint} at {cfg.precision}, {cfg.threads} threads, data {', '.join(map(str, cfg.data_roots))})", flush=True)
+    print(f"navwm-app: NavWM Explorer at {app.url}  (checkpoint {cfg.checkpoint} at {cfg.precision}, {cfg.threads} threads, {cfg.plan_threads or cfg.threads} in a plan, data {', '.join(map(str, cfg.data_roots))})", flush=True)
     if app.token is not None:
         print(f"navwm-app: access token (every new tab asks for it): {app.token}", flush=True)
     try:

@@ -7,6 +7,20 @@
                         asks `check()`; True raises `Cancelled`, which ends the job between two
                         network evaluations (e.g. between Euler steps of a long imagination)
     install_cancel_hooks(model)   the forward pre-hooks that make `cancellable` work (once per model)
+    torch_threads(n)    the block's torch ops on n threads (a plan's networks on both cores), then back
+
+Why `torch_threads` switches per block rather than the app running on n threads throughout (issue
+15, 2 cores): libgomp spins a worker between two parallel regions only while the process manages
+no more OpenMP threads than there are CPUs; every Python thread that ever runs torch on n > 1
+threads keeps a pool of its own, and beyond the CPU count every barrier sleeps and wakes through
+the kernel. The app's many threads (websocket, one ui and one model worker per tab, the one that
+loaded the model) then ran a plan on 2 threads no faster than on 1 (plan 417 vs 445 ms) and teleop
+at half speed (10 vs 20 frames/s); the plan's networks alone ran 1.8x faster on 2 (228 vs 414 ms).
+So the app runs torch on 1 thread, and only the model worker's plan switches to n for its
+networks; drawing, teleop's batch-1 calls and the websocket keep the other core. Only onto cores
+that are free: with other processes running (a training job beside the app), a barrier waits for
+a thread the kernel has given to them, and a plan on 2 threads took 2270 ms instead of 725, so
+`torch_threads` counts the threads running elsewhere first (`running_elsewhere`).
 
 The hooks read a thread-local, so only the thread that runs a cancellable job can be stopped: a
 forward call of another tab (or of evaluation code) never sees its check.
@@ -15,6 +29,7 @@ forward call of another tab (or of evaluation code) never sees its check.
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 from collections import deque
@@ -101,6 +116,60 @@ def raise_if_cancelled() -> None:
     check = getattr(_local, "check", None)
     if check is not None and check():
         raise Cancelled("superseded by a newer request")
+
+
+def running_elsewhere() -> int | None:
+    """Threads of other processes running or runnable right now (Linux: /proc/loadavg's running count
+    less this process's threads in state R); None where that cannot be read."""
+    try:
+        with open("/proc/loadavg") as f:
+            running = int(f.read().split()[3].split("/")[0])
+        mine = 0
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{tid}/stat") as f:
+                    mine += f.read().rsplit(")", 1)[1].split()[0] == "R"
+            except OSError:  # the thread ended meanwhile
+                pass
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(0, running - mine)
+
+
+def free_threads(n: int) -> int:
+    """`n`, less the cores other processes are running on now (at least 1)."""
+    if n <= 1:
+        return max(n, 1)
+    others = running_elsewhere()
+    if others is None:
+        return n
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(n, cores - others))
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with torch on `n` threads on this thread (None: as set), then restore the count;
+    fewer when other processes run on the cores (`free_threads`).
+
+    torch's count is also the one a thread that has not run torch yet starts with: one making its
+    first torch call during the block keeps `n` threads and a pool of its own (slower, as above,
+    never wrong)."""
+    import torch
+
+    old = torch.get_num_threads()
+    n = free_threads(n) if n is not None else None
+    if n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def install_cancel_hooks(model) -> int:

@@ -3,8 +3,12 @@ on the current observation and goal, drawn as it arrives.
 
 `navwm.explore.decide` runs on the tab's model worker and hands over the chosen candidate as soon as
 its frames are decoded: its path, frustums and the large first-person view go to the page first
-(`_show_first`), everything else (the other candidates, their frames, what the scene shows at their
-poses) after. In 3D only the chosen and the selected candidate carry a label; the others are in the
+(`_show_first`), everything else (the other candidates, their frames, world reasoning's depth /
+semantics, what the scene shows at their poses) after. Off that path (issue 15): the observation
+and goal are VAE-encoded once, when they are selected (`prepare`, a job of its own on the model
+worker), and every plan of them reuses it; a plan's networks run on all cores
+(`AppConfig.plan_threads`, see app.scheduling.torch_threads); the scene renders the candidates'
+poses on a thread of its own while the other candidates are drawn. In 3D only the chosen and the selected candidate carry a label; the others are in the
 legend of the panel; a click on a candidate's end knob or imagined frames selects it (its label
 moves there). The first-person view (a viser panel of its own, docked left, three sizes) shows
 the observation with every candidate's path projected into it (the robot camera's pinhole model),
@@ -14,6 +18,7 @@ prior and predicted depth / semantics, upscaled nearest-neighbour so model pixel
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -21,12 +26,12 @@ import viser
 
 from app import views
 from app.resources import intrinsics_of
-from app.scheduling import cancellable
+from app.scheduling import cancellable, torch_threads
 from app.state import CHOSEN_RGB, PATH_Z, PlanView, missing_labels
 from app.worker import Ticket
 from navwm.eval import planner as planning
 from navwm.eval.metrics import ate
-from navwm.explore import Decision, Settings, decide
+from navwm.explore import Decision, Settings, decide, encode_decision
 from navwm.geometry import future_waypoints, to_world
 
 FLOW_STEPS = (1, 32)
@@ -50,12 +55,41 @@ def planner_options(caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
     return policies, scorers, planning.DEFAULT_SCORER if planning.DEFAULT_SCORER in scorers else scorers[0]
 
 
+class _Background:
+    """`fn()` on a thread of its own; `result()` waits for it and returns its value or raises its error."""
+
+    def __init__(self, fn):
+        self._out: dict = {}
+        self._thread = threading.Thread(target=self._run, args=(fn,), name="navwm-plan-render", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn) -> None:
+        try:
+            self._out["value"] = fn()
+        except BaseException as e:  # handed to the waiting job, which reports it like its own
+            self._out["error"] = e
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
+
+
+def _same_image(a, b) -> bool:
+    return a is b or (a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b))
+
+
 class PlanPanel:
     def __init__(self, s, tabs):
         self.s = s
         gui = s.client.gui
         cb = s._callback
         self.plan_count = 0
+        self.encodes = 0  # observation + goal VAE encodes run (tests: one per selection, not one per plan)
+        # encode_decision of the last (checkpoint entry, observation, goal image): only the model worker
+        # reads or writes it, so it needs no lock.
+        self._encoded: tuple | None = None
         self.last_plan_ms: dict[str, float] = {}
         k = s.num_candidates()
         self.top_k = (1, k)
@@ -145,6 +179,48 @@ class PlanPanel:
         self.settings()  # every change is checked as it comes in: a refused value goes back at once, re-planned or not
         if s._flag(self.auto_cb) and s.obs is not None:
             self.request(time.perf_counter())
+        else:
+            self.prepare()
+
+    def prepare(self) -> Ticket | None:
+        """Encode the current observation and goal ahead of the next click (a job on the model worker;
+        a newer selection supersedes it). Nothing is said when it fails: the plan reports the error."""
+        s = self.s
+        with s.lock:
+            obs, goal, entry = s.obs, s.goal, s.model
+        if obs is None or entry.error is not None:
+            return None
+        image = goal.image if goal is not None else None
+
+        def job(ticket: Ticket) -> None:
+            if not s.res.model_lock.acquire(abandon=lambda: not s.worker.is_current(ticket)):
+                return
+            try:
+                if s.worker.is_current(ticket):
+                    with torch_threads(self.threads):
+                        self.encoding(entry, obs, image)
+            except Exception:  # the same encode runs again in the plan, which says what is wrong
+                pass
+            finally:
+                s.res.model_lock.release()
+
+        return s.worker.submit("encode", job)
+
+    @property
+    def threads(self) -> int | None:
+        """torch threads of a plan's networks (None: the app's)."""
+        return getattr(self.s.app.config, "plan_threads", 0) or None
+
+    def encoding(self, entry, obs, goal_image):
+        """`encode_decision` of (observation, goal image) on `entry`'s predictor, computed once per
+        selection (model worker, model lock held)."""
+        e = self._encoded
+        if e is not None and e[0] is entry and e[1] is obs and _same_image(e[2], goal_image):
+            return e[3]
+        value = encode_decision(entry.predictor(), obs.context, obs.obs, goal_image)
+        self.encodes += 1
+        self._encoded = (entry, obs, goal_image, value)
+        return value
 
     def request(self, t_click: float, force: bool = False) -> Ticket | None:
         """Submit a plan for the current observation and goal (runs on the model worker; newer supersedes)."""
@@ -177,27 +253,33 @@ class PlanPanel:
             if not s.res.model_lock.acquire(abandon=superseded):
                 return
             shown_first: dict = {}
+            image = goal.image if goal is not None else None
             try:
                 if superseded():
                     return
-                with cancellable(superseded):
-                    d = decide(entry.predictor(), obs.context, obs.obs, goal.image if goal is not None else None, settings, obs.spacing,
+                with cancellable(superseded), torch_threads(self.threads):
+                    t_enc, n_enc = time.perf_counter(), self.encodes
+                    enc = self.encoding(entry, obs, image)
+                    shown_first["encode"] = 1e3 * (time.perf_counter() - t_enc) if self.encodes > n_enc else 0.0  # 0: encoded when selected
+                    if superseded():
+                        return
+                    d = decide(entry.predictor(), obs.context, obs.obs, image, settings, obs.spacing, encoded=enc, late_reasoning=True,
                                on_chosen=lambda d: self._show_first(d, obs, goal, ticket, t_click, shown_first))  # fmt: skip
             finally:
                 s.res.model_lock.release()
             if not s.worker.is_current(ticket):
                 return
             view = PlanView.of(d, obs, goal, str(entry.checkpoint))
-            if obs.world is not None and view.planner != "cem":  # what the real scene shows at every candidate pose
-                c, n = view.candidates.shape[:2]
-                poses = np.concatenate([view.world_xy.reshape(-1, 2), view.world_yaw.reshape(-1, 1)], axis=1)
-                sim = obs.world.renderer.render(poses, intrinsics_of(obs.traj)).rgb
-                view.sim_frames = sim.reshape(c, n, *sim.shape[1:])
+            # What the real scene shows at every candidate pose, rendered beside the drawing of the
+            # candidates (after the networks, which had both cores).
+            render = _Background(lambda: self._render_scene(view)) if obs.world is not None and view.planner != "cem" else None
             with s.lock:
                 s.plan = view
                 if "chosen_sent" not in shown_first:
                     self._set_candidate(view)
                 self.draw(view)
+                if render is not None:
+                    view.sim_frames = render.result()
                 self.show_candidate()
                 s.client.flush()
                 t3 = time.perf_counter()
@@ -211,6 +293,14 @@ class PlanPanel:
     def _set_candidate(self, view: PlanView) -> None:
         first = view.chosen if view.chosen is not None else int(np.argmax(view.rank_key))
         self.s._set(self.cand_slider, max=max(len(view.candidates) - 1, 1), value=first)
+
+    @staticmethod
+    def _render_scene(view: PlanView) -> np.ndarray:
+        """(C, N, H, W, 3) what the scene shows at every candidate pose."""
+        c, n = view.candidates.shape[:2]
+        poses = np.concatenate([view.world_xy.reshape(-1, 2), view.world_yaw.reshape(-1, 1)], axis=1)
+        sim = view.obs.world.renderer.render(poses, intrinsics_of(view.obs.traj)).rgb
+        return sim.reshape(c, n, *sim.shape[1:])
 
     def _show_first(self, d: Decision, obs, goal, ticket: Ticket, t_click: float, out: dict) -> None:
         """The chosen candidate, decoded before the others: its path, frustums and the first-person view."""
@@ -237,6 +327,8 @@ class PlanPanel:
             return
         first = f"**{t['chosen_sent']:.0f} ms** click → chosen candidate's frames sent · " if "chosen_sent" in t else ""
         model = " · ".join(f"{k} {t[k]:.0f}" for k in ("encode", "propose", "imagine", "reason", "score", "decode_chosen", "decode_rest", "cem") if k in t)
+        if t.get("encode") == 0.0:
+            model += " (observation encoded when selected)"
         self.latency_md.content = f"{first}**{t['sent']:.0f} ms** → all {frames} imagined frames sent · model ms: {model}"
 
     # ------------------------------------------------------------------ drawing

@@ -1,0 +1,132 @@
+"""The explorer's plan path of issue 15 (bench/app.py times it): the chosen candidate goes to the page
+before everything else, the observation is VAE-encoded once per selection, the scene renders beside
+the drawing, a plan's networks switch to the free cores, and none of it changes what is planned
+(the staged app plan equals a plain `navwm.explore.decide` call, bit for bit)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from app import scheduling
+from app.main import AppConfig, ExplorerApp, parse_args
+from app.panels.plan import PlanPanel
+from app.resources import intrinsics_of
+from app.testing import HeadlessClient, free_port, make_tiny_benchmark, make_tiny_checkpoint
+from navwm.explore import decide
+
+WAIT = 90.0
+
+
+@pytest.fixture(scope="module")
+def tab(tmp_path_factory):
+    d = tmp_path_factory.mktemp("latency")
+    # One thread in a plan too, so that the plain decision below runs the very same kernels (torch may
+    # split a reduction differently on 2 threads; the app's choice, evaluation is not affected).
+    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=make_tiny_benchmark(d / "bench"),
+                                precision="float32", threads=1, plan_threads=1))  # fmt: skip
+    client = HeadlessClient(app.url)
+    (s,) = app.wait_for_sessions(1)
+    assert s.wait_idle(WAIT)
+    s.tabs.plan.auto_cb.value = False
+    assert s.wait_idle(WAIT)
+    yield s
+    client.close()
+    app.stop()
+
+
+def settle(s) -> None:
+    assert s.wait_idle(WAIT), "the tab's workers did not finish"
+
+
+def plan(s) -> None:
+    n = s.tabs.plan.plan_count
+    s.tabs.plan.plan_btn.value = False  # the click
+    settle(s)
+    assert s.tabs.plan.plan_count == n + 1 and not s.errors
+
+
+def nodes(s) -> set[str]:
+    return set(s.client.scene._handle_from_node_name)
+
+
+def test_chosen_candidate_first_and_the_plan_equals_a_plain_decision(tab, monkeypatch):
+    s = tab
+    first = []
+    show_first = PlanPanel._show_first
+
+    def spy(self, d, *args):  # what the page holds once the chosen candidate is out
+        show_first(self, d, *args)
+        first.append((d.chosen, d.ready.copy(), d.depth, {n for n in nodes(s) if n.startswith("/plan/")}))
+
+    monkeypatch.setattr(PlanPanel, "_show_first", spy)
+    s.tabs.plan.seed_num.value = 5
+    plan(s)
+    v, t = s.plan, s.tabs.plan.last_plan_ms
+    k, n = v.candidates.shape[:2]
+    (chosen, ready, depth, shown), = first
+    assert chosen == v.chosen and ready.sum() == 1 and ready[chosen]
+    assert depth is None and v.depth is not None  # world reasoning came after the chosen frames
+    assert {f"/plan/imagined/c{chosen}_{j}" for j in range(n)} <= shown
+    assert not any(name.startswith(("/plan/cand_", "/plan/imagined/c")) and not name.startswith((f"/plan/cand_{chosen}", f"/plan/imagined/c{chosen}_"))
+                   for name in shown)  # fmt: skip
+    assert all(f"/plan/imagined/c{i}_{j}" in nodes(s) for i in range(k) for j in range(n))
+    assert 0 < t["chosen_sent"] <= t["sent"]
+    # Nothing of the fast path changes the plan: a plain decision on the same inputs is identical.
+    ref = decide(s.res.predictor(), v.obs.context, v.obs.obs, v.goal.image, s.tabs.plan.settings(), v.obs.spacing)
+    assert ref.chosen == v.chosen
+    for name in ("candidates", "scores", "frames", "depth", "semantic", "prior_frames"):
+        np.testing.assert_array_equal(getattr(v, name), getattr(ref, name), err_msg=name)
+    # The scene rendered in the background is the scene at every candidate pose.
+    poses = np.concatenate([v.world_xy.reshape(-1, 2), v.world_yaw.reshape(-1, 1)], axis=1)
+    sim = v.obs.world.renderer.render(poses, intrinsics_of(v.obs.traj)).rgb
+    np.testing.assert_array_equal(v.sim_frames, sim.reshape(k, n, *sim.shape[1:]))
+
+
+def test_observation_is_encoded_once_per_selection(tab):
+    s = tab
+    obs = s.tabs.observe
+    plan(s)
+    base = s.tabs.plan.encodes
+    for seed in (1, 2):  # re-plans of the same selection with other settings reuse its encoding
+        s.tabs.plan.seed_num.value = seed
+        plan(s)
+    assert s.tabs.plan.encodes == base and s.tabs.plan.last_plan_ms["encode"] == 0.0
+    assert "encoded when selected" in s.tabs.plan.latency_md.content
+    obs.t_slider.value = int(obs.t_slider.value) + 1  # a new observation is encoded as it is selected ...
+    settle(s)
+    assert s.tabs.plan.encodes == base + 1
+    plan(s)  # ... so the click after it does not encode again
+    assert s.tabs.plan.encodes == base + 1
+    obs.goal_offset.value = int(obs.goal_offset.value) + 2  # a new goal image: encoded once more
+    settle(s)
+    plan(s)
+    assert s.tabs.plan.encodes == base + 2 and s.plan.goal.label == s.goal.label
+
+
+def test_torch_threads_switches_to_free_cores_only_and_back(monkeypatch):
+    before = torch.get_num_threads()
+    monkeypatch.setattr(scheduling, "running_elsewhere", lambda: 0)
+    with scheduling.torch_threads(2):
+        assert torch.get_num_threads() == min(2, scheduling.free_threads(2))
+    assert torch.get_num_threads() == before
+    monkeypatch.setattr(scheduling, "running_elsewhere", lambda: 5)  # a busy machine: no extra threads
+    assert scheduling.free_threads(4) == 1
+    monkeypatch.setattr(scheduling, "running_elsewhere", lambda: None)  # unknown (no /proc): as asked
+    assert scheduling.free_threads(3) == 3 and scheduling.free_threads(0) == 1
+    with scheduling.torch_threads(None):
+        assert torch.get_num_threads() == before
+
+
+def test_running_elsewhere_reads_this_machine():
+    n = scheduling.running_elsewhere()
+    assert n is None or (isinstance(n, int) and n >= 0)
+
+
+def test_plan_threads_and_gil_interval_options():
+    assert parse_args(["--plan-threads", "1"]).plan_threads == 1
+    with pytest.raises(ValueError, match="plan_threads"):
+        AppConfig(plan_threads=-1)
+    with pytest.raises(ValueError, match="gil_switch_s"):
+        AppConfig(gil_switch_s=0.0)
