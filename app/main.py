@@ -270,8 +270,11 @@ class ExplorerApp:
 
         from app.resources import Resources
 
+        from app.viser_patch import cache_prop_hints
+
         self.config = config
         sys.setswitchinterval(config.gil_switch_s)
+        cache_prop_hints()  # every scene node / GUI handle otherwise re-evaluates its props' type hints
         if config.threads > 0:
             import torch
 

@@ -130,3 +130,18 @@ def test_plan_threads_and_gil_interval_options():
         AppConfig(plan_threads=-1)
     with pytest.raises(ValueError, match="gil_switch_s"):
         AppConfig(gil_switch_s=0.0)
+
+
+def test_cached_prop_hints_equal_visers_own(tab):
+    """app.viser_patch: every handle the app has made reads the hints viser itself would evaluate."""
+    from typing import get_type_hints
+
+    from app.viser_patch import cache_prop_hints, prop_hints
+
+    assert cache_prop_hints()  # installed by ExplorerApp, idempotent
+    handles = list(tab.client.scene._handle_from_node_name.values()) + [tab.tabs.plan.chart, tab.tabs.plan.view_img, tab.tabs.plan.seed_num]
+    kinds = {type(h._impl.props) for h in handles}
+    assert len(kinds) >= 6  # frames, splines, spheres, labels, frustums, point clouds, GUI controls
+    for h in handles:
+        cls = type(h._impl.props)
+        assert h._prop_hints is prop_hints(cls) and h._prop_hints == get_type_hints(cls)
