@@ -7,6 +7,7 @@
                         asks `check()`; True raises `Cancelled`, which ends the job between two
                         network evaluations (e.g. between Euler steps of a long imagination)
     install_cancel_hooks(model)   the forward pre-hooks that make `cancellable` work (once per model)
+    Background(fn)      fn() on a thread of its own beside the job (a scene render, a teleop re-anchoring)
     torch_threads(n)    the block's torch ops on n threads (a plan's networks on both cores), then back
 
 Why `torch_threads` switches per block rather than the app running on n threads throughout (issue
@@ -170,6 +171,27 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+class Background:
+    """`fn()` on a thread of its own; `result()` waits for it and returns its value or raises its error."""
+
+    def __init__(self, fn):
+        self._out: dict = {}
+        self._thread = threading.Thread(target=self._run, args=(fn,), name="navwm-background", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn) -> None:
+        try:
+            self._out["value"] = fn()
+        except BaseException as e:  # handed to the waiting job, which reports it like its own
+            self._out["error"] = e
+
+    def result(self):
+        self._thread.join()
+        if "error" in self._out:
+            raise self._out["error"]
+        return self._out["value"]
 
 
 def install_cancel_hooks(model) -> int:

@@ -336,16 +336,33 @@ class TeleopSession:
         self.anchor_pose = self.pose.copy()
         self.since_anchor = 0
 
-    @torch.no_grad()
-    def imagine(self, action, seed: int = 0) -> np.ndarray:
-        """Apply action (dx, dy, dyaw) in the robot's current frame (spacing units) -> imagined frame (H, W, 3)."""
+    def pose_after(self, action) -> np.ndarray:
+        """The pose (x, y, yaw) in the start frame that `imagine(action)` will move the robot to."""
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (3,) or not np.all(np.isfinite(a)):
             raise ValueError(f"a teleop action is (dx, dy, dyaw) with finite values, got {action!r}")
-        if self.since_anchor >= self.p.cfg.frames.horizon:
-            self._anchor()
         xy, yaw = to_world(a[None, :2], np.array([a[2]]), self.pose[:2], float(self.pose[2]))
-        self.pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
+        return np.array([xy[0, 0], xy[0, 1], yaw[0]])
+
+    @property
+    def anchor_due(self) -> bool:
+        """The next `imagine` re-anchors first (the robot is `horizon` steps from its anchor)."""
+        return self.since_anchor >= self.p.cfg.frames.horizon
+
+    def prepare(self) -> bool:
+        """Re-anchor now if the next `imagine` would (the work it does first, done ahead, e.g. while
+        the caller shows the last frame); True when it did. The frames imagined are the same."""
+        if self.anchor_due:
+            self._anchor()
+            return True
+        return False
+
+    @torch.no_grad()
+    def imagine(self, action, seed: int = 0) -> np.ndarray:
+        """Apply action (dx, dy, dyaw) in the robot's current frame (spacing units) -> imagined frame (H, W, 3)."""
+        pose = self.pose_after(action)
+        self.prepare()
+        self.pose = pose
         self.path.append(self.pose.copy())
         rel_xy, rel_yaw = to_local(self.pose[None, :2], np.array([self.pose[2]]), self.anchor_pose[:2], float(self.anchor_pose[2]))
         rel = np.array([[rel_xy[0, 0], rel_xy[0, 1], rel_yaw[0]]])

@@ -145,3 +145,50 @@ def test_cached_prop_hints_equal_visers_own(tab):
     for h in handles:
         cls = type(h._impl.props)
         assert h._prop_hints is prop_hints(cls) and h._prop_hints == get_type_hints(cls)
+
+
+def test_teleop_renders_and_reanchors_ahead_without_changing_a_frame(tab):
+    """Teleop (issue 15): the scene view rendered beside the imagination, the re-anchoring every
+    `horizon` steps done ahead on a thread; the frames equal a plain TeleopSession's."""
+    s = tab
+    tele = s.tabs.teleop
+    tele.request("reset")
+    settle(s)
+    p, o = s.res.predictor(), s.obs
+    steps, seed = int(s.tabs.plan.steps_slider.value), int(s.tabs.plan.seed_num.value)
+    n = p.cfg.frames.horizon + 2  # across one re-anchoring
+    for _ in range(n):
+        tele.request("forward")
+        settle(s)
+    assert tele.teleop_steps == n and not s.errors
+    ref = p.teleop(o.context, o.obs, spacing=o.spacing, steps=steps)
+    for i, frame in enumerate(tele.teleop_frames):
+        np.testing.assert_array_equal(frame, ref.imagine((1.0, 0.0, 0.0), seed=seed + 1 + i), err_msg=f"step {i + 1}")
+    np.testing.assert_allclose(np.asarray(tele.teleop.path), np.asarray(ref.path))
+    tele.request("reset")
+    settle(s)
+
+
+def test_teleop_session_prepare_is_the_anchoring_imagine_does():
+    """TeleopSession.prepare / pose_after: the same frames whether the caller re-anchors ahead or not."""
+    import tempfile
+    from pathlib import Path
+
+    from navwm.inference import Predictor
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Predictor.from_pretrained(make_tiny_checkpoint(Path(d) / "ckpt"))
+    rng = np.random.default_rng(0)
+    sz, m = p.cfg.frames.image_size, p.cfg.frames.context
+    ctx, obs = rng.integers(0, 256, (m, sz, sz, 3), dtype=np.uint8), rng.integers(0, 256, (sz, sz, 3), dtype=np.uint8)
+    a, b = p.teleop(ctx, obs, steps=1), p.teleop(ctx, obs, steps=1)
+    for i in range(p.cfg.frames.horizon + 2):
+        act = (1.0, 0.0, 0.1 * i)
+        pose = b.pose_after(act)
+        due = b.anchor_due
+        assert b.prepare() == due and not b.anchor_due
+        fb = b.imagine(act, seed=i)
+        np.testing.assert_array_equal(a.imagine(act, seed=i), fb)
+        np.testing.assert_array_equal(b.pose, pose)
+    with pytest.raises(ValueError, match="teleop action"):
+        b.pose_after((1.0, np.nan, 0.0))

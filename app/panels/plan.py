@@ -18,7 +18,6 @@ prior and predicted depth / semantics, upscaled nearest-neighbour so model pixel
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
@@ -26,7 +25,7 @@ import viser
 
 from app import views
 from app.resources import intrinsics_of
-from app.scheduling import cancellable, torch_threads
+from app.scheduling import Background, cancellable, torch_threads
 from app.state import CHOSEN_RGB, PATH_Z, PlanView, missing_labels
 from app.worker import Ticket
 from navwm.eval import planner as planning
@@ -53,27 +52,6 @@ def planner_options(caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
         if not policies or not scorers:
             return ("unavailable",), ("unavailable",), "unavailable"
     return policies, scorers, planning.DEFAULT_SCORER if planning.DEFAULT_SCORER in scorers else scorers[0]
-
-
-class _Background:
-    """`fn()` on a thread of its own; `result()` waits for it and returns its value or raises its error."""
-
-    def __init__(self, fn):
-        self._out: dict = {}
-        self._thread = threading.Thread(target=self._run, args=(fn,), name="navwm-plan-render", daemon=True)
-        self._thread.start()
-
-    def _run(self, fn) -> None:
-        try:
-            self._out["value"] = fn()
-        except BaseException as e:  # handed to the waiting job, which reports it like its own
-            self._out["error"] = e
-
-    def result(self):
-        self._thread.join()
-        if "error" in self._out:
-            raise self._out["error"]
-        return self._out["value"]
 
 
 def _same_image(a, b) -> bool:
@@ -272,7 +250,7 @@ class PlanPanel:
             view = PlanView.of(d, obs, goal, str(entry.checkpoint))
             # What the real scene shows at every candidate pose, rendered beside the drawing of the
             # candidates (after the networks, which had both cores).
-            render = _Background(lambda: self._render_scene(view)) if obs.world is not None and view.planner != "cem" else None
+            render = Background(lambda: self._render_scene(view)) if obs.world is not None and view.planner != "cem" else None
             with s.lock:
                 s.plan = view
                 if "chosen_sent" not in shown_first:

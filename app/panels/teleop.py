@@ -1,5 +1,12 @@
 """The Teleop tab (issue 6 story 7): drive inside the model's imagination, next to what the real scene
-shows at the same pose (`navwm.inference.TeleopSession`, on the tab's model worker)."""
+shows at the same pose (`navwm.inference.TeleopSession`, on the tab's model worker).
+
+Per action (issue 15): the scene renders the new pose on a thread of its own while the model
+imagines the frame, and when the next action will re-anchor the session (every `horizon` steps,
+the newest imagined frames become the context: the VAE and the backbone again) that is done ahead,
+on a thread holding the model lock, while this frame is drawn and sent; the next action waits for
+it. The frames are the ones `TeleopSession.imagine` gives without either.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ import viser
 
 from app import views
 from app.resources import intrinsics_of
+from app.scheduling import Background
 from app.state import PATH_Z
 from app.worker import Ticket
 from navwm.geometry import to_world
@@ -38,6 +46,7 @@ class TeleopPanel:
         self.teleop_frames: list[np.ndarray] = []
         self.teleop_steps = 0
         self.teleop_fps = 0.0
+        self._ahead: Background | None = None  # the session's re-anchoring, done ahead of the next action
         with tabs.add_tab("Teleop", viser.Icon.STEERING_WHEEL):
             gui.add_markdown("Drive inside the model's imagination. Hotkeys: **I** forward, **J** left, "
                              "**L** right, **K** back, **space** stay, **R** reset to reality (viser keeps "
@@ -68,6 +77,10 @@ class TeleopPanel:
             self.s.commands[name].disabled = not wm
         self.tele_md.content = "_not driving_" if caps is None or wm else "_teleop is off: this checkpoint has no world model to imagine frames with_"
         self.reset()
+
+    def _prepare(self, session) -> None:
+        with self.s.res.model_lock:
+            session.prepare()
 
     def reset(self) -> None:
         self.s.worker.cancel("teleop")
@@ -120,16 +133,23 @@ class TeleopPanel:
                 self.teleop_t0 = time.perf_counter()
                 self.teleop_steps = 0
         t0 = time.perf_counter()
+        if self._ahead is not None:  # the re-anchoring started after the last frame
+            self._ahead.result()
+            self._ahead = None
+        local = session.pose_after(TELEOP_ACTIONS[action])  # (x, y, yaw) in spacing units in the start frame
+        origin = self.teleop_origin
+        xy, yaw = to_world(local[None, :2] * o.spacing, np.array([local[2]]), origin[:2], float(origin[2]))
+        pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
+        render = Background(lambda: o.world.renderer.render(pose, intrinsics_of(o.traj)).rgb[0]) if o.world is not None else None
         with s.res.model_lock:
             frame = session.imagine(TELEOP_ACTIONS[action], seed=seed + len(session.path))
         dt = time.perf_counter() - t0
+        real = render.result() if render is not None else None
+        if session.anchor_due:
+            self._ahead = Background(lambda: self._prepare(session))
         with s.lock:
             if session is not self.teleop:  # reset while imagining
                 return
-            local = session.pose  # (x, y, yaw) in spacing units in the start frame
-            xy, yaw = to_world(local[None, :2] * o.spacing, np.array([local[2]]), self.teleop_origin[:2], float(self.teleop_origin[2]))
-            pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
-            real = o.world.renderer.render(pose, intrinsics_of(o.traj)).rgb[0] if o.world is not None else None
             self.teleop_frames.append(frame)
             self.teleop_steps += 1
             self.teleop_fps = self.teleop_steps / max(time.perf_counter() - self.teleop_t0, 1e-9)
