@@ -1,11 +1,15 @@
 """The Teleop tab (issue 6 story 7): drive inside the model's imagination, next to what the real scene
 shows at the same pose (`navwm.inference.TeleopSession`, on the tab's model worker).
 
-Per action (issue 15): the scene renders the new pose on a thread of its own while the model
-imagines the frame, and when the next action will re-anchor the session (every `horizon` steps,
-the newest imagined frames become the context: the VAE and the backbone again) that is done ahead,
-on a thread holding the model lock, while this frame is drawn and sent; the next action waits for
-it. The frames are the ones `TeleopSession.imagine` gives without either.
+When the next action will re-anchor the session (every `horizon` steps the newest imagined frames
+become the context: the VAE and the backbone again, ~50 ms on one core), that is done ahead, on a
+thread holding the model lock, as soon as this frame is imagined (issue 15): paced actions (a held
+key sends 8 a second) then find it done instead of waiting for it every fourth frame (one action
+per 0.35 s with a training job beside the app: p90 of an action 100 ms instead of 181, max 106
+instead of 194). Back-to-back actions
+(bench/app.py) gain nothing from it: the next one waits for it, and the scene render of the pose
+beside the imagination cost the model more than it saved (quiet 2-core machine). The frames are
+the ones `TeleopSession.imagine` gives.
 """
 
 from __future__ import annotations
@@ -136,20 +140,18 @@ class TeleopPanel:
         if self._ahead is not None:  # the re-anchoring started after the last frame
             self._ahead.result()
             self._ahead = None
-        local = session.pose_after(TELEOP_ACTIONS[action])  # (x, y, yaw) in spacing units in the start frame
-        origin = self.teleop_origin
-        xy, yaw = to_world(local[None, :2] * o.spacing, np.array([local[2]]), origin[:2], float(origin[2]))
-        pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
-        render = Background(lambda: o.world.renderer.render(pose, intrinsics_of(o.traj)).rgb[0]) if o.world is not None else None
         with s.res.model_lock:
             frame = session.imagine(TELEOP_ACTIONS[action], seed=seed + len(session.path))
         dt = time.perf_counter() - t0
-        real = render.result() if render is not None else None
         if session.anchor_due:
             self._ahead = Background(lambda: self._prepare(session))
         with s.lock:
             if session is not self.teleop:  # reset while imagining
                 return
+            local = session.pose  # (x, y, yaw) in spacing units in the start frame
+            xy, yaw = to_world(local[None, :2] * o.spacing, np.array([local[2]]), self.teleop_origin[:2], float(self.teleop_origin[2]))
+            pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
+            real = o.world.renderer.render(pose, intrinsics_of(o.traj)).rgb[0] if o.world is not None else None
             self.teleop_frames.append(frame)
             self.teleop_steps += 1
             self.teleop_fps = self.teleop_steps / max(time.perf_counter() - self.teleop_t0, 1e-9)
