@@ -119,22 +119,36 @@ def raise_if_cancelled() -> None:
         raise Cancelled("superseded by a newer request")
 
 
-def running_elsewhere() -> int | None:
-    """Threads of other processes running or runnable right now (Linux: /proc/loadavg's running count
-    less this process's threads in state R); None where that cannot be read."""
-    try:
-        with open("/proc/loadavg") as f:
-            running = int(f.read().split()[3].split("/")[0])
-        mine = 0
+def _running_now() -> tuple[int, int]:
+    """(threads running or runnable on the machine (/proc/loadavg), this process's threads in state R
+    read just before and just after it, the larger)."""
+
+    def mine() -> int:
+        n = 0
         for tid in os.listdir("/proc/self/task"):
             try:
                 with open(f"/proc/self/task/{tid}/stat") as f:
-                    mine += f.read().rsplit(")", 1)[1].split()[0] == "R"
+                    n += f.read().rsplit(")", 1)[1].split()[0] == "R"
             except OSError:  # the thread ended meanwhile
                 pass
+        return n
+
+    before = mine()
+    with open("/proc/loadavg") as f:
+        running = int(f.read().split()[3].split("/")[0])
+    return running, max(before, mine())
+
+
+def running_elsewhere(samples: int = 3) -> int | None:
+    """Threads of other processes running or runnable now (Linux /proc), None where that cannot be read.
+
+    The fewest over `samples` back-to-back readings: this process's own threads change state between
+    two reads (the websocket thread sending the plan's first message), which must not look like
+    another process on a core; a job that runs beside the app (a training rank) is in every reading."""
+    try:
+        return min(max(0, running - mine) for running, mine in (_running_now() for _ in range(samples)))
     except (OSError, ValueError, IndexError):
         return None
-    return max(0, running - mine)
 
 
 def free_threads(n: int) -> int:
@@ -152,9 +166,9 @@ def free_threads(n: int) -> int:
 
 
 @contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
+def torch_threads(n: int | None) -> Iterator[int]:
     """Run the block with torch on `n` threads on this thread (None: as set), then restore the count;
-    fewer when other processes run on the cores (`free_threads`).
+    fewer when other processes run on the cores (`free_threads`). Yields the count the block runs on.
 
     torch's count is also the one a thread that has not run torch yet starts with: one making its
     first torch call during the block keeps `n` threads and a pool of its own (slower, as above,
@@ -164,11 +178,11 @@ def torch_threads(n: int | None) -> Iterator[None]:
     old = torch.get_num_threads()
     n = free_threads(n) if n is not None else None
     if n is None or n == old:
-        yield
+        yield old
         return
     torch.set_num_threads(n)
     try:
-        yield
+        yield n
     finally:
         torch.set_num_threads(old)
 

@@ -93,7 +93,7 @@ def test_observation_is_encoded_once_per_selection(tab):
         s.tabs.plan.seed_num.value = seed
         plan(s)
     assert s.tabs.plan.encodes == base and s.tabs.plan.last_plan_ms["encode"] == 0.0
-    assert "encoded when selected" in s.tabs.plan.latency_md.content
+    assert "encoded when selected" in s.tabs.plan.latency_md.content and "1 torch thread" in s.tabs.plan.latency_md.content
     obs.t_slider.value = int(obs.t_slider.value) + 1  # a new observation is encoded as it is selected ...
     settle(s)
     assert s.tabs.plan.encodes == base + 1
@@ -108,11 +108,15 @@ def test_observation_is_encoded_once_per_selection(tab):
 def test_torch_threads_switches_to_free_cores_only_and_back(monkeypatch):
     before = torch.get_num_threads()
     monkeypatch.setattr(scheduling, "running_elsewhere", lambda: 0)
-    with scheduling.torch_threads(2):
-        assert torch.get_num_threads() == min(2, scheduling.free_threads(2))
+    with scheduling.torch_threads(2) as n:
+        assert torch.get_num_threads() == n == 2
     assert torch.get_num_threads() == before
     monkeypatch.setattr(scheduling, "running_elsewhere", lambda: 5)  # a busy machine: no extra threads
     assert scheduling.free_threads(4) == 1
+    monkeypatch.undo()  # the real running_elsewhere, on made-up readings of (machine, this process)
+    readings = iter([(4, 1), (3, 2), (5, 1)])  # this process's websocket thread ran in the second one only
+    monkeypatch.setattr(scheduling, "_running_now", lambda: next(readings))
+    assert scheduling.running_elsewhere() == 1  # the fewest: one other process runs in every reading
     monkeypatch.setattr(scheduling, "running_elsewhere", lambda: None)  # unknown (no /proc): as asked
     assert scheduling.free_threads(3) == 3 and scheduling.free_threads(0) == 1
     with scheduling.torch_threads(None):

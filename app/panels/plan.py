@@ -235,7 +235,8 @@ class PlanPanel:
             try:
                 if superseded():
                     return
-                with cancellable(superseded), torch_threads(self.threads):
+                with cancellable(superseded), torch_threads(self.threads) as threads:
+                    shown_first["threads"] = threads
                     t_enc, n_enc = time.perf_counter(), self.encodes
                     enc = self.encoding(entry, obs, image)
                     shown_first["encode"] = 1e3 * (time.perf_counter() - t_enc) if self.encodes > n_enc else 0.0  # 0: encoded when selected
@@ -307,6 +308,8 @@ class PlanPanel:
         model = " · ".join(f"{k} {t[k]:.0f}" for k in ("encode", "propose", "imagine", "reason", "score", "decode_chosen", "decode_rest", "cem") if k in t)
         if t.get("encode") == 0.0:
             model += " (observation encoded when selected)"
+        if "threads" in t:
+            model += f" · {t['threads']:.0f} torch thread{'s' if t['threads'] != 1 else ''}"
         self.latency_md.content = f"{first}**{t['sent']:.0f} ms** → all {frames} imagined frames sent · model ms: {model}"
 
     # ------------------------------------------------------------------ drawing
