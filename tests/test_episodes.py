@@ -67,3 +67,11 @@ def test_cli_writes_a_new_list_and_keeps_an_existing_one(root, tmp_path, capsys)
     assert "exists" in capsys.readouterr().err and out.read_bytes() == before
     assert E.main(args + ["--min-per-group", "0", "--overwrite"]) == 0
     assert counts(E.load_episodes(out)) == {"seen": 11, "unseen": 24}  # one per usable trajectory
+
+
+def test_only_keeps_the_named_trajectories_and_split(root):
+    """`only` (the validation carve's trajectories) and `split` select where episodes come from."""
+    keep = {"navwm_a": ["t1", "t3"], "navwm_b": ["t2"]}
+    eps = E.make_episodes(root, E.EpisodeSpec(), only=keep, unseen=("navwm_b",))
+    assert {(e.dataset, e.traj) for e in eps} == {("navwm_a", "t1"), ("navwm_a", "t3"), ("navwm_b", "t2")}
+    assert E.make_episodes(root, E.EpisodeSpec(), split="train") == []  # every trajectory is in test here

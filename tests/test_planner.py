@@ -161,3 +161,25 @@ def test_planner_errors(tiny):
         P.PlannerConfig(scorer="clip")
     with pytest.raises(ValueError, match="elites"):
         P.CEMConfig(samples=4, elites=4)
+
+
+def test_arrival_rule_picks_the_candidate_that_imagines_the_goal_and_stops_there():
+    """Issue 14's goal-approach rule: the candidate whose imagined frame n matches the goal image is
+    chosen and only its first n waypoints are executed; with no match in reach, the score decides."""
+    from navwm.eval.planner import ArrivalRule, apply_arrival
+
+    rng = np.random.default_rng(0)
+    k, n, s = 4, 4, 32
+    goal = (rng.random((s, s, 3)) * 255).astype(np.uint8)
+    obs = (rng.random((s, s, 3)) * 255).astype(np.uint8)  # unrelated to the goal
+    frames = (rng.random((k, n, s, s, 3)) * 255).astype(np.uint8)
+    scores = np.zeros(k)
+    assert apply_arrival(ArrivalRule(0.45, 0.1), frames, goal, obs, scores) is None  # noise matches nothing
+    frames[2, 1] = goal
+    assert apply_arrival(ArrivalRule(0.45, 0.1), frames, goal, obs, scores) == (2, 2)
+    scores[2] = -np.inf  # outside top_k: it does not compete
+    assert apply_arrival(ArrivalRule(0.45, 0.1), frames, goal, obs, scores) is None
+    scores[2] = 0.0
+    assert apply_arrival(ArrivalRule(0.45, 0.1), frames, goal, goal, scores) is None  # already there: no gain over the current view
+    with pytest.raises(ValueError, match="ArrivalRule"):
+        ArrivalRule(2.0, 0.1)

@@ -138,9 +138,10 @@ def cut_episodes(traj: Trajectory, spacing: float, group: str, spec: EpisodeSpec
 
 
 def make_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, split: str = "test", unseen: tuple[str, ...] = (),
-                  max_per_group: int | None = None) -> list[Episode]:  # fmt: skip
+                  max_per_group: int | None = None, only: dict[str, list[str]] | None = None) -> list[Episode]:  # fmt: skip
     """Episodes of every trajectory of `split` of every dataset of the GNM root, in a fixed order
-    (seen then unseen; datasets sorted, trajectories in split-file order). `max_per_group` keeps an evenly spaced subset."""
+    (seen then unseen; datasets sorted, trajectories in split-file order). `max_per_group` keeps an evenly spaced subset;
+    `only` ({dataset: trajectory names}) keeps those trajectories alone (the validation carve's)."""
     spec = spec or EpisodeSpec()
     gnm = GNMRoot(root)
     eps: list[Episode] = []
@@ -150,6 +151,8 @@ def make_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, spli
             continue
         sp = gnm.spacing(ds)
         for name in gnm.traj_names(ds, split):
+            if only is not None and name not in only.get(ds, ()):
+                continue
             tr = gnm.load_trajectory(ds, name)
             if not spec.recovery and is_recovery(tr):
                 continue
@@ -171,7 +174,8 @@ def thin_episodes(eps: list[Episode], max_per_group: int) -> list[Episode]:
 
 
 def recut_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, min_per_group: int = MIN_PER_GROUP,
-                   unseen: tuple[str, ...] = (), max_per_trajectory: int = MAX_PER_TRAJECTORY) -> tuple[list[Episode], EpisodeSpec]:  # fmt: skip
+                   unseen: tuple[str, ...] = (), max_per_trajectory: int = MAX_PER_TRAJECTORY, split: str = "test",
+                   only: dict[str, list[str]] | None = None) -> tuple[list[Episode], EpisodeSpec]:  # fmt: skip
     """Episodes of the test split of `root` with at least `min_per_group` in every group the data
     have: `spec` with the smallest `per_trajectory` (from spec's own up to `max_per_trajectory`)
     that reaches it. Returns (episodes, the spec used); EpisodeError names the counts when even
@@ -180,7 +184,7 @@ def recut_episodes(root: str | os.PathLike, spec: EpisodeSpec | None = None, min
     counts: dict[str, int] = {}
     for p in range(spec.per_trajectory, max(spec.per_trajectory, max_per_trajectory) + 1):
         trial = replace(spec, per_trajectory=p)
-        eps = make_episodes(root, trial, unseen=unseen)
+        eps = make_episodes(root, trial, split=split, unseen=unseen, only=only)
         counts = {g: sum(e.group == g for e in eps) for g in GROUPS}
         if all(c >= min_per_group for c in counts.values() if c):
             if not eps:
@@ -240,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--unseen", default="", help="comma-separated datasets without scene meta to count as unseen")
     p.add_argument("--recovery", action="store_true", help="also cut episodes from recovery recordings (they start in contact)")
+    p.add_argument("--validation", action="store_true",
+                   help="cut from the validation carve of the TRAINING scenes (navwm.data.validation; for choosing planner settings), not from test")
+    p.add_argument("--val-scenes", type=int, default=2, help="with --validation: held-out training scenes per dataset")
     p.add_argument("--max-per-group", type=int, default=None)
     p.add_argument("--min-per-group", type=int, default=MIN_PER_GROUP,
                    help="raise --per-trajectory until every group has this many episodes (0: take --per-trajectory as given)")
@@ -253,12 +260,17 @@ def main(argv: list[str] | None = None) -> int:
     spec = EpisodeSpec(a.min_len, a.max_len, a.context, a.per_trajectory, a.seed, a.recovery)
     unseen = tuple(s for s in a.unseen.split(",") if s)
     try:
+        split, only = "test", None
+        if a.validation:
+            from navwm.data.validation import carve_validation
+
+            split, only = "train", carve_validation(a.data, a.val_scenes, a.seed).val
         if a.min_per_group > 0:
-            eps, spec = recut_episodes(a.data, spec, a.min_per_group, unseen)
+            eps, spec = recut_episodes(a.data, spec, a.min_per_group, unseen, split=split, only=only)
             if a.max_per_group is not None:
                 eps = thin_episodes(eps, a.max_per_group)
         else:
-            eps = make_episodes(a.data, spec, unseen=unseen, max_per_group=a.max_per_group)
+            eps = make_episodes(a.data, spec, split=split, unseen=unseen, max_per_group=a.max_per_group, only=only)
     except (EpisodeError, GNMFormatError) as e:
         print(f"python -m navwm.eval.episodes: error: {e}", file=sys.stderr)
         return 2

@@ -50,6 +50,44 @@ class PlannerError(ValueError):
     """A planner was asked for something the checkpoint cannot do (e.g. foresight without a world model)."""
 
 
+@dataclass(frozen=True)
+class ArrivalRule:
+    """The goal-approach rule of the foresight planner (issue 14).
+
+    Image-goal episodes fail at the end: the robot follows the route but arrives 0.5-1.5 m beside
+    the goal and drives past it. The rule looks for the goal among the imagined frames: s_kn =
+    SSIM(frame_kn, goal) over the competing candidates k and their imagined steps n, s_0 =
+    SSIM(current frame, goal). When max s_kn >= `min_ssim` and exceeds s_0 by `min_gain` (the goal is
+    in reach of the horizon), the candidate k* holding the best match is chosen, whatever the score
+    said, and only its first n* waypoints are executed (it stops where it imagines the goal).
+    """
+
+    min_ssim: float = 0.45
+    min_gain: float = 0.1
+
+    def __post_init__(self):
+        if not (-1.0 <= self.min_ssim <= 1.0 and 0.0 <= self.min_gain <= 2.0):
+            raise ValueError(f"ArrivalRule needs min_ssim in [-1, 1] and min_gain in [0, 2], got {self.min_ssim}, {self.min_gain}")
+
+
+def apply_arrival(rule: ArrivalRule, frames: np.ndarray, goal_frame: np.ndarray, obs_frame: np.ndarray,
+                  scores: np.ndarray) -> tuple[int, int] | None:  # fmt: skip
+    """(k*, n* = waypoints to execute) when `rule` fires on imagined frames (K, N, H, W, 3) uint8 against
+    the goal and current frames (H, W, 3) uint8 at the model size; None otherwise. Candidates whose
+    score is -inf (outside top_k) do not compete."""
+    from navwm.eval import metrics
+
+    k, n = frames.shape[:2]
+    sim = np.asarray(metrics.ssim(frames.reshape(k * n, *frames.shape[2:]), np.broadcast_to(goal_frame, (k * n, *goal_frame.shape))),
+                     np.float64).reshape(k, n)  # fmt: skip
+    sim[~np.isfinite(np.asarray(scores, np.float64))] = -np.inf
+    best = float(sim.max())
+    if best < rule.min_ssim or best - float(metrics.ssim(obs_frame, goal_frame)) < rule.min_gain:
+        return None
+    kk, nn = np.unravel_index(int(np.argmax(sim)), sim.shape)
+    return int(kk), int(nn) + 1
+
+
 @dataclass
 class PlannerConfig:
     """The visual-foresight planner."""
@@ -60,6 +98,7 @@ class PlannerConfig:
     steps: int | None = None  # Euler steps of the world model (None: the checkpoint's default)
     seed: int = 0  # noise of the world-model sampler
     weights: ForesightWeights | None = None  # the foresight scorer's (None: the checkpoint's foresight_weights.json)
+    arrival: "ArrivalRule | None" = None  # the goal-approach rule (None: off)
 
     def __post_init__(self):
         if self.scorer not in SCORERS:
@@ -139,6 +178,7 @@ class PlanResult:
     cost: PlanCost = field(default_factory=PlanCost)
     encoded: object | None = field(default=None, repr=False)  # navwm.model.navwm.Encoded, reused by rollouts
     prediction: object | None = field(default=None, repr=False)  # navwm.inference.Prediction
+    stop_after: int | None = None  # waypoints to execute at most (the arrival rule's n*); None: the caller's choice
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -317,10 +357,15 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     if pred.frames is not None:
         cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
+    stop, why = None, explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs)
+    if cfg.arrival is not None and pred.frames is not None:
+        hit = apply_arrival(cfg.arrival, pred.frames, goal_frame, _as_model_frame(obs, size), scores)
+        if hit is not None:
+            idx, stop = hit
+            why = f"goal in reach: candidate {idx} imagines it {stop} step(s) ahead (arrival rule); " + why
     return PlanResult(
         planner="foresight", scorer=cfg.scorer, index=idx, scores=scores, candidates=pred.waypoints, probs=pred.probs,
-        frames=pred.frames, latents=pred.latents, cost=cost, encoded=enc, prediction=pred,
-        explanation=explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs),
+        frames=pred.frames, latents=pred.latents, cost=cost, encoded=enc, prediction=pred, explanation=why, stop_after=stop,
     )  # fmt: skip
 
 

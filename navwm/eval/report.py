@@ -131,7 +131,7 @@ def run_suite(args) -> Path:
     need_scene = "closed_loop" in modes or args.expert or args.topological
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
-    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed)
+    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=_arrival(args.arrival))
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -691,6 +691,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
     p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS, help="foresight scorer of the main runs")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
+    p.add_argument("--arrival", default=None, metavar="MIN_SSIM,MIN_GAIN",
+                   help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -707,6 +709,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="network precision (bfloat16: autocast on CPU matrix units; geometry and outputs stay float32)")
     p.add_argument("--rescore", action="store_true", help="only rebuild the report from the files under --out")
     return p
+
+
+def _arrival(text: str | None):
+    """--arrival MIN_SSIM,MIN_GAIN -> ArrivalRule (None without)."""
+    from navwm.eval.planner import ArrivalRule
+
+    if not text:
+        return None
+    try:
+        lo, gain = (float(x) for x in text.split(","))
+        return ArrivalRule(lo, gain)
+    except ValueError as e:
+        raise SystemExit(f"navwm-eval: --arrival takes MIN_SSIM,MIN_GAIN (e.g. 0.45,0.1), got {text!r} ({e})") from e
 
 
 def main(argv: list[str] | None = None) -> int:

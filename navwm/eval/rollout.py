@@ -282,7 +282,7 @@ def step(state: RolloutState) -> RolloutState:
     p = make_plan(st.predictor, ctx, obs, goal, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
     st.last_plan = p
     st.decisions += 1
-    k = min(cfg.execute, len(p.waypoints))
+    k = min(cfg.execute, len(p.waypoints), p.stop_after or len(p.waypoints))
     wp = np.asarray(p.waypoints[:k], np.float64)  # (k, 3) spacing units, current robot frame
     xy, yaw = to_world(wp[:, :2] * d.spacing, wp[:, 2], st.pose[:2], float(st.pose[2]))  # (k, 2), (k,)
     full_xy, _ = to_world(np.asarray(p.waypoints, np.float64)[:, :2] * d.spacing, np.asarray(p.waypoints)[:, 2], st.pose[:2], float(st.pose[2]))
