@@ -69,6 +69,15 @@ def test_latent_dataset_matches_image_dataset_plan(pipeline):
     lat = ds.item(3, 0)
     np.testing.assert_allclose(lat["waypoints"], item["waypoints"].numpy(), atol=1e-6)
     assert bool(lat["goal_mask"]) == bool(item["goal_mask"])
+    # The goal head's targets: the image dataset's goal pose and the plan's offset (zeros when masked).
+    for i in range(len(ds)):
+        lat_i, item_i = ds.item(i, 0), img[i]
+        if not bool(lat_i["goal_mask"]):
+            np.testing.assert_allclose(lat_i["goal_pose"], item_i["goal_pose"].numpy(), atol=1e-5)
+            assert int(lat_i["goal_steps"]) == int(item_i["goal_t"] - item_i["t"]) > 0
+            break
+    else:
+        raise AssertionError("no sample with a shown goal")
     # The cached current latent is the VAE encoding of the dataset's current frame.
     with torch.no_grad():
         z = vae.encode_scaled(item["obs"][None])[0].numpy()

@@ -63,6 +63,9 @@ class FrameConfig:
                              f"goal_offset_min, 0 meaning the horizon), got {self.goal_offset_min}, {self.goal_offset_max}")
 
 
+GOAL_FUSIONS = ("late", "early")
+
+
 @dataclass
 class BackboneConfig:
     """Latent world tokens + frame tokens -> bidirectional Mamba -> attentional pooling (paper 3.2)."""
@@ -74,10 +77,19 @@ class BackboneConfig:
     num_pool_tokens: int = 16  # H in the paper
     pool_heads: int = 4
     mamba: MambaConfig = field(default_factory=lambda: MambaConfig(d_model=256))
+    # How the goal frame enters the sequence (issue 14). "late": its own patch tokens, like every other
+    # frame (the paper's layout); "early": ViNT's early fusion, the goal's tokens come from a small
+    # CNN over the current and goal latents stacked channel-wise, so every goal token compares the two
+    # frames at its place. Measured with "late": the proposals did not read the goal at all (the same
+    # top-1 candidate under another sample's goal on 100 % of samples). "late" keeps older checkpoints loadable.
+    goal_fusion: str = "late"
+    goal_fusion_channels: int = 64
 
     def __post_init__(self):
         if isinstance(self.mamba, dict):
             self.mamba = MambaConfig(**self.mamba)
+        if self.goal_fusion not in GOAL_FUSIONS:
+            raise ValueError(f"backbone goal_fusion must be one of {GOAL_FUSIONS}, got {self.goal_fusion!r}")
         if self.mamba.d_model != self.d_model:
             raise ValueError(f"backbone d_model {self.d_model} != mamba d_model {self.mamba.d_model}")
         for name in ("n_layers", "patch_size", "num_world_tokens", "num_pool_tokens", "pool_heads"):
@@ -145,6 +157,12 @@ class TrajectoryConfig:
     # head could not even learn the prior over anchors (measured: CE stayed at ln K). False keeps
     # checkpoints written before this field loadable; the presets turn it on.
     anchor_embedding: bool = False
+    # Goal head (issue 14), ViNT's temporal-distance head widened to the goal's relative pose: from the
+    # pooled scene tokens, predict where the goal frame lies (x, y in the robot frame, its heading) and
+    # how many steps ahead it is. Without it the proposals ignored the goal image (measured: with
+    # another sample's goal the top-1 candidate was the same on 100 % of samples, ATE unchanged), because
+    # 4 future waypoints are mostly predictable from the current view alone. False keeps older checkpoints loadable.
+    goal_head: bool = False
 
     def __post_init__(self):
         if self.head not in PROPOSAL_HEADS:

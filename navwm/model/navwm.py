@@ -106,6 +106,47 @@ class FrameTokenizer(nn.Module):
         return x + self.pos + self.slot[:f, None]
 
 
+GOAL_OUTPUTS = 5  # the goal head's targets: slog(x), slog(y), cos(yaw), sin(yaw), log1p(steps)
+GOAL_LOG_SCALE = 4.0  # spacing units: slog(v) = sign(v) log1p(|v| / 4), so goals 1-64 steps away share one scale
+
+
+def goal_targets(goal_pose: torch.Tensor, goal_steps: torch.Tensor) -> torch.Tensor:
+    """The goal head's targets (B, 5) from the goal's pose in the robot frame (B, 3) (x, y spacing
+    units, yaw rad) and its temporal distance (B,) steps."""
+    xy = goal_pose[:, :2]
+    slog = torch.sign(xy) * torch.log1p(xy.abs() / GOAL_LOG_SCALE)
+    yaw = goal_pose[:, 2]
+    return torch.cat([slog, torch.cos(yaw)[:, None], torch.sin(yaw)[:, None], torch.log1p(goal_steps.float().clamp_min(0))[:, None]], 1)
+
+
+class GoalFuser(nn.Module):
+    """ViNT-style early fusion of the goal (issue 14): current and goal latents (B, C, h, w) each,
+    stacked channel-wise -> two 3x3 convolutions -> patch embedding -> goal tokens (B, T, D), T as
+    the frame tokenizer's. Each token sees an 5 x 5 latent neighbourhood of both frames before its
+    patch, so it can tell how the goal view is displaced from the current one."""
+
+    def __init__(self, latent_channels: int, channels: int, patch: int, d_model: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(2 * latent_channels, channels, 3, padding=1), nn.GELU(), nn.Conv2d(channels, channels, 3, padding=1),
+                                 nn.GELU(), nn.Conv2d(channels, d_model, patch, stride=patch))  # fmt: skip
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, goal], 1)).flatten(2).transpose(1, 2)  # (B, T, D)
+
+
+class GoalHead(nn.Module):
+    """Where the goal is (issue 14): pooled tokens (B, Q, D) -> (B, 5) `goal_targets`. A training
+    signal that makes the encoder compare the goal with the observation; the planner does not read it."""
+
+    def __init__(self, d_model: int, num_pool_tokens: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Flatten(1), nn.Linear(d_model * num_pool_tokens, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                                 nn.Linear(hidden, GOAL_OUTPUTS))  # fmt: skip
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        return self.net(pooled)
+
+
 class NavWM(nn.Module):
     def __init__(self, config: NavWMConfig):
         super().__init__()
@@ -117,6 +158,7 @@ class NavWM(nn.Module):
         self.tokenizer = FrameTokenizer(c, h, bc.patch_size, bc.d_model, fc.context + 2)
         self.world_tokens = nn.Parameter(torch.randn(bc.num_world_tokens, bc.d_model) * 0.02)
         self.goal_mask_token = nn.Parameter(torch.randn(bc.d_model) * 0.02)
+        self.goal_fuser = GoalFuser(c, bc.goal_fusion_channels, bc.patch_size, bc.d_model) if bc.goal_fusion == "early" else None
         self.backbone = BiMambaEncoder(bc.mamba, bc.n_layers)
         self.pool = AttentionalPooling(bc.d_model, bc.num_pool_tokens, bc.pool_heads)
         rc, tc = config.reasoning, config.trajectory
@@ -127,7 +169,8 @@ class NavWM(nn.Module):
         )
         self.trajectory = build_proposal_head(tc, bc.d_model, bc.num_pool_tokens, fc.horizon) if tc.enabled else None
         self.world_model = CDiT(config.world_model.cdit) if config.world_model.enabled else None
-        self.uncertainty = UncertaintyWeighting(TASKS)
+        self.goal_head = GoalHead(bc.d_model, bc.num_pool_tokens, tc.hidden) if tc.enabled and tc.goal_head else None
+        self.uncertainty = UncertaintyWeighting(TASKS + (("goal",) if self.goal_head is not None else ()))
         f = fc.image_size / (2.0 * math.tan(math.radians(fc.hfov_deg) / 2.0))
         self.intrinsics = CameraIntrinsics(width=fc.image_size, height=fc.image_size, fx=f, fy=f, cx=fc.image_size / 2, cy=fc.image_size / 2)
 
@@ -152,7 +195,10 @@ class NavWM(nn.Module):
         frames = torch.cat([context, obs[:, None], goal[:, None]], 1)  # (B, M+2, C, h, w)
         tok = self.tokenizer(frames)  # (B, M+2, T, D)
         masked_goal = self.goal_mask_token + self.tokenizer.pos + self.tokenizer.slot[-1]  # (T, D)
-        goal_tok = torch.where(goal_mask[:, None, None], masked_goal, tok[:, -1])  # (B, T, D)
+        goal_tok = tok[:, -1]  # (B, T, D)
+        if self.goal_fuser is not None:  # early fusion: the goal's tokens compare it with the current frame
+            goal_tok = self.goal_fuser(obs, goal) + self.tokenizer.pos + self.tokenizer.slot[-1]
+        goal_tok = torch.where(goal_mask[:, None, None], masked_goal, goal_tok)  # (B, T, D)
         tok = torch.cat([tok[:, :-1], goal_tok[:, None]], 1)  # (B, M+2, T, D)
         w = self.world_tokens.shape[0]
         seq = torch.cat([self.world_tokens.expand(b, -1, -1), tok.flatten(1, 2)], 1)  # (B, W + (M+2)T, D)
@@ -310,6 +356,16 @@ class NavWM(nn.Module):
                 logs.update({k: float(v) for k, v in head_logs.items()})
             else:
                 matched = closest_candidate(prop["waypoints"].detach(), wp)
+        if self.goal_head is not None and stage == 1:
+            if "goal_pose" not in batch:
+                raise KeyError("NavWM.loss: the goal head needs batch['goal_pose'] and batch['goal_steps'] (a cache sampler older than issue 14?)")
+            seen = ~batch["goal_mask"]
+            out = self.goal_head(enc.pooled)  # (B, 5)
+            if bool(seen.any()):
+                tgt = goal_targets(batch["goal_pose"][seen].float(), batch["goal_steps"][seen])
+                losses["goal"] = F.smooth_l1_loss(out[seen].float(), tgt, beta=0.5)
+            else:  # every goal of the batch masked: no loss, the head stays in the graph (DDP)
+                unused = out.sum() * 0.0
         if self.reasoning is not None and stage == 1:
             depth, sem = self.reason(enc, wp)  # (B, N, r, r), (B, N, S, r, r)
             depth_gt, sem_gt = batch["future_depth"], batch["future_semantic"]
@@ -334,7 +390,7 @@ class NavWM(nn.Module):
                 # No sample of this batch has labels (e.g. an unlabelled robot dataset): no loss, so
                 # a zero gradient for the head, but the head stays in the graph so that DDP ranks
                 # with and without labelled samples reduce the same parameters.
-                unused = (depth.sum() + sem.sum()) * 0.0
+                unused = (depth.sum() + sem.sum()) * 0.0 + (unused if unused is not None else 0.0)
         if self.world_model is not None:
             n_idx = batch["fm_frame"]  # (B,) which future frame each sample learns (one per sample)
             ar = torch.arange(b, device=wp.device)

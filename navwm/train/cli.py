@@ -107,7 +107,8 @@ def stage1_overrides(a: argparse.Namespace) -> dict:
         head, reasoning, world_model = b["head"], reasoning and b["reasoning"], world_model and b["world_model"]
     head = head or cfg0.trajectory.head
     k = a.num_anchors or (1 if head == "regression" else cfg0.trajectory.num_anchors)
-    over = {"trajectory": dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, head=head, num_anchors=k)}
+    over = {"trajectory": dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, head=head, num_anchors=k,
+                                              goal_head=bool(getattr(a, "goal_head", False)))}  # fmt: skip
     mode = getattr(a, "semantic_mode", None) or cfg0.reasoning.semantic_mode
     channels = getattr(a, "semantic_channels", None)
     if channels is not None and mode != "features":
@@ -120,6 +121,9 @@ def stage1_overrides(a: argparse.Namespace) -> dict:
         channels = NUM_SEMANTIC_CLASSES
     if not reasoning or mode != cfg0.reasoning.semantic_mode or channels != cfg0.reasoning.semantic_channels:
         over["reasoning"] = dataclasses.replace(cfg0.reasoning, enabled=reasoning, semantic_mode=mode, semantic_channels=channels)
+    fusion = getattr(a, "goal_fusion", None)
+    if fusion and fusion != cfg0.backbone.goal_fusion:
+        over["backbone"] = dataclasses.replace(cfg0.backbone, goal_fusion=fusion)
     if not world_model:
         over["world_model"] = dataclasses.replace(cfg0.world_model, enabled=False)
     elif not reasoning or getattr(a, "prior", None) == "none":
@@ -153,6 +157,10 @@ def train_main(argv: list[str] | None = None) -> int:
                         "(navwm-label's SAM feature maps, MSE; trajectories without them are masked)")
     p.add_argument("--semantic-channels", type=int, default=None,
                    help=f"with --semantic-mode features: channels of the feature maps (navwm-label --channels; default {DEFAULT_FEATURE_CHANNELS})")
+    p.add_argument("--goal-fusion", default=None, choices=("late", "early"),
+                   help="stage 1: how the goal frame enters the backbone (late: its own tokens, the paper's; early: ViNT's fusion with the current frame; issue 14)")
+    p.add_argument("--goal-head", action="store_true",
+                   help="stage 1: train the goal head (where the goal frame is and how many steps ahead; ViNT's distance head widened; issue 14)")
     p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
     p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
     p.add_argument("--goal-offset-max", type=int, default=None,

@@ -58,6 +58,7 @@ class SyntheticLatentSource:
             "context": lat[:m], "obs": lat[m], "goal": lat[m + 1],
             "goal_mask": np.bool_(rng.random() < 0.15),
             "future": lat[m + 2 :],
+            "goal_pose": np.array([*(xy[-1] + base.normal(0.0, 2.0, 2)), yaw[-1]], np.float32), "goal_steps": np.int64(n + base.integers(0, 20)),
             "waypoints": np.concatenate([xy, yaw[:, None]], -1).astype(np.float32),
             "spacing": np.float32(0.25),
             "future_depth": base.uniform(0.5, 10.0, (n, r, r)).astype(np.float32),

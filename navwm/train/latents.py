@@ -41,7 +41,7 @@ from navwm.constants import IGNORE_CLASS
 from navwm.data.dataset import NavSampleDataset
 from navwm.data.gnm import SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text
 from navwm.data.labels import MARKER_FILE
-from navwm.geometry import future_waypoints
+from navwm.geometry import future_waypoints, to_local
 from navwm.model.config import NavWMConfig
 from navwm.train.data import collate, flow_matching_draws
 
@@ -204,8 +204,14 @@ class LatentNavDataset:
             if self.cfg.world_model.enabled and self.cfg.world_model.prior != "none":
                 raise CacheError(f"{tr.dataset}/{tr.name}: the latent cache has no frames, which the geometric prior needs (rerun navwm-cache-latents)")
             image = np.zeros((3, fc.image_size, fc.image_size), np.float32)
+        # Where the goal frame lies in the robot frame at t (spacing units, rad) and how many steps
+        # ahead: the goal head's targets (zeros for a masked goal, which it does not learn from).
+        gxy, gyaw = to_local(tr.position[g : g + 1], tr.yaw[g : g + 1], tr.position[t], float(tr.yaw[t]))
+        goal_pose = np.zeros(3, np.float32) if masked else np.array([gxy[0, 0] / spacing, gxy[0, 1] / spacing, gyaw[0]], np.float32)
         return {
             "context": lat[t - m : t].astype(np.float32),
+            "goal_pose": goal_pose,
+            "goal_steps": np.int64(0 if masked else g - t),
             "obs": lat[t].astype(np.float32),
             "goal": np.zeros((c, h, h), np.float32) if masked else lat[g].astype(np.float32),
             "goal_mask": np.bool_(masked),

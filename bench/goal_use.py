@@ -1,0 +1,76 @@
+"""Does the policy read the goal image? (issue 14)
+
+    python bench/goal_use.py --ckpt NAME=FOLDER [NAME=FOLDER ...] [--split val|test] [--samples 64]
+
+On evenly spaced samples of the validation carve of the TRAINING scenes (default; `--split test`: the
+seen test split), for goal offsets 4-20 and 21-64 frames: the top-1 candidate's ATE (spacing units)
+with the sample's own goal, with the goal masked, and with another sample's goal, and how often the
+top-1 candidate stays the same under the wrong goal. A policy that reads the goal is worse with the
+wrong goal than with its own, and changes its pick. The proposals only (no imagination), bfloat16.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", nargs="+", required=True)
+    p.add_argument("--data", default="data/benchmark")
+    p.add_argument("--split", default="val", choices=("val", "test"))
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args()
+    import torch
+
+    from navwm.data.dataset import NavSampleDataset
+    from navwm.data.validation import carve_validation
+    from navwm.eval import metrics
+    from navwm.eval.offline import _u8, group_datasets
+    from navwm.inference import Predictor
+
+    torch.set_num_threads(a.threads)
+    for spec in a.ckpt:
+        name, folder = spec.split("=", 1)
+        pr = Predictor.from_pretrained(folder, precision="bfloat16")
+        fc = pr.cfg.frames
+        for lo, hi in ((fc.horizon, 20), (21, 64)):
+            if a.split == "val":
+                carve = carve_validation(a.data, 2, 0)
+                ds = NavSampleDataset(a.data, "train", datasets=sorted(carve.val), context=fc.context, horizon=fc.horizon, goal_offset=(lo, hi),
+                                      goal_mask_prob=0.0, image_size=fc.image_size, seed=0)  # fmt: skip
+                held = {(d, t) for d, names in carve.val.items() for t in names}
+                pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held]
+            else:
+                ds = NavSampleDataset(a.data, "test", datasets=group_datasets(a.data, "seen"), context=fc.context, horizon=fc.horizon,
+                                      goal_offset=(lo, hi), goal_mask_prob=0.0, image_size=fc.image_size, seed=0)  # fmt: skip
+                pool = list(range(len(ds)))
+            idx = [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(a.samples, len(pool))).round().astype(int))]
+            ate = {"own": [], "masked": [], "wrong": []}
+            same = []
+            for j, i in enumerate(idx):
+                it = ds[int(i)]
+                ctx, obs = _u8(it["context"]), _u8(it["obs"])
+                wrong = _u8(ds[int(idx[(j + len(idx) // 2) % len(idx)])]["goal"])
+                gt = it["waypoints"].numpy()[None]
+                tops = {}
+                for key, g in (("own", _u8(it["goal"])), ("masked", None), ("wrong", wrong)):
+                    pred = pr.predict(ctx, obs, g, spacing=float(it["spacing"]), imagine=False, reason=False, seed=0)
+                    tops[key] = int(np.argmax(pred.probs))
+                    top_wp = pred.waypoints[tops[key]][None]
+                    ate[key].append(float(metrics.ate(top_wp, gt)[0]))
+                same.append(tops["own"] == tops["wrong"])
+            print(f"{name} ({a.split}, {len(idx)} samples, goal offset {lo}-{hi}): top-1 ATE own goal {np.mean(ate['own']):.3f}, "
+                  f"masked {np.mean(ate['masked']):.3f}, another sample's goal {np.mean(ate['wrong']):.3f}; "
+                  f"same top-1 under the wrong goal {np.mean(same):.2f}", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
