@@ -3,7 +3,7 @@
     python bench/goal_use.py --ckpt NAME=FOLDER [NAME=FOLDER ...] [--split val|test] [--samples 64]
 
 On evenly spaced samples of the validation carve of the TRAINING scenes (default; `--split test`: the
-seen test split), for goal offsets 4-20 and 21-64 frames: the top-1 candidate's ATE (spacing units)
+seen test split), for goal offsets 4-8, 9-20 and 21-64 frames: the top-1 candidate's ATE (spacing units)
 with the sample's own goal, with the goal masked, and with another sample's goal, and how often the
 top-1 candidate stays the same under the wrong goal. A policy that reads the goal is worse with the
 wrong goal than with its own, and changes its pick. The proposals only (no imagination), bfloat16.
@@ -41,7 +41,7 @@ def main() -> None:
         name, folder = spec.split("=", 1)
         pr = Predictor.from_pretrained(folder, precision="bfloat16")
         fc = pr.cfg.frames
-        for lo, hi in ((fc.horizon, 20), (21, 64)):
+        for lo, hi in ((fc.horizon, 8), (9, 20), (21, 64)):
             if a.split == "val":
                 carve = carve_validation(a.data, 2, 0)
                 ds = NavSampleDataset(a.data, "train", datasets=sorted(carve.val), context=fc.context, horizon=fc.horizon, goal_offset=(lo, hi),

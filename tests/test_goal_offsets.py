@@ -84,3 +84,26 @@ def test_bad_goal_range_is_refused():
     with pytest.raises(ValueError, match="goal_offset_min"):
         FrameConfig(goal_offset_min=-1)
     assert FrameConfig(horizon=4, goal_offset_min=6, goal_offset_max=6).goal_offset == (6, 6)
+
+
+def test_near_goal_share_draws_near_goals_and_leaves_the_uniform_stream_alone(tmp_path):
+    """FrameConfig.goal_near_share (issue 14): that share of goals within goal_near_max frames; 0 keeps
+    exactly the draws of before."""
+    from navwm.data import generate as gen
+    from navwm.data.dataset import NavSampleDataset
+    from navwm.data.spec import parse_spec
+
+    spec = {"version": 1, "global_seed": 3, "image": {"width": 16, "height": 16, "hfov_deg": 90.0}, "driver": {"max_steps": 60},
+            "families": {"office": {"role": "seen", "train_seeds": [0], "test_seeds": [5], "routes_per_scene": 1}}}  # fmt: skip
+    gen.generate(parse_spec(spec), tmp_path / "d", progress=False)
+    kw = dict(context=2, horizon=4, goal_offset=(4, 40), seed=1)
+    plain = NavSampleDataset(tmp_path / "d", "train", **kw)
+    zero = NavSampleDataset(tmp_path / "d", "train", goal_near=(0.0, 12), **kw)
+    near = NavSampleDataset(tmp_path / "d", "train", goal_near=(1.0, 8), **kw)
+    assert len(plain) > 10
+    assert [plain.plan(i, 0) for i in range(len(plain))] == [zero.plan(i, 0) for i in range(len(zero))]
+    offs = [near.plan(i, 0)[2] - near.plan(i, 0)[1] for i in range(len(near))]
+    assert all(4 <= o <= 8 for o in offs)
+    half = NavSampleDataset(tmp_path / "d", "train", goal_near=(0.5, 8), **kw)
+    far = [half.plan(i, 0)[2] - half.plan(i, 0)[1] > 8 for i in range(len(half))]
+    assert 0 < sum(far) < len(far)

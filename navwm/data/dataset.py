@@ -39,8 +39,14 @@ class SampleConfig:
     goal_mask_prob: float = 0.15
     image_size: tuple[int, int] | None = None  # (H, W) to resize to, None = as stored
     seed: int = 0
+    # Near goals (issue 14): with probability goal_near_share the offset is drawn from
+    # [lo, goal_near_max] instead of [lo, hi]. 0 keeps the uniform draw (and the random stream) as it was.
+    goal_near_share: float = 0.0
+    goal_near_max: int = 12
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.goal_near_share <= 1.0 or self.goal_near_max < 1:
+            raise ValueError(f"NavSampleDataset: goal_near_share must be in [0, 1] and goal_near_max >= 1, got {self.goal_near_share}, {self.goal_near_max}")
         if not (isinstance(self.context, int) and self.context >= 0):
             raise ValueError(f"NavSampleDataset: context must be an int >= 0, got {self.context!r}")
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -70,9 +76,9 @@ class NavSampleDataset(Dataset):
                  context: int = 4, horizon: int = 4, goal_offset: tuple[int, int] | None = None,
                  goal_mask_prob: float = 0.15, image_size: int | tuple[int, int] | None = None,
                  seed: int = 0, splits_dir: str | os.PathLike | None = None,
-                 data_config: str | os.PathLike | None = None):  # fmt: skip
+                 data_config: str | os.PathLike | None = None, goal_near: tuple[float, int] = (0.0, 12)):  # fmt: skip
         self.cfg = SampleConfig(context, horizon, tuple(goal_offset) if goal_offset is not None else (horizon, GOAL_OFFSET_MAX),
-                                goal_mask_prob, _as_size(image_size), seed)  # fmt: skip
+                                goal_mask_prob, _as_size(image_size), seed, float(goal_near[0]), int(goal_near[1]))  # fmt: skip
         self.gnm = GNMRoot(root, splits_dir=splits_dir, data_config=data_config)
         self.split = split
         explicit = datasets is not None
@@ -147,6 +153,8 @@ class NavSampleDataset(Dataset):
         rng = np.random.default_rng((cfg.seed, self.epoch if epoch is None else int(epoch), index))
         last = min(cfg.goal_offset[1], len(self.trajectories[k]) - 1 - t)  # t + N < T, so last >= N >= 1
         first = min(cfg.goal_offset[0], last)
+        if cfg.goal_near_share > 0 and rng.random() < cfg.goal_near_share:
+            last = max(first, min(last, cfg.goal_near_max))
         g = t + int(rng.integers(first, last + 1))
         masked = bool(rng.random() < cfg.goal_mask_prob)
         return k, t, g, masked

@@ -42,6 +42,10 @@ class FrameConfig:
     # the horizon N), clipped to the trajectory's end; the maximum covers the rollout episodes.
     goal_offset_min: int = 0
     goal_offset_max: int = GOAL_OFFSET_MAX
+    # Near goals (issue 14): this share of training goals is drawn from [min, goal_near_max] instead: with
+    # the goal inside the horizon the waypoints are fixed by it, which teaches goal-relative control.
+    goal_near_share: float = 0.0
+    goal_near_max: int = 12
 
     @property
     def goal_offset(self) -> tuple[int, int]:

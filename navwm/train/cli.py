@@ -157,6 +157,8 @@ def train_main(argv: list[str] | None = None) -> int:
                         "(navwm-label's SAM feature maps, MSE; trajectories without them are masked)")
     p.add_argument("--semantic-channels", type=int, default=None,
                    help=f"with --semantic-mode features: channels of the feature maps (navwm-label --channels; default {DEFAULT_FEATURE_CHANNELS})")
+    p.add_argument("--goal-near-share", type=float, default=None,
+                   help="stage 1: share of training goals drawn within 12 frames (FrameConfig.goal_near_share; default 0: uniform over the range)")
     p.add_argument("--goal-fusion", default=None, choices=("late", "early"),
                    help="stage 1: how the goal frame enters the backbone (late: its own tokens, the paper's; early: ViNT's fusion with the current frame; issue 14)")
     p.add_argument("--goal-head", action="store_true",
@@ -180,8 +182,10 @@ def train_main(argv: list[str] | None = None) -> int:
         lineage = None
         try:
             over = stage1_overrides(a)
-            if a.goal_offset_max is not None:
-                over["frames"] = dataclasses.replace(preset(a.preset).frames, goal_offset_max=a.goal_offset_max)
+            if a.goal_offset_max is not None or a.goal_near_share:
+                fr = preset(a.preset).frames
+                over["frames"] = dataclasses.replace(fr, goal_offset_max=a.goal_offset_max if a.goal_offset_max is not None else fr.goal_offset_max,
+                                                     goal_near_share=a.goal_near_share or 0.0)  # fmt: skip
         except ValueError as e:  # e.g. --head regression --num-anchors 4, --goal-offset-max 1
             raise SystemExit(f"navwm-train: {e}") from e
         vae = None

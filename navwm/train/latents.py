@@ -149,7 +149,8 @@ class LatentNavDataset:
         fc = config.frames
         self.cfg = config
         self.samples = NavSampleDataset(root, split, datasets=datasets, context=fc.context, horizon=fc.horizon,
-                                        goal_offset=fc.goal_offset, goal_mask_prob=goal_mask_prob, seed=seed)
+                                        goal_offset=fc.goal_offset, goal_mask_prob=goal_mask_prob, seed=seed,
+                                        goal_near=(fc.goal_near_share, fc.goal_near_max))  # fmt: skip
         if len(self.samples) == 0:
             raise CacheError(f"{root}: split '{split}' has no sample with {fc.context} context and {fc.horizon} future frames")
         cache = Path(cache)
