@@ -47,6 +47,7 @@ class Prediction:
     prior_frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8
     prior_visible: np.ndarray | None = None  # (K, N, H, W) bool
     generated: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the decoded CDiT latents (= frames unless composited)
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's (x, y spacing units, yaw rad, steps ahead); None without one
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -163,6 +164,17 @@ class Predictor:
 
     # ------------------------------------------------------------------ predictions
     @torch.no_grad()
+    def goal_estimate(self, enc: Encoded) -> np.ndarray:
+        """(4,) where the goal head puts the goal: x, y (spacing units, robot frame), yaw (rad), steps ahead
+        (the inverse of navwm.model.navwm.goal_targets)."""
+        from navwm.model.navwm import GOAL_LOG_SCALE
+
+        with self.autocast():
+            out = self.model.goal_head(enc.pooled).float()[0]  # (5,)
+        xy = torch.sign(out[:2]) * GOAL_LOG_SCALE * torch.expm1(out[:2].abs())
+        return np.array([float(xy[0]), float(xy[1]), float(torch.atan2(out[3], out[2])), float(torch.expm1(out[4].clamp_min(0)))])
+
+    @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
                 steps: int | None = None, seed: int = 0, encoded: Encoded | None = None) -> Prediction:
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
@@ -176,6 +188,8 @@ class Predictor:
             waypoints=wp[0].cpu().numpy(), probs=prop["probs"][0].cpu().numpy(), targets=prop["targets"][0].cpu().numpy(),
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
+        if self.has_goal_head and goal is not None:
+            pred.goal_estimate = self.goal_estimate(enc)
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -238,6 +252,10 @@ class Predictor:
     @property
     def has_reasoning(self) -> bool:
         return self.model.reasoning is not None
+
+    @property
+    def has_goal_head(self) -> bool:
+        return getattr(self.model, "goal_head", None) is not None
 
     def network_modules(self) -> dict[str, torch.nn.Module]:
         """The networks whose forward calls a decision's cost counts: "backbone" and, if present, "world_model" (the CDiT)."""

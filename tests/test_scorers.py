@@ -284,3 +284,20 @@ def test_weight_grid_search_on_saved_terms():
     b = res["best"]
     assert b["progress"] > 0 and b["trust_steps"] < 50 and b["ate"] == 0.0 < res["intent_only"]["ate"]
     assert res["intent_only"]["leaves_top1"] == 0.0
+
+
+def test_goal_scorer_steers_towards_the_estimated_goal_within_reach():
+    """The goal head's scorer (issue 14): the candidate ending nearest the estimated goal wins; a goal
+    beyond the horizon pulls towards its direction; a checkpoint without a goal head cannot run it."""
+    wp = np.zeros((3, 4, 3))
+    wp[0, -1, :2] = (4.0, 0.0)
+    wp[1, -1, :2] = (3.0, 2.0)
+    wp[2, -1, :2] = (3.0, -2.0)
+    s = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=np.array([3.0, 2.2, 0.0, 5.0])))
+    assert int(np.argmax(s)) == 1
+    far = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=np.array([40.0, -30.0, 0.0, 50.0])))
+    assert int(np.argmax(far)) == 2
+    with pytest.raises(S.ScorerError, match="goal_estimate"):
+        S.score("goal", S.ScoreInputs(waypoints=wp))
+    assert S.missing_needs("goal", world_model=True, intent=True, critic=True, reasoning=True) == ["goal head"]
+    assert S.missing_needs("goal", world_model=False, intent=False, critic=False, reasoning=False, goal_head=True) == []

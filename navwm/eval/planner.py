@@ -309,7 +309,8 @@ def _require_scorer(predictor, name: str, weights) -> None:
     if name == "foresight" and weights is None:
         raise PlannerError("scorer 'foresight' needs weights: a foresight_weights.json beside the checkpoint (navwm-choose-weights) or PlannerConfig.weights")
     missing = scoring.missing_needs(name, world_model=predictor.has_world_model, intent=predictor.has_trajectory,
-                                    critic=predictor.critic is not None, reasoning=predictor.has_reasoning)  # fmt: skip
+                                    critic=predictor.critic is not None, reasoning=predictor.has_reasoning,
+                                    goal_head=bool(getattr(predictor, "has_goal_head", False)))  # fmt: skip
     if missing:
         hint = " (a critic/ folder beside the model: navwm-train-critic)" if "critic" in missing else ""
         raise PlannerError(f"scorer {name!r} needs {', '.join(missing)}, which this checkpoint lacks{hint}")
@@ -326,7 +327,7 @@ def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=Non
                        obs_latent=enc.obs_latent[0] if enc is not None else None, depth=pred.depth, semantic=sem, spacing=pred.spacing,
                        critic=predictor.critic, weights=weights, intent_weight=intent_weight, geometry=geo,
                        current_depth=current[0] if current else None, current_semantic=current[1] if current else None,
-                       waypoints=pred.waypoints)  # fmt: skip
+                       waypoints=pred.waypoints, goal_estimate=pred.goal_estimate)  # fmt: skip
 
 
 def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None) -> PlanResult:

@@ -689,7 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topological", action="store_true",
                    help="also run the closed loop in the topological mode (subgoal graph along the route; needs the checkpoint's critic/)")
     p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
-    p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS, help="foresight scorer of the main runs")
+    p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS + ("goal",), help="foresight scorer of the main runs (goal: the goal head steers, nothing imagined)")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
     p.add_argument("--arrival", default=None, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")

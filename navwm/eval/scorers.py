@@ -15,6 +15,8 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  world reasoning's CURRENT-frame depth / semantics lifted to 3D
                                                  (`path_clearance`); without those, the smallest forward
                                                  clearance of its future-pose maps (`footprint_clearance`)
+    goal           goal head                     -||end_k - T||, T the goal position the goal head estimates (issue 14), pulled in
+                                                 to the candidates' reach: steer towards where the goal is believed to be
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k, the
                    intent, critic                weights and the critic's trust radius R (steps) from a
                                                  `ForesightWeights` file chosen on the validation split carved
@@ -70,6 +72,7 @@ class ScoreInputs:
     current_depth: np.ndarray | None = None  # (r, r) metres, z-depth; inf = sky, <= 0 invalid
     current_semantic: np.ndarray | None = None  # (r, r) class ids
     waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's (x, y spacing units, yaw rad, steps ahead)
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -329,6 +332,17 @@ def score_foresight(inp: ScoreInputs) -> np.ndarray:
     return total
 
 
+def score_goal(inp: ScoreInputs) -> np.ndarray:
+    (wp, est) = _need(inp, "goal", "waypoints", "goal_estimate")
+    ends = np.asarray(wp, np.float64)[:, -1, :2]  # (K, 2)
+    target = np.asarray(est, np.float64)[:2]
+    reach = float(np.linalg.norm(ends, axis=1).max())
+    norm = float(np.linalg.norm(target))
+    if norm > reach > 0:  # a goal beyond the horizon: head for the point of its direction within reach
+        target = target * (reach / norm)
+    return -np.linalg.norm(ends - target, axis=1)
+
+
 @dataclass(frozen=True)
 class Scorer:
     name: str
@@ -337,6 +351,7 @@ class Scorer:
     needs_intent: bool = False
     needs_critic: bool = False
     needs_reasoning: bool = False
+    needs_goal_head: bool = False
 
     @property
     def imagines(self) -> bool:
@@ -356,6 +371,7 @@ REGISTRY: dict[str, Scorer] = {s.name: s for s in (
     Scorer("intent", score_intent, needs_intent=True),
     Scorer("progress", score_progress, needs_world_model=True, needs_critic=True),
     Scorer("safety", score_safety, needs_reasoning=True),
+    Scorer("goal", score_goal, needs_goal_head=True),
     Scorer("foresight", score_foresight, needs_world_model=True, needs_intent=True, needs_critic=True, needs_reasoning=True),
 )}  # fmt: skip
 SCORERS = tuple(REGISTRY)
@@ -367,11 +383,13 @@ def get(name: str) -> Scorer:
     return REGISTRY[name]
 
 
-def missing_needs(name: str, *, world_model: bool, intent: bool, critic: bool, reasoning: bool) -> list[str]:
-    """What a checkpoint lacks to run scorer `name` (empty: it can)."""
+def missing_needs(name: str, *, world_model: bool, intent: bool, critic: bool, reasoning: bool, goal_head: bool = False) -> list[str]:
+    """What a checkpoint lacks to run scorer `name` (empty: it can). A caller that does not say
+    whether the checkpoint has a goal head is taken not to have one."""
     s = get(name)
-    have = {"world model": world_model, "intent probabilities": intent, "critic": critic, "world reasoning": reasoning}
-    need = {"world model": s.needs_world_model, "intent probabilities": s.needs_intent, "critic": s.needs_critic, "world reasoning": s.needs_reasoning}
+    have = {"world model": world_model, "intent probabilities": intent, "critic": critic, "world reasoning": reasoning, "goal head": goal_head}
+    need = {"world model": s.needs_world_model, "intent probabilities": s.needs_intent, "critic": s.needs_critic, "world reasoning": s.needs_reasoning,
+            "goal head": s.needs_goal_head}  # fmt: skip
     return [k for k in need if need[k] and not have[k]]
 
 
