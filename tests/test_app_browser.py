@@ -127,9 +127,12 @@ def test_hotkey_steers_the_teleop(browser, server):
     try:
         page.get_by_role("tab", name="Teleop").click()
         page.mouse.click(300, 450)  # focus the page, not an input
-        for _ in range(2):
+        for k in (1, 2):
             page.keyboard.press("i")
-            wait_until(lambda: not s.worker.busy, 120, "the teleop step")
+            # Wait for this step to land before the next key: a key that arrives while the last one is
+            # still queued replaces it (the worker keeps the latest request of a lane), and on a loaded
+            # machine "not busy" could be read before the key's job was even submitted.
+            wait_until(lambda k=k: s.tabs.teleop.teleop is not None and s.tabs.teleop.teleop_steps >= k, 120, f"teleop step {k} from the I hotkey")
         wait_until(lambda: s.tabs.teleop.teleop_steps == 2, 120, "two teleop steps from the I hotkey")
         assert s.tabs.teleop.teleop.pose[0] > 1.5 and "/teleop/robot" in s.client.scene._handle_from_node_name
         page.keyboard.press("r")

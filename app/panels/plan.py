@@ -43,6 +43,8 @@ def planner_options(caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
     None without a checkpoint: everything is listed and planning says why it cannot run)."""
     policies, scorers = tuple(planning.POLICIES), tuple(planning.SCORERS)
     if caps is not None:
+        if not getattr(caps, "goal_head", False):  # the goal scorer steers by the goal head's estimate
+            scorers = tuple(sc for sc in scorers if sc != "goal")
         if not caps.world_model:  # nothing can be imagined: the proposals ranked by their own probabilities
             policies = tuple(p for p in policies if p != "cem")
             scorers = ("intent",)
