@@ -1,0 +1,71 @@
+"""Do the proposals depend on what the policy sees? (issue 14)
+
+    python bench/proposal_spread.py --ckpt NAME=FOLDER [NAME=FOLDER ...] [--samples 64] [--split val|test]
+
+On evenly spaced nominal samples of the validation carve of the TRAINING scenes (default; `--split
+test`: the seen test split), goal offsets 4-20: the spread (std, spacing units) of the top-1
+candidate's endpoint across samples beside the real endpoints' spread, its endpoint error beside
+that of always answering the mean real endpoint, and how often each candidate index is the top-1.
+A policy that reads its inputs spreads its endpoints like the real ones and beats the mean endpoint;
+the shipped checkpoints of December 2026 did neither (docs/results.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", nargs="+", required=True)
+    p.add_argument("--data", default="data/benchmark")
+    p.add_argument("--split", default="val", choices=("val", "test"))
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args()
+    import torch
+
+    from navwm.data.dataset import NavSampleDataset
+    from navwm.data.validation import carve_validation
+    from navwm.eval.offline import _u8, group_datasets
+    from navwm.inference import Predictor
+
+    torch.set_num_threads(a.threads)
+    if a.split == "val":
+        carve = carve_validation(a.data, 2, 0)
+        ds = NavSampleDataset(a.data, "train", datasets=sorted(carve.val), context=4, horizon=4, goal_offset=(4, 20), goal_mask_prob=0.0,
+                              image_size=64, seed=0)  # fmt: skip
+        held = {(d, t) for d, names in carve.val.items() for t in names}
+        pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held and "_rec" not in ds.entry(i)[1]]
+    else:
+        ds = NavSampleDataset(a.data, "test", datasets=group_datasets(a.data, "seen"), context=4, horizon=4, goal_offset=(4, 20),
+                              goal_mask_prob=0.0, image_size=64, seed=0)  # fmt: skip
+        pool = list(range(len(ds)))
+    idx = [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(a.samples, len(pool))).round().astype(int))]
+    items = [ds[i] for i in idx]
+    real = np.stack([it["waypoints"].numpy()[-1, :2] for it in items])
+    mean_err = np.linalg.norm(real - real.mean(0), axis=1).mean()
+    print(f"{a.split}: {len(items)} samples; real endpoint spread x {real[:, 0].std():.3f} y {real[:, 1].std():.3f}; the mean endpoint's error {mean_err:.3f}")
+    for spec in a.ckpt:
+        name, folder = spec.split("=", 1)
+        pr = Predictor.from_pretrained(folder, precision="bfloat16")
+        ends, tops = [], []
+        for it in items:
+            pred = pr.predict(_u8(it["context"]), _u8(it["obs"]), _u8(it["goal"]), spacing=float(it["spacing"]), imagine=False, reason=False, seed=0)
+            t = int(np.argmax(pred.probs))
+            tops.append(t)
+            ends.append(pred.waypoints[t, -1, :2])
+        e = np.array(ends)
+        k = len(pred.probs)
+        print(f"{name}: top-1 endpoint spread x {e[:, 0].std():.3f} y {e[:, 1].std():.3f}; endpoint error {np.linalg.norm(e - real, axis=1).mean():.3f}; "
+              f"top-1 index counts {np.bincount(tops, minlength=k).tolist()}", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
