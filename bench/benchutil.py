@@ -14,3 +14,29 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def policy_samples(data: str, split: str, goal_offset: tuple[int, int], count: int, context: int = 4, horizon: int = 4, image_size: int = 64):
+    """(dataset, indices) of `count` evenly spaced nominal samples (recovery recordings left out) for
+    probing a policy: split "val" takes them from the validation carve of the TRAINING scenes
+    (navwm.data.validation), "test" from the seen families' test split; goals `goal_offset` ahead."""
+    import numpy as np
+
+    from navwm.data.dataset import NavSampleDataset
+    from navwm.data.validation import carve_validation
+    from navwm.eval.offline import group_datasets
+
+    kw = dict(context=context, horizon=horizon, goal_offset=goal_offset, goal_mask_prob=0.0, image_size=image_size, seed=0)
+    if split == "val":
+        carve = carve_validation(data, 2, 0)
+        ds = NavSampleDataset(data, "train", datasets=sorted(carve.val), **kw)
+        held = {(d, t) for d, names in carve.val.items() for t in names}
+        pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held and "_rec" not in ds.entry(i)[1]]
+    elif split == "test":
+        ds = NavSampleDataset(data, "test", datasets=group_datasets(data, "seen"), **kw)
+        pool = [i for i in range(len(ds)) if "_rec" not in ds.entry(i)[1]]
+    else:
+        raise ValueError(f"policy_samples: split must be 'val' or 'test', got {split!r}")
+    if not pool:
+        raise ValueError(f"{data}: no {split} sample with {context} context and {horizon} future frames")
+    return ds, [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int))]

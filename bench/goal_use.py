@@ -30,10 +30,9 @@ def main() -> None:
     a = p.parse_args()
     import torch
 
-    from navwm.data.dataset import NavSampleDataset
-    from navwm.data.validation import carve_validation
+    from bench.benchutil import policy_samples
     from navwm.eval import metrics
-    from navwm.eval.offline import _u8, group_datasets
+    from navwm.eval.offline import _u8
     from navwm.inference import Predictor
 
     torch.set_num_threads(a.threads)
@@ -42,17 +41,7 @@ def main() -> None:
         pr = Predictor.from_pretrained(folder, precision="bfloat16")
         fc = pr.cfg.frames
         for lo, hi in ((fc.horizon, 8), (9, 20), (21, 64)):
-            if a.split == "val":
-                carve = carve_validation(a.data, 2, 0)
-                ds = NavSampleDataset(a.data, "train", datasets=sorted(carve.val), context=fc.context, horizon=fc.horizon, goal_offset=(lo, hi),
-                                      goal_mask_prob=0.0, image_size=fc.image_size, seed=0)  # fmt: skip
-                held = {(d, t) for d, names in carve.val.items() for t in names}
-                pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held]
-            else:
-                ds = NavSampleDataset(a.data, "test", datasets=group_datasets(a.data, "seen"), context=fc.context, horizon=fc.horizon,
-                                      goal_offset=(lo, hi), goal_mask_prob=0.0, image_size=fc.image_size, seed=0)  # fmt: skip
-                pool = list(range(len(ds)))
-            idx = [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(a.samples, len(pool))).round().astype(int))]
+            ds, idx = policy_samples(a.data, a.split, (lo, hi), a.samples, fc.context, fc.horizon, fc.image_size)
             ate = {"own": [], "masked": [], "wrong": []}
             same = []
             for j, i in enumerate(idx):

@@ -31,23 +31,12 @@ def main() -> None:
     a = p.parse_args()
     import torch
 
-    from navwm.data.dataset import NavSampleDataset
-    from navwm.data.validation import carve_validation
-    from navwm.eval.offline import _u8, group_datasets
+    from bench.benchutil import policy_samples
+    from navwm.eval.offline import _u8
     from navwm.inference import Predictor
 
     torch.set_num_threads(a.threads)
-    if a.split == "val":
-        carve = carve_validation(a.data, 2, 0)
-        ds = NavSampleDataset(a.data, "train", datasets=sorted(carve.val), context=4, horizon=4, goal_offset=(4, 20), goal_mask_prob=0.0,
-                              image_size=64, seed=0)  # fmt: skip
-        held = {(d, t) for d, names in carve.val.items() for t in names}
-        pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held and "_rec" not in ds.entry(i)[1]]
-    else:
-        ds = NavSampleDataset(a.data, "test", datasets=group_datasets(a.data, "seen"), context=4, horizon=4, goal_offset=(4, 20),
-                              goal_mask_prob=0.0, image_size=64, seed=0)  # fmt: skip
-        pool = list(range(len(ds)))
-    idx = [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(a.samples, len(pool))).round().astype(int))]
+    ds, idx = policy_samples(a.data, a.split, (4, 20), a.samples)
     items = [ds[i] for i in idx]
     real = np.stack([it["waypoints"].numpy()[-1, :2] for it in items])
     mean_err = np.linalg.norm(real - real.mean(0), axis=1).mean()
