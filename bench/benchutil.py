@@ -1,5 +1,6 @@
-"""Shared helper of the bench scripts."""
+"""Shared helpers of the bench scripts."""
 
+import argparse
 import statistics
 import time
 
@@ -40,3 +41,25 @@ def policy_samples(data: str, split: str, goal_offset: tuple[int, int], count: i
     if not pool:
         raise ValueError(f"{data}: no {split} sample with {context} context and {horizon} future frames")
     return ds, [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int))]
+
+
+def named_folders(specs: list[str], prog: str, flag: str = "--ckpt") -> list[tuple[str, str]]:
+    """(name, folder) of NAME=FOLDER arguments; one clear error naming the bad one."""
+    out = []
+    for spec in specs:
+        name, sep, folder = spec.partition("=")
+        if not sep or not name or not folder:
+            raise SystemExit(f"{prog}: {flag} takes NAME=FOLDER, got {spec!r}")
+        out.append((name, folder))
+    return out
+
+
+def policy_probe_parser(doc: str) -> argparse.ArgumentParser:
+    """The arguments of the policy probes (bench/goal_use.py, bench/proposal_spread.py)."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("--ckpt", nargs="+", required=True, help="NAME=FOLDER checkpoints")
+    p.add_argument("--data", default="data/benchmark")
+    p.add_argument("--split", default="val", choices=("val", "test"))
+    p.add_argument("--samples", type=int, default=64)
+    p.add_argument("--threads", type=int, default=1)
+    return p

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchutil import named_folders
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -51,10 +53,7 @@ def main() -> None:
 
     torch.set_num_threads(a.threads)
     preds = {}
-    for spec in a.ckpt:
-        if "=" not in spec:
-            raise SystemExit(f"bench/foresight_prior.py: --ckpt takes NAME=FOLDER, got {spec!r}")
-        name, folder = spec.split("=", 1)
+    for name, folder in named_folders(a.ckpt, "bench/foresight_prior.py"):
         precision = "float32"
         if "@" in folder and folder.rsplit("@", 1)[1] in PRECISIONS:
             folder, precision = folder.rsplit("@", 1)

@@ -11,33 +11,21 @@ wrong goal than with its own, and changes its pick. The proposals only (no imagi
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchutil import named_folders, policy_probe_parser, policy_samples
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", nargs="+", required=True)
-    p.add_argument("--data", default="data/benchmark")
-    p.add_argument("--split", default="val", choices=("val", "test"))
-    p.add_argument("--samples", type=int, default=64)
-    p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args()
+    a = policy_probe_parser(__doc__).parse_args()
     import torch
 
-    from bench.benchutil import policy_samples
     from navwm.eval import metrics
     from navwm.eval.offline import _u8
     from navwm.inference import Predictor
 
     torch.set_num_threads(a.threads)
-    for spec in a.ckpt:
-        name, folder = spec.split("=", 1)
+    for name, folder in named_folders(a.ckpt, "bench/goal_use.py"):
         pr = Predictor.from_pretrained(folder, precision="bfloat16")
         fc = pr.cfg.frames
         for lo, hi in ((fc.horizon, 8), (9, 20), (21, 64)):

@@ -12,26 +12,15 @@ the shipped checkpoints of December 2026 did neither (docs/results.md).
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
-
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchutil import named_folders, policy_probe_parser, policy_samples
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", nargs="+", required=True)
-    p.add_argument("--data", default="data/benchmark")
-    p.add_argument("--split", default="val", choices=("val", "test"))
-    p.add_argument("--samples", type=int, default=64)
-    p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args()
+    a = policy_probe_parser(__doc__).parse_args()
     import torch
 
-    from bench.benchutil import policy_samples
     from navwm.eval.offline import _u8
     from navwm.inference import Predictor
 
@@ -41,8 +30,7 @@ def main() -> None:
     real = np.stack([it["waypoints"].numpy()[-1, :2] for it in items])
     mean_err = np.linalg.norm(real - real.mean(0), axis=1).mean()
     print(f"{a.split}: {len(items)} samples; real endpoint spread x {real[:, 0].std():.3f} y {real[:, 1].std():.3f}; the mean endpoint's error {mean_err:.3f}")
-    for spec in a.ckpt:
-        name, folder = spec.split("=", 1)
+    for name, folder in named_folders(a.ckpt, "bench/proposal_spread.py"):
         pr = Predictor.from_pretrained(folder, precision="bfloat16")
         ends, tops = [], []
         for it in items:

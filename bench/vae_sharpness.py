@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchutil import named_folders
+
 
 def load_any_vae(folder: str):
     """(KLAutoencoder, adversarial config dict or None) of a VAE, NavWM or trainer last/ folder."""
@@ -128,10 +130,7 @@ def main() -> None:
 
     torch.set_num_threads(a.threads)
     vaes = {}
-    for spec in a.vae:
-        if "=" not in spec:
-            raise SystemExit(f"bench/vae_sharpness.py: --vae takes NAME=FOLDER, got {spec!r}")
-        name, folder = spec.split("=", 1)
+    for name, folder in named_folders(a.vae, "bench/vae_sharpness.py", "--vae"):
         vaes[name] = (*load_any_vae(folder), folder)
     fc = preset(a.preset).frames
     m, n, size = fc.context, fc.horizon, fc.image_size
