@@ -120,8 +120,7 @@ def test_late_reasoning_is_kept_when_the_scorer_reads_it(predictor):
     name = next((n for n in scoring.SCORERS if scoring.get(n).needs_reasoning and not scoring.missing_needs(
         n, world_model=predictor.has_world_model, intent=True, critic=predictor.critic is not None,
         reasoning=predictor.has_reasoning) and n != "foresight"), None)  # fmt: skip
-    if name is None:
-        pytest.skip("no scorer that reads reasoning runs on the tiny checkpoint")
+    assert name is not None, "the tiny checkpoint has world reasoning: its safety scorer must run"
     ctx, obs, goal = images(predictor, 6)
     seen = []
     d = decide(predictor, ctx, obs, goal, Settings(scorer=name, steps=1), late_reasoning=True, on_chosen=lambda d: seen.append(d.depth))
