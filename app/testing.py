@@ -15,6 +15,7 @@ frames and poses as real robot data looks after upstream GNM processing (no scen
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 import threading
@@ -100,6 +101,23 @@ class HeadlessClient:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
+
+
+@contextlib.contextmanager
+def served_tab(config, wait: float = 120.0):
+    """An explorer started with AppConfig `config` and one headless tab connected to it: yields that
+    tab's session once its first work is done; closes the tab and stops the app afterwards."""
+    from app.main import ExplorerApp
+
+    app = ExplorerApp(config)
+    client = HeadlessClient(app.url)
+    try:
+        (s,) = app.wait_for_sessions(1)
+        assert s.wait_idle(wait), "the tab's first work did not finish"
+        yield s
+    finally:
+        client.close()
+        app.stop()
 
 
 def camera_message(position=(0.0, -8.0, 8.0), look_at=(0.0, 0.0, 0.0)) -> bytes:

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from app import scheduling
-from app.main import AppConfig, ExplorerApp, parse_args
+from app.main import AppConfig, parse_args
 from app.panels.plan import PlanPanel
 from app.resources import intrinsics_of
-from app.testing import HeadlessClient, free_port, make_tiny_benchmark, make_tiny_checkpoint
+from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint, served_tab
 from navwm.explore import decide
 
 WAIT = 90.0
@@ -24,16 +24,12 @@ def tab(tmp_path_factory):
     d = tmp_path_factory.mktemp("latency")
     # One thread in a plan too, so that the plain decision below runs the very same kernels (torch may
     # split a reduction differently on 2 threads; the app's choice, evaluation is not affected).
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=make_tiny_benchmark(d / "bench"),
-                                precision="float32", threads=1, plan_threads=1))  # fmt: skip
-    client = HeadlessClient(app.url)
-    (s,) = app.wait_for_sessions(1)
-    assert s.wait_idle(WAIT)
-    s.tabs.plan.auto_cb.value = False
-    assert s.wait_idle(WAIT)
-    yield s
-    client.close()
-    app.stop()
+    cfg = AppConfig(port=free_port(), checkpoint=make_tiny_checkpoint(d / "ckpt"), data=make_tiny_benchmark(d / "bench"),
+                    precision="float32", threads=1, plan_threads=1)  # fmt: skip
+    with served_tab(cfg, WAIT) as s:
+        s.tabs.plan.auto_cb.value = False
+        assert s.wait_idle(WAIT)
+        yield s
 
 
 def settle(s) -> None:

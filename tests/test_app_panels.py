@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from app import views
-from app.main import AppConfig, ExplorerApp, default_precision, parse_args
+from app.main import AppConfig, default_precision, parse_args
 from app.panels.observe import first_dataset
 from app.session import CHASE_AHEAD_M
-from app.testing import HeadlessClient, free_port, make_tiny_benchmark, make_tiny_checkpoint
+from app.testing import free_port, make_tiny_benchmark, make_tiny_checkpoint, served_tab
 from app.validate import Refused
 
 WAIT = 90.0
@@ -29,13 +29,8 @@ def assets(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tab(assets):
-    app = ExplorerApp(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"], precision="float32"))
-    client = HeadlessClient(app.url)
-    (s,) = app.wait_for_sessions(1)
-    assert s.wait_idle(WAIT)
-    yield s
-    client.close()
-    app.stop()
+    with served_tab(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"], precision="float32"), WAIT) as s:
+        yield s
 
 
 def settle(s) -> None:
@@ -257,16 +252,9 @@ def test_bfloat16_app_plans_like_float32(assets):
     """The precision switch: both settings plan, and agree on the candidates within bfloat16's tolerance."""
     out = {}
     for precision in ("float32", "bfloat16"):
-        app = ExplorerApp(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"], precision=precision))
-        client = HeadlessClient(app.url)
-        try:
-            (s,) = app.wait_for_sessions(1)
-            settle(s)
+        with served_tab(AppConfig(port=free_port(), checkpoint=assets["ckpt"], data=assets["bench"], precision=precision), WAIT) as s:
             assert s.model.predictor().precision == precision and s.plan is not None and s.errors == []
             out[precision] = s.plan
-        finally:
-            client.close()
-            app.stop()
     a, b = out["float32"], out["bfloat16"]
     np.testing.assert_allclose(a.candidates, b.candidates, atol=0.05)
     assert a.frames.shape == b.frames.shape
