@@ -31,6 +31,12 @@ from navwm.data.gnm import GNMFormatError, GNMRoot, Trajectory
 from navwm.geometry import future_waypoints, to_local, waypoints_to_actions
 
 
+def local_goal_pose(tr: Trajectory, t: int, g: int, spacing: float) -> np.ndarray:
+    """(3,) frame g's pose in the robot frame at frame t: x, y in spacing units, yaw in radians."""
+    gxy, gyaw = to_local(tr.position[g : g + 1], tr.yaw[g : g + 1], tr.position[t], float(tr.yaw[t]))
+    return np.array([gxy[0, 0] / spacing, gxy[0, 1] / spacing, gyaw[0]])
+
+
 @dataclass(frozen=True)
 class SampleConfig:
     context: int = 4  # M
@@ -198,8 +204,7 @@ class NavSampleDataset(Dataset):
         else:
             sem = np.full((n + 1, *hw), IGNORE_CLASS, np.int64)
 
-        gxy, gyaw = to_local(tr.position[g : g + 1], tr.yaw[g : g + 1], tr.position[t], float(tr.yaw[t]))
-        goal_pose = np.array([gxy[0, 0] / spacing, gxy[0, 1] / spacing, gyaw[0]])  # (3,)
+        goal_pose = local_goal_pose(tr, t, g, spacing)  # (3,)
         wp = future_waypoints(tr.position, tr.yaw, t, n, spacing)  # (N, 3)
         act = waypoints_to_actions(wp)  # (N, 3)
 

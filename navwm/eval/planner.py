@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from navwm.eval import metrics
 from navwm.eval import scorers as scoring
 from navwm.eval.scorers import REGISTRY, SCORERS, ForesightWeights, ScoreInputs
 from navwm.robot.kinematics import integrate
@@ -75,8 +76,6 @@ def apply_arrival(rule: ArrivalRule, frames: np.ndarray, goal_frame: np.ndarray,
     """(k*, n* = waypoints to execute) when `rule` fires on imagined frames (K, N, H, W, 3) uint8 against
     the goal and current frames (H, W, 3) uint8 at the model size; None otherwise. Candidates whose
     score is -inf (outside top_k) do not compete."""
-    from navwm.eval import metrics
-
     k, n = frames.shape[:2]
     sim = np.asarray(metrics.ssim(frames.reshape(k * n, *frames.shape[2:]), np.broadcast_to(goal_frame, (k * n, *goal_frame.shape))),
                      np.float64).reshape(k, n)  # fmt: skip

@@ -38,10 +38,10 @@ import torch
 from tqdm import tqdm
 
 from navwm.constants import IGNORE_CLASS
-from navwm.data.dataset import NavSampleDataset
+from navwm.data.dataset import NavSampleDataset, local_goal_pose
 from navwm.data.gnm import SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text
 from navwm.data.labels import MARKER_FILE
-from navwm.geometry import future_waypoints, to_local
+from navwm.geometry import future_waypoints
 from navwm.model.config import NavWMConfig
 from navwm.train.data import collate, flow_matching_draws
 
@@ -207,8 +207,7 @@ class LatentNavDataset:
             image = np.zeros((3, fc.image_size, fc.image_size), np.float32)
         # Where the goal frame lies in the robot frame at t (spacing units, rad) and how many steps
         # ahead: the goal head's targets (zeros for a masked goal, which it does not learn from).
-        gxy, gyaw = to_local(tr.position[g : g + 1], tr.yaw[g : g + 1], tr.position[t], float(tr.yaw[t]))
-        goal_pose = np.zeros(3, np.float32) if masked else np.array([gxy[0, 0] / spacing, gxy[0, 1] / spacing, gyaw[0]], np.float32)
+        goal_pose = np.zeros(3, np.float32) if masked else local_goal_pose(tr, t, g, spacing).astype(np.float32)
         return {
             "context": lat[t - m : t].astype(np.float32),
             "goal_pose": goal_pose,
