@@ -183,3 +183,16 @@ def test_arrival_rule_picks_the_candidate_that_imagines_the_goal_and_stops_there
     assert apply_arrival(ArrivalRule(0.45, 0.1), frames, goal, goal, scores) is None  # already there: no gain over the current view
     with pytest.raises(ValueError, match="ArrivalRule"):
         ArrivalRule(2.0, 0.1)
+
+
+def test_bad_arrival_and_near_goal_values_are_refused_with_their_value():
+    from navwm.eval.report import build_parser
+    from navwm.model.config import FrameConfig
+
+    base = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base + ["--arrival", "0.45,0.1"]).arrival == P.ArrivalRule(0.45, 0.1)
+    for bad in ("0.4", "x,y", "3,0.1"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base + ["--arrival", bad])
+    with pytest.raises(ValueError, match="goal_near_share"):
+        FrameConfig(goal_near_share=1.5)

@@ -131,7 +131,7 @@ def run_suite(args) -> Path:
     need_scene = "closed_loop" in modes or args.expert or args.topological
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
-    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=_arrival(args.arrival))
+    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival)
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -691,7 +691,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
     p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS + ("goal",), help="foresight scorer of the main runs (goal: the goal head steers, nothing imagined)")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
-    p.add_argument("--arrival", default=None, metavar="MIN_SSIM,MIN_GAIN",
+    p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
@@ -711,17 +711,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _arrival(text: str | None):
-    """--arrival MIN_SSIM,MIN_GAIN -> ArrivalRule (None without)."""
+def _arrival(text: str):
+    """--arrival MIN_SSIM,MIN_GAIN -> ArrivalRule, checked while the arguments are parsed."""
     from navwm.eval.planner import ArrivalRule
 
-    if not text:
-        return None
     try:
         lo, gain = (float(x) for x in text.split(","))
         return ArrivalRule(lo, gain)
     except ValueError as e:
-        raise SystemExit(f"navwm-eval: --arrival takes MIN_SSIM,MIN_GAIN (e.g. 0.45,0.1), got {text!r} ({e})") from e
+        raise argparse.ArgumentTypeError(f"takes MIN_SSIM,MIN_GAIN (e.g. 0.45,0.1), got {text!r} ({e})") from e
 
 
 def main(argv: list[str] | None = None) -> int:

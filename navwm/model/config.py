@@ -61,6 +61,8 @@ class FrameConfig:
             raise ValueError(f"context and horizon must be >= 1, got {self.context}, {self.horizon}")
         if self.spacing <= 0:
             raise ValueError(f"spacing must be positive, got {self.spacing}")
+        if not 0.0 <= self.goal_near_share <= 1.0 or self.goal_near_max < 1:
+            raise ValueError(f"goal_near_share must be in [0, 1] and goal_near_max >= 1, got {self.goal_near_share}, {self.goal_near_max}")
         lo, hi = self.goal_offset
         if self.goal_offset_min < 0 or hi < lo:
             raise ValueError(f"goal offsets need 0 <= goal_offset_min and goal_offset_max >= the minimum ({lo}: "
