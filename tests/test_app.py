@@ -425,7 +425,13 @@ def test_real_robot_folder_from_extra_data(assets, real):
         press(s.tabs.rollout.ro_step_btn)
         settle(s)
         assert s.tabs.rollout.rollout is None and "no closed loop (simulator) rollout here" in s.messages[-1]
+        # A stale "floor click" goal mode is refused by its handler on the tab's ui thread, which puts the
+        # control back; waited for, since a click checked while that handler may still run races it.
         s.tabs.observe.goal_dd.value = "floor click"
+        settle(s)
+        assert "'floor click' is not one of the offered values" in s.messages[-1] and s.tabs.observe.goal_dd.value == "later frame"
+        # A click while the control still holds it says why floor clicks are off (set without its handler).
+        s._set(s.tabs.observe.goal_dd, value="floor click")
         s._guard(lambda: s.tabs.observe.on_scene_click(np.array([*tr.position[t], 1.0]), np.array([0.0, 0.0, -1.0])))
         assert "benchmark scene" in s.messages[-1]
         s.tabs.observe.goal_dd.value = "later frame"
