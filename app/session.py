@@ -48,6 +48,7 @@ from app.state import Goal, Observation, PlanView
 from app.validate import Refused, choice, clamp_int, flag
 from app.worker import LatestWorker, Ticket
 from navwm.data.gnm import GNMFormatError
+from navwm.inference import forget_casts, kept_casts
 
 CAMERA_MODES = ("chase", "bird's-eye", "free")
 REAIM_DELAYS_S = (1.5, 4.0, 8.0)  # re-aim the first view after these delays if the page moved its camera
@@ -59,11 +60,15 @@ BIRD_UP_M = 14.0
 class TabWorkers:
     """The two threads of a tab: `ui` runs GUI handlers (file reads, drawing), `model` runs plans,
     teleop and rollouts. `submit` / `is_current` / `cancel` are the model worker's; `wait_idle` and
-    `busy` cover both (a handler may submit model work), so tests and benches wait on one object."""
+    `busy` cover both (a handler may submit model work), so tests and benches wait on one object.
+
+    The model worker keeps the bfloat16 weight copies of its networks from call to call
+    (`navwm.inference.kept_casts`, issue 15: a teleop frame at batch 1 cast all the CDiT's weights
+    again: ~4 ms of ~37 a frame on one core); `forget_casts` drops them when the tab switches checkpoint."""
 
     def __init__(self, name: str, on_error):
         self.ui = LatestWorker(f"{name}-ui", on_error=on_error)
-        self.model = LatestWorker(f"{name}-model", on_error=on_error)
+        self.model = LatestWorker(f"{name}-model", on_error=on_error, around=kept_casts)
 
     def submit(self, lane: str, fn) -> Ticket:
         return self.model.submit(lane, fn)
@@ -73,6 +78,10 @@ class TabWorkers:
 
     def cancel(self, lane: str) -> None:
         self.model.cancel(lane)
+
+    def forget_casts(self) -> None:
+        """Drop the model worker's weight copies (on its thread, after what is queued there now)."""
+        self.model.submit("forget-casts", lambda _ticket: forget_casts())
 
     @property
     def dropped(self) -> int:

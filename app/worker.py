@@ -10,11 +10,12 @@ newer ones. Lanes are served oldest-request first, one job at a time (the model 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import traceback
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, ContextManager
 
 
 @dataclass(frozen=True)
@@ -26,15 +27,18 @@ class Ticket:
 
 
 class LatestWorker:
-    """One daemon thread; `submit(lane, fn)` where `fn(ticket)` runs on that thread."""
+    """One daemon thread; `submit(lane, fn)` where `fn(ticket)` runs on that thread. `around()`, if
+    given, is a context entered on that thread around all of its jobs (e.g. `navwm.inference.kept_casts`)."""
 
-    def __init__(self, name: str, on_error: Callable[[str, BaseException, str], None] | None = None):
+    def __init__(self, name: str, on_error: Callable[[str, BaseException, str], None] | None = None,
+                 around: Callable[[], ContextManager] | None = None):  # fmt: skip
         self._cond = threading.Condition()
         self._pending: OrderedDict[str, tuple[Ticket, Callable[[Ticket], None]]] = OrderedDict()
         self._generation: dict[str, int] = {}
         self._running: Ticket | None = None
         self._closed = False
         self._on_error = on_error
+        self._around = around
         self.dropped = 0  # jobs superseded before they started (for tests and the status line)
         self._thread = threading.Thread(target=self._loop, name=f"navwm-worker-{name}", daemon=True)
         self._thread.start()
@@ -84,6 +88,10 @@ class LatestWorker:
             self._cond.notify_all()
 
     def _loop(self) -> None:
+        with self._around() if self._around is not None else contextlib.nullcontext():
+            self._serve()
+
+    def _serve(self) -> None:
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._pending or self._closed)

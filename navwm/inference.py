@@ -10,7 +10,9 @@
 
 Precision: `Predictor(model, precision="bfloat16")` runs the networks under a bfloat16 autocast (the
 matrix units of CPUs with AMX / AVX-512 BF16); the geometry (the depth warp) and every output stay
-float32. `bench/precision.py` measures both settings for speed and quality.
+float32. `bench/precision.py` measures both settings for speed and quality. A thread that calls the
+networks again and again (the app's model worker) runs inside `kept_casts()`, so the weights are
+cast to bfloat16 once, not at every call.
 
 Images at this API are uint8 (H, W, 3) RGB arrays (what the GNM reader returns) or float tensors
 in [0, 1] (3, H, W); waypoints are (x, y, yaw) in spacing units in the current robot frame.
@@ -58,6 +60,27 @@ def check_precision(precision: str) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision={precision!r} is not one of {', '.join(PRECISIONS)}")
     return precision
+
+
+@contextlib.contextmanager
+def kept_casts():
+    """Keep the bfloat16 copies of the weights that autocast makes on this thread until the block ends.
+
+    torch.autocast caches its cast of each weight (a leaf tensor that requires grad) only until the
+    thread's outermost autocast region exits, and a Predictor opens one per network call: at batch 1
+    every teleop frame cast all 5.5 M CDiT weights again (`copy_` was a fifth of a frame's op time).
+    A disabled autocast around the block holds the nesting open, so the inner regions reuse the
+    copies. The kernels get the same bfloat16 values, so outputs are bit for bit those without it
+    (tests/test_inference.py). The copies (2 bytes a weight) stay until the block ends or
+    `forget_casts()`; weights changed in place inside the block would be read stale. Float32 code and
+    other threads are unaffected (the cache and the nesting are per thread)."""
+    with torch.autocast("cpu", enabled=False):
+        yield
+
+
+def forget_casts() -> None:
+    """Drop the weight copies `kept_casts` holds on this thread (e.g. once its model is replaced)."""
+    torch.clear_autocast_cache()
 
 
 def _f32(x: torch.Tensor) -> torch.Tensor:

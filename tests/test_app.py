@@ -135,6 +135,26 @@ def test_worker_newer_request_supersedes_older():
     w2.close()
 
 
+def test_worker_runs_every_job_inside_its_around_context():
+    """LatestWorker(around=...): one context on the worker's thread, entered before its first job and
+    left when it closes (the model worker's navwm.inference.kept_casts)."""
+    log = []
+
+    @contextlib.contextmanager
+    def around():
+        log.append(("enter", threading.current_thread().name))
+        yield
+        log.append("exit")
+
+    w = LatestWorker("a", around=around)
+    for lane in ("x", "y"):
+        w.submit(lane, lambda t: log.append(t.lane))
+        assert w.wait_idle(5)
+    w.close()
+    w._thread.join(5)
+    assert log == [("enter", "navwm-worker-a"), "x", "y", "exit"]
+
+
 def test_cli_defaults_and_validation():
     cfg = parse_args([])
     assert (cfg.host, cfg.port, str(cfg.checkpoint), str(cfg.data)) == ("127.0.0.1", 8080, "checkpoints/navwm", "data/benchmark")

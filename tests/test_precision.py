@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from navwm.inference import Predictor
+from navwm.inference import Predictor, forget_casts, kept_casts
 from navwm.model.config import preset
 from navwm.model.navwm import NavWM
 from navwm.train.cli import train_main
@@ -45,6 +45,58 @@ def test_predictor_precisions_agree(predictors):
     torch.testing.assert_close(b.latents, a.latents, atol=0.15, rtol=0.05)
     assert np.abs(b.frames.astype(int) - a.frames.astype(int)).mean() < 4.0  # of 255
     assert not np.array_equal(b.waypoints, a.waypoints)  # the switch really switched (the zero-initialised CDiT outputs 0 either way)
+
+
+def test_kept_casts_give_the_same_bfloat16_outputs_bit_for_bit(predictors):
+    """kept_casts (the app's model worker): autocast's weight copies reused from call to call give
+    exactly what casting at every call gives, teleop across a re-anchoring and a full prediction."""
+    _, bf16 = predictors
+    torch.manual_seed(1)
+    model = NavWM(bf16.model.config).eval()
+    with torch.no_grad():
+        for w in model.parameters():
+            w.add_(0.05 * torch.randn_like(w))  # no zero-initialised layer: every output depends on every network
+    p = Predictor(model, precision="bfloat16")
+    ctx, obs, goal = _frames(p.cfg)
+
+    def drive():
+        s = p.teleop(ctx, obs, steps=2)
+        return np.stack([s.imagine((1.0, 0.0, 0.1 * i), seed=i) for i in range(p.cfg.frames.horizon + 2)])
+
+    plain, pred = drive(), p.predict(ctx, obs, goal, steps=2)
+    assert plain.std() > 1.0  # the frames are not flat
+    with kept_casts():
+        for _ in range(2):  # the first fills the copies, the second reads them
+            np.testing.assert_array_equal(drive(), plain)
+            kept = p.predict(ctx, obs, goal, steps=2)
+            for name in ("waypoints", "probs", "frames", "depth", "semantic"):
+                np.testing.assert_array_equal(getattr(kept, name), getattr(pred, name), err_msg=name)
+            torch.testing.assert_close(kept.latents, pred.latents, atol=0, rtol=0)
+
+
+def test_kept_casts_hold_the_copies_until_forgotten():
+    """The copies really are reused: a weight changed in place inside the block is read stale until
+    forget_casts (and at once without kept_casts)."""
+    torch.manual_seed(0)
+    lin, x = torch.nn.Linear(8, 8), torch.randn(2, 8)
+
+    def run():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            return lin(x).float()
+
+    def double():
+        with torch.no_grad():
+            lin.weight.mul_(2.0)
+
+    a = run()
+    double()
+    assert not torch.equal(run(), a)  # without kept_casts every region casts again
+    with kept_casts():
+        b = run()
+        double()
+        assert torch.equal(run(), b)  # the copy made by the first region
+        forget_casts()
+        assert not torch.equal(run(), b)
 
 
 def test_bad_precision_named():

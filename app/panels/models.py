@@ -81,6 +81,8 @@ class ModelsPanel:
         err = entry.error
         if err is not None:
             raise ValueError(err)
+        if entry is not s.model:
+            s.worker.forget_casts()  # the old checkpoint's bfloat16 weight copies
         s.model = entry
         s.plan = None
         s.client.scene.remove_by_name("/plan")
