@@ -7,8 +7,9 @@
                         asks `check()`; True raises `Cancelled`, which ends the job between two
                         network evaluations (e.g. between Euler steps of a long imagination)
     install_cancel_hooks(model)   the forward pre-hooks that make `cancellable` work (once per model)
-    Background(fn)      fn() on a thread of its own beside the job (a scene render, a teleop re-anchoring)
-    torch_threads(n)    the block's torch ops on n threads (a plan's networks on both cores), then back
+    Background(fn)      fn() on a thread of its own beside the job (a plan's scene render)
+    torch_threads(n)    the block's torch ops on n threads (a plan's or a teleop frame's networks on
+                        both cores), then back
 
 Why `torch_threads` switches per block rather than the app running on n threads throughout (issue
 15, 2 cores): libgomp spins a worker between two parallel regions only while the process manages
@@ -17,8 +18,9 @@ threads keeps a pool of its own, and beyond the CPU count every barrier sleeps a
 the kernel. The app's many threads (websocket, one ui and one model worker per tab, the one that
 loaded the model) then ran a plan on 2 threads no faster than on 1 (plan 417 vs 445 ms) and teleop
 at half speed (10 vs 20 frames/s); the plan's networks alone ran 1.8x faster on 2 (228 vs 414 ms).
-So the app runs torch on 1 thread, and only the model worker's plan switches to n for its
-networks; drawing, teleop's batch-1 calls and the websocket keep the other core. Only onto cores
+So the app runs torch on 1 thread, and only the model worker switches to n for the networks of a
+plan or a teleop frame (batch 1 gains less: the bench's teleop 21 -> 25 frames/s, with the weight
+casts kept, navwm.inference.kept_casts); drawing and the websocket run between them. Only onto cores
 that are free: with other processes running (a training job beside the app), a barrier waits for
 a thread the kernel has given to them, and a plan on 2 threads took 2270 ms instead of 725, so
 `torch_threads` counts the threads running elsewhere first (`running_elsewhere`).
@@ -151,11 +153,22 @@ def running_elsewhere(samples: int = 3) -> int | None:
         return None
 
 
-def free_threads(n: int) -> int:
-    """`n`, less the cores other processes are running on now (at least 1)."""
+_reading_lock = threading.Lock()
+_last_reading: tuple[float, int | None] = (-float("inf"), None)  # (time.monotonic(), running_elsewhere())
+
+
+def free_threads(n: int, max_age_s: float = 0.0) -> int:
+    """`n`, less the cores other processes are running on now (at least 1). A reading of the other
+    processes at most `max_age_s` old is used again: a reading costs ~2 ms of CPU with the app's ~16
+    threads, a twentieth of a teleop frame."""
+    global _last_reading
     if n <= 1:
         return max(n, 1)
-    others = running_elsewhere()
+    with _reading_lock:
+        at, others = _last_reading
+        if time.monotonic() - at > max_age_s:
+            others = running_elsewhere()
+            _last_reading = (time.monotonic(), others)
     if others is None:
         return n
     try:
@@ -166,9 +179,10 @@ def free_threads(n: int) -> int:
 
 
 @contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[int]:
+def torch_threads(n: int | None, max_age_s: float = 0.0) -> Iterator[int]:
     """Run the block with torch on `n` threads on this thread (None: as set), then restore the count;
-    fewer when other processes run on the cores (`free_threads`). Yields the count the block runs on.
+    fewer when other processes run on the cores (`free_threads`, from a reading at most `max_age_s`
+    old). Yields the count the block runs on.
 
     torch's count is also the one a thread that has not run torch yet starts with: one making its
     first torch call during the block keeps `n` threads and a pool of its own (slower, as above,
@@ -176,7 +190,7 @@ def torch_threads(n: int | None) -> Iterator[int]:
     import torch
 
     old = torch.get_num_threads()
-    n = free_threads(n) if n is not None else None
+    n = free_threads(n, max_age_s) if n is not None else None
     if n is None or n == old:
         yield old
         return

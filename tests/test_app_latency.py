@@ -149,7 +149,7 @@ def test_cached_prop_hints_equal_visers_own(tab):
 
 def test_teleop_renders_and_reanchors_ahead_without_changing_a_frame(tab):
     """Teleop (issue 15): the scene view rendered beside the imagination, the re-anchoring every
-    `horizon` steps done ahead on a thread; the frames equal a plain TeleopSession's."""
+    `horizon` steps done right after the frame is sent; the frames equal a plain TeleopSession's."""
     s = tab
     tele = s.tabs.teleop
     tele.request("reset")
@@ -165,6 +165,37 @@ def test_teleop_renders_and_reanchors_ahead_without_changing_a_frame(tab):
     for i, frame in enumerate(tele.teleop_frames):
         np.testing.assert_array_equal(frame, ref.imagine((1.0, 0.0, 0.0), seed=seed + 1 + i), err_msg=f"step {i + 1}")
     np.testing.assert_allclose(np.asarray(tele.teleop.path), np.asarray(ref.path))
+    tele.request("reset")
+    settle(s)
+
+
+def test_teleop_runs_on_the_plan_threads_and_reanchors_before_the_next_action(tab, monkeypatch):
+    """A teleop frame's networks run on --plan-threads (the free cores), its re-anchoring is done by
+    the time the job ends, and the frames match a one-thread TeleopSession's (torch may split a
+    reduction differently on two threads: a rounding step at most, float32)."""
+    import os
+
+    s = tab
+    tele = s.tabs.teleop
+    monkeypatch.setattr(s.app.config, "plan_threads", 2)
+    monkeypatch.setattr(scheduling, "running_elsewhere", lambda: 0)  # the cores are free, whatever runs beside the test
+    monkeypatch.setattr(scheduling, "_last_reading", (-float("inf"), None))
+    tele.request("reset")
+    settle(s)
+    p, o = s.res.predictor(), s.obs
+    steps, seed = int(s.tabs.plan.steps_slider.value), int(s.tabs.plan.seed_num.value)
+    h = p.cfg.frames.horizon
+    for i in range(h + 2):
+        tele.request("forward")
+        settle(s)
+        assert tele.teleop.since_anchor == (i + 1) % h  # after the h-th frame the next anchor is already there
+    assert tele.teleop_threads == min(2, len(os.sched_getaffinity(0))) and "torch thread" in tele.tele_md.content and not s.errors
+    before = torch.get_num_threads()
+    ref = p.teleop(o.context, o.obs, spacing=o.spacing, steps=steps)
+    for i, frame in enumerate(tele.teleop_frames):
+        d = np.abs(frame.astype(int) - ref.imagine((1.0, 0.0, 0.0), seed=seed + 1 + i).astype(int))
+        assert d.max() <= 1 and d.mean() < 0.01, f"step {i + 1}"
+    assert torch.get_num_threads() == before  # the app's count is back after each frame
     tele.request("reset")
     settle(s)
 

@@ -1,15 +1,20 @@
 """The Teleop tab (issue 6 story 7): drive inside the model's imagination, next to what the real scene
 shows at the same pose (`navwm.inference.TeleopSession`, on the tab's model worker).
 
+A frame's networks run on the plan's torch threads (`--plan-threads`, the cores that are free:
+app.scheduling.torch_threads) on the model worker's own thread, as a plan's do (issue 15: bench/app.py
+teleop 21 -> 25 frames/s on 2 cores; a batch-1 frame gains less from them than a plan). Two threads
+may round a reduction differently: checkpoints/navwm's bfloat16 frames are 51 dB PSNR from the
+one-thread ones (median over 36 frames), nearer than bfloat16 is to float32 (47 dB).
+
 When the next action will re-anchor the session (every `horizon` steps the newest imagined frames
-become the context: the VAE and the backbone again, ~50 ms on one core), that is done ahead, on a
-thread holding the model lock, as soon as this frame is imagined (issue 15): paced actions (a held
-key sends 8 a second) then find it done instead of waiting for it every fourth frame (one action
-per 0.35 s with a training job beside the app: p90 of an action 100 ms instead of 181, max 106
-instead of 194). Back-to-back actions
-(bench/app.py) gain nothing from it: the next one waits for it, and the scene render of the pose
-beside the imagination cost the model more than it saved (quiet 2-core machine). The frames are
-the ones `TeleopSession.imagine` gives.
+become the context: the VAE and the backbone again, ~50 ms on one core), that is done right after
+this frame is sent, in the same job: paced actions (a held key sends 8 a second) then find it done
+instead of waiting for it every fourth frame, as they did when it ran on a thread of its own beside
+the drawing (one action per 0.35 s with a training job beside the app: p90 of an action 100 ms
+instead of 181); here it gets the plan's threads and the model worker's kept weight casts.
+Back-to-back actions (bench/app.py) wait for it either way. The scene view is rendered after the
+imagination: beside it, it slowed the model more than it saved (quiet 2-core machine).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import viser
 
 from app import views
 from app.resources import intrinsics_of
-from app.scheduling import Background
+from app.scheduling import torch_threads
 from app.state import PATH_Z
 from app.worker import Ticket
 from navwm.geometry import to_world
@@ -38,6 +43,9 @@ TELEOP_ACTIONS = {
 TELEOP_HOTKEYS = {"forward": "I", "left": "J", "back": "K", "right": "L", "stay": "space"}
 RESET_HOTKEY = "R"
 TELEOP_RGB = (0, 170, 255)
+# How old a reading of the cores other processes use may be when a frame picks its torch threads
+# (app.scheduling.free_threads): a held key's 8 actions a second read /proc about every fourth frame.
+FREE_CORES_MAX_AGE_S = 0.5
 
 
 class TeleopPanel:
@@ -50,7 +58,7 @@ class TeleopPanel:
         self.teleop_frames: list[np.ndarray] = []
         self.teleop_steps = 0
         self.teleop_fps = 0.0
-        self._ahead: Background | None = None  # the session's re-anchoring, done ahead of the next action
+        self.teleop_threads = 1  # torch threads the last frame's networks ran on
         with tabs.add_tab("Teleop", viser.Icon.STEERING_WHEEL):
             gui.add_markdown("Drive inside the model's imagination. Hotkeys: **I** forward, **J** left, "
                              "**L** right, **K** back, **space** stay, **R** reset to reality (viser keeps "
@@ -81,10 +89,6 @@ class TeleopPanel:
             self.s.commands[name].disabled = not wm
         self.tele_md.content = "_not driving_" if caps is None or wm else "_teleop is off: this checkpoint has no world model to imagine frames with_"
         self.reset()
-
-    def _prepare(self, session) -> None:
-        with self.s.res.model_lock:
-            session.prepare()
 
     def reset(self) -> None:
         self.s.worker.cancel("teleop")
@@ -124,9 +128,10 @@ class TeleopPanel:
                 return
             session = self.teleop
             steps, seed = s._int(plan.steps_slider, 1, 32), s._int(plan.seed_num, 0, 2**31 - 1)
+        threads = plan.threads
         if session is None:
             # Encoded without the tab's lock: waiting in line for the model must not block the tab's GUI.
-            with s.res.model_lock:
+            with s.res.model_lock, torch_threads(threads, FREE_CORES_MAX_AGE_S):
                 session = p.teleop(o.context, o.obs, spacing=o.spacing, steps=steps)
             with s.lock:
                 if s.obs is not o:  # the observation changed meanwhile: this drive is stale
@@ -137,17 +142,13 @@ class TeleopPanel:
                 self.teleop_t0 = time.perf_counter()
                 self.teleop_steps = 0
         t0 = time.perf_counter()
-        if self._ahead is not None:  # the re-anchoring started after the last frame
-            self._ahead.result()
-            self._ahead = None
-        with s.res.model_lock:
+        with s.res.model_lock, torch_threads(threads, FREE_CORES_MAX_AGE_S) as n:
             frame = session.imagine(TELEOP_ACTIONS[action], seed=seed + len(session.path))
         dt = time.perf_counter() - t0
-        if session.anchor_due:
-            self._ahead = Background(lambda: self._prepare(session))
         with s.lock:
             if session is not self.teleop:  # reset while imagining
                 return
+            self.teleop_threads = n
             local = session.pose  # (x, y, yaw) in spacing units in the start frame
             xy, yaw = to_world(local[None, :2] * o.spacing, np.array([local[2]]), self.teleop_origin[:2], float(self.teleop_origin[2]))
             pose = np.array([xy[0, 0], xy[0, 1], yaw[0]])
@@ -166,5 +167,10 @@ class TeleopPanel:
             s.follow(pose)
             s.client.flush()
             self.tele_md.content = (f"step {self.teleop_steps}: {1e3 * dt:.0f} ms per imagined frame "
-                                    f"({1.0 / max(dt, 1e-9):.1f} frames/s model, {self.teleop_fps:.1f} frames/s served) · "
+                                    f"({1.0 / max(dt, 1e-9):.1f} frames/s model on {n} torch thread{'s' if n != 1 else ''}, "
+                                    f"{self.teleop_fps:.1f} frames/s served) · "
                                     f"pose x={pose[0]:.2f} y={pose[1]:.2f} yaw={np.rad2deg(pose[2]):.0f}°")  # fmt: skip
+        if session.anchor_due:
+            # The re-anchoring the next action would start with, now that this frame is out.
+            with s.res.model_lock, torch_threads(threads, FREE_CORES_MAX_AGE_S):
+                session.prepare()
