@@ -71,7 +71,7 @@ def kept_casts():
     every teleop frame cast all 5.5 M CDiT weights again (`copy_` was a fifth of a frame's op time).
     A disabled autocast around the block holds the nesting open, so the inner regions reuse the
     copies. The kernels get the same bfloat16 values, so outputs are bit for bit those without it
-    (tests/test_inference.py). The copies (2 bytes a weight) stay until the block ends or
+    (tests/test_precision.py). The copies (2 bytes a weight) stay until the block ends or
     `forget_casts()`; weights changed in place inside the block would be read stale. Float32 code and
     other threads are unaffected (the cache and the nesting are per thread)."""
     with torch.autocast("cpu", enabled=False):
