@@ -69,7 +69,7 @@ class Capabilities:
     world_model   the CDiT: imagined frames, foresight scorers other than "intent", CEM, imagined
                   rollouts and teleop
     reasoning     the depth / semantics head; `semantic_mode` "classes" or "features"
-    goal_head     the goal head (issue 14) the "goal" scorer steers by
+    goal_head     a goal estimate (the goal head, or the critic's pose head; issue 14) the "goal" scorer steers by
     """
 
     head: str
@@ -87,7 +87,7 @@ class Capabilities:
         return cls(head=c.trajectory.head if traj is not None else "none", proposals=traj is not None,
                    anchors=traj is not None and getattr(traj, "anchors", None) is not None,
                    world_model=getattr(m, "world_model", None) is not None, reasoning=getattr(m, "reasoning", None) is not None,
-                   semantic_mode=c.reasoning.semantic_mode, goal_head=getattr(m, "goal_head", None) is not None)  # fmt: skip
+                   semantic_mode=c.reasoning.semantic_mode, goal_head=bool(getattr(predictor, "has_goal_estimate", False)))  # fmt: skip
 
     def missing(self) -> list[str]:
         """One line per switched-off feature, saying why (empty for a full NavWM)."""

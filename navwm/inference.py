@@ -49,7 +49,7 @@ class Prediction:
     prior_frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8
     prior_visible: np.ndarray | None = None  # (K, N, H, W) bool
     generated: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the decoded CDiT latents (= frames unless composited)
-    goal_estimate: np.ndarray | None = None  # (4,) the goal head's (x, y spacing units, yaw rad, steps ahead); None without one
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead); None without either
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -198,6 +198,20 @@ class Predictor:
         return np.array([float(xy[0]), float(xy[1]), float(torch.atan2(out[3], out[2])), float(torch.expm1(out[4].clamp_min(0)))])
 
     @torch.no_grad()
+    def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:
+        """(4,) where the critic's pose head puts the goal, seen from the frame of `obs_latent` (1, C, h, w)
+        given `goal_latent` (1, C, h, w): x, y (spacing units, robot frame), yaw (rad), and its
+        same-route steps ahead; the same layout as `goal_estimate`."""
+        if self.critic is None or not self.critic.config.pose_head:
+            raise ValueError("no critic with a pose head attached (navwm-train-critic --pose-head)")
+        z = torch.as_tensor(obs_latent, dtype=torch.float32, device=self.device)
+        g = torch.as_tensor(goal_latent, dtype=torch.float32, device=self.device)
+        out = self.critic(z, g)
+        pose = out["pose"][0]
+        steps = torch.expm1(out["log_dist"][0]).clamp(0.0, float(self.critic.config.max_offset))
+        return np.array([float(pose[0]), float(pose[1]), float(pose[2]), float(steps)])
+
+    @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
                 steps: int | None = None, seed: int = 0, encoded: Encoded | None = None) -> Prediction:
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
@@ -211,8 +225,8 @@ class Predictor:
             waypoints=wp[0].cpu().numpy(), probs=prop["probs"][0].cpu().numpy(), targets=prop["targets"][0].cpu().numpy(),
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
-        if self.has_goal_head and goal is not None:
-            pred.goal_estimate = self.goal_estimate(enc)
+        if goal is not None and self.has_goal_estimate:
+            pred.goal_estimate = self.goal_estimate(enc) if self.has_goal_head else self.critic_goal_estimate(enc.obs_latent, self.encode_images(goal))
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -279,6 +293,12 @@ class Predictor:
     @property
     def has_goal_head(self) -> bool:
         return getattr(self.model, "goal_head", None) is not None
+
+    @property
+    def has_goal_estimate(self) -> bool:
+        """Whether `predict` estimates where the goal is (the `goal` scorer's input): from the model's
+        goal head, else from an attached critic's pose head."""
+        return self.has_goal_head or (self.critic is not None and bool(getattr(self.critic.config, "pose_head", False)))
 
     def network_modules(self) -> dict[str, torch.nn.Module]:
         """The networks whose forward calls a decision's cost counts: "backbone" and, if present, "world_model" (the CDiT)."""

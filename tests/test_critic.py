@@ -152,3 +152,65 @@ def test_validation_carve_holds_out_whole_training_scenes(tmp_path):
     assert c.describe()["source_split"] == "train"
     with pytest.raises(ValueError, match="scenes_per_dataset"):
         carve_validation(root, scenes_per_dataset=0)
+
+
+# --------------------------------------------------------------------------- the pose head (issue 14)
+POSE = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0, pose_head=True,
+                    pose_max_offset=6, pose_scale=2.0)  # fmt: skip
+
+
+class FakePoseRoutes(FakeRoutes):
+    """FakeRoutes driving straight along +x at one unit per frame (yaw 0): the goal's relative pose is
+    (g - t, 0, 0), and the ramp latents make the offset, hence x, learnable. A mirror leaves them
+    unchanged and y = 0, so the mirror augmentation is consistent with them."""
+
+    def __init__(self, lengths, scenes, seed=0):
+        super().__init__(lengths, scenes, seed)
+        self.poses = [(np.stack([np.arange(n, dtype=np.float64), np.zeros(n)], 1), np.zeros(n)) for n in lengths]
+
+    relative_pose = T.LatentRoutes.relative_pose
+
+
+def test_pose_head_output_loss_and_old_critics():
+    z = torch.randn(5, 2, 8, 8)
+    out = GoalDistanceCritic(POSE)(z, z[:1])
+    assert out["pose"].shape == (5, 3) and out["log_dist"].shape == (5,)
+    assert "pose" not in GoalDistanceCritic(TINY)(z, z[:1])  # a critic without the head keeps its two outputs
+    with pytest.raises(CriticError, match="no pose head"):
+        GoalDistanceCritic(TINY).goal_pose(z, z)
+    assert CriticConfig.from_dict({k: v for k, v in json.loads(TINY.to_json()).items() if not k.startswith("pose")}) == TINY  # older configs load
+    with pytest.raises(ValueError, match="pose_max_offset"):
+        CriticConfig(pose_max_offset=0)
+    from navwm.model.critic import pose_loss
+
+    t = torch.tensor([[4.0, -1.0, 3.1], [2.0, 0.5, -0.2]])
+    assert float(pose_loss(t, t, 4.0)) == 0.0
+    wrapped = t.clone()
+    wrapped[0, 2] = 3.1 - 2 * np.pi  # the same heading
+    assert float(pose_loss(wrapped, t, 4.0)) < 1e-10
+    assert float(pose_loss(t + torch.tensor([4.0, 0.0, 0.0]), t, 4.0)) == pytest.approx(0.5, abs=1e-6)  # one scale off in x: Huber 0.5 per pair
+
+
+def test_relative_pose_and_pose_pairs():
+    routes = FakePoseRoutes([10, 20], ["a/0", "b/0"])
+    routes.poses[1] = (np.array([[0.0, 0.0], [0.0, 2.0]] * 10), np.full(20, np.pi / 2))  # facing +y, stepping 2 units along it
+    got = routes.relative_pose(np.array([0, 1]), np.array([2, 0]), np.array([5, 1]))
+    torch.testing.assert_close(got, torch.tensor([[3.0, 0.0, 0.0], [2.0, 0.0, 0.0]]), atol=1e-6, rtol=0)
+    traj, t, g = T.sample_pose_pairs(np.array([10, 3, 40]), 3000, np.random.default_rng(0), 6)
+    off = g - t
+    assert off.min() == 1 and off.max() == 6 and (g < np.array([10, 3, 40])[traj]).all()
+    assert set(np.unique(off[traj == 1])) <= {1, 2}
+
+
+@pytest.mark.slow
+def test_short_training_learns_the_goal_pose(tmp_path):
+    routes = FakePoseRoutes([40, 40, 30, 30], ["a/0", "a/0", "b/0", "b/1"])
+    cfg = T.CriticTrainConfig(steps=150, batch=32, lr=3e-3, warmup=10, val_every=75, ckpt_every=75, noise=0.0, pose_batch=64)
+    before = T.evaluate_pose(GoalDistanceCritic(POSE), routes, pairs=256)
+    T.train_critic(routes, routes, tmp_path / "run", cfg, POSE)
+    critic = GoalDistanceCritic.from_pretrained(tmp_path / "run" / "final")
+    after = T.evaluate_pose(critic, routes, pairs=256)
+    assert after["xy_error"] < 0.5 * before["xy_error"] and after["xy_error"] < 0.5 * after["zero_xy_error"]
+    assert after["r2_x"] > 0.7
+    metrics = json.loads((tmp_path / "run" / "final" / "metrics.json").read_text())
+    assert metrics["chosen_by"] == "validation pose xy_error" and "pose" in metrics["validation"]

@@ -196,3 +196,33 @@ def test_bad_arrival_and_near_goal_values_are_refused_with_their_value():
             build_parser().parse_args(base + ["--arrival", bad])
     with pytest.raises(ValueError, match="goal_near_share"):
         FrameConfig(goal_near_share=1.5)
+
+
+def test_goal_scorer_steers_by_the_critics_pose_head(tiny):
+    """Without a goal head of its own, a checkpoint whose critic has a pose head estimates the goal
+    with it (Predictor.has_goal_estimate); the goal scorer picks the candidate ending nearest to it."""
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(3).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    assert not tiny.has_goal_head and not tiny.has_goal_estimate
+    with pytest.raises(P.PlannerError, match="goal estimate"):
+        P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"))
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with torch.no_grad():  # a critic that always answers "the goal is at (1.5, -1.0)"
+        critic.mlp[-1].weight.zero_()
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, 1.5, -1.0, 0.0]))
+    try:
+        tiny.attach_critic(critic)
+        assert tiny.has_goal_estimate
+        pred = tiny.predict(ctx, img, img, imagine=False, reason=False)
+        np.testing.assert_allclose(pred.goal_estimate, [1.5, -1.0, 0.0, np.expm1(1.0)], atol=1e-6)
+        r = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"))
+        from navwm.eval.scorers import ScoreInputs, score_goal
+
+        expected = score_goal(ScoreInputs(waypoints=r.candidates, goal_estimate=pred.goal_estimate))
+        np.testing.assert_allclose(r.scores, expected, atol=1e-9)
+        assert r.index == int(np.argmax(expected))
+    finally:
+        tiny.critic = None

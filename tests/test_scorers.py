@@ -299,5 +299,5 @@ def test_goal_scorer_steers_towards_the_estimated_goal_within_reach():
     assert int(np.argmax(far)) == 2
     with pytest.raises(S.ScorerError, match="goal_estimate"):
         S.score("goal", S.ScoreInputs(waypoints=wp))
-    assert S.missing_needs("goal", world_model=True, intent=True, critic=True, reasoning=True) == ["goal head"]
+    assert S.missing_needs("goal", world_model=True, intent=True, critic=True, reasoning=True) == ["goal estimate"]
     assert S.missing_needs("goal", world_model=False, intent=False, critic=False, reasoning=False, goal_head=True) == []

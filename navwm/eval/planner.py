@@ -309,7 +309,7 @@ def _require_scorer(predictor, name: str, weights) -> None:
         raise PlannerError("scorer 'foresight' needs weights: a foresight_weights.json beside the checkpoint (navwm-choose-weights) or PlannerConfig.weights")
     missing = scoring.missing_needs(name, world_model=predictor.has_world_model, intent=predictor.has_trajectory,
                                     critic=predictor.critic is not None, reasoning=predictor.has_reasoning,
-                                    goal_head=bool(getattr(predictor, "has_goal_head", False)))  # fmt: skip
+                                    goal_head=bool(getattr(predictor, "has_goal_estimate", False)))  # fmt: skip
     if missing:
         hint = " (a critic/ folder beside the model: navwm-train-critic)" if "critic" in missing else ""
         raise PlannerError(f"scorer {name!r} needs {', '.join(missing)}, which this checkpoint lacks{hint}")

@@ -15,7 +15,7 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  world reasoning's CURRENT-frame depth / semantics lifted to 3D
                                                  (`path_clearance`); without those, the smallest forward
                                                  clearance of its future-pose maps (`footprint_clearance`)
-    goal           goal head                     -||end_k - T||, T the goal position the goal head estimates (issue 14), pulled in
+    goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
                                                  to the candidates' reach: steer towards where the goal is believed to be
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k, the
                    intent, critic                weights and the critic's trust radius R (steps) from a
@@ -72,7 +72,7 @@ class ScoreInputs:
     current_depth: np.ndarray | None = None  # (r, r) metres, z-depth; inf = sky, <= 0 invalid
     current_semantic: np.ndarray | None = None  # (r, r) class ids
     waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
-    goal_estimate: np.ndarray | None = None  # (4,) the goal head's (x, y spacing units, yaw rad, steps ahead)
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead)
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -385,11 +385,11 @@ def get(name: str) -> Scorer:
 
 def missing_needs(name: str, *, world_model: bool, intent: bool, critic: bool, reasoning: bool, goal_head: bool = False) -> list[str]:
     """What a checkpoint lacks to run scorer `name` (empty: it can). A caller that does not say
-    whether the checkpoint has a goal head is taken not to have one."""
+    whether the checkpoint has a goal estimate (a goal head, or a critic with a pose head) is taken not to have one."""
     s = get(name)
-    have = {"world model": world_model, "intent probabilities": intent, "critic": critic, "world reasoning": reasoning, "goal head": goal_head}
+    have = {"world model": world_model, "intent probabilities": intent, "critic": critic, "world reasoning": reasoning, "goal estimate": goal_head}
     need = {"world model": s.needs_world_model, "intent probabilities": s.needs_intent, "critic": s.needs_critic, "world reasoning": s.needs_reasoning,
-            "goal head": s.needs_goal_head}  # fmt: skip
+            "goal estimate": s.needs_goal_head}  # fmt: skip
     return [k for k in need if need[k] and not have[k]]
 
 

@@ -14,6 +14,19 @@ in steps: what the topological graph localises by (navwm.eval.topological); `rou
 = clamp(expm1(log_dist), 0, max_offset), the same-route head alone: what goal progress reads along
 each candidate's imagined frames (navwm.eval.scorers).
 
+With `pose_head` it also predicts where the goal stands, seen from the frame:
+
+    pose      (x, y, yaw) of the goal's pose in the frame's robot frame (GNM: x forward, y left;
+              x, y in waypoint-spacing units, output scaled by `pose_scale`; yaw radians), trained
+              on same-route pairs 1 <= d <= pose_max_offset steps apart (near goals and subgoals:
+              what steering needs; beyond that the relation is weak, issue 14's probes)
+
+`goal_pose(z, g)` is what the `goal` scorer steers by when the NavWM checkpoint has no goal head of
+its own (navwm.inference.Predictor.goal_estimate). A relative pose is read from both images, so it
+generalises to new scenes only with many scenes: on the carved validation scenes a pose net of this
+size reached R^2 x / y / yaw 0.60 / 0.33 / 0.38 trained on 11 scenes per family and 0.63 / 0.42 /
+0.46 on 31 (issue 14's notes), which is why the benchmark has 31 training scenes per family.
+
 The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
 -> flatten -> MLP (dropout before the last layer) -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
 (+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
@@ -56,6 +69,9 @@ class CriticConfig:
     max_offset: int = 80  # largest same-route offset trained on (steps); covers the 20-60 step episode goals
     far_distance: float = 120.0  # the distance (steps) a "far / unrelated" goal stands for
     dropout: float = 0.1  # before the last layer: 227 training routes are few for this many weights
+    pose_head: bool = False  # also predict the goal's relative pose (module docstring); False keeps older critics loadable
+    pose_max_offset: int = 24  # same-route offsets (steps) the pose head is trained on: 1..pose_max_offset
+    pose_scale: float = 4.0  # spacing units per unit of the pose output (about a metre on the benchmark)
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -67,6 +83,8 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: latent_size {self.latent_size} is not divisible by 2^{len(self.channels) - 1} (stride-2 stages)")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"CriticConfig: dropout must lie in [0, 1), got {self.dropout}")
+        if self.pose_max_offset < 1 or not self.pose_scale > 0:
+            raise ValueError(f"CriticConfig: need pose_max_offset >= 1 and pose_scale > 0, got {self.pose_max_offset}, {self.pose_scale}")
         if self.max_offset < 1 or self.far_distance < self.max_offset:
             raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
 
@@ -98,11 +116,13 @@ class GoalDistanceCritic(nn.Module):
         self.convs = nn.Sequential(*layers)
         side = config.latent_size // 2 ** (len(config.channels) - 1)
         self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(prev * side * side, config.hidden), nn.SiLU(), nn.Dropout(config.dropout),
-                                 nn.Linear(config.hidden, 2))  # fmt: skip
-        # Start at "an unrelated goal, half the offset range away": a neutral prior, not 0 steps.
+                                 nn.Linear(config.hidden, 2 + 3 * config.pose_head))  # fmt: skip
+        # Start at "an unrelated goal, half the offset range away": a neutral prior, not 0 steps; the
+        # pose at the frame itself.
         with torch.no_grad():
             self.mlp[-1].weight.mul_(0.1)
-            self.mlp[-1].bias.copy_(torch.tensor([float(torch.log1p(torch.tensor(config.max_offset / 2.0))), 0.0]))
+            self.mlp[-1].bias.zero_()
+            self.mlp[-1].bias[0] = float(torch.log1p(torch.tensor(config.max_offset / 2.0)))
 
     def _check(self, z: torch.Tensor, name: str) -> None:
         c, h = self.config.latent_channels, self.config.latent_size
@@ -110,13 +130,23 @@ class GoalDistanceCritic(nn.Module):
             raise ValueError(f"GoalDistanceCritic: {name} must be (B, {c}, {h}, {h}) latents, got shape {tuple(z.shape)}")
 
     def forward(self, z: torch.Tensor, goal: torch.Tensor) -> dict[str, torch.Tensor]:
-        """z (B, C, h, h), goal (B, C, h, h) or (1, C, h, h) -> log_dist (B,), far_logit (B,)."""
+        """z (B, C, h, h), goal (B, C, h, h) or (1, C, h, h) -> log_dist (B,), far_logit (B,) and, with
+        the pose head, pose (B, 3): x, y spacing units, yaw radians."""
         self._check(z, "frame latents")
         self._check(goal, "goal latents")
         goal = goal.expand_as(z)
         x = torch.cat([z, goal, z - goal], 1)  # (B, 3C, h, h)
-        out = self.mlp(self.convs(x))  # (B, 2)
-        return {"log_dist": out[:, 0], "far_logit": out[:, 1]}
+        out = self.mlp(self.convs(x))  # (B, 2) or (B, 5)
+        res = {"log_dist": out[:, 0], "far_logit": out[:, 1]}
+        if self.config.pose_head:
+            res["pose"] = torch.cat([out[:, 2:4] * self.config.pose_scale, out[:, 4:5]], 1)  # (B, 3)
+        return res
+
+    def goal_pose(self, z: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """(B, 3) the goal's pose seen from each frame: x, y (spacing units, robot frame), yaw (rad)."""
+        if not self.config.pose_head:
+            raise CriticError("this critic has no pose head (train it with navwm-train-critic --pose-head)")
+        return self(z, goal)["pose"]
 
     def distance(self, z: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Expected steps (B,) from frame to goal: the same-route estimate blended with far_distance by
@@ -172,6 +202,14 @@ class GoalDistanceCritic(nn.Module):
             raise CriticError(f"{w_file} does not match {cfg_file}: keys / shapes differ at {bad[:5]}")
         model.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
         return model.eval()
+
+
+def pose_loss(pose: torch.Tensor, target: torch.Tensor, scale: float) -> torch.Tensor:
+    """pose, target (B, 3) (x, y spacing units, yaw rad) -> Huber on the position in units of `scale`
+    plus Huber on the wrapped yaw difference, both summed over components and averaged over B."""
+    l_xy = F.smooth_l1_loss(pose[:, :2] / scale, target[:, :2] / scale, reduction="none").sum(1)
+    dyaw = torch.atan2(torch.sin(pose[:, 2] - target[:, 2]), torch.cos(pose[:, 2] - target[:, 2]))
+    return (l_xy + F.smooth_l1_loss(dyaw, torch.zeros_like(dyaw), reduction="none")).mean()
 
 
 def critic_loss(out: dict[str, torch.Tensor], offset: torch.Tensor, far: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

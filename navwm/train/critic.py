@@ -23,6 +23,11 @@ each batch same-route and half "far":
                  apart, the critic trained on real latents alone ordered 63 % of the pairs right,
                  the one trained with imagined pairs 72 % (the shipped checkpoints/navwm/critic).
 
+    pose         with --pose-head (CriticConfig.pose_head), `pose_batch` more same-route pairs per
+                 step, offsets U{1..pose_max_offset} (`sample_pose_pairs`), labelled with the goal
+                 frame's pose in the frame's robot frame (`LatentRoutes.relative_pose`, spacing units);
+                 mirrored pairs get y and yaw negated. Early stopping then reads the pose error.
+
 Training: AdamW, linear warm-up then cosine, batch 256, Gaussian noise (std `noise`) on the frame
 latent so imagined (blurrier) latents are not off-distribution, and each pair mirrored left-right
 (frame and goal latents together) with chance 1/2: the critic overfits the 227 training routes
@@ -42,6 +47,8 @@ Metrics (`evaluate_critic`, on pairs drawn from the split with a fixed seed):
     rank_accuracy    over triples (t1 < t2 <= g on one route, g - t1 <= max_offset): share with
                      distance(t2, g) < distance(t1, g), i.e. the closer frame is judged closer;
                      route_rank_accuracy_gap4: route_distance with t2 = t1 + U{1..4} (one decision's span)
+    pose             with a pose head (`evaluate_pose`): R^2 of x / y / yaw, the mean position error
+                     beside the mean-position guess's, and the bearing error to goals >= 2 units away
 """
 
 from __future__ import annotations
@@ -62,10 +69,12 @@ from tqdm import tqdm
 
 from navwm.data.validation import carve_validation, scene_key
 from navwm.io import atomic_directory
-from navwm.model.critic import CriticConfig, GoalDistanceCritic, critic_loss
+from navwm.geometry import to_local
+from navwm.model.critic import CriticConfig, GoalDistanceCritic, critic_loss, pose_loss
 
 MANIFEST = "manifest.json"  # of the latent cache (navwm.train.latents.MANIFEST; not imported: that pulls the data stack)
-METRIC_COLUMNS = ("step", "lr", "loss", "dist", "far", "val_mae_steps", "val_far_accuracy", "val_rank_accuracy", "val_imagined_rank")
+METRIC_COLUMNS = ("step", "lr", "loss", "dist", "far", "pose", "val_mae_steps", "val_far_accuracy", "val_rank_accuracy", "val_imagined_rank",
+                  "val_pose_xy_error")  # fmt: skip
 OFFSET_BUCKETS = ((0, 4), (5, 20), (21, 40), (41, 60), (61, 10**9))
 
 
@@ -86,9 +95,10 @@ class CriticTrainConfig:
     val_scenes: int = 2  # per dataset, carved from the training scenes
     stop_after: int | None = None  # stop (with a checkpoint, without the final export) once this many steps are done
     imagined_share: float = 0.5  # of each batch, pairs whose frame is imagined (only with an ImaginedBank)
+    pose_batch: int = 128  # near same-route pairs per step for the pose head (only with CriticConfig.pose_head)
 
     def __post_init__(self):
-        for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes"):
+        for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes", "pose_batch"):
             if getattr(self, n) < 1:
                 raise ValueError(f"CriticTrainConfig.{n} must be >= 1, got {getattr(self, n)}")
         if not 0.0 <= self.reverse_share <= 1.0 or self.noise < 0 or self.lr <= 0:
@@ -232,14 +242,21 @@ class LatentRoutes:
         cache = Path(cache)
         if not (cache / MANIFEST).is_file():
             raise FileNotFoundError(f"{cache}: no latent cache here (run navwm-cache-latents first)")
-        self.latents, self.scenes, self.ids = [], [], []
+        from navwm.data.gnm import read_traj_data
+
+        self.latents, self.scenes, self.ids, self.poses = [], [], [], []
         for ds in sorted(names):
+            spacing = gnm.spacing(ds)
             for name in names[ds]:
                 f = cache / ds / f"{name}.npz"
                 if not f.is_file():
                     raise FileNotFoundError(f"{f}: trajectory missing from the latent cache (rerun navwm-cache-latents)")
                 with np.load(f, allow_pickle=False) as z:
                     self.latents.append(z["latents"])
+                td = read_traj_data(gnm.traj_dir(ds, name))
+                if len(td) != len(self.latents[-1]):
+                    raise ValueError(f"{f}: {len(self.latents[-1])} latents for {len(td)} poses in {ds}/{name} (rerun navwm-cache-latents)")
+                self.poses.append((np.asarray(td.position, np.float64) / spacing, np.asarray(td.yaw, np.float64).reshape(-1)))
                 self.scenes.append(scene_key(gnm, ds, name))
                 self.ids.append(f"{ds}/{name}")
         if not self.latents:
@@ -252,6 +269,30 @@ class LatentRoutes:
 
     def gather(self, traj: np.ndarray, t: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.stack([self.latents[j][i] for j, i in zip(traj, t)]).astype(np.float32))  # (B, C, h, h)
+
+    def relative_pose(self, traj: np.ndarray, t: np.ndarray, g: np.ndarray) -> torch.Tensor:
+        """(B, 3) frame g's pose in the robot frame of frame t of the same trajectories: x, y spacing units, yaw rad."""
+        out = np.empty((len(traj), 3))
+        for r, (j, a, b) in enumerate(zip(traj, t, g)):
+            pos, yaw = self.poses[j]
+            xy, dyaw = to_local(pos[b : b + 1], yaw[b : b + 1], pos[a], float(yaw[a]))
+            out[r] = xy[0, 0], xy[0, 1], dyaw[0]
+        return torch.from_numpy(out.astype(np.float32))
+
+
+def sample_pose_pairs(lengths: np.ndarray, n: int, rng: np.random.Generator, max_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """n same-route (traj, t, g) index triples (B,) with g - t ~ U{1..max_offset} (where a trajectory
+    has it; drawn like `sample_pairs`' same-route pairs): the pose head's training pairs."""
+    lengths = np.asarray(lengths, np.int64)
+    if len(lengths) == 0 or lengths.max() < 2:
+        raise ValueError("sample_pose_pairs: no trajectory with two frames")
+    o = rng.integers(1, min(max_offset, int(lengths.max()) - 1) + 1, n)
+    traj, t = np.empty(n, np.int64), np.empty(n, np.int64)
+    for i, oi in enumerate(o):
+        w = np.maximum(lengths - oi, 0).astype(np.float64)
+        traj[i] = rng.choice(len(lengths), p=w / w.sum())
+        t[i] = rng.integers(0, lengths[traj[i]] - oi)
+    return traj, t, t + o
 
 
 # --------------------------------------------------------------------------- metrics
@@ -302,7 +343,32 @@ def evaluate_critic(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int
         # What planning needs: frames 1..4 steps apart (one decision's candidates), by the same-route head.
         t3 = np.minimum(t1 + rng.integers(1, 5, len(t1)), g)
         res["route_rank_accuracy_gap4"] = float((dist(j, t3, j, g, route=True) < dist(j, t1, j, g, route=True)).mean())
+    if critic.config.pose_head:
+        res["pose"] = evaluate_pose(critic, routes, pairs, seed=seed + 1, batch=batch)
     return res
+
+
+@torch.no_grad()
+def evaluate_pose(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int = 4096, seed: int = 1235, batch: int = 512) -> dict:
+    """The pose head on same-route pairs 1..pose_max_offset steps apart (`sample_pose_pairs`, fixed seed):
+    r2_x / r2_y / r2_yaw = 1 - MSE / variance of the truth (yaw wrapped), xy_error = mean |p^ - p| (spacing
+    units) beside zero_xy_error, the error of always answering the mean position; bearing_error_deg = mean
+    angle between the predicted and the true direction to the goal, over goals at least 2 units away."""
+    critic.eval()
+    traj, t, g = sample_pose_pairs(routes.lengths, pairs, np.random.default_rng(seed), critic.config.pose_max_offset)
+    pred = torch.cat([critic.goal_pose(routes.gather(traj[i : i + batch], t[i : i + batch]), routes.gather(traj[i : i + batch], g[i : i + batch]))
+                      for i in range(0, len(traj), batch)]).numpy().astype(np.float64)  # fmt: skip
+    true = routes.relative_pose(traj, t, g).numpy().astype(np.float64)
+    d = pred - true
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    r2 = 1.0 - (d**2).mean(0) / np.maximum(true.var(0), 1e-12)
+    far = np.linalg.norm(true[:, :2], axis=1) >= 2.0
+    bearing = np.arctan2(pred[:, 1], pred[:, 0]) - np.arctan2(true[:, 1], true[:, 0])
+    bearing = np.degrees(np.abs(np.arctan2(np.sin(bearing), np.cos(bearing))))
+    return {"pairs": int(pairs), "max_offset": int(critic.config.pose_max_offset), "r2_x": float(r2[0]), "r2_y": float(r2[1]), "r2_yaw": float(r2[2]),
+            "xy_error": float(np.linalg.norm(d[:, :2], axis=1).mean()),
+            "zero_xy_error": float(np.linalg.norm(true[:, :2] - true[:, :2].mean(0), axis=1).mean()),
+            "bearing_error_deg": float(bearing[far].mean()) if far.any() else float("nan")}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- training
@@ -381,7 +447,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     best_rank = -1.0
     if (out / "best" / "metrics.json").is_file():
         q = json.loads((out / "best" / "metrics.json").read_text())["validation_quick"]
-        best_rank = float(q["imagined"]["route_rank_accuracy"] if val_bank is not None else q.get("rank_accuracy", -1.0))
+        best_rank = _criterion(q, val_bank is not None, critic_cfg.pose_head)
     bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
     t0 = time.perf_counter()
     val_res: dict = {}
@@ -406,6 +472,19 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
             gr["lr"] = lr
         critic.train()
         loss, logs = critic_loss(critic(z, g), torch.from_numpy(p.offset), torch.from_numpy(p.far))
+        if critic_cfg.pose_head:
+            pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch, rng, critic_cfg.pose_max_offset)
+            pz, pgl, target = train.gather(pj, pt), train.gather(pj, pg), train.relative_pose(pj, pt, pg)
+            if cfg.noise > 0:
+                pz = pz + cfg.noise * torch.from_numpy(rng.standard_normal(pz.shape).astype(np.float32))
+            if cfg.mirror:  # the mirrored pair's goal lies on the other side, turned the other way
+                flip = torch.from_numpy(rng.random(len(pz)) < 0.5)
+                f4 = flip[:, None, None, None]
+                pz, pgl = torch.where(f4, pz.flip(-1), pz), torch.where(f4, pgl.flip(-1), pgl)
+                target = target * torch.where(flip[:, None], torch.tensor([1.0, -1.0, -1.0]), torch.ones(3))
+            l_pose = pose_loss(critic(pz, pgl)["pose"], target, critic_cfg.pose_scale)
+            loss = loss + l_pose
+            logs["pose"] = float(l_pose.detach())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(critic.parameters(), 1.0)
@@ -417,9 +496,10 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
             val_res = evaluate_critic(critic, val, pairs=2048, triples=1024)
             if val_bank is not None:
                 val_res["imagined"] = evaluate_imagined(critic, val, val_bank, horizon, triples=1024)
-            crit = val_res["imagined"]["route_rank_accuracy"] if val_bank is not None else val_res.get("rank_accuracy", -1.0)
+            crit = _criterion(val_res, val_bank is not None, critic_cfg.pose_head)
             row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"),
-                       val_imagined_rank=val_res.get("imagined", {}).get("route_rank_accuracy"))  # fmt: skip
+                       val_imagined_rank=val_res.get("imagined", {}).get("route_rank_accuracy"),
+                       val_pose_xy_error=val_res.get("pose", {}).get("xy_error"))  # fmt: skip
             if crit > best_rank:
                 best_rank = crit
                 critic.save_pretrained(out / "best", metrics={"step": step, "validation_quick": val_res})
@@ -441,10 +521,19 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     final_val = evaluate_critic(critic, val) if val is not None else {}
     if val_bank is not None:
         final_val["imagined"] = evaluate_imagined(critic, val, val_bank, horizon)
-    chosen_by = "last step" if val is None else ("validation imagined route_rank_accuracy" if val_bank is not None else "validation rank_accuracy")
+    chosen_by = "last step" if val is None else ("validation pose xy_error" if critic_cfg.pose_head else
+                                                 "validation imagined route_rank_accuracy" if val_bank is not None else "validation rank_accuracy")
     metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": chosen_by,
                "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}  # fmt: skip
     return critic.save_pretrained(out / "final", metrics=metrics)
+
+
+def _criterion(val_res: dict, imagined: bool, pose: bool) -> float:
+    """Early stopping's figure, larger is better: with a pose head its validation position error
+    (what steering reads), else the (imagined) ranking accuracy (what goal progress reads)."""
+    if pose:
+        return -float(val_res["pose"]["xy_error"])
+    return float(val_res["imagined"]["route_rank_accuracy"] if imagined else val_res.get("rank_accuracy", -1.0))
 
 
 def _write_rows(path: Path, rows: list[dict], mode: str) -> None:
@@ -495,6 +584,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--imagine", metavar="CKPT", default=None, help="NavWM checkpoint whose imagined frames join the training pairs")
     p.add_argument("--anchors", type=int, default=3000, help="with --imagine: training samples imagined (N frames each)")
     p.add_argument("--imagined-share", type=float, default=CriticTrainConfig.imagined_share)
+    p.add_argument("--pose-head", action="store_true", help="also train the goal-pose head (the goal scorer's estimate, navwm.model.critic)")
+    p.add_argument("--pose-max-offset", type=int, default=CriticConfig.pose_max_offset)
+    p.add_argument("--pose-batch", type=int, default=CriticTrainConfig.pose_batch)
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
@@ -518,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
         return 0
     cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
-                            imagined_share=a.imagined_share)  # fmt: skip
+                            imagined_share=a.imagined_share, pose_batch=a.pose_batch)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
     bank = val_bank = None
@@ -526,7 +618,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.imagine:
         bank, val_bank, horizon = _banks(a, carve, train, val)
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
-                        far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset))  # fmt: skip
+                        far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
+                        pose_max_offset=a.pose_max_offset)  # fmt: skip
     from navwm.train.trainer import git_commit
 
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
