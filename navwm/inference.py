@@ -197,6 +197,11 @@ class Predictor:
         xy = torch.sign(out[:2]) * GOAL_LOG_SCALE * torch.expm1(out[:2].abs())
         return np.array([float(xy[0]), float(xy[1]), float(torch.atan2(out[3], out[2])), float(torch.expm1(out[4].clamp_min(0)))])
 
+    def estimate_goal(self, enc: Encoded, goal) -> np.ndarray:
+        """(4,) the goal estimate of `goal_estimate` from the model's goal head, else from the critic's
+        pose head reading the goal image `goal` (H, W, 3) against the encoded current frame."""
+        return self.goal_estimate(enc) if self.has_goal_head else self.critic_goal_estimate(enc.obs_latent, self.encode_images(goal))
+
     @torch.no_grad()
     def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:
         """(4,) where the critic's pose head puts the goal, seen from the frame of `obs_latent` (1, C, h, w)
@@ -226,7 +231,7 @@ class Predictor:
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
         if goal is not None and self.has_goal_estimate:
-            pred.goal_estimate = self.goal_estimate(enc) if self.has_goal_head else self.critic_goal_estimate(enc.obs_latent, self.encode_images(goal))
+            pred.goal_estimate = self.estimate_goal(enc, goal)
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))

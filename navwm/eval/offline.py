@@ -153,7 +153,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     reasoner = predictor if predictor.has_reasoning else (shared if shared is not None and shared.has_reasoning else None)
     weights = shared.foresight_weights if shared is not None else None
     run_scorers = [s for s in scoring.SCORERS
-                   if not scoring.missing_needs(s, world_model=plans, intent=has_traj, critic=plans and shared.critic is not None, reasoning=reasoner is not None)
+                   if not scoring.missing_needs(s, world_model=plans, intent=has_traj, critic=plans and shared.critic is not None, reasoning=reasoner is not None,
+                                                goal_head=bool(getattr(predictor, "has_goal_estimate", False)))
                    and (s != "foresight" or weights is not None)]  # fmt: skip
     needs_reason = any(scoring.REGISTRY[s].needs_reasoning for s in run_scorers)
     if plans and cfg.planner_scorer not in run_scorers:
@@ -182,6 +183,8 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
             rec["waypoints"].append(pred.waypoints)
             rec["probs"].append(pred.probs)
             rec["sampled"].append(int(rng.choice(len(pred.probs), p=pred.probs / pred.probs.sum())))
+            if "goal" in run_scorers:
+                pred.goal_estimate = predictor.estimate_goal(enc, item["goal"])
             enc_s = enc
             if plans and shared is not predictor:
                 enc_s = shared.encode(item["context"], item["obs"], item["goal"])
