@@ -301,3 +301,42 @@ def test_goal_scorer_steers_towards_the_estimated_goal_within_reach():
         S.score("goal", S.ScoreInputs(waypoints=wp))
     assert S.missing_needs("goal", world_model=True, intent=True, critic=True, reasoning=True) == ["goal estimate"]
     assert S.missing_needs("goal", world_model=False, intent=False, critic=False, reasoning=False, goal_head=True) == []
+
+
+def test_foresight_goal_term_older_weight_files_and_its_grid(tmp_path):
+    """The foresight score's goal term (issue 14): added with its weight; a weights file written before
+    the term existed loads with goal 0; the grid search finds the goal weight where the goal scorer
+    is what tells the true path."""
+    import json
+
+    wp = np.zeros((3, 4, 3))
+    wp[:, -1, :2] = [(4.0, 0.0), (3.0, 2.0), (3.0, -2.0)]
+    inp = dict(waypoints=wp, goal_estimate=np.array([3.0, 2.2, 0.0, 5.0]), probs=np.array([0.6, 0.3, 0.1]))
+    w0 = S.ForesightWeights(progress=0.0, safety=0.0, intent=1.0, chosen_on={"split": "fixture"})
+    assert int(np.argmax(S.score("foresight", S.ScoreInputs(weights=w0, **inp)))) == 0  # the prior alone
+    wg = S.ForesightWeights(progress=0.0, safety=0.0, intent=1.0, goal=1.0, chosen_on={"split": "fixture"})
+    np.testing.assert_allclose(S.score("foresight", S.ScoreInputs(weights=wg, **inp)), np.log(inp["probs"]) + S.score("goal", S.ScoreInputs(**inp)))
+    with pytest.raises(S.ScorerError, match="goal_estimate"):
+        S.score("foresight", S.ScoreInputs(weights=wg, waypoints=wp, probs=inp["probs"]))
+    old = tmp_path / "old.json"
+    wg.save(old)
+    d = json.loads(old.read_text())
+    del d["weights"]["goal"]
+    old.write_text(json.dumps(d))
+    assert S.ForesightWeights.load(old).goal == 0.0
+    d["weights"]["speed"] = 1.0
+    old.write_text(json.dumps(d))
+    with pytest.raises(S.ScorerError, match="weights must name"):
+        S.ForesightWeights.load(old)
+    assert S.ForesightWeights.load(wg.save(tmp_path / "new.json")).goal == 1.0
+
+    from navwm.eval.choose_weights import grid_search
+
+    s = 30  # the prior prefers candidate 0; the goal term points at the true candidate 1
+    gt = np.zeros((s, 4, 3))
+    off = np.full((s, 4, 3), 2.0)
+    wps = np.stack([off, gt], 1)  # (S, 2, N, 3)
+    terms = {"progress": np.zeros((s, 2)), "safety": np.zeros((s, 2)), "intent": np.log(np.tile([[0.7, 0.3]], (s, 1))),
+             "goal": np.tile([[-3.0, 0.0]], (s, 1))}  # fmt: skip
+    res = grid_search(terms, wps, gt, np.exp(terms["intent"]))
+    assert res["best"]["goal"] > 0 and res["best"]["ate"] == 0.0 < res["intent_only"]["ate"]

@@ -31,15 +31,18 @@ PROGRESS_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # per ste
 SAFETY_GRID = (0.0, 0.5, 1.0, 2.0, 5.0, 10.0)  # per unit of the safety term, in [-1, 0]
 INTENT_GRID = (0.0, 1.0)  # the scale is free (argmax): w_i = 1, or no prior at all
 TRUST_GRID = (5.0, 10.0, 20.0, 40.0, float("inf"))  # steps: progress counts while the critic puts the goal this near
+GOAL_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # per spacing unit of the goal scorer; searched only where the predictions hold it
 
 
 def pick_ate(terms: dict[str, np.ndarray], w: tuple[float, ...], waypoints: np.ndarray, gt: np.ndarray) -> tuple[float, np.ndarray]:
     """(mean ATE over samples, picks (S,)) of the foresight score w_p [d0 <= R] progress + w_s safety +
     w_i intent on saved terms (S, K) each (terms["d0"] (S,): the critic's steps to the goal), w =
-    (w_p, w_s, w_i[, R]); waypoints (S, K, N, 3), gt (S, N, 3) spacing units."""
+    (w_p, w_s, w_i[, R[, w_g]]) (w_g: the goal scorer's weight, terms["goal"]); waypoints (S, K, N, 3), gt (S, N, 3) spacing units."""
     trust = w[3] if len(w) > 3 else float("inf")
     gate = (terms["d0"] <= trust)[:, None] if "d0" in terms and np.isfinite(trust) else 1.0
     total = w[0] * gate * terms["progress"] + w[1] * terms["safety"] + w[2] * terms["intent"]
+    if len(w) > 4 and w[4] > 0:
+        total = total + w[4] * terms["goal"]
     pick = np.argmax(np.where(np.isnan(total), -np.inf, total), axis=1)
     chosen = waypoints[np.arange(len(pick)), pick]
     return float(metrics.ate(chosen, gt).mean()), pick
@@ -50,14 +53,16 @@ def grid_search(terms: dict[str, np.ndarray], waypoints: np.ndarray, gt: np.ndar
     top1 = np.argmax(probs, axis=1)
     rows = []
     trusts = TRUST_GRID if "d0" in terms else (float("inf"),)
-    for w in itertools.product(PROGRESS_GRID, SAFETY_GRID, INTENT_GRID, trusts):
-        if sum(w[:3]) == 0 or (w[0] == 0 and np.isfinite(w[3])):  # a trust radius without progress is the same score
+    goals = GOAL_GRID if "goal" in terms else (0.0,)
+    for w in itertools.product(PROGRESS_GRID, SAFETY_GRID, INTENT_GRID, trusts, goals):
+        if w[0] + w[1] + w[2] + w[4] == 0 or (w[0] == 0 and np.isfinite(w[3])):  # a trust radius without progress is the same score
             continue
         a, pick = pick_ate(terms, w, waypoints, gt)
-        rows.append({"progress": w[0], "safety": w[1], "intent": w[2], "trust_steps": w[3], "ate": a, "leaves_top1": float((pick != top1).mean())})
+        rows.append({"progress": w[0], "safety": w[1], "intent": w[2], "trust_steps": w[3], "goal": w[4], "ate": a,
+                     "leaves_top1": float((pick != top1).mean())})  # fmt: skip
     # Ties: the smaller total weight, then the larger trust radius (the simpler score).
-    rows.sort(key=lambda r: (round(r["ate"], 9), r["progress"] + r["safety"] + r["intent"], -r["trust_steps"]))
-    intent_only = next(r for r in rows if r["progress"] == 0 and r["safety"] == 0 and r["intent"] == 1.0)
+    rows.sort(key=lambda r: (round(r["ate"], 9), r["progress"] + r["safety"] + r["intent"] + r["goal"], -r["trust_steps"]))
+    intent_only = next(r for r in rows if r["progress"] == 0 and r["safety"] == 0 and r["intent"] == 1.0 and r["goal"] == 0)
     return {"best": rows[0], "intent_only": intent_only, "grid": rows}
 
 
@@ -109,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navwm-choose-weights: {npz} lacks {missing} (a checkpoint without a critic or world reasoning?)", file=sys.stderr)
         return 2
     terms = {k: arr[f"scores_{k}"] for k in ("progress", "safety", "intent")}
+    if "scores_goal" in arr:  # a goal estimate (a goal head, or the critic's pose head): its weight is searched too
+        terms["goal"] = arr["scores_goal"]
     if "critic_obs_distance" in arr:
         terms["d0"] = arr["critic_obs_distance"]
     res = grid_search(terms, arr["waypoints"], arr["gt"], arr["probs"])
@@ -116,10 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     chosen_on = {"split": "val", "carve": meta["validation_split"], "samples": int(len(arr["gt"])), "goal_offset": meta["goal_offset"],
                  "objective": "mean ATE (spacing units) of the picked candidate", "ate": b["ate"], "leaves_top1": b["leaves_top1"],
                  "intent_only_ate": res["intent_only"]["ate"], "predictions": str(npz), "checkpoint": str(a.ckpt),
-                 "grid": {"progress": PROGRESS_GRID, "safety": SAFETY_GRID, "intent": INTENT_GRID}}  # fmt: skip
+                 "grid": {"progress": PROGRESS_GRID, "safety": SAFETY_GRID, "intent": INTENT_GRID, "goal": GOAL_GRID if "goal" in terms else (0.0,)}}  # fmt: skip
     chosen_on["grid"]["trust_steps"] = [None if np.isinf(t) else t for t in (TRUST_GRID if "d0" in terms else (float("inf"),))]
-    ForesightWeights(progress=b["progress"], safety=b["safety"], intent=b["intent"], trust_steps=b["trust_steps"], chosen_on=chosen_on).save(out)
-    print(f"navwm-choose-weights: {out}: progress {b['progress']}, safety {b['safety']}, intent {b['intent']}, trust {b['trust_steps']} steps; validation ATE {b['ate']:.3f} "
+    ForesightWeights(progress=b["progress"], safety=b["safety"], intent=b["intent"], goal=b["goal"], trust_steps=b["trust_steps"], chosen_on=chosen_on).save(out)
+    print(f"navwm-choose-weights: {out}: progress {b['progress']}, safety {b['safety']}, intent {b['intent']}, goal {b['goal']}, trust {b['trust_steps']} steps; "
+          f"validation ATE {b['ate']:.3f} "
           f"(intent alone {res['intent_only']['ate']:.3f}), leaves the top-1 intent candidate on {100 * b['leaves_top1']:.0f} % of {len(arr['gt'])} samples")  # fmt: skip
     return 0
 

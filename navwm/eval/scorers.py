@@ -17,9 +17,9 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
                                                  to the candidates' reach: steer towards where the goal is believed to be
-    foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k, the
-                   intent, critic                weights and the critic's trust radius R (steps) from a
-                                                 `ForesightWeights` file chosen on the validation split carved
+    foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k + w_g goal_k,
+                   intent, critic                the weights and the critic's trust radius R (steps) from a
+                   (goal estimate if w_g > 0)    `ForesightWeights` file chosen on the validation split carved
                                                  from the TRAINING scenes (navwm-choose-weights)
 
 `Scorer` records the needs, so callers check a checkpoint can run a scorer before imagining
@@ -170,7 +170,8 @@ def path_clearance(points: np.ndarray, waypoints_m: np.ndarray, geo: FootprintGe
 # --------------------------------------------------------------------------- weights file
 WEIGHTS_TYPE = "navwm-scorer-weights"
 WEIGHTS_NAME = "foresight_weights.json"
-WEIGHT_TERMS = ("progress", "safety", "intent")
+WEIGHT_TERMS = ("progress", "safety", "intent", "goal")
+OPTIONAL_TERMS = ("goal",)  # weights files written before the term existed leave it out: 0
 
 
 @dataclass
@@ -180,6 +181,7 @@ class ForesightWeights:
     progress: float = 1.0  # per step of predicted goal progress
     safety: float = 1.0  # per unit of the safety term (in [-1, 0])
     intent: float = 1.0  # per nat of intent log-probability
+    goal: float = 0.0  # per spacing unit of the goal scorer (the candidate's end from the estimated goal); 0: not used
     # Goal progress counts only while the critic puts the goal within this many steps of the current
     # frame: it ranks frames well near the goal and barely above chance 30+ steps away.
     trust_steps: float = math.inf
@@ -216,8 +218,9 @@ class ForesightWeights:
         if d.get("scorer") != "foresight":
             raise ScorerError(f"{path}: weights for scorer {d.get('scorer')!r}, not for 'foresight'")
         w = d.get("weights")
-        if not isinstance(w, dict) or set(w) != set(WEIGHT_TERMS):
-            raise ScorerError(f"{path}: weights must name exactly {WEIGHT_TERMS}, got {sorted(w) if isinstance(w, dict) else w!r}")
+        if not isinstance(w, dict) or not set(WEIGHT_TERMS) - set(OPTIONAL_TERMS) <= set(w) <= set(WEIGHT_TERMS):
+            raise ScorerError(f"{path}: weights must name {WEIGHT_TERMS} ({OPTIONAL_TERMS} may be left out), got {sorted(w) if isinstance(w, dict) else w!r}")
+        w = {t: 0.0 for t in OPTIONAL_TERMS} | w
         if not (d.get("chosen_on") or {}).get("split"):
             raise ScorerError(f"{path}: the file does not say which split chose the weights ('chosen_on.split')")
         trust = d.get("trust_steps")
@@ -329,6 +332,8 @@ def score_foresight(inp: ScoreInputs) -> np.ndarray:
             total = total + w.progress * ((d0 if d0 is not None else 0.0) - d.mean(1))
     if w.safety > 0:
         total = total + w.safety * score_safety(inp)
+    if w.goal > 0:
+        total = total + w.goal * score_goal(inp)
     return total
 
 
