@@ -5,7 +5,7 @@ class", the labels the paper's Latent World Reasoning (section 3) distils from D
 Pipeline per call: poses -> world rays (`camera.pose_rays`) -> embree intersection of all
 B * P rays at once -> then, in cache-sized chunks of rays, per-face tables (normal, class,
 material, texture projection axis) gathered by primitive id ->
-procedural albedo at the hit point (`navwm.scenes.textures`) -> Lambert shading with a
+procedural albedo at the hit point (`navwm.scenes.textures`, as channel rows (3, n)) -> Lambert shading with a
 fixed sun plus a weaker opposite fill and ambient -> mild distance fade to the horizon
 colour -> sky gradient (with procedural clouds on a plane high above) for misses.
 
@@ -150,12 +150,13 @@ class Renderer:
         sun = np.asarray(self.config.sun_direction, np.float64)
         self._sun = (sun / np.linalg.norm(sun)).astype(np.float32)
         # Per-face tables with one extra row at index F for misses, so gathers need no masks.
-        self._normal = np.concatenate([n, np.zeros((1, 3))]).astype(np.float32)  # (F+1, 3)
-        self._ndl = (self._normal @ self._sun).astype(np.float32)  # (F+1,) n . sun
+        normal = np.concatenate([n, np.zeros((1, 3))]).astype(np.float32)  # (F+1, 3)
+        self._ndl = (normal @ self._sun).astype(np.float32)  # (F+1,) n . sun
+        self._normal = np.ascontiguousarray(normal.T)  # (3, F+1) channel rows: a gather gives contiguous x, y, z
         self._axis = np.concatenate([dominant_axis(n), [2]]).astype(np.int8)  # (F+1,) texture projection
         self._cls = np.concatenate([scene.face_class.astype(np.uint8), [CLASS_ID["sky"]]]).astype(np.uint8)
-        self._mat = np.concatenate([mat, [0]]).astype(np.int32)  # (F+1,)
-        self._table = MaterialTable.from_materials(scene.materials)
+        # The material table with one row per face (F+1 rows): shading gathers by face id directly.
+        self._faces = MaterialTable.from_materials(scene.materials).rows(np.concatenate([mat, [0]]))
 
     def _executor(self) -> ThreadPoolExecutor:
         with self._pool_lock:
@@ -210,7 +211,7 @@ class Renderer:
         pixel_angle = np.float32(1.0 / min(intrinsics.fx, intrinsics.fy))
 
         r_total = b * p
-        rgb = np.empty((r_total, 3), np.float32)
+        rgb = np.empty((r_total, 3), np.uint8)
         depth = np.empty(r_total, np.float32)
         semantic = np.empty(r_total, np.uint8)
 
@@ -230,12 +231,15 @@ class Renderer:
         else:
             for f in [self._executor().submit(work, sl) for sl in slices]:
                 f.result()  # re-raises a worker's exception here
-        rgb8 = (np.clip(rgb, 0.0, 1.0) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
         hh, ww = intrinsics.height, intrinsics.width
-        return RenderOutput(rgb=rgb8.reshape(b, hh, ww, 3), depth=depth.reshape(b, hh, ww), semantic=semantic.reshape(b, hh, ww))
+        return RenderOutput(rgb=rgb.reshape(b, hh, ww, 3), depth=depth.reshape(b, hh, ww), semantic=semantic.reshape(b, hh, ww))
 
     def _shade_chunk(self, o, d, tfar, prim, fwd, pixel_angle, rgb_out, depth_out, sem_out) -> None:
-        """One chunk of n rays: origins, dirs (n, 3), tfar, prim, fwd (n,) -> writes rgb (n, 3), depth, semantic (n,)."""
+        """One chunk of n rays: origins, dirs (n, 3), tfar, prim, fwd (n,) -> writes rgb (n, 3) uint8, depth, semantic (n,).
+
+        Colours are computed as channel rows (3, n): numpy broadcasts a per-ray factor over
+        contiguous rows several times faster than over (n, 3) rows of three.
+        """
         cfg = self.config
         hit = prim >= 0
         face = np.where(hit, prim, np.int32(len(self._cls) - 1))  # (n,) int32; misses -> sentinel row
@@ -245,51 +249,80 @@ class Renderer:
         depth_out[:] = z
         sem_out[:] = np.take(self._cls, face)
 
-        hi = np.nonzero(hit)[0]
-        if len(hi) == len(hit):
-            oh, dh, th, fh = o, d, t, face
-        else:
-            oh, dh, th, fh = np.take(o, hi, axis=0), np.take(d, hi, axis=0), np.take(t, hi), np.take(face, hi)
+        n = len(prim)
+        o_t, d_t = np.ascontiguousarray(o.T), np.ascontiguousarray(d.T)  # (3, n)
+        hi = np.flatnonzero(hit)
+        all_hit = len(hi) == n
+        rgb = np.empty((3, n), np.float32)
         if len(hi):
-            pts = oh + dh * th[:, None]  # (n, 3)
-            nrm = np.take(self._normal, fh, axis=0)  # (n, 3)
-            cos = nrm[:, 0] * dh[:, 0] + nrm[:, 1] * dh[:, 1] + nrm[:, 2] * dh[:, 2]  # (n,) < 0 when facing us
-            # Two-sided lighting: the normal that faces the camera decides, so winding never matters.
-            ndl = np.take(self._ndl, fh) * np.where(cos > 0, np.float32(-1.0), np.float32(1.0))
-            light = (np.float32(cfg.ambient) + np.float32(cfg.sun) * np.maximum(ndl, np.float32(0.0))
-                     + np.float32(cfg.fill) * np.maximum(-ndl, np.float32(0.0)))
-            # Pixel footprint on the surface (metres): grows with distance and grazing angle.
-            footprint = th * pixel_angle / np.maximum(np.abs(cos), np.float32(0.25))
-            u, v = planar_uv(pts, np.take(self._axis, fh))
-            albedo = evaluate_uv(self._table, np.take(self._mat, fh), u, v, footprint)  # (n, 3)
-            color = albedo * light[:, None]
-            fade = np.float32(1.0) - np.exp(-th * np.float32(1.0 / cfg.fade_distance))
-            horizon = np.asarray(cfg.sky_horizon, np.float32)
-            color += (horizon - color) * fade[:, None]
-            if len(hi) == len(hit):
-                rgb_out[:] = color
+            if all_hit:
+                oh, dh, th, fh = o_t, d_t, t, face
             else:
-                rgb_out[hi] = color
-        if len(hi) < len(hit):
-            mi = np.nonzero(~hit)[0]
-            rgb_out[mi] = self._sky(np.take(o, mi, axis=0), np.take(d, mi, axis=0))
+                oh, dh, th, fh = np.take(o_t, hi, axis=1), np.take(d_t, hi, axis=1), t[hi], face[hi]
+            pts = dh * th  # (3, n) o + d t
+            pts += oh
+            nrm = np.take(self._normal, fh, axis=1)  # (3, n)
+            cos = nrm[0] * dh[0]  # (n,) n . d, < 0 when facing us
+            cos += nrm[1] * dh[1]
+            cos += nrm[2] * dh[2]
+            # Two-sided lighting: the normal that faces the camera decides, so winding never matters.
+            # n . sun negated where cos > 0: the sign bit flipped (exactly ndl * -1).
+            ndl = np.take(self._ndl, fh)
+            flip = (cos > 0).view(np.uint8).astype(np.uint32)
+            flip <<= np.uint32(31)
+            ndl_bits = ndl.view(np.uint32)
+            ndl_bits ^= flip
+            light = np.maximum(ndl, np.float32(0.0))  # ambient + sun max(ndl, 0) + fill max(-ndl, 0)
+            light *= np.float32(cfg.sun)
+            light += np.float32(cfg.ambient)
+            back = np.negative(ndl)
+            np.maximum(back, np.float32(0.0), out=back)
+            back *= np.float32(cfg.fill)
+            light += back
+            # Pixel footprint on the surface (metres): grows with distance and grazing angle.
+            footprint = th * pixel_angle
+            footprint /= np.maximum(np.abs(cos), np.float32(0.25))
+            u, v = planar_uv(pts[0], pts[1], pts[2], np.take(self._axis, fh))
+            color = evaluate_uv(self._faces, fh, u, v, footprint)  # (3, n) albedo
+            color *= light
+            fade = np.float32(1.0) - np.exp(-th * np.float32(1.0 / cfg.fade_distance))
+            haze = np.asarray(cfg.sky_horizon, np.float32)[:, None] - color  # colour + (horizon - colour) fade
+            haze *= fade
+            color += haze
+            if all_hit:
+                rgb = color
+            else:
+                for c in range(3):
+                    rgb[c][hi] = color[c]
+        if not all_hit:
+            mi = np.flatnonzero(~hit)
+            sky = self._sky(np.take(o_t, mi, axis=1), np.take(d_t, mi, axis=1))
+            for c in range(3):
+                rgb[c][mi] = sky[c]
+        np.clip(rgb, np.float32(0.0), np.float32(1.0), out=rgb)
+        rgb *= np.float32(255.0)
+        rgb += np.float32(0.5)
+        np.copyto(rgb_out.T, rgb, casting="unsafe")  # truncation to uint8, as astype
 
     def _sky(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """Missed rays: origins, dirs (n, 3) -> RGB (n, 3): elevation gradient plus clouds."""
+        """Missed rays: origins, dirs (3, n) channel rows -> RGB (3, n): elevation gradient plus clouds."""
         cfg = self.config
-        dz = np.ascontiguousarray(d[:, 2])
-        elev = np.clip(dz, 0.0, 1.0)  # sin(elevation); below-horizon misses get the horizon colour
-        w = np.sqrt(elev)[:, None]
-        horizon = np.asarray(cfg.sky_horizon, np.float32)
-        zenith = np.asarray(cfg.sky_zenith, np.float32)
-        sky = horizon + (zenith - horizon) * w
+        dz = d[2]
+        elev = np.clip(dz, np.float32(0.0), np.float32(1.0))  # sin(elevation); below-horizon misses get the horizon colour
+        w = np.sqrt(elev)
+        horizon = np.asarray(cfg.sky_horizon, np.float32)[:, None]
+        zenith = np.asarray(cfg.sky_zenith, np.float32)[:, None]
+        sky = (zenith - horizon) * w  # (3, n) horizon + (zenith - horizon) w
+        sky += horizon
         if cfg.cloud_amount > 0:
             # Point on the cloud plane; clouds fade out towards the horizon to avoid aliasing.
-            k = (np.float32(cfg.cloud_height) - o[:, 2]) / np.maximum(dz, np.float32(0.05))
-            cx = (o[:, 0] + d[:, 0] * k) * np.float32(1.0 / 12.0)
-            cy = (o[:, 1] + d[:, 1] * k) * np.float32(1.0 / 12.0)
+            k = (np.float32(cfg.cloud_height) - o[2]) / np.maximum(dz, np.float32(0.05))
+            cx = (o[0] + d[0] * k) * np.float32(1.0 / 12.0)
+            cy = (o[1] + d[1] * k) * np.float32(1.0 / 12.0)
             c = value_noise(cx, cy, 11) * np.float32(0.65) + value_noise(cx * np.float32(3.1), cy * np.float32(3.1), 12) * np.float32(0.35)
             cover = np.clip((c - np.float32(0.45)) * np.float32(3.0), 0.0, 1.0) * np.float32(cfg.cloud_amount)
             cover *= np.clip(elev * np.float32(4.0), 0.0, 1.0)
-            sky = sky + (np.float32(1.0) - sky) * cover[:, None]
-        return sky.astype(np.float32)
+            clouds = np.float32(1.0) - sky  # sky + (1 - sky) cover
+            clouds *= cover
+            sky += clouds
+        return sky

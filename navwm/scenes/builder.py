@@ -378,7 +378,7 @@ def display_mesh(scene: Scene, drop_ceiling: bool = True) -> trimesh.Trimesh:
     mat = scene.face_material[keep].astype(np.int64)
     table = MaterialTable.from_materials(scene.materials)
     sampled = evaluate(table, mat, centroids.astype(np.float32), normals.astype(np.float32))
-    mean = 0.5 * (table.base[mat] + table.alt[mat])
+    mean = 0.5 * (table.base[:, mat] + table.alt[:, mat]).T
     rgb = np.clip(0.5 * sampled + 0.5 * mean, 0, 1)
     colors = np.concatenate([(rgb * 255).astype(np.uint8), np.full((len(rgb), 1), 255, np.uint8)], axis=1)
     # Unused vertices (of dropped faces) are harmless for display; keep indices unchanged.

@@ -79,14 +79,17 @@ def validate_material(m: Material) -> None:
 
 @dataclass(frozen=True)
 class MaterialTable:
-    """Per-material parameters as flat arrays, gathered per pixel by material id."""
+    """Per-material parameters as flat arrays, gathered per pixel by row id. Multi-channel fields
+    are stored channel-first, so a gather by column gives each channel as one contiguous row.
+    `rows` re-indexes the table (e.g. one row per mesh face, saving the face -> material gather)."""
 
     kind: np.ndarray  # (M,) int8 index into KINDS
-    base: np.ndarray  # (M, 3) float32
-    alt: np.ndarray  # (M, 3) float32
+    base: np.ndarray  # (3, M) float32
+    alt: np.ndarray  # (3, M) float32
     inv_scale: np.ndarray  # (M,) float32, 1 / scale
     grain: np.ndarray  # (M,) float32
-    p: np.ndarray  # (M, 4) float32 kind-specific params, order as in _PARAM_DEFAULTS
+    p: np.ndarray  # (4, M) float32 kind-specific params, order as in _PARAM_DEFAULTS
+    seed: np.ndarray  # (M,) int32 lattice shift of the material's noise: 17 * material index + 13
 
     @classmethod
     def from_materials(cls, materials: list[Material]) -> "MaterialTable":
@@ -94,23 +97,47 @@ class MaterialTable:
             raise ValueError("MaterialTable: a scene needs at least one material")
         m_count = len(materials)
         kind = np.zeros(m_count, np.int8)
-        base = np.zeros((m_count, 3), np.float32)
-        alt = np.zeros((m_count, 3), np.float32)
+        base = np.zeros((3, m_count), np.float32)
+        alt = np.zeros((3, m_count), np.float32)
         inv_scale = np.zeros(m_count, np.float32)
         grain = np.zeros(m_count, np.float32)
-        p = np.zeros((m_count, 4), np.float32)
+        p = np.zeros((4, m_count), np.float32)
         for i, m in enumerate(materials):
             validate_material(m)
             kind[i] = KIND_ID[m.kind]
-            base[i] = m.base_color
-            alt[i] = m.alt_color
+            base[:, i] = m.base_color
+            alt[:, i] = m.alt_color
             # windows: `scale` is the window spacing; everything else scales the pattern.
             inv_scale[i] = 1.0 / m.scale
             grain[i] = float(m.params.get("grain", _GRAIN_DEFAULT))
             for j, (key, default) in enumerate(_PARAM_DEFAULTS[m.kind].items()):
                 value = m.params.get(key, default)
-                p[i, j] = (1.0 if value == "v" else 0.0) if key == "axis" else float(value)
-        return cls(kind, base, alt, inv_scale, grain, p)
+                p[j, i] = (1.0 if value == "v" else 0.0) if key == "axis" else float(value)
+        seed = np.arange(m_count, dtype=np.int32) * np.int32(17) + np.int32(13)
+        return cls(kind, base, alt, inv_scale, grain, p, seed)
+
+    def rows(self, ids: np.ndarray) -> "MaterialTable":
+        """The table re-indexed: row i of the result is row ids[i] of this one. ids (N,) int."""
+        ids = np.asarray(ids, np.int64)
+        return MaterialTable(
+            kind=self.kind[ids], base=np.ascontiguousarray(self.base[:, ids]), alt=np.ascontiguousarray(self.alt[:, ids]),
+            inv_scale=self.inv_scale[ids], grain=self.grain[ids], p=np.ascontiguousarray(self.p[:, ids]), seed=self.seed[ids],
+        )
+
+
+def select(mask: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`np.where(mask, a, b)` for float32 arrays of one shape, bit for bit, by integer masking.
+
+    np.where branches per element: ~6x slower than this when the mask mixes (walls beside floor,
+    faces of either winding). mask bool, a, b float32 (N,) -> (N,) float32.
+    """
+    m = mask.view(np.uint8).astype(np.int32)
+    np.negative(m, out=m)  # 0 or all ones
+    bi = b.view(np.int32)
+    out = a.view(np.int32) ^ bi
+    out &= m
+    out ^= bi
+    return out.view(np.float32)
 
 
 # ----------------------------------------------------------------------------- noise
@@ -119,15 +146,18 @@ class MaterialTable:
 @functools.lru_cache(maxsize=1)
 def _lattice() -> tuple[np.ndarray, np.ndarray]:
     """A 256 x 256 periodic lattice of uniform [0, 1) values (fixed seed, read-only):
-    (65536,) float32 values and (65536, 4) float32 corner quads (i, i+x, i+y, i+x+y) so value
-    noise needs one gather instead of four."""
+    (65536,) float32 values and (65536, 4) float32 corner rows (a, b - a, c, d - c) of the
+    corners a = i, b = i+x, c = i+y, d = i+x+y, so value noise needs one gather instead of four
+    (the differences are the float32 ones the interpolation would compute)."""
     table = np.random.default_rng(0x5EED).random(1 << 16, dtype=np.float32)
     grid = table.reshape(256, 256)  # [iy, ix]
-    quads = np.stack([grid, np.roll(grid, -1, axis=1), np.roll(grid, -1, axis=0), np.roll(np.roll(grid, -1, axis=0), -1, axis=1)],
-                     axis=-1).reshape(-1, 4)
+    a, b = grid, np.roll(grid, -1, axis=1)
+    c, d = np.roll(grid, -1, axis=0), np.roll(np.roll(grid, -1, axis=0), -1, axis=1)
+    quads = np.stack([a, b - a, c, d - c], axis=-1).reshape(-1, 4)
     table.flags.writeable = False
+    quads = np.ascontiguousarray(quads)
     quads.flags.writeable = False
-    return table, np.ascontiguousarray(quads)
+    return table, quads
 
 
 def _lattice_index(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray | int) -> np.ndarray:
@@ -148,15 +178,28 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: np.ndarray | int) -> np.ndar
     """Smooth 2D value noise in [0, 1) with unit feature size. x, y (N,) float32 -> (N,) float32."""
     fx = np.floor(x)
     fy = np.floor(y)
-    tx = x - fx
-    ty = y - fy
-    sx = tx * tx * (np.float32(3.0) - np.float32(2.0) * tx)  # smoothstep: C1-continuous at lattice lines
-    sy = ty * ty * (np.float32(3.0) - np.float32(2.0) * ty)
     q = np.take(_lattice()[1], _lattice_index(fx.astype(np.int32), fy.astype(np.int32), seed), axis=0)  # (N, 4)
-    a, b, c, d = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    ab = a + (b - a) * sx
-    cd = c + (d - c) * sx
-    return (ab + (cd - ab) * sy).astype(np.float32, copy=False)
+    tx = np.subtract(x, fx, out=fx)
+    ty = np.subtract(y, fy, out=fy)
+    sx = _smoothstep(tx)  # C1-continuous at lattice lines
+    sy = _smoothstep(ty)
+    ab = q[:, 1] * sx  # a + (b - a) * sx
+    ab += q[:, 0]
+    cd = q[:, 3] * sx  # c + (d - c) * sx
+    cd += q[:, 2]
+    cd -= ab  # ab + (cd - ab) * sy
+    cd *= sy
+    cd += ab
+    return cd.astype(np.float32, copy=False)
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    """t * t * (3 - 2 t), in place in t (the float32 operations in that order)."""
+    s = np.multiply(t, np.float32(2.0))
+    np.subtract(np.float32(3.0), s, out=s)
+    t *= t
+    t *= s
+    return t
 
 
 # ----------------------------------------------------------------------------- projection
@@ -167,17 +210,14 @@ def dominant_axis(normals: np.ndarray) -> np.ndarray:
     return np.argmax(np.abs(normals), axis=1).astype(np.int8)
 
 
-def planar_uv(points: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) and dominant normal axes (N,) -> texture coordinates u, v (N,) metres.
+def planar_uv(x: np.ndarray, y: np.ndarray, z: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points as coordinate rows x, y, z (N,) float32 and dominant normal axes (N,) ->
+    texture coordinates u, v (N,) metres.
 
     Axis z -> (x, y); x -> (y, z); y -> (x, z). So on vertical faces v is the height.
     """
-    px = np.ascontiguousarray(points[:, 0], np.float32)
-    py = np.ascontiguousarray(points[:, 1], np.float32)
-    pz = np.ascontiguousarray(points[:, 2], np.float32)
-    u = np.where(axis == 0, py, px)
-    v = np.where(axis == 2, py, pz)
-    return u, v
+    x, y, z = (np.ascontiguousarray(c, np.float32) for c in (x, y, z))
+    return select(axis == 0, y, x), select(axis == 2, y, z)
 
 
 def _fade(x: np.ndarray) -> np.ndarray:
@@ -191,7 +231,7 @@ def _fade(x: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- patterns
-# Each pattern maps (u, v) in pattern units, params (n, 4), material seeds (n,) and the pixel
+# Each pattern maps (u, v) in pattern units, params (4, n), material seeds (n,) and the pixel
 # footprint in pattern units fp (n,) to the mix value t (n,) and a brightness factor (n,) or None.
 
 
@@ -207,8 +247,8 @@ def _checker(u, v, p, seed, fp):
 
 
 def _stripes(u, v, p, seed, fp):
-    q = np.where(p[:, 0] > 0.5, v, u)
-    duty = p[:, 1]
+    q = select(p[0] > 0.5, v, u)
+    duty = p[1]
     t = ((q - np.floor(q)) < duty).astype(np.float32)
     return duty + (t - duty) * _fade(fp), None
 
@@ -223,12 +263,12 @@ def _noise(u, v, p, seed, fp):
         amp *= 0.5
         freq *= 2.03  # not exactly 2, so octave lattices do not line up
     n = total / np.float32(norm)
-    return np.clip((n - np.float32(0.5)) * p[:, 0] + np.float32(0.5), np.float32(0.0), np.float32(1.0)), None
+    return np.clip((n - np.float32(0.5)) * p[0] + np.float32(0.5), np.float32(0.0), np.float32(1.0)), None
 
 
 def _brick(u, v, p, seed, fp):
     # Brick height = 1 pattern unit; width = aspect; mortar width in units of brick height.
-    aspect, mortar, offset = p[:, 0], p[:, 1], p[:, 2]
+    aspect, mortar, offset = p[0], p[1], p[2]
     row = np.floor(v)
     ub = u / aspect + offset * (row % np.float32(2.0))
     col = np.floor(ub)
@@ -244,7 +284,7 @@ def _brick(u, v, p, seed, fp):
 
 def _windows(u, v, p, seed, fp, inv_scale):
     # u in units of window spacing; heights in metres (storeys have their own height).
-    floor_h, win_w, win_h, sill = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+    floor_h, win_w, win_h, sill = p[0], p[1], p[2], p[3]
     v_m = v / inv_scale
     storey = np.floor(v_m / floor_h)
     fv = v_m - storey * floor_h  # metres above this storey's floor
@@ -258,7 +298,7 @@ def _windows(u, v, p, seed, fp, inv_scale):
     course = np.floor(v_m * np.float32(1.0 / 0.3))
     wall_j = np.float32(0.88) + np.float32(0.24) * hash2(np.floor(u * np.float32(4.0)).astype(np.int32), course.astype(np.int32), seed)
     lit = np.float32(0.6) + np.float32(0.9) * hash2(col.astype(np.int32), storey.astype(np.int32), seed + np.int32(7))
-    bright = np.where(in_win, lit, wall_j)
+    bright = select(in_win, lit, wall_j)
     return t, np.float32(1.0) + (bright - np.float32(1.0)) * f
 
 
@@ -275,25 +315,30 @@ def evaluate_uv(table: MaterialTable, material_id: np.ndarray, u: np.ndarray, v:
                 footprint: np.ndarray | None = None) -> np.ndarray:
     """Albedo from texture coordinates.
 
-    material_id (N,) int, u, v (N,) float32 metres (see `planar_uv`), footprint (N,) metres
-    covered by one pixel on the surface (None = infinitely fine sampling) -> (N, 3) float32 in [0, 1].
+    material_id (N,) int row of `table`, u, v (N,) float32 metres (see `planar_uv`), footprint (N,)
+    metres covered by one pixel on the surface (None = infinitely fine sampling) -> (3, N) float32
+    channel rows in [0, 1].
     """
     n_pts = len(material_id)
     fp_m = np.zeros(n_pts, np.float32) if footprint is None else footprint.astype(np.float32, copy=False)
     kind = np.take(table.kind, material_id)  # (N,)
-    seed = material_id.astype(np.int32) * np.int32(17) + np.int32(13)  # (N,) per-material lattice shift
+    seed = np.take(table.seed, material_id)  # (N,) per-material lattice shift
     inv_s = np.take(table.inv_scale, material_id)  # (N,)
-    t = np.zeros(n_pts, np.float32)
+    t = np.empty(n_pts, np.float32)
     bright = np.ones(n_pts, np.float32)
-    for k in np.unique(kind):
-        name = KINDS[int(k)]
-        idx = np.nonzero(kind == k)[0]
-        s = np.take(inv_s, idx)
-        uk = np.take(u, idx) * s
-        vk = np.take(v, idx) * s
-        fpk = np.take(fp_m, idx) * s
-        p = np.take(table.p, np.take(material_id, idx), axis=0)  # (n, 4)
-        sk = np.take(seed, idx)
+    for k, name in enumerate(KINDS):
+        in_kind = kind == k
+        count = np.count_nonzero(in_kind)
+        if count == 0:
+            continue
+        # One kind everywhere (a whole chunk of one wall or forest floor): no gathers / scatters.
+        idx = slice(None) if count == n_pts else np.flatnonzero(in_kind)
+        s = inv_s[idx]
+        uk = u[idx] * s
+        vk = v[idx] * s
+        fpk = fp_m[idx] * s
+        p = np.take(table.p, material_id[idx], axis=1)  # (4, n)
+        sk = seed[idx]
         if name == "windows":
             tk, bk = _windows(uk, vk, p, sk, fpk, s)
         else:
@@ -302,21 +347,32 @@ def evaluate_uv(table: MaterialTable, material_id: np.ndarray, u: np.ndarray, v:
         if bk is not None:
             bright[idx] = bk
     # Two-scale grain: on every material, so no surface is ever a flat colour.
-    g = np.take(table.grain, material_id)
     inv_f = np.float32(1.0 / _GRAIN_FINE_M)
     inv_m = np.float32(1.0 / _GRAIN_MEDIUM_M)
-    fine = value_noise(u * inv_f, v * inv_f, seed + np.int32(3)) - np.float32(0.5)
-    medium = value_noise(u * inv_m, v * inv_m, seed + np.int32(5)) - np.float32(0.5)
-    grain = np.float32(1.0) * fine * _fade(fp_m * inv_f) + np.float32(1.0) * medium * _fade(fp_m * inv_m)
-    bright *= np.float32(1.0) + np.float32(2.0) * g * grain
-    base = np.take(table.base, material_id, axis=0)  # (N, 3)
-    alt = np.take(table.alt, material_id, axis=0)
-    color = base + (alt - base) * t[:, None]
-    return np.clip(color * bright[:, None], np.float32(0.0), np.float32(1.0))
+    grain = value_noise(u * inv_f, v * inv_f, seed + np.int32(3))
+    grain -= np.float32(0.5)
+    grain *= _fade(fp_m * inv_f)
+    medium = value_noise(u * inv_m, v * inv_m, seed + np.int32(5))
+    medium -= np.float32(0.5)
+    medium *= _fade(fp_m * inv_m)
+    grain += medium
+    g = np.take(table.grain, material_id)
+    g *= np.float32(2.0)
+    g *= grain
+    g += np.float32(1.0)
+    bright *= g  # bright * (1 + 2 g grain)
+    base = np.take(table.base, material_id, axis=1)  # (3, N)
+    color = np.take(table.alt, material_id, axis=1)
+    color -= base  # base + (alt - base) t
+    color *= t
+    color += base
+    color *= bright
+    return np.clip(color, np.float32(0.0), np.float32(1.0), out=color)
 
 
 def evaluate(table: MaterialTable, material_id: np.ndarray, points: np.ndarray, normals: np.ndarray,
              footprint: np.ndarray | None = None) -> np.ndarray:
     """Albedo at world points (N, 3) with normals (N, 3) -> (N, 3) float32 in [0, 1]."""
-    u, v = planar_uv(points, dominant_axis(normals))
-    return evaluate_uv(table, np.asarray(material_id, np.int64), u, v, footprint)
+    pts = np.asarray(points, np.float32)
+    u, v = planar_uv(pts[:, 0], pts[:, 1], pts[:, 2], dominant_axis(normals))
+    return np.ascontiguousarray(evaluate_uv(table, np.asarray(material_id, np.int64), u, v, footprint).T)
