@@ -216,8 +216,15 @@ def test_bad_poses_rejected(wall_renderer):
         wall_renderer.render(np.zeros(3), K, camera_height=-1.0)
 
 
-def test_threaded_render_is_bit_identical_to_one_thread(monkeypatch):
-    """Chunks on worker threads change nothing: every operation is per ray (any thread count, any chunk size)."""
+def test_split_render_is_bit_identical_to_one_core(monkeypatch):
+    """Shares of the batch on forked helper processes change nothing: every operation is per ray
+    (any core count, any chunk size); a dead helper is replaced, a busy one's share is rendered
+    by the caller, and close() stops them."""
+    import os
+    import signal
+    import threading
+    import time
+
     from navwm.scenes import build_scene
 
     scene = build_scene("park", 0)  # sky, clouds and textured hits in one frame
@@ -227,14 +234,50 @@ def test_threaded_render_is_bit_identical_to_one_thread(monkeypatch):
     xy = scene.occupancy.cell_to_world(free[rng.integers(len(free), size=5)])
     poses = np.concatenate([xy, rng.uniform(-np.pi, np.pi, (5, 1))], axis=1)
     ref = Renderer(scene, threads=1).render(poses, k)
-    for threads, chunk in ((2, Renderer.CHUNK), (3, 1000)):
-        r = Renderer(scene, threads=threads)
-        monkeypatch.setattr(r, "CHUNK", chunk)
-        out = r.render(poses, k)
-        r.close()
+
+    def check(out):
         np.testing.assert_array_equal(out.rgb, ref.rgb)
         np.testing.assert_array_equal(out.depth, ref.depth)
         np.testing.assert_array_equal(out.semantic, ref.semantic)
+
+    for threads, chunk in ((2, Renderer.CHUNK), (3, 1000)):
+        r = Renderer(scene, threads=threads)
+        monkeypatch.setattr(r, "CHUNK", chunk)
+        monkeypatch.setattr(r, "MIN_SPLIT_RAYS", 1000)  # 5 small frames split 2 + 3 or 1 + 2 + 2
+        check(r.render(poses, k))
+        helpers = list(r._helpers)
+        assert len(helpers) == threads - 1 and all(h.is_alive() for h in helpers)
+        r.close()
+        assert not any(h.is_alive() for h in helpers)
+
+    r = Renderer(scene, threads=2)
+    monkeypatch.setattr(r, "MIN_SPLIT_RAYS", 1000)
+    check(r.render(poses, k))
+    os.kill(r._helpers[0].pid, signal.SIGKILL)
+    while r._helpers[0].is_alive():
+        time.sleep(0.01)
+    check(r.render(poses, k))  # forked again
+    assert r._helpers[0].is_alive()
+    outs = [None] * 4
+
+    def call(i):
+        outs[i] = r.render(poses, k)
+
+    workers = [threading.Thread(target=call, args=(i,)) for i in range(4)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    for out in outs:
+        check(out)
+    r.close()
+    r = Renderer(scene, threads=2)
+    r.MIN_SPLIT_RAYS = 1000  # not monkeypatch: it would keep the renderer alive
+    check(r.render(poses, k))
+    pid = r._helpers[0].pid
+    del r  # no reference cycle: the helper stops with its renderer
+    with pytest.raises(ChildProcessError):
+        os.waitpid(pid, os.WNOHANG)
 
 
 def test_render_threads_validated(monkeypatch, wall_renderer):

@@ -2,17 +2,19 @@
 (DESIGN.md section 2: "every frame has exact RGB, metric depth and per-pixel semantic
 class", the labels the paper's Latent World Reasoning (section 3) distils from Depth Anything V2 and SAM).
 
-Pipeline per call: poses -> world rays (`camera.pose_rays`) -> embree intersection of all
-B * P rays at once -> then, in cache-sized chunks of rays, per-face tables (normal, class,
-material, texture projection axis) gathered by primitive id ->
-procedural albedo at the hit point (`navwm.scenes.textures`, as channel rows (3, n)) -> Lambert shading with a
-fixed sun plus a weaker opposite fill and ambient -> mild distance fade to the horizon
-colour -> sky gradient (with procedural clouds on a plane high above) for misses.
+Pipeline per call: poses -> world rays (`camera.pose_rays`) -> in cache-sized chunks of rays:
+embree intersection -> per-face tables (normal, class, material, texture projection axis)
+gathered by primitive id -> procedural albedo at the hit point (`navwm.scenes.textures`, as
+channel rows (3, n)) -> Lambert shading with a fixed sun plus a weaker opposite fill and ambient
+-> mild distance fade to the horizon colour -> sky gradient (with procedural clouds on a plane
+high above) for misses.
 
-Both cores: the rays are cut into at least `threads` chunks and each chunk is intersected and
-shaded on a worker thread. Embree's intersection and the numpy shading release the GIL, so the
-chunks run in parallel (measured: intersection of 131k rays 23.9 ms on one thread, 13.0 ms wall on
-two). Every operation is per ray, so the frames are bit-identical for any thread count.
+Both cores: a batch is cut into `threads` shares of poses; this process renders the first and
+forked helper processes (`_Helper`, started on the first batch worth splitting) render the others
+into shared memory. Processes rather than threads: numpy shading makes ~100 calls a chunk, and on
+threads the GIL hand-offs between them and the page faults of the workers' malloc arenas took
+most of the second core (measured on 2 cores, batch 32 at 64x64: 1.1-1.3x one core's speed on
+threads, 1.9-2.0x with a helper process). Every operation is per ray, so the frames are bit-identical for any split.
 
 Depth is z-depth along the optical axis (hit distance times the ray's forward component),
 0 where nothing is hit or the hit lies beyond `MAX_DEPTH_M`. Semantics: the hit face's class,
@@ -24,9 +26,13 @@ Shapes: B poses, H x W image, P = H * W rays per pose, R rays in total, F faces.
 from __future__ import annotations
 
 import math
+import mmap
+import multiprocessing
 import os
+import signal
 import threading
-from concurrent.futures import ThreadPoolExecutor
+import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +40,7 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 from navwm.constants import CLASS_ID, MAX_DEPTH_M
-from navwm.render.camera import CameraIntrinsics, camera_rays, pose_rays
+from navwm.render.camera import CameraIntrinsics, _as_poses, camera_rays, pose_rays
 from navwm.scenes.scene import Scene
 from navwm.scenes.textures import MaterialTable, dominant_axis, evaluate_uv, planar_uv, value_noise
 
@@ -96,7 +102,7 @@ class RayHits:
 
 
 def default_render_threads() -> int:
-    """Worker threads per renderer: the CPUs this process may run on (`NAVWM_RENDER_THREADS` overrides,
+    """Cores per renderer: the CPUs this process may run on (`NAVWM_RENDER_THREADS` overrides,
     e.g. 1 inside each of several worker processes)."""
     env = os.environ.get("NAVWM_RENDER_THREADS", "").strip()
     if env:
@@ -113,22 +119,126 @@ def default_render_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+class _Helper:
+    """A forked copy of a renderer in another process: it renders the poses it is sent into a
+    shared buffer (Linux fork: the parent's embree scene and tables are shared copy-on-write,
+    nothing is rebuilt). One request at a time (`lock`); `capacity` rays fit the buffer.
+    os.fork rather than multiprocessing.Process, whose kept arguments would tie the renderer to
+    itself in a reference cycle and hold the helper until the cyclic garbage collector runs."""
+
+    BYTES_PER_RAY = 8  # depth float32, rgb 3 x uint8, semantic uint8
+
+    def __init__(self, renderer: "Renderer", capacity: int):
+        # The child only intersects a committed scene and runs numpy element-wise: embree builds its
+        # BVH (on its own threads) at the first intersection, so that happens here, before the fork.
+        renderer._intersect(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        self.capacity = capacity
+        self.buf = mmap.mmap(-1, capacity * self.BYTES_PER_RAY)  # anonymous MAP_SHARED: the child sees the parent's writes and vice versa
+        self.conn, child_conn = multiprocessing.Pipe()
+        parent_pid = os.getpid()
+        self.pid = os.fork()
+        if self.pid == 0:  # the child: serve, then leave without the parent's exit handlers
+            code = 1
+            try:
+                self.conn.close()
+                _helper_main(renderer, child_conn, self.buf, parent_pid)
+                code = 0
+            finally:
+                os._exit(code)
+        child_conn.close()
+        self.lock = threading.Lock()
+        self._status: int | None = None
+
+    def is_alive(self) -> bool:
+        if self._status is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self._status = status
+        return self._status is None
+
+    def views(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """rgb (n, 3) uint8, depth (n,) float32, semantic (n,) uint8 over the shared buffer."""
+        return (np.ndarray((n, 3), np.uint8, self.buf, 4 * n), np.ndarray((n,), np.float32, self.buf, 0),
+                np.ndarray((n,), np.uint8, self.buf, 7 * n))
+
+    def stop(self) -> None:
+        try:
+            self.conn.send(None)
+        except (OSError, ValueError):
+            pass
+        for _ in range(200):  # up to 2 s to finish a request and leave
+            if not self.is_alive():
+                break
+            time.sleep(0.01)
+        else:
+            os.kill(self.pid, signal.SIGKILL)
+            self._status = os.waitpid(self.pid, 0)[1]
+        self.conn.close()
+        try:
+            self.buf.close()
+        except BufferError:  # a view is still alive somewhere; the mapping goes with the process
+            pass
+
+
+def _helper_main(renderer: "Renderer", conn, buf: mmap.mmap, parent_pid: int) -> None:
+    """A helper's loop: (poses, intrinsics, camera height) -> renders into `buf` and answers None,
+    or the error's text. Ends on None, a closed pipe, or when the parent process is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it stops the helpers
+    while True:
+        while not conn.poll(1.0):
+            if os.getppid() != parent_pid:
+                return
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        poses, intrinsics, h_cam = msg
+        try:
+            n = len(poses) * intrinsics.height * intrinsics.width
+            rgb = np.ndarray((n, 3), np.uint8, buf, 4 * n)
+            depth = np.ndarray((n,), np.float32, buf, 0)
+            semantic = np.ndarray((n,), np.uint8, buf, 7 * n)
+            renderer._render_into(poses, intrinsics, h_cam, rgb, depth, semantic)
+            del rgb, depth, semantic
+            conn.send(None)
+        except Exception as e:  # noqa: BLE001 - sent to the parent, which raises it
+            conn.send(f"{type(e).__name__}: {e}")
+
+
+def _stop_helpers(helpers: list[_Helper | None], owner_pid: int) -> None:
+    if os.getpid() != owner_pid:  # a forked copy of the owner: the helpers are not its own
+        return
+    for i, h in enumerate(helpers):
+        if h is not None:
+            with h.lock:
+                h.stop()
+            helpers[i] = None
+
+
 class Renderer:
-    """Renders one `Scene`; build once, call `render` many times (thread-safe: concurrent calls
-    share the renderer's worker pool)."""
+    """Renders one `Scene`; build once, call `render` many times. Thread-safe: a call that finds
+    a helper busy with another call renders that share itself."""
 
     # Rays shaded per numpy pass: small enough that temporaries stay in cache (measured
     # ~1.5x faster than one pass over a whole batch of 32 64x64 frames).
     CHUNK = 32768
+    # Below this many rays (two 64x64 frames) a helper's round trip costs more than it saves.
+    MIN_SPLIT_RAYS = 8192
+    # A helper that has not answered in this long is stopped and its share rendered here.
+    HELPER_TIMEOUT_S = 60.0
 
     def __init__(self, scene: Scene, config: RenderConfig | None = None, threads: int | None = None):
+        """threads: cores to render a batch on, this process and threads - 1 forked helpers
+        (default `default_render_threads`; 1 renders everything here, as where fork is missing)."""
         self.scene = scene
         self.config = config or RenderConfig()
         self.threads = default_render_threads() if threads is None else int(threads)
         if self.threads < 1:
             raise ValueError(f"Renderer: threads={threads!r} must be >= 1")
-        self._pool: ThreadPoolExecutor | None = None
-        self._pool_lock = threading.Lock()
+        self._can_fork = hasattr(os, "fork")
+        self._new_helpers()
         verts = np.ascontiguousarray(scene.mesh.vertices, dtype=np.float32)
         faces = np.ascontiguousarray(scene.mesh.faces, dtype=np.int32)
         n_faces = len(faces)
@@ -158,18 +268,41 @@ class Renderer:
         # The material table with one row per face (F+1 rows): shading gathers by face id directly.
         self._faces = MaterialTable.from_materials(scene.materials).rows(np.concatenate([mat, [0]]))
 
-    def _executor(self) -> ThreadPoolExecutor:
-        with self._pool_lock:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="navwm-render")
-            return self._pool
+    def _new_helpers(self) -> None:
+        self._owner_pid = os.getpid()
+        self._helpers: list[_Helper | None] = [None] * (self.threads - 1)
+        self._helpers_lock = threading.Lock()
+        self._finalizer = weakref.finalize(self, _stop_helpers, self._helpers, self._owner_pid)
 
     def close(self) -> None:
-        """Stop the worker threads (they also end with the process)."""
-        with self._pool_lock:
-            if self._pool is not None:
-                self._pool.shutdown(wait=True)
-                self._pool = None
+        """Stop the helper processes (they also end with this process or when it is collected)."""
+        _stop_helpers(self._helpers, self._owner_pid)
+
+    def _helper(self, i: int, rays: int) -> _Helper | None:
+        """Helper i, locked, with room for `rays` (started or restarted bigger as needed), or None
+        when it is busy with another call or fork is missing."""
+        if not self._can_fork:
+            return None
+        if os.getpid() != self._owner_pid:  # this process is a fork of the renderer's: helpers of its own
+            self._finalizer.detach()
+            self._new_helpers()
+        with self._helpers_lock:
+            h = self._helpers[i]
+            if h is not None and not h.lock.acquire(blocking=False):
+                return None
+            if h is not None and (h.capacity < rays or not h.is_alive()):
+                h.stop()
+                h.lock.release()
+                h = None
+            if h is None:
+                try:
+                    h = _Helper(self, max(rays, 2 * self.MIN_SPLIT_RAYS))
+                except OSError:  # no more processes allowed: one core here
+                    self._can_fork = False
+                    return None
+                h.lock.acquire()
+                self._helpers[i] = h
+            return h
 
     # ------------------------------------------------------------------ rays
 
@@ -203,36 +336,74 @@ class Renderer:
         if not isinstance(intrinsics, CameraIntrinsics):
             raise ValueError(f"Renderer.render: intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
         h_cam = self.scene.camera_height if camera_height is None else float(camera_height)
-        origins, dirs = pose_rays(poses, intrinsics, h_cam)  # (B, 3), (B, P, 3)
+        poses = _as_poses(poses)  # (B, 3)
+        if not math.isfinite(h_cam) or h_cam <= 0:
+            raise ValueError(f"camera_height={camera_height!r} must be a positive number of metres")
+        b, p = len(poses), intrinsics.height * intrinsics.width
+        rgb = np.empty((b * p, 3), np.uint8)
+        depth = np.empty(b * p, np.float32)
+        semantic = np.empty(b * p, np.uint8)
+        # Equal shares of poses, none below MIN_SPLIT_RAYS; the first is rendered here.
+        n_shares = max(1, min(self.threads, b * p // self.MIN_SPLIT_RAYS, b))
+        bounds = np.linspace(0, b, n_shares + 1).astype(np.int64)
+        sent: list[tuple[_Helper, int, int]] = []
+        local = [(0, int(bounds[1]))]
+        try:
+            for i, (a, z) in enumerate(zip(bounds[1:-1], bounds[2:])):
+                a, z = int(a), int(z)
+                h = self._helper(i, (z - a) * p)
+                try:
+                    if h is None:
+                        raise OSError("no helper")
+                    h.conn.send((poses[a:z], intrinsics, h_cam))
+                    sent.append((h, a, z))
+                except (OSError, ValueError):  # busy, missing or dead: this process renders the share
+                    if h is not None:
+                        h.lock.release()
+                    local.append((a, z))
+            for a, z in local:
+                self._render_into(poses[a:z], intrinsics, h_cam, rgb[a * p:z * p], depth[a * p:z * p], semantic[a * p:z * p])
+        finally:
+            errors, lost = [], []
+            for h, a, z in sent:
+                try:
+                    if not h.conn.poll(self.HELPER_TIMEOUT_S):
+                        # Hung (e.g. a lock some other thread held at the fork): no more helpers.
+                        self._can_fork = False
+                        h.stop()
+                        raise EOFError("no answer")
+                    err = h.conn.recv()
+                    if err is None:
+                        h_rgb, h_depth, h_sem = h.views((z - a) * p)
+                        rgb[a * p:z * p], depth[a * p:z * p], semantic[a * p:z * p] = h_rgb, h_depth, h_sem
+                        del h_rgb, h_depth, h_sem
+                    else:
+                        errors.append(err)
+                except (EOFError, OSError):  # the helper died mid-request: its share is rendered here
+                    lost.append((a, z))
+                finally:
+                    h.lock.release()
+        if errors:
+            raise RuntimeError(f"Renderer.render: a helper process failed: {errors[0]}")
+        for a, z in lost:
+            self._render_into(poses[a:z], intrinsics, h_cam, rgb[a * p:z * p], depth[a * p:z * p], semantic[a * p:z * p])
+        hh, ww = intrinsics.height, intrinsics.width
+        return RenderOutput(rgb=rgb.reshape(b, hh, ww, 3), depth=depth.reshape(b, hh, ww), semantic=semantic.reshape(b, hh, ww))
+
+    def _render_into(self, poses: np.ndarray, intrinsics: CameraIntrinsics, h_cam: float,
+                     rgb: np.ndarray, depth: np.ndarray, semantic: np.ndarray) -> None:
+        """Render poses (b, 3) here, one chunk after another, into rgb (R, 3) uint8, depth, semantic (R,)."""
+        origins, dirs = pose_rays(poses, intrinsics, h_cam)  # (b, 3), (b, P, 3)
         b, p = dirs.shape[:2]
         flat_dirs = dirs.reshape(-1, 3)  # (R, 3)
         flat_orig = np.repeat(origins, p, axis=0)  # (R, 3)
         fwd = np.tile(camera_rays(intrinsics)[:, 2], b)  # (R,) forward component: z-depth = t * fwd
         pixel_angle = np.float32(1.0 / min(intrinsics.fx, intrinsics.fy))
-
-        r_total = b * p
-        rgb = np.empty((r_total, 3), np.uint8)
-        depth = np.empty(r_total, np.float32)
-        semantic = np.empty(r_total, np.uint8)
-
-        def work(sl: slice) -> None:
+        for a in range(0, b * p, self.CHUNK):
+            sl = slice(a, min(a + self.CHUNK, b * p))
             o, d = flat_orig[sl], flat_dirs[sl]  # contiguous row slices of contiguous arrays
             tfar, prim = self._intersect(o, d)
             self._shade_chunk(o, d, tfar, prim, fwd[sl], pixel_angle, rgb[sl], depth[sl], semantic[sl])
-
-        # Equal chunks, at least one per thread and none above CHUNK rays.
-        # Below ~8k rays (two 64x64 frames) thread hand-off costs more than it saves.
-        n_chunks = max(min(self.threads, -(-r_total // 8192)), -(-r_total // self.CHUNK))
-        bounds = np.linspace(0, r_total, n_chunks + 1).astype(np.int64)
-        slices = [slice(int(a), int(z)) for a, z in zip(bounds[:-1], bounds[1:]) if z > a]
-        if self.threads == 1 or len(slices) == 1:
-            for sl in slices:
-                work(sl)
-        else:
-            for f in [self._executor().submit(work, sl) for sl in slices]:
-                f.result()  # re-raises a worker's exception here
-        hh, ww = intrinsics.height, intrinsics.width
-        return RenderOutput(rgb=rgb.reshape(b, hh, ww, 3), depth=depth.reshape(b, hh, ww), semantic=semantic.reshape(b, hh, ww))
 
     def _shade_chunk(self, o, d, tfar, prim, fwd, pixel_angle, rgb_out, depth_out, sem_out) -> None:
         """One chunk of n rays: origins, dirs (n, 3), tfar, prim, fwd (n,) -> writes rgb (n, 3) uint8, depth, semantic (n,).
