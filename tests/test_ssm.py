@@ -1,4 +1,5 @@
-"""The chunked SSD scan equals the sequential reference (values and gradients); dispatcher rules.
+"""The chunked SSD scan equals the sequential reference (values and gradients); its in-place decay
+weights equal their autograd form bit for bit; dispatcher rules.
 
 Tolerances: float64 comparisons use atol = rtol = 1e-10 (the two paths differ only by summation
 order); the float32 comparison uses atol = rtol = 1e-4.
@@ -14,6 +15,8 @@ import torch.nn.functional as F
 
 from navwm.model.ssm import (
     ScanBackendUnavailable,
+    _DecayWeights,
+    _segsum,
     resolve_scan_impl,
     selective_scan,
     ssd_scan_chunked,
@@ -87,6 +90,26 @@ def test_chunked_matches_reference_float32():
         torch.testing.assert_close(c, r, **F32)
     for name in ref_grads:
         torch.testing.assert_close(chk_grads[name], ref_grads[name], **F32, msg=lambda m: f"grad {name}: {m}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_decay_weights_equal_their_autograd_form_bit_for_bit(dtype):
+    """_DecayWeights (in place, backward written out) = cb * exp(segsum(a_cs)) under autograd:
+    the same operations in the same order, so values and both gradients are identical."""
+    gen = torch.Generator().manual_seed(0)
+    bt, g, r, k, q = 3, 2, 4, 2, 16
+    cb = torch.randn(bt, g, 1, k, q, q, generator=gen, dtype=dtype)
+    a_cs = (-torch.rand(bt, g, r, k, q, generator=gen, dtype=dtype) * 0.5).cumsum(-1)
+    grad_w = torch.randn(bt, g, r, k, q, q, generator=gen, dtype=dtype)
+    results = []
+    for fast in (False, True):
+        cb_, a_ = cb.clone().requires_grad_(True), a_cs.clone().requires_grad_(True)
+        w = _DecayWeights.apply(cb_, a_[..., :, None], a_[..., None, :]) if fast else cb_ * torch.exp(_segsum(a_))
+        w.backward(grad_w)
+        results.append((w.detach(), cb_.grad, a_.grad))
+    for slow, fast in zip(*results):
+        assert torch.equal(slow, fast)
+    assert torch.equal(results[1][0].triu(1), torch.zeros_like(results[1][0]))  # causal: exact zeros above the diagonal
 
 
 def test_reference_matches_closed_form_single_step_chain():

@@ -119,7 +119,8 @@ def ssd_scan_ref(
 
 
 def _segsum(a_cs: torch.Tensor) -> torch.Tensor:
-    """Segment sums of log-decays from their cumulative sum: (..., Q) -> (..., Q, Q).
+    """Segment sums of log-decays from their cumulative sum: (..., Q) -> (..., Q, Q). The
+    autograd form of what `_DecayWeights` computes in place (its oracle in the tests).
 
     out[i, j] = a_cs[i] - a_cs[j] = sum_{j<k<=i} a_k for i >= j, and -inf above the diagonal,
     so exp(out) is the causal decay matrix with exact zeros. The mask is applied *before* exp:
@@ -132,6 +133,43 @@ def _segsum(a_cs: torch.Tensor) -> torch.Tensor:
     causal = torch.tril(torch.ones(q, q, dtype=torch.bool, device=a_cs.device))
     diff = a_cs[..., :, None] - a_cs[..., None, :]  # (..., Q(i), Q(j))
     return diff.masked_fill(~causal, float("-inf"))
+
+
+class _DecayWeights(torch.autograd.Function):
+    """Step 1's weights `cb[:, :, None] * torch.exp(_segsum(a_cs))` with the backward written out.
+
+    The same float32 operations in the same order as autograd runs for that expression (the mask
+    before exp, the product's two gradients, exp's, the mask's, the difference's), so values and
+    gradients are bit for bit the same (tests/test_ssm.py), but in place: 2 instead of 4 tensors
+    of (Bt, G, R, K, Q, Q) allocated forward, 1 instead of 5 backward. They are the scan's largest
+    (Bt H K Q^2 elements, 16 MB at batch 32) and the fresh pages of each cost about as much as the
+    arithmetic on it.
+
+    cb (Bt, G, 1, K, Q, Q), a_i = a_cs[..., :, None] (..., Q, 1), a_j = a_cs[..., None, :] (..., 1, Q)
+    -> weights (Bt, G, R, K, Q, Q).
+    """
+
+    @staticmethod
+    def forward(ctx, cb: torch.Tensor, a_i: torch.Tensor, a_j: torch.Tensor) -> torch.Tensor:
+        q = a_i.shape[-2]
+        above = ~torch.tril(torch.ones(q, q, dtype=torch.bool, device=a_i.device))  # (Q, Q)
+        decay = a_i - a_j  # (..., Q(i), Q(j)) segment sums, see _segsum
+        decay.masked_fill_(above, float("-inf"))
+        decay.exp_()
+        ctx.save_for_backward(cb, decay, above)
+        return cb * decay
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        cb, decay, above = ctx.saved_tensors
+        grad_cb = (grad * decay).sum(dim=2, keepdim=True)  # summed over the heads R cb is broadcast to
+        g = grad * cb  # d/d decay
+        g *= decay  # d/d segment sums (exp' = exp)
+        g.masked_fill_(above, 0.0)
+        grad_i = g.sum(-1, keepdim=True)
+        g.neg_()  # a_i - a_j: minus for a_j
+        grad_j = g.sum(-2, keepdim=True)
+        return grad_cb, grad_i, grad_j
 
 
 def ssd_scan_chunked(
@@ -175,7 +213,7 @@ def ssd_scan_chunked(
 
     # 1. Intra-chunk outputs: y_i = sum_{j<=i} (C_i . B_j) exp(sum_{j<k<=i} a_k) dt_j x_j.
     cb = Cc @ Bc.transpose(-1, -2)  # (Bt, G, K, Q(i), Q(j))
-    weights = cb[:, :, None] * torch.exp(_segsum(a_cs))  # (Bt, G, R, K, Q, Q)
+    weights = _DecayWeights.apply(cb[:, :, None], a_cs[..., :, None], a_cs[..., None, :])  # (Bt, G, R, K, Q, Q)
     y = weights @ xdt  # (Bt, G, R, K, Q, P)
 
     # 2. State each chunk leaves behind from its own inputs (decay from step j to the chunk end).
