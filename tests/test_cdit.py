@@ -158,3 +158,32 @@ def test_flow_matching_training_reduces_the_loss():
     with torch.no_grad():
         out = euler_sample(lambda z, t: model(z, t, rays, ctx), torch.randn_like(z1), steps=3)
     assert out.shape == z1.shape and bool(torch.isfinite(out).all())
+
+
+def test_bfloat16_training_attention_runs_in_float32():
+    """Under a bfloat16 autocast with gradients, attention runs in float32 on the bfloat16
+    projections (the CPU flash kernel's bfloat16 backward is slow): its output equals float32
+    attention of the same projections, cast back, and stays within bfloat16 rounding of the
+    bfloat16 kernel that inference keeps (|diff| <= 0.02 for unit-scale inputs)."""
+    import torch.nn.functional as F
+
+    from navwm.model.cdit import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(32, 4, cross=True)
+    x, kv = torch.randn(2, 6, 32), torch.randn(2, 5, 32)
+    mask = torch.tensor([[True] * 5, [True, True, True, False, False]])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        train_out = attn(x, kv, mask)
+        with torch.no_grad():
+            infer_out = attn(x, kv, mask)
+            q = attn.q(x).reshape(2, 6, 4, 8).transpose(1, 2)
+            k, v = attn.kv(kv).reshape(2, 5, 2, 4, 8).permute(2, 0, 3, 1, 4)
+            with torch.autocast("cpu", enabled=False):
+                o = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask[:, None, None, :]).to(q.dtype)
+            want = attn.proj(o.transpose(1, 2).reshape(2, 6, 32))
+    assert train_out.dtype == infer_out.dtype == torch.bfloat16
+    torch.testing.assert_close(train_out.detach(), want, rtol=0, atol=0)
+    torch.testing.assert_close(train_out.detach().float(), infer_out.float(), rtol=0, atol=0.02)
+    train_out.float().sum().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in attn.parameters())

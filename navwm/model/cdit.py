@@ -195,7 +195,15 @@ class Attention(nn.Module):
         else:
             q, k, v = self.qkv(x).reshape(b, t, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)  # (B, h, T, D/h) each
         attn_mask = mask[:, None, None, :] if mask is not None else None  # (B, 1, 1, S) True = attend
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, h, T, D/h)
+        if q.dtype == torch.bfloat16 and q.device.type == "cpu" and q.requires_grad:
+            # Training under a bfloat16 autocast: the CPU flash kernel's bfloat16 backward is 3-6x slower
+            # than its float32 one (forward + backward at the stage-1 shapes, one thread: 21-25 ms against
+            # 3-7 ms), so attention runs in float32 on the bfloat16 projections and its output is cast
+            # back. Without gradients (inference) bfloat16 stays: its forward costs the same.
+            with torch.autocast(device_type="cpu", enabled=False):
+                o = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=attn_mask).to(q.dtype)
+        else:
+            o = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (B, h, T, D/h)
         return self.proj(o.transpose(1, 2).reshape(b, t, d))  # (B, T, D)
 
 
