@@ -129,3 +129,22 @@ def test_gradients_reach_every_parameter(merge):
             assert param.grad is not None, f"no grad for {name}"
             assert torch.isfinite(param.grad).all(), f"non-finite grad for {name}"
             assert param.grad.abs().max() > 0, f"zero grad for {name}"
+
+
+def test_bfloat16_silu_on_a_contiguous_copy_is_bit_for_bit_the_same():
+    """The mixer copies its bfloat16 conv output to a contiguous layout before SiLU (faster loops):
+    values and gradients equal SiLU on the transposed layout exactly."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    base = torch.randn(3, 40, 21).to(torch.bfloat16)  # (B, C, L), read as (B, L, C) like the mixer
+    grad = torch.randn(3, 21, 40).to(torch.bfloat16)
+    outs = []
+    for contiguous in (False, True):
+        x = base.clone().requires_grad_(True)
+        h = x.transpose(1, 2)
+        y = F.silu(h.contiguous() if contiguous else h)
+        y.backward(grad)
+        outs.append((y.detach().contiguous(), x.grad))
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)

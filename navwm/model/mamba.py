@@ -155,6 +155,11 @@ class MambaMixer(nn.Module):
         zxbcdt = self.in_proj(x)  # (B, L, E + E + 2GN + H)
         z, xbc, dt = torch.split(zxbcdt, [c.d_inner, self.conv_dim, c.nheads], dim=-1)
         xbc = self.conv1d(xbc.transpose(1, 2))[..., :length].transpose(1, 2)  # (B, L, E + 2GN) causal
+        if xbc.dtype == torch.bfloat16:
+            # SiLU and its backward on the transposed bfloat16 layout take the slow strided loops
+            # (fwd + bwd at the stage-1 shapes 42 -> 30 ms, bit for bit the same in bfloat16). Not in
+            # float32, where the vectorised loop would round some values differently.
+            xbc = xbc.contiguous()
         xbc = F.silu(xbc)
         xs, b_mat, c_mat = torch.split(xbc, [c.d_inner, c.ngroups * c.d_state, c.ngroups * c.d_state], dim=-1)
         dt = F.softplus(dt + self.dt_bias)  # (B, L, H) positive step sizes
