@@ -5,7 +5,7 @@ Usage: `python bench/render.py [--repeats 7] [--size 64] [--families office,fore
 For each family (seed 0) it renders batches of 1 and 32 poses drawn from free cells and
 prints the median over repeats of wall-clock frames/s (what a caller sees) and of
 process-CPU frames/s (less sensitive to other jobs sharing the machine's cores).
-Target (DESIGN.md section 2 / task brief): >= 500 frames/s at batch 32 on 2 CPU cores.
+Target (DESIGN.md section 2 / task brief): >= 1000 frames/s at batch 32 on 2 CPU cores.
 """
 
 from __future__ import annotations

@@ -22,13 +22,14 @@ With `pose_head` it also predicts where the goal stands, seen from the frame:
               what steering needs; beyond that the relation is weak, issue 14's probes)
 
 `goal_pose(z, g)` is what the `goal` scorer steers by when the NavWM checkpoint has no goal head of
-its own (navwm.inference.Predictor.goal_estimate). A relative pose is read from both images, so it
-generalises to new scenes only with many scenes: on the carved validation scenes a pose net of this
-size reached R^2 x / y / yaw 0.60 / 0.33 / 0.38 trained on 11 scenes per family and 0.63 / 0.42 /
-0.46 on 31 (issue 14's notes), which is why the benchmark has 31 training scenes per family.
+its own (navwm.inference.Predictor.estimate_goal). A relative pose is read from both images, so it
+generalises to new scenes only with many scenes: a probe net of about this size (3 convs + MLP on
+[z ; g ; z - g]) reached R^2 x / y / yaw 0.60 / 0.33 / 0.38 on held-out scenes trained on 11 scenes
+per family and 0.61 / 0.41 / 0.46 on 31 (issue 14's notes), which is why the benchmark has 31
+training scenes per family.
 
 The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
--> flatten -> MLP (dropout before the last layer) -> 2 outputs. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
+-> flatten -> MLP (dropout before the last layer) -> 2 outputs (5 with the pose head). Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
 (+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
 
 Letters: B batch, C latent channels, h latent size.
