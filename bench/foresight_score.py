@@ -39,7 +39,7 @@ def main() -> None:
     pred = Predictor.from_pretrained(a.ckpt)
     w = pred.foresight_weights
     if w is not None:
-        print(f"foresight weights: progress {w.progress}, safety {w.safety}, intent {w.intent}; chosen on split "
+        print(f"foresight weights: progress {w.progress}, safety {w.safety}, intent {w.intent}, goal {w.goal}; chosen on split "
               f"'{w.chosen_on.get('split')}' ({w.chosen_on.get('samples')} samples of held-out training scenes)")  # fmt: skip
     tag = f"g{a.goal_offset[0]}-{a.goal_offset[1]}" if a.goal_offset else "gdefault"
     for group in a.groups.split(","):
