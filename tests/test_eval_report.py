@@ -195,3 +195,25 @@ def test_topological_mode_runs_in_the_suite_and_is_reported(bench, tmp_path):
     closed = (out / "report.md").read_text().split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
     assert "| navwm + intent, topological graph (critic picks the subgoal) |" in closed
     assert "| navwm + intent |" in closed and "| plain + intent |" in closed
+
+
+def test_memory_switch_is_recorded_in_the_run_files_and_the_report(bench, tmp_path):
+    """navwm-eval --memory PARTS: the foresight closed loop runs with the episode memory
+    (navwm.eval.memory); the run file's tag, every episode and Table 2's row name it, and the
+    recorded arguments keep its settings. A bad part is refused while parsing, naming it."""
+    base, data, _, ck = bench
+    out = tmp_path / "report"
+    argv = ["--ckpt", f"navwm={ck['navwm']}", "--data", str(data), "--episodes", str(base / "episodes.json"), "--out", str(out),
+            "--offline-groups", "", "--max-episodes", "1", "--modes", "closed_loop", "--policies", "foresight", "--scorer", "latent",
+            "--memory", "bumps,escape", "--budget-factor", "1.0", "--threads", "1"]  # fmt: skip
+    assert report.main(argv) == 0
+    files = sorted(p.name for p in (out / "rollouts").glob("*.json"))
+    assert files == ["navwm__main__closed_loop__foresight__latent__mem-bumps+escape.json"], files
+    run = json.loads((out / "rollouts" / files[0]).read_text())
+    assert all(e["memory"] == "bumps+escape" and e["escapes"] >= 0 for e in run["episodes"])
+    args = json.loads((out / "checkpoints.json").read_text())["args"]
+    assert args["memory"]["bumps"] is True and args["memory"]["goal"] is False
+    closed = (out / "report.md").read_text().split("Table 2: image-goal rollouts, closed loop")[1].split("## ")[0]
+    assert "| navwm + foresight (latent), memory: bumps+escape |" in closed
+    with pytest.raises(SystemExit):
+        report.main([*argv[:-4], "--memory", "goal,wings"])

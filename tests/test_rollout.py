@@ -239,3 +239,43 @@ def test_rollout_config_validation():
         R.RolloutConfig(execute=0)
     with pytest.raises(ValueError, match="on_collision"):
         R.RolloutConfig(on_collision="bounce")
+
+
+class GoalAheadStub(StraightStub):
+    """StraightStub with a goal estimate that always says "straight ahead, 12 units": a planner that
+    steers by it alone pushes into any wall ahead for ever."""
+
+    def __init__(self):
+        super().__init__()
+        self.has_reasoning = self.has_goal_estimate = True
+        self.foresight_weights = None
+        self.cfg = SimpleNamespace(frames=SimpleNamespace(context=2, horizon=2, image_size=SIZE, spacing=SPACING, hfov_deg=90.0, camera_height=0.5))
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+        p = super().predict(context, obs, goal, spacing, imagine, reason, steps, seed, encoded)
+        p.goal_estimate = np.array([12.0, 0.0, 0.0, 12.0])
+        return p
+
+
+def test_memory_feels_the_wall_and_turns_away_from_it(scene):
+    """Heading at the wall across x = 6: without memory the goal scorer drives into it every step;
+    with the contact memory and the escape turn the robot turns in place after the first contact
+    and the contacts stop (navwm.eval.memory)."""
+    from navwm.eval.memory import MemoryConfig
+    from navwm.eval.planner import PlannerConfig
+
+    data = episode(scene, (4.5, 0.0, 0.0), (8.0, 0.0, 0.0))
+    base = R.RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(scorer="goal"))
+    plain = R.run_rollout(data, GoalAheadStub(), base)
+    assert plain["memory"] is None and plain["escapes"] == 0
+    assert plain["collisions"] == plain["steps"] - 4  # pressed against the face from step 5 on
+    st = R.start_rollout(data, GoalAheadStub(), dataclasses.replace(base, memory=MemoryConfig()))
+    while not st.done:
+        R.step(st)
+    res = R.summarize(st)
+    assert res["memory"] == "goal+bumps+escape" and res["escapes"] >= 1
+    first = next(i for i, dl in enumerate(st.decisions_log) if dl["escape"])
+    assert "escape" in st.decisions_log[first]["explanation"]
+    assert abs(st.path[first + 1][2]) > 0.3  # it turned in place
+    np.testing.assert_allclose(st.path[first + 1][:2], st.path[first][:2], atol=1e-9)
+    assert res["collisions"] < plain["collisions"] / 2

@@ -36,6 +36,7 @@ from torch import nn
 
 from navwm.eval import metrics
 from navwm.eval import scorers as scoring
+from navwm.eval.memory import goal_key
 from navwm.eval.scorers import REGISTRY, SCORERS, ForesightWeights, ScoreInputs
 from navwm.robot.kinematics import integrate
 
@@ -178,11 +179,13 @@ class PlanResult:
     encoded: object | None = field(default=None, repr=False)  # navwm.model.navwm.Encoded, reused by rollouts
     prediction: object | None = field(default=None, repr=False)  # navwm.inference.Prediction
     stop_after: int | None = None  # waypoints to execute at most (the arrival rule's n*); None: the caller's choice
+    # The memory's escape turn (navwm.eval.memory) replaced the chosen candidate: (N, 3) spacing units.
+    override: np.ndarray | None = None
 
     @property
     def waypoints(self) -> np.ndarray:
-        """(N, 3) the chosen trajectory."""
-        return self.candidates[self.index]
+        """(N, 3) the trajectory executed: the chosen candidate, or the escape turn that replaced it."""
+        return self.override if self.override is not None else self.candidates[self.index]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -315,9 +318,10 @@ def _require_scorer(predictor, name: str, weights) -> None:
         raise PlannerError(f"scorer {name!r} needs {', '.join(missing)}, which this checkpoint lacks{hint}")
 
 
-def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=None, intent_weight: float = 1.0) -> ScoreInputs:
+def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=None, intent_weight: float = 1.0, memory=None) -> ScoreInputs:
     """The `ScoreInputs` of one decision from a `Prediction` (its imagined latents / frames, depth and
-    semantics when predicted) and the encoded goal; `enc` gives the current frame's latent."""
+    semantics when predicted) and the encoded goal; `enc` gives the current frame's latent, `memory`
+    (navwm.eval.memory.NavMemory) the remembered obstacles."""
     sem = pred.semantic if pred.semantic is not None and pred.semantic.ndim == 4 else None  # feature mode: height decides alone
     fc = predictor.cfg.frames
     geo = scoring.FootprintGeometry(hfov_deg=fc.hfov_deg, camera_height=fc.camera_height)
@@ -326,14 +330,18 @@ def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=Non
                        obs_latent=enc.obs_latent[0] if enc is not None else None, depth=pred.depth, semantic=sem, spacing=pred.spacing,
                        critic=predictor.critic, weights=weights, intent_weight=intent_weight, geometry=geo,
                        current_depth=current[0] if current else None, current_semantic=current[1] if current else None,
-                       waypoints=pred.waypoints, goal_estimate=pred.goal_estimate)  # fmt: skip
+                       waypoints=pred.waypoints, goal_estimate=pred.goal_estimate,
+                       extra_obstacles=memory.obstacles() if memory is not None and memory.config.bumps else None)  # fmt: skip
 
 
-def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None) -> PlanResult:
+def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None,
+         memory=None) -> PlanResult:  # fmt: skip
     """The visual-foresight planner: one decision for (context (M, H, W, 3), obs, goal) images.
 
     With scorer "intent" nothing is imagined (the no-world-model fallback). `encoded` reuses an
-    already encoded observation (then the encoder cost is not counted again).
+    already encoded observation (then the encoder cost is not counted again). `memory` (a
+    navwm.eval.memory.NavMemory at this decision's pose) fuses the goal estimate over the episode,
+    adds the remembered contacts to the safety term and may replace the pick by its escape turn.
     """
     cfg = config or PlannerConfig()
     _require(predictor, "trajectory", "the foresight planner")
@@ -353,11 +361,23 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
                                  seed=cfg.seed, encoded=enc)  # fmt: skip
         goal_latent = predictor.encode_images(goal)[0] if sc.needs_world_model else None  # (C, h, w)
         goal_frame = _as_model_frame(goal, size)
-        raw = scoring.score(cfg.scorer, score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight))
+        if memory is not None and pred.goal_estimate is not None:
+            pred.goal_measurement = pred.goal_estimate
+            pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
+        inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight, memory)
+        raw = scoring.score(cfg.scorer, inputs)
     if pred.frames is not None:
         cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
     stop, why = None, explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs)
+    override = None
+    if memory is not None and memory.config.escape and memory.last_contact:
+        geo = inputs.geometry or scoring.FootprintGeometry()
+        pts = scoring.known_obstacles(inputs, geo)
+        clear = scoring.path_clearance(pts, np.asarray(pred.waypoints, np.float64)[..., :2] * sp, geo)  # (K,) metres
+        if float(clear.max()) < geo.radius:
+            goal_xy = pred.goal_estimate[:2] if pred.goal_estimate is not None else None
+            override, why = memory.escape_waypoints(lambda probes: scoring.path_clearance(pts, probes, geo), pred.waypoints.shape[1], goal_xy)
     if cfg.arrival is not None and pred.frames is not None:
         hit = apply_arrival(cfg.arrival, pred.frames, goal_frame, _as_model_frame(obs, size), scores)
         if hit is not None:
@@ -366,6 +386,7 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     return PlanResult(
         planner="foresight", scorer=cfg.scorer, index=idx, scores=scores, candidates=pred.waypoints, probs=pred.probs,
         frames=pred.frames, latents=pred.latents, cost=cost, encoded=enc, prediction=pred, explanation=why, stop_after=stop,
+        override=override,
     )  # fmt: skip
 
 
@@ -512,10 +533,11 @@ def _key(end_pose: np.ndarray) -> int:
 
 
 def make_plan(predictor, context, obs, goal, policy: str, spacing: float | None = None, planner: PlannerConfig | None = None,
-              cem: CEMConfig | None = None, rng: np.random.Generator | None = None, encoded=None) -> PlanResult:  # fmt: skip
-    """One decision of `policy` in POLICIES (what rollouts and the app call)."""
+              cem: CEMConfig | None = None, rng: np.random.Generator | None = None, encoded=None, memory=None) -> PlanResult:  # fmt: skip
+    """One decision of `policy` in POLICIES (what rollouts and the app call); `memory` serves the
+    foresight planner only (the other policies ignore it)."""
     if policy == "foresight":
-        return plan(predictor, context, obs, goal, spacing, planner, encoded)
+        return plan(predictor, context, obs, goal, spacing, planner, encoded, memory)
     if policy == "cem":
         return cem_plan(predictor, context, obs, goal, spacing, cem, encoded)
     if policy in ("sample", "intent"):

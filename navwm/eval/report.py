@@ -76,10 +76,17 @@ def _policies_for(mods: dict, wanted: list[str]) -> list[str]:
     return ok
 
 
+def _jsonable(o):
+    """json.dumps' fallback: settings dataclasses (--arrival, --memory) as dicts, numbers as floats."""
+    import dataclasses
+
+    return dataclasses.asdict(o) if dataclasses.is_dataclass(o) else float(o)
+
+
 def _write_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float) + "\n")
+    tmp.write_text(json.dumps(obj, indent=1, default=_jsonable) + "\n")
     os.replace(tmp, path)
 
 
@@ -137,9 +144,11 @@ def run_suite(args) -> Path:
 
     def rollouts(name, kind, mode, policy, eps, planner=pcfg):
         t0 = time.perf_counter()
-        rc = RolloutConfig(mode=mode, policy=policy, execute=args.execute, budget_factor=args.budget_factor, planner=planner, cem=ccfg, seed=args.seed)
+        rc = RolloutConfig(mode=mode, policy=policy, execute=args.execute, budget_factor=args.budget_factor, planner=planner, cem=ccfg, seed=args.seed,
+                           memory=args.memory)  # fmt: skip
         res = [run_rollout(d, predictors[name], rc) for d in eps]
         tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
+        tag += f"__mem-{args.memory.describe()}" if args.memory is not None and policy == "foresight" else ""
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
                                                        "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
@@ -167,9 +176,10 @@ def run_suite(args) -> Path:
             for pol in [q for q in _policies_for(info[name], policies) if q != "cem"]:
                 t0 = time.perf_counter()
                 rc = RolloutConfig(mode="closed_loop", policy=pol, execute=args.execute, budget_factor=args.budget_factor, planner=pcfg,
-                                   cem=ccfg, seed=args.seed)  # fmt: skip
+                                   cem=ccfg, seed=args.seed, memory=args.memory)  # fmt: skip
                 res = [topological_rollout(d, p, rc, TopoConfig()) for d in data]
                 tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
+                tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
                 _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
                                                                "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
                                                                "execute": args.execute, "budget_factor": args.budget_factor,
@@ -428,6 +438,9 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label = "privileged expert (A* with the map): the ceiling"
             if r["kind"] == "topological":
                 label += ", topological graph (critic picks the subgoal)"
+            mem = next((e.get("memory") for e in r["episodes"] if e.get("memory")), None)
+            if mem:
+                label += f", memory: {mem}"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -691,6 +704,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", action="store_true", help="also run the privileged expert (A* with the map) in the closed loop: the ceiling")
     p.add_argument("--scorer", default=DEFAULT_SCORER, choices=IMAGINING_SCORERS + ("goal",), help="foresight scorer of the main runs (goal: the goal head steers, nothing imagined)")
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
+    p.add_argument("--memory", default=None, type=_memory, metavar="PARTS",
+                   help="what the foresight planner remembers between decisions (navwm.eval.memory), comma-separated from "
+                        "goal (odometry-fused goal tracking), bumps (contact memory), escape (turn in place when every candidate is blocked); default off")
     p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
@@ -709,6 +725,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="network precision (bfloat16: autocast on CPU matrix units; geometry and outputs stay float32)")
     p.add_argument("--rescore", action="store_true", help="only rebuild the report from the files under --out")
     return p
+
+
+def _memory(text: str):
+    """--memory PARTS -> MemoryConfig (None for ''), checked while the arguments are parsed."""
+    from navwm.eval.memory import MemoryConfig
+
+    try:
+        return MemoryConfig.from_parts(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _arrival(text: str):

@@ -55,6 +55,7 @@ from navwm.data.gnm import GNMRoot, read_frame
 from navwm.eval import metrics
 from navwm.eval.contact import CONTACT_MODEL
 from navwm.eval.episodes import Episode, check_episode
+from navwm.eval.memory import MemoryConfig, NavMemory
 from navwm.eval.planner import POLICIES, CEMConfig, PlannerConfig, PlanResult, make_plan
 from navwm.geometry import to_local, to_world
 
@@ -76,6 +77,9 @@ class RolloutConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)
     seed: int = 0  # policy sampling and world-model noise
+    # What the robot remembers between decisions (navwm.eval.memory: odometry-fused goal tracking,
+    # contact memory, escape turn); None: every decision from the images alone.
+    memory: MemoryConfig | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -182,6 +186,7 @@ class RolloutState:
     # episode's goal frame (single-goal mode); navwm.eval.topological gives the subgoal of a route graph.
     goal_provider: object | None = None
     switches: list[tuple[int, str]] = field(default_factory=list)  # (steps, mode) of each `switch_mode`
+    memory: NavMemory | None = None  # config.memory's state (closed loop and imagined)
 
     @property
     def goal_distance(self) -> float:
@@ -213,7 +218,8 @@ def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | Non
     st = RolloutState(data=data, config=cfg, predictor=predictor, pose=np.asarray(data.start_pose, np.float64).copy(),
                       history=[*list(data.context), data.obs], path=[np.asarray(data.start_pose, np.float64).copy()],
                       budget=budget, rng=np.random.default_rng(cfg.seed), renderer=renderer, contact=contact, expert=expert,
-                      goal_provider=goal_provider)  # fmt: skip
+                      goal_provider=goal_provider,
+                      memory=NavMemory(data.spacing, cfg.memory) if cfg.memory is not None and cfg.mode != "replay" else None)  # fmt: skip
     _check_success(st)
     return st
 
@@ -279,7 +285,9 @@ def step(state: RolloutState) -> RolloutState:
     s = st.predictor.cfg.frames.image_size
     if goal is not None and goal.shape[:2] != obs.shape[:2]:  # a recorded goal at another size than the model's observation
         goal = cv2.resize(goal, (s, s), interpolation=cv2.INTER_AREA)
-    p = make_plan(st.predictor, ctx, obs, goal, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng)
+    if st.memory is not None:
+        st.memory.move(st.pose)
+    p = make_plan(st.predictor, ctx, obs, goal, cfg.policy, d.spacing, cfg.planner, cfg.cem, st.rng, memory=st.memory)
     st.last_plan = p
     st.decisions += 1
     k = min(cfg.execute, len(p.waypoints), p.stop_after or len(p.waypoints))
@@ -288,12 +296,12 @@ def step(state: RolloutState) -> RolloutState:
     full_xy, _ = to_world(np.asarray(p.waypoints, np.float64)[:, :2] * d.spacing, np.asarray(p.waypoints)[:, 2], st.pose[:2], float(st.pose[2]))
     imagined = None
     if cfg.mode == "imagined":
-        if p.frames is not None and p.frames.shape[1] >= k and p.planner == "foresight":
+        if p.frames is not None and p.frames.shape[1] >= k and p.planner == "foresight" and p.override is None:
             imagined = p.frames[p.index, :k]  # (k, H, W, 3) what the planner already imagined
         else:  # CEM imagined only end frames, the raw policies nothing: imagine the executed steps
             imagined = st.predictor.imagine_poses(p.encoded, wp, d.spacing, steps=cfg.planner.steps, seed=cfg.seed + st.decisions)
     st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": full_xy.tolist(), "index": p.index,
-                             "explanation": p.explanation, "cost": p.cost.as_dict()})  # fmt: skip
+                             "explanation": p.explanation, "cost": p.cost.as_dict(), "escape": p.override is not None})  # fmt: skip
     for j in range(k):
         new = np.array([xy[j, 0], xy[j, 1], yaw[j]])
         if cfg.mode == "closed_loop":
@@ -316,6 +324,8 @@ def _contact_step(st: RolloutState, new: np.ndarray) -> np.ndarray | None:
     res = st.contact.move(st.pose[:2], new[:2])
     if res.contact:
         st.collisions += 1
+        if st.memory is not None:  # the robot feels the contact (odometry against command), never the map
+            st.memory.add_contact(st.pose[:2], new[:2], res.position)
         if st.config.on_collision == "stop":
             st.steps += 1
             st.done, st.reason = True, "collision"
@@ -452,6 +462,8 @@ def summarize(st: RolloutState) -> dict:
         "path": path.tolist(), "gt": np.asarray(st.data.gt_poses).tolist(),
         "wall_s": st.wall_s, "mean_decision_ms": float(np.mean([c["wall_ms"] for c in costs])) if costs else 0.0,
         "mean_cdit_frames": float(np.mean([c["cdit_frames"] for c in costs])) if costs else 0.0,
+        "memory": st.config.memory.describe() if st.config.memory is not None else None,
+        "escapes": int(sum(bool(dl.get("escape")) for dl in st.decisions_log)),
     }  # fmt: skip
 
 

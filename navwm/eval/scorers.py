@@ -13,6 +13,7 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
     safety         reasoning                     -max(0, d_safe - c_k) / d_safe, d_safe = radius + one step: c_k the
                                                  clearance (m) of candidate k's swept path from the obstacles of
                                                  world reasoning's CURRENT-frame depth / semantics lifted to 3D
+                                                 and the remembered contacts (navwm.eval.memory)
                                                  (`path_clearance`); without those, the smallest forward
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
@@ -73,6 +74,9 @@ class ScoreInputs:
     current_semantic: np.ndarray | None = None  # (r, r) class ids
     waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
     goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead)
+    # Obstacles the robot remembers touching (navwm.eval.memory), robot frame: the safety term reads
+    # them beside those of the current frame.
+    extra_obstacles: np.ndarray | None = None  # (M, 2) metres (forward, left)
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -309,17 +313,26 @@ def score_safety(inp: ScoreInputs) -> np.ndarray:
     geo = inp.geometry or FootprintGeometry()
     spacing = inp.spacing if inp.spacing is not None else 0.25
     d_safe = geo.radius + spacing  # the body ahead of the camera plus one more step
-    if inp.current_depth is not None and inp.waypoints is not None:
+    if (inp.current_depth is not None or inp.extra_obstacles is not None) and inp.waypoints is not None:
         # The current frame's predicted depth swept along each path: measured on 24 test samples it is
         # within 4 cm (seen) / 7 cm (unseen) of the recorded depth below 2 m, while the maps world
         # reasoning predicts AT future poses put walls 0.8 m away at 2.5-5 m (the term never fired).
         wp = np.asarray(inp.waypoints, np.float64)[..., :2] * spacing  # (K, N, 2) metres
-        c = path_clearance(obstacle_points(inp.current_depth, inp.current_semantic, geo), wp, geo)  # (K,)
+        c = path_clearance(known_obstacles(inp, geo), wp, geo)  # (K,)
         # Clearance from the path's centre line: the body's radius is inside it already.
         return -np.maximum(0.0, d_safe - c) / d_safe
     (depth,) = _need(inp, "safety", "depth")
     c = footprint_clearance(depth, inp.semantic, geo)  # (K, N) metres
     return -np.maximum(0.0, d_safe - c.min(1)) / d_safe
+
+
+def known_obstacles(inp: ScoreInputs, geo: FootprintGeometry) -> np.ndarray:
+    """(M, 2) metres (forward, left): the obstacles of the current frame's predicted depth and the
+    remembered ones (`extra_obstacles`)."""
+    pts = [obstacle_points(inp.current_depth, inp.current_semantic, geo)] if inp.current_depth is not None else []
+    if inp.extra_obstacles is not None:
+        pts.append(np.asarray(inp.extra_obstacles, np.float64).reshape(-1, 2))
+    return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 
 def score_foresight(inp: ScoreInputs) -> np.ndarray:

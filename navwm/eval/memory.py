@@ -1,0 +1,246 @@
+"""What the robot remembers between decisions of one episode (issue 14): odometry-fused goal
+tracking, a contact memory, and the escape turn.
+
+NavWM plans each decision from the images alone. Three failures of the closed loop come from
+forgetting what the robot already knew one decision before (`docs/results.md`, closed loop):
+
+* **passing the goal.** The critic's pose head reads where the goal stands from each new frame.
+  Its bearing is good (median error 5-11 degrees at every range on the validation carve) but its
+  range is not: it saturates near 17 spacing units (goals beyond 24 steps were not trained on)
+  and is off by 1-1.5 m at 1-2 m. Each decision's estimate is used alone, so a robot 1 m from the
+  goal aims at a point 1 m off and drives past.
+* **pushing into a wall.** Facing a wall at 0.3 m, world reasoning puts it 1.5-2 m away (the
+  training data never stands that close to one), so the safety term sees a free corridor and
+  every decision drives into the same wall again.
+* **no way out.** All K proposals move forward 0.5-1.4 m within +-45 degrees; facing a wall, every
+  one of them is blocked.
+
+What this module adds, each part a switch of `MemoryConfig`:
+
+goal     The goal's position in the odometry frame, fused over the decisions from the pose-head
+         measurements: each one is a point M_i = P_i + r_i u_i (taken at position P_i, world
+         bearing u_i, unit, n_i its normal, range r_i) with an error s_r(r_i) = a + b r_i along the
+         bearing and s_l(r_i) = s_b r_i + l_0 across it, and the fused goal G minimises
+
+             sum_i  rho( n_i . (G - M_i) / s_l(r_i) ) + rho( u_i . (G - M_i) / s_r(r_i) ),
+
+         rho the Cauchy loss (scale c = 1.5: the head's bearing errors are heavy-tailed, median
+         5-11 degrees but mean 15-30): iteratively reweighted least squares on the 2x2 normal
+         equations (a static Kalman fusion with robust weights), started at the nearest-range
+         measurement. A range above `range_saturation`
+         is a lower bound in truth (the head saturates), so its s_r is multiplied by
+         `saturated_scale`. Near ranges, which the head reads best, dominate as they come. The
+         across-bearing scale grows with the measured range, not with |G - P_i|: with the latter,
+         two bearings from one place pull G onto the robot (measured: the fused goal collapsed
+         to the robot after a turn against a wall). A measurement taken right after a contact is
+         left out: facing a wall at 0.3 m the head answers "straight ahead" whatever the heading.
+         The fused point goes back into the robot's frame as the decision's goal estimate (x, y),
+         the latest measurement's yaw and steps kept. One track per goal image (the topological
+         mode's subgoals each get their own).
+bumps    Where the robot touched something. A contact is known without a map: the commanded step
+         was not achieved (odometry against command, or a bumper). The obstacle lies one body
+         radius beyond the reached position in the commanded direction; a short segment of points
+         across that direction stands for its surface. The safety term reads these points beside
+         the obstacles seen in the current frame's predicted depth (navwm.eval.scorers).
+escape   When every candidate would touch a known obstacle (clearance below the body radius) and
+         the last decision ended in contact, turn in place instead: `escape_turn` radians over the
+         plan's N waypoints, towards the side whose straight probe path keeps more clearance (the
+         goal's side on a tie).
+
+Odometry here is the executed pose of the simulator, without noise: a wheeled robot's odometry
+drifts by a few per cent of the distance, small against the pose head's errors over one episode.
+
+Units: positions in metres (world / odometry frame), robot frame x forward, y left; goal estimates
+in waypoint-spacing units as everywhere in the planner.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from navwm.geometry import to_local, wrap_angle
+
+PARTS = ("goal", "bumps", "escape")
+
+
+@dataclass
+class MemoryConfig:
+    goal: bool = True
+    bumps: bool = True
+    escape: bool = True
+    bearing_sigma: float = 0.2  # rad: the pose head's bearing error (validation: median 0.1-0.2, heavy tail)
+    range_sigma: tuple[float, float] = (0.5, 0.5)  # a, b of s_r(r) = a + b r, spacing units (validation: error ~ 0.5 r)
+    range_saturation: float = 12.0  # spacing units: above it the head's range is a lower bound
+    saturated_scale: float = 4.0  # s_r multiplied by this above the saturation
+    lateral_floor: float = 1.0  # spacing units: l_0 of s_l
+    robust_scale: float = 1.5  # c of the Cauchy loss, in units of each residual's own scale
+    max_measurements: int = 64  # per track, the newest kept
+    body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
+    bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
+    bump_points: int = 5
+    max_bumps: int = 24  # contacts remembered, the newest kept
+    escape_turn: float = math.pi / 2  # rad over the plan's N waypoints (execute 2 of 4: 45 degrees a decision)
+    probe_length: float = 1.0  # metres: the straight probe paths that choose the escape side
+    probe_angle: float = math.pi / 3  # rad either side of forward
+
+    def __post_init__(self):
+        a, b = self.range_sigma
+        if not (self.bearing_sigma > 0 and a > 0 and b >= 0 and self.range_saturation > 0 and self.saturated_scale >= 1 and self.robust_scale > 0
+                and self.lateral_floor > 0):
+            raise ValueError(f"MemoryConfig: invalid goal-tracking noise model {self}")
+        if self.max_measurements < 1 or self.max_bumps < 0 or self.bump_points < 1 or self.body_radius <= 0 or self.bump_width < 0:
+            raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
+        if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
+            raise ValueError(f"MemoryConfig: invalid escape settings {self}")
+
+    @classmethod
+    def from_parts(cls, text: str) -> "MemoryConfig | None":
+        """'goal,bumps,escape' (any subset, comma-separated) -> a config with those parts on; '' -> None."""
+        parts = [p.strip() for p in text.split(",") if p.strip()]
+        bad = [p for p in parts if p not in PARTS]
+        if bad:
+            raise ValueError(f"memory parts {bad} unknown; choose from {PARTS}")
+        return cls(**{p: p in parts for p in PARTS}) if parts else None
+
+    def describe(self) -> str:
+        return "+".join(p for p in PARTS if getattr(self, p)) or "none"
+
+
+def goal_key(image) -> str:
+    """The track key of a goal image (H, W, 3): a digest of its bytes."""
+    a = np.ascontiguousarray(np.asarray(image))
+    return hashlib.blake2b(a.tobytes() + str(a.shape).encode(), digest_size=8).hexdigest()
+
+
+def _cauchy_weight(z: np.ndarray, c: float) -> np.ndarray:
+    """IRLS weight of the Cauchy loss rho(z) = c^2 / 2 log(1 + (z / c)^2) for normalised residuals z."""
+    return 1.0 / (1.0 + (np.asarray(z) / c) ** 2)
+
+
+def fuse_goal(positions: np.ndarray, bearings: np.ndarray, ranges: np.ndarray, cfg: MemoryConfig, iterations: int = 10) -> np.ndarray:
+    """The goal point (2,) from measurements taken at `positions` (M, 2) with world bearings (M,) rad
+    and ranges (M,), all lengths in one unit (spacing units): the robust least squares of the module
+    docstring."""
+    p = np.asarray(positions, np.float64).reshape(-1, 2)
+    th = np.asarray(bearings, np.float64).reshape(-1)
+    r = np.asarray(ranges, np.float64).reshape(-1)
+    if not (len(p) == len(th) == len(r)) or len(p) == 0:
+        raise ValueError(f"fuse_goal: need M >= 1 positions, bearings and ranges of one length, got {len(p)}, {len(th)}, {len(r)}")
+    u = np.stack([np.cos(th), np.sin(th)], 1)  # (M, 2)
+    n = np.stack([-u[:, 1], u[:, 0]], 1)
+    m = p + u * r[:, None]  # (M, 2) the measured points
+    a, b = cfg.range_sigma
+    s_r = (a + b * r) * np.where(r > cfg.range_saturation, cfg.saturated_scale, 1.0)  # (M,) along the bearing
+    s_l = cfg.bearing_sigma * r + cfg.lateral_floor  # (M,) across it
+    wr, wl = 1.0 / s_r**2, 1.0 / s_l**2
+    g = m[np.argmin(s_r)]
+    for _ in range(iterations):
+        A = np.einsum("m,mi,mj->ij", wl, n, n) + np.einsum("m,mi,mj->ij", wr, u, u)  # (2, 2), positive definite
+        rhs = np.einsum("m,mi,m->i", wl, n, (n * m).sum(1)) + np.einsum("m,mi,m->i", wr, u, (u * m).sum(1))
+        g = np.linalg.solve(A, rhs)
+        zl, zr = ((g - m) * n).sum(1) / s_l, ((g - m) * u).sum(1) / s_r
+        wl, wr = _cauchy_weight(zl, cfg.robust_scale) / s_l**2, _cauchy_weight(zr, cfg.robust_scale) / s_r**2
+    return g
+
+
+@dataclass
+class _Track:
+    positions: list[np.ndarray] = field(default_factory=list)  # (2,) spacing units, odometry frame
+    bearings: list[float] = field(default_factory=list)
+    ranges: list[float] = field(default_factory=list)
+
+
+class NavMemory:
+    """One episode's memory; `move(pose)` before each decision gives it the odometry pose."""
+
+    def __init__(self, spacing: float, config: MemoryConfig | None = None):
+        if not spacing > 0:
+            raise ValueError(f"NavMemory: spacing must be > 0 metres, got {spacing}")
+        self.spacing = float(spacing)
+        self.config = config or MemoryConfig()
+        self.pose = np.zeros(3)  # (3,) odometry x, y metres, yaw
+        self.tracks: dict[str, _Track] = {}
+        self.bumps: list[np.ndarray] = []  # (P, 2) world points per contact
+        self.contact_since_move = False  # a contact during the steps since the last `move`
+        self.last_contact = False  # ... and during the decision before (what the escape rule reads)
+        self.log: list[dict] = []
+
+    # ----------------------------------------------------------------- odometry
+    def move(self, pose) -> None:
+        """The odometry pose (3,) of the next decision."""
+        self.pose = np.asarray(pose, np.float64).copy()
+        self.last_contact, self.contact_since_move = self.contact_since_move, False
+
+    # ----------------------------------------------------------------- goal
+    def goal_estimate(self, key: str, measurement) -> np.ndarray:
+        """Add the pose head's `measurement` (4,) = (x, y spacing units robot frame, yaw, steps) of goal
+        `key` seen from the current pose -> the fused estimate (4,) in the robot frame (the
+        measurement itself with `goal` off)."""
+        m = np.asarray(measurement, np.float64).reshape(-1)
+        if m.shape != (4,) or not np.isfinite(m[:2]).all():
+            raise ValueError(f"NavMemory.goal_estimate: measurement must be 4 finite values (x, y, yaw, steps), got {m}")
+        if not self.config.goal:
+            return m
+        tr = self.tracks.setdefault(key, _Track())
+        here = self.pose[:2] / self.spacing
+        used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
+        if used:
+            tr.positions.append(here)
+            tr.bearings.append(float(math.atan2(m[1], m[0]) + self.pose[2]))
+            tr.ranges.append(float(np.hypot(m[0], m[1])))
+            del tr.positions[: -self.config.max_measurements], tr.bearings[: -self.config.max_measurements], tr.ranges[: -self.config.max_measurements]
+        g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
+        local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
+        out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
+        self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used})
+        return out
+
+    # ----------------------------------------------------------------- contacts
+    def add_contact(self, start_xy, commanded_xy, reached_xy) -> None:
+        """A step from `start_xy` commanded to `commanded_xy` stopped at / slid to `reached_xy` (world
+        metres): remember the touched surface (module docstring)."""
+        self.contact_since_move = True
+        if not self.config.bumps or self.config.max_bumps == 0:
+            return
+        a, c, q = (np.asarray(v, np.float64)[:2] for v in (start_xy, commanded_xy, reached_xy))
+        d = c - a
+        if np.linalg.norm(d) < 1e-9:
+            return
+        d = d / np.linalg.norm(d)
+        t = np.array([-d[1], d[0]])
+        s = np.linspace(-0.5, 0.5, self.config.bump_points)[:, None] * self.config.bump_width
+        self.bumps.append(q + d * self.config.body_radius + s * t)  # (P, 2)
+        del self.bumps[: -self.config.max_bumps]
+
+    def obstacles(self) -> np.ndarray:
+        """(M, 2) remembered obstacle points in the current robot frame, metres (forward, left)."""
+        if not self.bumps:
+            return np.zeros((0, 2))
+        pts = np.concatenate(self.bumps)
+        local, _ = to_local(pts, np.zeros(len(pts)), self.pose[:2], float(self.pose[2]))
+        return local
+
+    # ----------------------------------------------------------------- escape
+    def escape_waypoints(self, clearance_fn, n: int, goal_xy=None) -> tuple[np.ndarray, str]:
+        """The turn in place (N, 3) spacing units of the escape rule and why. `clearance_fn((2, S, 2)
+        metres) -> (2,)` measures two straight probe paths, left and right of forward."""
+        cfg = self.config
+        s = np.linspace(1.0 / n, 1.0, n)[:, None] * cfg.probe_length  # (N, 1)
+        dirs = np.array([[math.cos(cfg.probe_angle), math.sin(cfg.probe_angle)], [math.cos(cfg.probe_angle), -math.sin(cfg.probe_angle)]])
+        probes = s[None] * dirs[:, None, :]  # (2, N, 2): left, right
+        c_left, c_right = (float(v) for v in clearance_fn(probes))
+        if abs(c_left - c_right) > 1e-6:
+            sign, why = (1.0, "left") if c_left > c_right else (-1.0, "right")
+        else:
+            sign = 1.0 if goal_xy is None or goal_xy[1] >= 0 else -1.0
+            why = "the goal's side"
+        yaw = sign * cfg.escape_turn * np.arange(1, n + 1) / n
+        wp = np.stack([np.zeros(n), np.zeros(n), wrap_angle(yaw)], 1)
+        return wp, f"escape: every candidate touches a known obstacle after a contact, turn in place {math.degrees(cfg.escape_turn):.0f} deg {why} " \
+                   f"(probe clearance left {c_left:.2f} m, right {c_right:.2f} m)"  # fmt: skip
+
+

@@ -1,0 +1,179 @@
+"""The planner's episode memory (navwm.eval.memory): odometry-fused goal tracking against closed
+form, the contact memory's geometry, the escape turn, and their use by the planner and the rollout."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from navwm.eval import planner as P
+from navwm.eval import scorers as S
+from navwm.eval.memory import MemoryConfig, NavMemory, fuse_goal, goal_key
+
+SPACING = 0.25
+
+
+def _local(goal_xy, pose):
+    """The goal (2,) world metres seen from `pose` (3,), in spacing units (robot frame)."""
+    d = np.asarray(goal_xy, np.float64) - pose[:2]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]]) / SPACING
+
+
+def test_exact_measurements_from_a_moving_robot_fuse_to_the_goal():
+    goal = np.array([3.0, 0.7])
+    mem = NavMemory(SPACING)
+    for t in range(6):
+        pose = np.array([0.3 * t, 0.05 * t, 0.1 * t])
+        mem.move(pose)
+        loc = _local(goal, pose)
+        out = mem.goal_estimate("g", np.array([loc[0], loc[1], 0.2, 9.0]))
+        np.testing.assert_allclose(out[:2], loc, atol=1e-9)
+        assert out[2] == 0.2 and out[3] == 9.0  # the latest measurement's yaw and steps
+
+
+def test_fusion_averages_along_the_bearing_and_weights_near_ranges_more():
+    cfg = MemoryConfig(robust_scale=1e9)  # plain least squares: closed form
+    # Two measurements along one bearing (x axis), from positions 0 and 4: points 10 and 12.
+    g = fuse_goal(np.array([[0.0, 0.0], [4.0, 0.0]]), np.zeros(2), np.array([10.0, 8.0]), cfg)
+    a, b = cfg.range_sigma
+    w = np.array([1 / (a + b * 10) ** 2, 1 / (a + b * 8) ** 2])
+    np.testing.assert_allclose(g, [(w * [10.0, 12.0]).sum() / w.sum(), 0.0], atol=1e-9)
+    assert abs(g[0] - 12.0) < abs(g[0] - 10.0)  # the nearer measurement weighs more
+
+
+def test_saturated_ranges_weigh_less_and_an_outlier_is_bounded():
+    cfg = MemoryConfig()
+    pos = np.zeros((6, 2))
+    r = np.array([14.0, 4.0, 4.0, 4.0, 4.0, 4.0])  # the 14 is beyond range_saturation: a weak lower bound
+    g = fuse_goal(pos, np.zeros(6), r, cfg)
+    assert abs(g[0] - 4.0) < 0.2
+    bearings = np.array([0, 0, 0, 0, 0, 1.5])  # one bearing 86 degrees off
+    g2 = fuse_goal(np.zeros((6, 2)), bearings, np.full(6, 4.0), cfg)
+    plain = (4.0 * np.stack([np.cos(bearings), np.sin(bearings)], 1)).mean(0)  # the mean of the measured points: 0.9 off
+    assert np.hypot(*(g2 - [4.0, 0.0])) < 0.6 < np.hypot(*(plain - [4.0, 0.0]))
+
+
+def test_a_measurement_right_after_a_contact_is_left_out():
+    mem = NavMemory(SPACING)
+    mem.move([0.0, 0.0, 0.0])
+    mem.goal_estimate("g", [8.0, 0.0, 0.0, 0.0])
+    mem.add_contact([0.0, 0.0], [0.25, 0.0], [0.0, 0.0])
+    mem.move([0.0, 0.0, 1.0])  # turned against the wall
+    out = mem.goal_estimate("g", [8.0, 0.0, 0.0, 0.0])  # "straight ahead" again: not used
+    assert mem.log[-1]["used"] is False
+    np.testing.assert_allclose(out[:2], [8.0 * math.cos(1.0), -8.0 * math.sin(1.0)], atol=1e-9)
+
+
+def test_goal_tracks_are_per_goal_image_and_goal_off_passes_the_measurement_through():
+    mem = NavMemory(SPACING)
+    a, b = np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8)
+    assert goal_key(a) != goal_key(b) and goal_key(a) == goal_key(a.copy())
+    mem.goal_estimate(goal_key(a), [5.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(mem.goal_estimate(goal_key(b), [2.0, 1.0, 0.0, 0.0])[:2], [2.0, 1.0])
+    off = NavMemory(SPACING, MemoryConfig(goal=False))
+    np.testing.assert_array_equal(off.goal_estimate("g", [5.0, 1.0, 0.1, 3.0]), [5.0, 1.0, 0.1, 3.0])
+
+
+def test_bad_values_are_refused_with_their_value():
+    with pytest.raises(ValueError, match="spacing"):
+        NavMemory(0.0)
+    with pytest.raises(ValueError, match="finite"):
+        NavMemory(SPACING).goal_estimate("g", [np.nan, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="'wings'"):
+        MemoryConfig.from_parts("goal,wings")
+    with pytest.raises(ValueError, match="noise model"):
+        MemoryConfig(bearing_sigma=0.0)
+    assert MemoryConfig.from_parts("") is None
+    cfg = MemoryConfig.from_parts("bumps,goal")
+    assert (cfg.goal, cfg.bumps, cfg.escape) == (True, True, False) and cfg.describe() == "goal+bumps"
+
+
+def test_a_contact_leaves_a_surface_one_radius_beyond_the_reached_position():
+    mem = NavMemory(SPACING, MemoryConfig(bump_points=3, bump_width=0.4))
+    mem.move([1.0, 2.0, math.pi / 2])  # facing +y in the world
+    mem.add_contact([1.0, 2.0], [1.0, 2.25], [1.0, 2.1])
+    assert mem.contact_since_move
+    pts = mem.obstacles()  # robot frame (forward, left)
+    np.testing.assert_allclose(pts, [[0.4, -0.2], [0.4, 0.0], [0.4, 0.2]], atol=1e-9)
+    mem.move([1.0, 2.0, math.pi / 2])
+    assert mem.last_contact and not mem.contact_since_move
+
+
+def test_escape_turns_towards_the_freer_side_and_stays_in_place():
+    mem = NavMemory(SPACING)
+    geo = S.FootprintGeometry()
+    wall_right = np.array([[0.3, -0.3 - 0.1 * i] for i in range(8)])  # obstacles ahead and to the right
+
+    wp, why = mem.escape_waypoints(lambda probes: S.path_clearance(wall_right, probes, geo), 4)
+    np.testing.assert_array_equal(wp[:, :2], 0.0)
+    np.testing.assert_allclose(wp[:, 2], [math.pi / 8, math.pi / 4, 3 * math.pi / 8, math.pi / 2], atol=1e-12)
+    assert "left" in why
+    wp2, why2 = mem.escape_waypoints(lambda probes: np.array([1.0, 1.0]), 4, goal_xy=np.array([3.0, -1.0]))
+    assert wp2[-1, 2] < 0 and "goal" in why2
+
+
+def _stub_predictor(goal_measurement):
+    """A Predictor surface whose candidates all drive straight ahead but one that veers left, and a
+    goal estimate fixed at `goal_measurement` (4,)."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from navwm.inference import Prediction
+
+    wp = np.array([[[1.0 * (i + 1), 0.0, 0.0] for i in range(4)], [[1.0 * (i + 1), 0.1 * (i + 1), 0.0] for i in range(4)],
+                   [[0.2 * (i + 1), 1.0 * (i + 1), 1.2] for i in range(4)]])  # fmt: skip
+
+    class Stub:
+        cfg = SimpleNamespace(frames=SimpleNamespace(context=1, horizon=4, image_size=8, spacing=SPACING, hfov_deg=90.0, camera_height=0.5))
+        has_trajectory, has_world_model, has_reasoning, has_goal_estimate = True, False, True, True
+        critic = foresight_weights = None
+        device = torch.device("cpu")
+
+        def network_modules(self):
+            return {}
+
+        def reason_current(self, enc):
+            return None
+
+        def encode(self, context, obs, goal=None):
+            return SimpleNamespace(obs_latent=torch.zeros(1, 1, 4, 4))
+
+        def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None):
+            return Prediction(waypoints=wp, probs=np.array([0.5, 0.3, 0.2]), targets=wp[:, -1, :2], anchors=None, spacing=spacing,
+                              goal_estimate=np.array(goal_measurement, np.float64))  # fmt: skip
+
+    return Stub()
+
+
+def test_planner_uses_the_fused_goal_the_remembered_wall_and_the_escape_turn():
+    img = np.zeros((8, 8, 3), np.uint8)
+    ctx = img[None]
+    pred = _stub_predictor([4.0, 0.0, 0.0, 4.0])
+    mem = NavMemory(SPACING)
+    mem.move([0.0, 0.0, 0.0])
+    r = P.plan(pred, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=mem)
+    assert r.override is None and r.index == 0  # straight ahead to (4, 0)
+    np.testing.assert_allclose(r.prediction.goal_estimate, r.prediction.goal_measurement)
+    # A wall right ahead, felt: the straight candidates now touch it; the safety term says so.
+    mem.add_contact([0.0, 0.0], [0.5, 0.0], [0.25, 0.0])  # the surface at 0.55 m ahead
+    mem.move([0.0, 0.0, 0.0])
+    inp = S.ScoreInputs(waypoints=_stub_predictor([4, 0, 0, 0]).predict(None, None, spacing=SPACING).waypoints, spacing=SPACING,
+                        extra_obstacles=mem.obstacles())  # fmt: skip
+    safety = S.score_safety(inp)
+    assert max(safety[0], safety[1]) < -0.85 and safety[2] > -0.2  # straight through it / veering off
+    # Every candidate touches the remembered wall (a wide one now) after a contact: the escape turn.
+    wide = NavMemory(SPACING, MemoryConfig(bump_width=3.0, bump_points=31))
+    wide.move([0.0, 0.0, 0.0])
+    wide.add_contact([0.0, 0.0], [0.25, 0.0], [0.0, 0.0])
+    wide.move([0.0, 0.0, 0.0])
+    r2 = P.plan(pred, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=wide)
+    assert r2.override is not None and "escape" in r2.explanation
+    np.testing.assert_array_equal(r2.waypoints[:, :2], 0.0)
+    assert abs(r2.waypoints[-1, 2]) == pytest.approx(math.pi / 2)
+    # Without a contact in the decision before, no escape: the safety term alone speaks.
+    wide.move([0.0, 0.0, 0.0])
+    assert P.plan(pred, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=wide).override is None
