@@ -177,3 +177,19 @@ def test_planner_uses_the_fused_goal_the_remembered_wall_and_the_escape_turn():
     # Without a contact in the decision before, no escape: the safety term alone speaks.
     wide.move([0.0, 0.0, 0.0])
     assert P.plan(pred, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=wide).override is None
+
+
+def test_explore_penalises_ends_near_places_visited_before():
+    mem = NavMemory(SPACING, MemoryConfig(explore=True, explore_skip=1, explore_weight=2.0, explore_radius=0.5))
+    np.testing.assert_array_equal(mem.explore_scores(np.array([[1.0, 0.0]])), [0.0])  # nothing visited yet
+    for x in (0.0, 1.0, 2.0):
+        mem.move([x, 0.0, 0.0])
+    mem.move([2.0, 0.0, math.pi])  # turned back at x = 2: the place of the newest decision is skipped
+    ends = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])  # robot frame: back to x = 1, sideways to (2, -1), x = 2 itself
+    sc = mem.explore_scores(ends)
+    np.testing.assert_allclose(sc[0], -2.0, atol=1e-9)  # exactly on the place visited at x = 1
+    np.testing.assert_allclose(sc[1], -2.0 * math.exp(-1.0 / (2 * 0.25)), atol=1e-9)  # 1 m from x = 2's first visit
+    assert sc[2] == pytest.approx(-2.0)  # x = 2 was visited before (its first decision)
+    off = NavMemory(SPACING)  # explore is off by default
+    off.move([0.0, 0.0, 0.0]); off.move([0.0, 0.0, 0.0]); off.move([0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(off.explore_scores(np.zeros((2, 2))), [0.0, 0.0])

@@ -42,6 +42,11 @@ bumps    Where the robot touched something. A contact is known without a map: th
          radius beyond the reached position in the commanded direction; a short segment of points
          across that direction stands for its surface. The safety term reads these points beside
          the obstacles seen in the current frame's predicted depth (navwm.eval.scorers).
+explore  Where the robot has been: the odometry positions of its past decisions. A candidate whose
+         end lies near a place visited before (all but the last `explore_skip` decisions) loses
+         `explore_weight` x exp(-d^2 / (2 explore_radius^2)), d its end's distance to the nearest
+         such place: when the goal is not in view and its estimate is a guess, this keeps the robot
+         from returning to a dead end it already tried. Off by default.
 escape   When every candidate would touch a known obstacle (clearance below the body radius) and
          the last decision ended in contact, turn in place instead: `escape_turn` radians over the
          plan's N waypoints, towards the side whose straight probe path keeps more clearance (the
@@ -64,7 +69,7 @@ import numpy as np
 
 from navwm.geometry import to_local, wrap_angle
 
-PARTS = ("goal", "bumps", "escape")
+PARTS = ("goal", "bumps", "escape", "explore")
 
 
 @dataclass
@@ -72,6 +77,7 @@ class MemoryConfig:
     goal: bool = True
     bumps: bool = True
     escape: bool = True
+    explore: bool = False
     bearing_sigma: float = 0.2  # rad: the pose head's bearing error (validation: median 0.1-0.2, heavy tail)
     range_sigma: tuple[float, float] = (0.5, 0.5)  # a, b of s_r(r) = a + b r, spacing units (validation: error ~ 0.5 r)
     range_saturation: float = 12.0  # spacing units: above it the head's range is a lower bound
@@ -86,6 +92,9 @@ class MemoryConfig:
     escape_turn: float = math.pi / 2  # rad over the plan's N waypoints (execute 2 of 4: 45 degrees a decision)
     probe_length: float = 1.0  # metres: the straight probe paths that choose the escape side
     probe_angle: float = math.pi / 3  # rad either side of forward
+    explore_weight: float = 2.0  # foresight-score units (the goal term moves by ~2 per spacing unit with the shipped weights)
+    explore_radius: float = 0.5  # metres
+    explore_skip: int = 2  # the newest decisions' places are not "visited before" (the robot is still there)
 
     def __post_init__(self):
         a, b = self.range_sigma
@@ -96,6 +105,8 @@ class MemoryConfig:
             raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
         if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
             raise ValueError(f"MemoryConfig: invalid escape settings {self}")
+        if self.explore_weight < 0 or self.explore_radius <= 0 or self.explore_skip < 0:
+            raise ValueError(f"MemoryConfig: invalid exploration settings {self}")
 
     @classmethod
     def from_parts(cls, text: str) -> "MemoryConfig | None":
@@ -163,6 +174,7 @@ class NavMemory:
         self.spacing = float(spacing)
         self.config = config or MemoryConfig()
         self.pose = np.zeros(3)  # (3,) odometry x, y metres, yaw
+        self.visited: list[np.ndarray] = []  # (2,) world metres, the pose of each decision
         self.tracks: dict[str, _Track] = {}
         self.bumps: list[np.ndarray] = []  # (P, 2) world points per contact
         self.contact_since_move = False  # a contact during the steps since the last `move`
@@ -174,6 +186,18 @@ class NavMemory:
         """The odometry pose (3,) of the next decision."""
         self.pose = np.asarray(pose, np.float64).copy()
         self.last_contact, self.contact_since_move = self.contact_since_move, False
+        self.visited.append(self.pose[:2].copy())
+
+    # ----------------------------------------------------------------- exploration
+    def explore_scores(self, ends_m) -> np.ndarray:
+        """(K,) the exploration term (<= 0) of candidates ending at `ends_m` (K, 2) metres, robot frame."""
+        e = np.asarray(ends_m, np.float64).reshape(-1, 2)
+        old = self.visited[: len(self.visited) - self.config.explore_skip] if self.config.explore_skip else self.visited
+        if not self.config.explore or not old:
+            return np.zeros(len(e))
+        local, _ = to_local(np.stack(old), np.zeros(len(old)), self.pose[:2], float(self.pose[2]))  # (V, 2)
+        d2 = ((e[:, None, :] - local[None]) ** 2).sum(-1).min(1)  # (K,)
+        return -self.config.explore_weight * np.exp(-d2 / (2.0 * self.config.explore_radius**2))
 
     # ----------------------------------------------------------------- goal
     def goal_estimate(self, key: str, measurement) -> np.ndarray:

@@ -366,6 +366,8 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
         inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight, memory)
         raw = scoring.score(cfg.scorer, inputs)
+        if memory is not None and memory.config.explore:
+            raw = raw + memory.explore_scores(np.asarray(pred.waypoints, np.float64)[:, -1, :2] * sp)
     if pred.frames is not None:
         cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
