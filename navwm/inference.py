@@ -150,6 +150,7 @@ class Predictor:
         g = self.encode_images(goal) if goal is not None else None
         with self.autocast():
             enc = self.model.encode(ctx[None], o, g, None, obs_image=x)
+        enc.goal_latent = g
         return enc.float()
 
     @torch.no_grad()
@@ -201,7 +202,10 @@ class Predictor:
     def estimate_goal(self, enc: Encoded, goal) -> np.ndarray:
         """(4,) the goal estimate of `goal_estimate` from the model's goal head, else from the critic's
         pose head reading the goal image `goal` (H, W, 3) against the encoded current frame."""
-        return self.goal_estimate(enc) if self.has_goal_head else self.critic_goal_estimate(enc.obs_latent, self.encode_images(goal))
+        if self.has_goal_head:
+            return self.goal_estimate(enc)
+        g = enc.goal_latent if enc.goal_latent is not None else self.encode_images(goal)  # encoded once per decision
+        return self.critic_goal_estimate(enc.obs_latent, g)
 
     @torch.no_grad()
     def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:

@@ -226,3 +226,32 @@ def test_goal_scorer_steers_by_the_critics_pose_head(tiny):
         assert r.index == int(np.argmax(expected))
     finally:
         tiny.critic = None
+
+
+def test_the_goal_image_is_encoded_once_per_decision(tiny, monkeypatch):
+    """The goal's latent comes from the encode of the decision (Encoded.goal_latent): the critic's goal
+    estimate and the world-model scorers reuse it instead of running the VAE on the goal again."""
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    rng = np.random.default_rng(4)
+    img, goal = (rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for _ in range(2))
+    ctx = np.stack([img, img])
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True))
+    seen = []
+    real = tiny.encode_images
+
+    def counting(images):
+        a = np.asarray(images) if not isinstance(images, torch.Tensor) else None
+        seen.append(a is not None and a.shape == goal.shape and np.array_equal(a, goal))
+        return real(images)
+
+    monkeypatch.setattr(tiny, "encode_images", counting)
+    try:
+        tiny.attach_critic(critic)
+        r = P.plan(tiny, ctx, img, goal, config=P.PlannerConfig(scorer="latent"))
+        assert r.prediction.goal_estimate is not None  # the critic read the goal ...
+        assert sum(seen) == 1  # ... from the one encode of the decision
+        torch.testing.assert_close(r.encoded.goal_latent, real(goal))
+    finally:
+        tiny.critic = None

@@ -359,7 +359,10 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model, reason=sc.needs_reasoning, steps=cfg.steps,
                                  seed=cfg.seed, encoded=enc)  # fmt: skip
-        goal_latent = predictor.encode_images(goal)[0] if sc.needs_world_model else None  # (C, h, w)
+        goal_latent = None
+        if sc.needs_world_model:  # (C, h, w), encoded once per decision
+            g = getattr(enc, "goal_latent", None)
+            goal_latent = g[0] if g is not None else predictor.encode_images(goal)[0]
         goal_frame = _as_model_frame(goal, size)
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate

@@ -77,6 +77,7 @@ class Encoded:
     # it is warped by (world reasoning's prediction, +inf at the sky), both computed once per encode.
     obs_image: torch.Tensor | None = None  # (B, 3, H, W)
     prior_depth: torch.Tensor | None = None  # (B, r, r) metres
+    goal_latent: torch.Tensor | None = None  # (B, C, h, w) the goal frame's latent when a goal was encoded (scorers and the critic reuse it)
 
     def float(self) -> "Encoded":
         """Every tensor in float32 (what a bfloat16 autocast leaves behind is cast back)."""
