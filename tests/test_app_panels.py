@@ -258,3 +258,23 @@ def test_bfloat16_app_plans_like_float32(assets):
     a, b = out["float32"], out["bfloat16"]
     np.testing.assert_allclose(a.candidates, b.candidates, atol=0.05)
     assert a.frames.shape == b.frames.shape
+
+
+def test_the_rollout_memory_menu_reaches_the_rollout(tab):
+    """Rollout > Memory: the next rollout remembers contacts (and fuses the goal) as chosen; changing it
+    resets the rollout; "off" leaves the planner as it was."""
+    s = tab
+    ro = s.tabs.rollout
+    ro.request("reset")
+    s._set(ro.ro_mode, value="closed loop (simulator)")
+    for name, parts in (("contacts (bumps + escape turn)", "bumps+escape"), ("contacts + goal tracking", "goal+bumps+escape"), ("off", None)):
+        ro.ro_memory.value = name
+        settle(s)
+        assert ro.rollout is None  # the menu resets the rollout
+        ro.ro_step_btn.value = False
+        settle(s)
+        st = ro.rollout
+        assert (st.config.memory.describe() if st.config.memory else None) == parts
+        assert (st.memory is not None) == (parts is not None) and s.errors == []
+    s._set(ro.ro_mode, value="imagined (paper)")
+    ro.request("reset")

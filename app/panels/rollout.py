@@ -24,10 +24,13 @@ from app.state import CHOSEN_RGB, PATH_Z, ROBOT_RGB, Observation
 from app.worker import Ticket
 from navwm.eval import planner as planning
 from navwm.eval import rollout as ro
+from navwm.eval.memory import MemoryConfig
 from navwm.geometry import to_world
 
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 CONTROLS = ("policy", "user")
+# What the foresight planner remembers between decisions (navwm.eval.memory), by the menu's name.
+MEMORY = {"off": "", "contacts (bumps + escape turn)": "bumps,escape", "contacts + goal tracking": "goal,bumps,escape"}
 VIEWS = {"imagination": "imagined", "reality": "closed_loop"}  # "Views from" -> the rollout mode that makes them
 USER_ACTIONS = {"forward": (1.0, 0.0, 0.0), "left": (0.6, 0.0, 0.35), "right": (0.6, 0.0, -0.35)}
 EXECUTE = (1, 8)
@@ -45,6 +48,9 @@ class RolloutPanel:
             self.ro_mode = gui.add_dropdown("Mode", tuple(ROLLOUT_MODES), initial_value="imagined (paper)")
             self.ro_mode.on_update(cb("rollout-reset", lambda: self.request("reset")))
             self.ro_execute = gui.add_slider("Waypoints per decision", *EXECUTE, 1, 1)
+            self.ro_memory = gui.add_dropdown("Memory", tuple(MEMORY), initial_value="off",
+                                              hint="foresight only: remember where the robot touched something (and turn away when every candidate is blocked), and fuse the goal estimate over the rollout")  # fmt: skip
+            self.ro_memory.on_update(cb("rollout-reset", lambda: self.request("reset")))
             self.control_dd = gui.add_dropdown("Control", CONTROLS, initial_value="policy")
             self.control_dd.on_update(cb("control", self._on_control))
             self.views_dd = gui.add_dropdown("Views from", tuple(VIEWS), initial_value="imagination",
@@ -216,6 +222,7 @@ class RolloutPanel:
             mode=mode, policy=st.policy, execute=s._int(self.ro_execute, *EXECUTE), seed=st.seed,
             planner=planning.PlannerConfig(scorer=st.scorer, top_k=st.top_k, steps=st.steps, seed=st.seed),
             cem=planning.CEMConfig(scorer=st.cem_scorer, steps=st.steps, seed=st.seed),
+            memory=MemoryConfig.from_parts(MEMORY[s._pick(self.ro_memory, tuple(MEMORY))]),
         )  # fmt: skip
         return ro.start_rollout(data, None if mode == "replay" else s.model.predictor(), cfg)
 
