@@ -2,7 +2,9 @@
 
     python bench/train_step.py [--checkpoint checkpoints/navwm] [--threads 2] [--repeats 5]
 
-Variants: float32 / bfloat16 autocast, each with the default and the fused AdamW. Each runs in its own
+Variants: float32 / bfloat16 autocast, each with the default and the fused AdamW, and bfloat16 + fused
+AdamW + `torch.compile` of the model's forward (inductor's C++ kernels; its compile time is left out
+of the median, it is printed apart). Each runs in its own
 process, one after another, because running bfloat16 (AMX) kernels beside float32 ones in one process
 was measured to slow the float32 step by ~50 % (3.35 s interleaved against 2.19 s alone), which would
 flatter the bfloat16 ratio. Prints the median step time of each and its speed-up over float32.
@@ -14,8 +16,9 @@ import argparse
 import json
 import subprocess
 import sys
+import time
 
-VARIANTS = [("float32", False), ("bfloat16", False), ("float32", True), ("bfloat16", True)]
+VARIANTS = [("float32", False, False), ("bfloat16", False, False), ("float32", True, False), ("bfloat16", True, False), ("bfloat16", True, True)]
 
 
 def one(args) -> None:
@@ -34,16 +37,21 @@ def one(args) -> None:
     batches = [src.batch(np.arange(i * args.batch, (i + 1) * args.batch), 0) for i in range(4)]
     opt = torch.optim.AdamW([q for q in model.parameters() if q.requires_grad], lr=1e-4, fused=True if args.fused else None)
     it = iter(range(10**9))
+    fwd = torch.compile(model) if args.compile else model
 
     def step():
         b = batches[next(it) % 4]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.precision == "bfloat16"):
-            loss, _ = model(b, stage=1)
+            loss, _ = fwd(b, stage=1)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        return float(loss.detach())
 
-    print(json.dumps({"ms": 1e3 * median_time(step, args.repeats, warmup=2)}))
+    t0 = time.perf_counter()
+    first = step()  # the compile happens here
+    warm_s = time.perf_counter() - t0
+    print(json.dumps({"ms": 1e3 * median_time(step, args.repeats, warmup=2), "first_step_s": warm_s, "first_loss": first}))
 
 
 def main() -> None:
@@ -54,19 +62,26 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--precision", default=None, help=argparse.SUPPRESS)  # child process
     p.add_argument("--fused", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--compile", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--variants", default=None, help="comma-separated indices into the variant list (default: all)")
     a = p.parse_args()
     if a.precision:
         return one(a)
     base = [sys.executable, __file__, "--threads", str(a.threads), "--repeats", str(a.repeats), "--batch", str(a.batch)]
     base += ["--checkpoint", a.checkpoint] if a.checkpoint else []
     res = {}
-    for prec, fused in VARIANTS:
-        out = subprocess.run(base + ["--precision", prec] + (["--fused"] if fused else []), check=True, capture_output=True, text=True).stdout
-        res[(prec, fused)] = json.loads(out.strip().splitlines()[-1])["ms"]
-    ref = res[("float32", False)]
+    chosen = [VARIANTS[int(i)] for i in a.variants.split(",")] if a.variants else VARIANTS
+    if VARIANTS[0] not in chosen:
+        chosen = [VARIANTS[0], *chosen]  # the float32 reference is always measured in the same run
+    for prec, fused, comp in chosen:
+        out = subprocess.run(base + ["--precision", prec] + (["--fused"] if fused else []) + (["--compile"] if comp else []),
+                             check=True, capture_output=True, text=True).stdout  # fmt: skip
+        res[(prec, fused, comp)] = json.loads(out.strip().splitlines()[-1])
+    ref = res[VARIANTS[0]]["ms"]
     print(f"stage-1 train step, batch {a.batch}, {a.threads} threads, median of {a.repeats}, one process per variant")
-    for (prec, fused), ms in res.items():
-        print(f"{prec:9s} {'fused AdamW' if fused else 'AdamW':12s} {ms:8.0f} ms  {ref / ms:5.2f}x")
+    for (prec, fused, comp), r in res.items():
+        name = ("fused AdamW" if fused else "AdamW") + (" + compile" if comp else "")
+        print(f"{prec:9s} {name:22s} {r['ms']:8.0f} ms  {ref / r['ms']:5.2f}x   (first step {r['first_step_s']:.1f} s, loss {r['first_loss']:.4f})")
 
 
 if __name__ == "__main__":

@@ -94,3 +94,14 @@ def test_cli_flags_reach_the_config(tmp_path, monkeypatch):
     assert json.loads((final / "train_info.json").read_text())["adversarial"]["adaptive"] is False
     with pytest.raises(SystemExit):
         train_vae.main(["--data", "unused", "--out", str(tmp_path / "w"), "--preset", "tiny", "--steps", "2", "--adv-weight", "-1"])
+
+
+def test_compile_wraps_the_forward_and_keeps_the_weights(tmp_path):
+    """TrainConfig.compile (navwm-train --compile): the step calls a torch.compile wrapper of the same
+    module, so checkpoints keep their keys; compiling itself (minutes) is left to bench/train_step.py."""
+    torch.manual_seed(0)
+    model = VAETrainable(KLAutoencoder(VAEConfig(base_channels=8, channel_mults=(1, 2))), AdversarialConfig(weight=0.0))
+    tc = TrainConfig(run_dir=str(tmp_path / "run"), steps=2, batch_size=4, lr=1e-3, ckpt_every=1, log_every=1, compile=True)
+    tr = Trainer(model, FrameSource(_frames()), tc)
+    assert isinstance(tr.forward, torch._dynamo.eval_frame.OptimizedModule) and tr.forward._orig_mod is model
+    assert Trainer(model, FrameSource(_frames()), TrainConfig(run_dir=str(tmp_path / "run2"), steps=2, batch_size=4)).forward is model

@@ -51,6 +51,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads per process (0: torch default)")
     p.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                    help="bfloat16: forward + loss under a bfloat16 autocast (weights, optimiser, EMA stay float32)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the forward (minutes of compile at the first step, then a faster step)")
 
 
 def build_source(data: str | None, cfg, split: str, cache: str | None, seed: int, mixture: str | None = None):
@@ -206,7 +207,7 @@ def train_main(argv: list[str] | None = None) -> int:
     # Only the anchor head has a codebook; the baseline heads need no data-driven initialisation.
     if a.stage == 1 and model.trajectory is not None and model.trajectory.anchors is not None and not has_checkpoint(run):
         model.set_anchors(build_anchor_codebook(source.anchor_targets(), model.config.trajectory.num_anchors, seed=a.seed))
-    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at), precision=a.precision)
+    tc = TrainConfig(run_dir=str(run), stage=a.stage, steps=a.steps, batch_size=a.batch, lr=a.lr, seed=a.seed, ckpt_every=a.ckpt_every, log_every=a.log_every, stop_after=a.stop_after, snapshot_at=tuple(a.snapshot_at), precision=a.precision, compile=a.compile)
     out = Trainer(model, source, tc, init=lineage).fit()
     if out is not None and int(os.environ.get("RANK", "0")) == 0:
         print(f"navwm-train: exported {out}")

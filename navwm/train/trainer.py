@@ -77,6 +77,9 @@ class TrainConfig:
     # "bfloat16": forward and loss under a bfloat16 autocast (CPU matrix units); weights, gradients,
     # the optimiser and the EMA stay float32 (bench/precision.py measures speed and loss curves).
     precision: str = "float32"
+    # torch.compile of the forward (inductor's fused C++ kernels on CPU): a one-off compile of minutes
+    # at the first step, then a faster step (bench/train_step.py; docs/results.md for the loss curves).
+    compile: bool = False
 
     def __post_init__(self):
         if self.stage not in (1, 2):
@@ -185,6 +188,7 @@ class Trainer:
             if self.world > 1
             else model
         )
+        self.forward = torch.compile(self.ddp) if config.compile else self.ddp  # the same weights either way
         self.ema = _state(model)
         # Only trained parameters are averaged: a frozen weight must stay bit-identical.
         self._ema_keys = [n for n, p in model.named_parameters() if p.requires_grad]
@@ -316,7 +320,7 @@ class Trainer:
         batch = {k: v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in self.source.batch(idx, epoch).items()}
         self.model.train()
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bfloat16"):
-            loss, logs = self.ddp(batch, stage=cfg.stage)
+            loss, logs = self.forward(batch, stage=cfg.stage)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for p in self.model.parameters() if p.requires_grad]
