@@ -377,7 +377,7 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     stop, why = None, explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs)
     override = None
     if memory is not None and memory.config.escape and memory.last_contact:
-        geo = inputs.geometry or scoring.FootprintGeometry()
+        geo = inputs.geometry  # score_inputs always sets it
         pts = scoring.known_obstacles(inputs, geo)
         clear = scoring.path_clearance(pts, np.asarray(pred.waypoints, np.float64)[..., :2] * sp, geo)  # (K,) metres
         if float(clear.max()) < geo.radius:

@@ -706,7 +706,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare-scorers", default="", help="scorers to compare in seen rollouts of the first planning checkpoint")
     p.add_argument("--memory", default=None, type=_memory, metavar="PARTS",
                    help="what the foresight planner remembers between decisions (navwm.eval.memory), comma-separated from "
-                        "goal (odometry-fused goal tracking), bumps (contact memory), escape (turn in place when every candidate is blocked); default off")
+                        "goal (odometry-fused goal tracking), bumps (contact memory), escape (turn in place when every candidate is blocked), "
+                        "explore (a penalty on returning to visited places); default off")
     p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
