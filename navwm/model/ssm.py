@@ -147,25 +147,33 @@ class _DecayWeights(torch.autograd.Function):
 
     cb (Bt, G, 1, K, Q, Q), a_i = a_cs[..., :, None] (..., Q, 1), a_j = a_cs[..., None, :] (..., 1, Q)
     -> weights (Bt, G, R, K, Q, Q).
+
+    The causal mask is a float 0/1 matrix multiplied in, twice, rather than `masked_fill(-inf)`
+    before exp: exp of -inf (or of anything below float32's underflow) takes libm's slow path, 10x
+    the time of a finite exp, and a broadcast boolean `masked_fill_` costs 3x a multiply (bench at
+    batch 1: 414 -> 61 us per call; batch 32: 14.4 -> 2.8 ms). The values are the same bit for bit:
+    below the diagonal x * 1 = x, above it the difference is zeroed before exp (so it cannot
+    overflow, as `_segsum` requires) and the product zeroed after it, exp(-inf) = 0 as before.
     """
 
     @staticmethod
     def forward(ctx, cb: torch.Tensor, a_i: torch.Tensor, a_j: torch.Tensor) -> torch.Tensor:
         q = a_i.shape[-2]
-        above = ~torch.tril(torch.ones(q, q, dtype=torch.bool, device=a_i.device))  # (Q, Q)
+        causal = torch.tril(torch.ones(q, q, dtype=a_i.dtype, device=a_i.device))  # (Q, Q) 1 on and below the diagonal
         decay = a_i - a_j  # (..., Q(i), Q(j)) segment sums, see _segsum
-        decay.masked_fill_(above, float("-inf"))
+        decay.mul_(causal)  # above the diagonal: 0, so exp cannot overflow
         decay.exp_()
-        ctx.save_for_backward(cb, decay, above)
+        decay.mul_(causal)  # above the diagonal: exp(-inf) = 0
+        ctx.save_for_backward(cb, decay, causal)
         return cb * decay
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        cb, decay, above = ctx.saved_tensors
+        cb, decay, causal = ctx.saved_tensors
         grad_cb = (grad * decay).sum(dim=2, keepdim=True)  # summed over the heads R cb is broadcast to
         g = grad * cb  # d/d decay
         g *= decay  # d/d segment sums (exp' = exp)
-        g.masked_fill_(above, 0.0)
+        g.mul_(causal)  # the masked entries carry no gradient (decay is 0 there already; this keeps it exact)
         grad_i = g.sum(-1, keepdim=True)
         g.neg_()  # a_i - a_j: minus for a_j
         grad_j = g.sum(-2, keepdim=True)
