@@ -223,16 +223,30 @@ class Predictor:
 
     @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
-                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None) -> Prediction:
+                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | None = None) -> Prediction:
+        """One decision's proposals, imagined frames and reasoning maps (see `Prediction`).
+
+        `extra_waypoints` (P, N, 3) spacing units: candidates of the caller's own (the planner's motion
+        primitives) appended after the K proposals, imagined and reasoned about like them. They have no
+        intent probability of their own; each gets the smallest of the K proposals' (the intent term
+        then never favours them), so `probs` no longer sums to 1, and `targets` holds their last waypoint."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
         t1 = time.perf_counter()
         prop = self.propose(enc, seed)
         wp = prop["waypoints"]  # (1, K, N, 3)
+        probs, targets = prop["probs"][0].cpu().numpy(), prop["targets"][0].cpu().numpy()
+        if extra_waypoints is not None:
+            extra = np.asarray(extra_waypoints, np.float32)
+            if extra.ndim != 3 or extra.shape[1:] != tuple(wp.shape[2:]) or not np.isfinite(extra).all():
+                raise ValueError(f"extra_waypoints must be finite (P, {wp.shape[2]}, {wp.shape[3]}) spacing units, got shape {extra.shape}")
+            wp = torch.cat([wp, torch.as_tensor(extra, dtype=wp.dtype, device=wp.device)[None]], 1)  # (1, K + P, N, 3)
+            probs = np.concatenate([probs, np.full(len(extra), probs.min(), probs.dtype)])
+            targets = np.concatenate([targets, extra[:, -1, :2].astype(targets.dtype)])
         anchors = self.model.trajectory.anchors
         pred = Prediction(
-            waypoints=wp[0].cpu().numpy(), probs=prop["probs"][0].cpu().numpy(), targets=prop["targets"][0].cpu().numpy(),
+            waypoints=wp[0].cpu().numpy(), probs=probs, targets=targets,
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
         if goal is not None and self.has_goal_estimate:

@@ -255,3 +255,47 @@ def test_the_goal_image_is_encoded_once_per_decision(tiny, monkeypatch):
         torch.testing.assert_close(r.encoded.goal_latent, real(goal))
     finally:
         tiny.critic = None
+
+
+def test_motion_primitives_compete_beside_the_proposals_and_win_when_the_goal_is_behind(tiny):
+    """PlannerConfig.primitives: (forward step, turn) candidates held for the horizon are appended after
+    the K proposals, imagined like them (K + P candidates), given the smallest proposal probability, and
+    picked when the goal lies where no proposal goes (here: behind on the left, which only the left turn
+    in place approaches)."""
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(4).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    k, n = tiny.cfg.trajectory.num_anchors, tiny.cfg.frames.horizon
+    prims = ((0.0, 0.6), (0.0, -0.6), (0.6, 0.5))
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with torch.no_grad():  # a critic that always answers "the goal is at (-0.5, 0.5)": behind, to the left
+        critic.mlp[-1].weight.zero_()
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, -0.5, 0.5, 0.0]))
+    try:
+        tiny.attach_critic(critic)
+        r = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal", primitives=prims))
+        assert r.candidates.shape == (k + len(prims), n, 3) and r.probs.shape == (k + len(prims),)
+        np.testing.assert_allclose(r.candidates[k:], P.straight_line_waypoints([0.0, 0.0, 0.6], [0.6, -0.6, 0.5], n), atol=1e-6)
+        assert np.all(r.probs[k:] == r.probs[:k].min())
+        assert r.index == k  # the left turn in place: the only candidate that stays near the goal behind
+        base = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"))
+        assert base.candidates.shape[0] == k and base.index < k
+        # Imagined and reasoned about like the proposals.
+        pred = tiny.predict(ctx, img, img, extra_waypoints=P.straight_line_waypoints([0.0], [0.6], n))
+        assert pred.frames.shape[:2] == (k + 1, n) and pred.depth.shape[:2] == (k + 1, n)
+        with pytest.raises(ValueError, match="extra_waypoints"):
+            tiny.predict(ctx, img, img, extra_waypoints=np.zeros((1, n + 1, 3)))
+    finally:
+        tiny.critic = None
+    for bad in (((2.5, 0.0),), ((0.5, 1.5),), ((float("nan"), 0.0),)):
+        with pytest.raises(ValueError, match="primitives"):
+            P.PlannerConfig(primitives=bad)
+    from navwm.eval.report import build_parser
+
+    base_args = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base_args + ["--primitives", "0:0.6,0.6:-0.5"]).primitives == ((0.0, 0.6), (0.6, -0.5))
+    for bad in ("0:0.6:1", "x:1", "3:0"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base_args + ["--primitives", bad])

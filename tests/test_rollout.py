@@ -279,3 +279,35 @@ def test_memory_feels_the_wall_and_turns_away_from_it(scene):
     assert abs(st.path[first + 1][2]) > 0.3  # it turned in place
     np.testing.assert_allclose(st.path[first + 1][:2], st.path[first][:2], atol=1e-9)
     assert res["collisions"] < plain["collisions"] / 2
+
+
+class GoalBehindStub(GoalAheadStub):
+    """A goal estimate that always says "behind, 4 units"; appends the planner's motion primitives
+    after its three forward proposals as the Predictor does (Predictor.predict's extra_waypoints)."""
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None, extra_waypoints=None):
+        p = super().predict(context, obs, goal, spacing, imagine, reason, steps, seed, encoded)
+        if extra_waypoints is not None:
+            p.waypoints = np.concatenate([p.waypoints, extra_waypoints])
+            p.probs = np.concatenate([p.probs, np.full(len(extra_waypoints), p.probs.min())])
+        p.goal_estimate = np.array([-4.0, 0.0, 0.0, 4.0])
+        return p
+
+
+def test_motion_primitives_let_the_robot_turn_round_to_a_goal_behind(scene):
+    """With the goal behind, the three forward proposals all drive away from it; with turn-in-place
+    primitives beside them the planner turns round first, and the rollout counts those picks."""
+    from navwm.eval.planner import PlannerConfig
+
+    data = episode(scene, (2.0, 0.0, 0.0), (5.0, 0.0, 0.0))
+    base = R.RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(scorer="goal"))
+    plain = R.run_rollout(data, GoalBehindStub(), base)
+    assert plain["primitive_picks"] == 0
+    st = R.start_rollout(data, GoalBehindStub(), dataclasses.replace(base, planner=PlannerConfig(scorer="goal", primitives=((0.0, 0.6), (0.0, -0.6)))))
+    R.step(st)
+    assert st.decisions_log[0]["index"] >= 3 and st.decisions_log[0]["proposals"] == 3
+    np.testing.assert_allclose(st.path[1][:2], st.path[0][:2], atol=1e-9)  # turned in place
+    assert abs(st.path[1][2] - st.path[0][2]) > 0.5
+    while not st.done:
+        R.step(st)
+    assert R.summarize(st)["primitive_picks"] >= 1

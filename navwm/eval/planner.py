@@ -99,8 +99,16 @@ class PlannerConfig:
     seed: int = 0  # noise of the world-model sampler
     weights: ForesightWeights | None = None  # the foresight scorer's (None: the checkpoint's foresight_weights.json)
     arrival: "ArrivalRule | None" = None  # the goal-approach rule (None: off)
+    # Motion primitives (forward step spacing units, turn rad per step), held for the N steps, that
+    # compete beside the K proposals: the proposals all drive 0.5-1.4 m forward within +-45 degrees,
+    # so a goal beside or behind the robot, or a wall ahead, leaves no candidate that turns. () = off.
+    primitives: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self):
+        self.primitives = tuple((float(v), float(w)) for v, w in self.primitives)
+        for v, w in self.primitives:
+            if not (np.isfinite(v) and np.isfinite(w) and 0.0 <= v <= 2.0 and abs(w) <= 1.0):
+                raise ValueError(f"PlannerConfig.primitives: each is (forward step in [0, 2] spacing units, turn in [-1, 1] rad per step), got {(v, w)}")
         if self.scorer not in SCORERS:
             raise ValueError(f"PlannerConfig.scorer must be one of {SCORERS}, got {self.scorer!r}")
         if self.top_k is not None and self.top_k < 1:
@@ -357,8 +365,12 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     sp = _spacing(predictor, spacing)
     with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
+        extra = {}
+        if cfg.primitives:
+            v, w = np.array(cfg.primitives).T
+            extra["extra_waypoints"] = straight_line_waypoints(v, w, predictor.cfg.frames.horizon)  # (P, N, 3)
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model, reason=sc.needs_reasoning, steps=cfg.steps,
-                                 seed=cfg.seed, encoded=enc)  # fmt: skip
+                                 seed=cfg.seed, encoded=enc, **extra)  # fmt: skip
         goal_latent = None
         if sc.needs_world_model:  # (C, h, w), encoded once per decision
             g = getattr(enc, "goal_latent", None)

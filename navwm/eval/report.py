@@ -138,7 +138,7 @@ def run_suite(args) -> Path:
     need_scene = "closed_loop" in modes or args.expert or args.topological
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
-    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival)
+    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives)
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -149,9 +149,11 @@ def run_suite(args) -> Path:
         res = [run_rollout(d, predictors[name], rc) for d in eps]
         tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
         tag += f"__mem-{args.memory.describe()}" if args.memory is not None and policy == "foresight" else ""
+        tag += f"__prim{len(planner.primitives)}" if planner.primitives and policy == "foresight" else ""
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
                                                        "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
+                                                       "primitives": [list(q) for q in planner.primitives] if policy == "foresight" else [],
                                                        "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
         sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
         print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
@@ -180,7 +182,9 @@ def run_suite(args) -> Path:
                 res = [topological_rollout(d, p, rc, TopoConfig()) for d in data]
                 tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
                 tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
+                tag += f"__prim{len(pcfg.primitives)}" if pcfg.primitives and pol == "foresight" else ""
                 _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
+                                                               "primitives": [list(q) for q in pcfg.primitives] if pol == "foresight" else [],
                                                                "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
                                                                "execute": args.execute, "budget_factor": args.budget_factor,
                                                                "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
@@ -441,6 +445,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             mem = next((e.get("memory") for e in r["episodes"] if e.get("memory")), None)
             if mem:
                 label += f", memory: {mem}"
+            if r.get("primitives"):
+                label += f", {len(r['primitives'])} motion primitives beside the proposals"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -710,6 +716,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "explore (a penalty on returning to visited places); default off")
     p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
+    p.add_argument("--primitives", default=(), type=_primitives, metavar="V:W,...",
+                   help="motion primitives that compete beside the proposals (navwm.eval.planner.PlannerConfig.primitives): "
+                        "forward step V spacing units and turn W rad per step, held for the horizon, e.g. 0:0.6,0:-0.6,0.6:0.5,0.6:-0.5; default none")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -736,6 +745,20 @@ def _memory(text: str):
         return MemoryConfig.from_parts(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _primitives(text: str) -> tuple[tuple[float, float], ...]:
+    """--primitives V:W,... -> ((V, W), ...) (() for ''), checked while the arguments are parsed."""
+    from navwm.eval.planner import PlannerConfig
+
+    try:
+        prims = tuple(tuple(float(x) for x in item.split(":")) for item in text.split(",") if item.strip())
+        if any(len(p) != 2 for p in prims):
+            raise ValueError("each primitive is V:W")
+        PlannerConfig(primitives=prims)  # the ranges
+        return prims
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"takes V:W,... (forward step spacing units : turn rad per step), got {text!r} ({e})") from e
 
 
 def _arrival(text: str):

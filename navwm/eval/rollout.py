@@ -301,6 +301,7 @@ def step(state: RolloutState) -> RolloutState:
         else:  # CEM imagined only end frames, the raw policies nothing: imagine the executed steps
             imagined = st.predictor.imagine_poses(p.encoded, wp, d.spacing, steps=cfg.planner.steps, seed=cfg.seed + st.decisions)
     st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": full_xy.tolist(), "index": p.index,
+                             "proposals": len(p.candidates) - (len(st.config.planner.primitives) if p.planner == "foresight" else 0),
                              "explanation": p.explanation, "cost": p.cost.as_dict(), "escape": p.override is not None})  # fmt: skip
     for j in range(k):
         new = np.array([xy[j, 0], xy[j, 1], yaw[j]])
@@ -464,7 +465,14 @@ def summarize(st: RolloutState) -> dict:
         "mean_cdit_frames": float(np.mean([c["cdit_frames"] for c in costs])) if costs else 0.0,
         "memory": st.config.memory.describe() if st.config.memory is not None else None,
         "escapes": int(sum(bool(dl.get("escape")) for dl in st.decisions_log)),
+        # Decisions won by the planner's motion primitives (candidates past the proposals' K).
+        "primitive_picks": int(sum(_is_primitive(dl) for dl in st.decisions_log)),
     }  # fmt: skip
+
+
+def _is_primitive(dl: dict) -> bool:
+    k = dl.get("proposals")
+    return k is not None and dl["index"] >= k and not dl.get("escape")
 
 
 def _scorer_name(cfg: RolloutConfig) -> str:
