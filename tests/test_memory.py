@@ -193,3 +193,69 @@ def test_explore_penalises_ends_near_places_visited_before():
     off = NavMemory(SPACING)  # explore is off by default
     off.move([0.0, 0.0, 0.0]); off.move([0.0, 0.0, 0.0]); off.move([0.0, 0.0, 0.0])
     np.testing.assert_array_equal(off.explore_scores(np.zeros((2, 2))), [0.0, 0.0])
+
+
+def test_grid_geodesic_against_closed_form_and_around_a_wall():
+    """_grid_geodesic on an open grid: straight and diagonal runs cost 1 and sqrt(2) cells; a wall
+    makes the path go round its end; blocked and cut-off cells are inf."""
+    from navwm.eval.memory import _grid_geodesic
+
+    free = np.ones((21, 21), bool)
+    d = _grid_geodesic(free, (10, 10), 0.1)
+    assert d[10, 10] == 0.0
+    np.testing.assert_allclose([d[10, 15], d[15, 10], d[15, 15], d[13, 14]], [0.5, 0.5, 5 * 0.1 * math.sqrt(2), 0.1 * (3 * math.sqrt(2) + 1)], atol=1e-9)
+    free[5, 0:18] = False  # a wall across row 5, open at columns 18..20
+    d = _grid_geodesic(free, (10, 10), 0.1)
+    assert np.isinf(d[5, 3]) and d[0, 10] > 1.0 + 0.5  # round the wall's end at column 18, not 1.0 straight
+    cut = np.ones((9, 9), bool)
+    cut[4, :] = False
+    assert np.isinf(_grid_geodesic(cut, (0, 0), 0.1)[8, 8])
+    diag = np.ones((3, 3), bool)
+    diag[0, 1] = diag[1, 0] = False  # two diagonal obstacle cells: no squeezing between them
+    assert np.isinf(_grid_geodesic(diag, (0, 0), 0.1)[1, 1])
+
+
+def test_the_map_steers_the_goal_term_round_a_seen_wall():
+    """map part: a wall seen 1 m ahead (open on the left) between the robot and a goal 3 m ahead. The
+    straight-line goal term prefers the candidate into the wall; the geodesic one prefers the left
+    candidate, round the wall's open end. Views are kept in the odometry frame, so after the robot
+    turns the same wall stays where it was."""
+    m = NavMemory(0.25, MemoryConfig.from_parts("map"))
+    assert m.config.map and not m.config.goal and m.config.describe() == "map"
+    m.move(np.array([0.0, 0.0, 0.0]))
+    wall = np.stack([np.full(40, 1.0), np.linspace(-2.0, 1.5, 40)], 1)  # metres (forward, left)
+    m.add_view(wall)
+    ends = np.array([[0.8, 0.0], [0.6, 0.6], [0.6, -0.6]])  # metres: ahead, left, right
+    straight = S.score_goal(S.ScoreInputs(waypoints=np.repeat(ends[:, None] / 0.25, 2, 1), goal_estimate=np.array([12.0, 0.0, 0.0, 12.0])))
+    assert int(np.argmax(straight)) == 0
+    inp = S.ScoreInputs(waypoints=np.repeat(ends[:, None] / 0.25, 2, 1), goal_estimate=np.array([12.0, 0.0, 0.0, 12.0]), spacing=0.25,
+                        goal_distance=m.goal_field([3.0, 0.0]))
+    geo = S.score_goal(inp)
+    assert int(np.argmax(geo)) == 1 and geo[0] == geo.min()
+    m.move(np.array([0.0, 0.0, math.pi / 2]))  # turned left in place: the wall is now on the right
+    np.testing.assert_allclose(m.map_points()[:, 1], -1.0, atol=1e-9)
+    off = NavMemory(0.25, MemoryConfig.from_parts("bumps"))
+    off.add_view(wall)
+    assert off.views == []  # map off: nothing kept
+    with pytest.raises(ValueError, match="map settings"):
+        MemoryConfig(map_cell=0.0)
+
+
+def test_planner_reads_the_current_depth_into_the_map_and_goes_round_the_wall():
+    """The planner adds each decision's current-frame obstacles (world reasoning's depth) to the map,
+    and the goal scorer then ranks the candidates that end inside the (grown) wall last and picks the
+    one that turns away from it, where the straight-line goal term drives into the wall."""
+    img = np.zeros((8, 8, 3), np.uint8)
+    pred = _stub_predictor([8.0, 0.0, 0.0, 8.0])  # the goal 2 m straight ahead
+
+    r = 16
+    depth = np.full((r, r), np.inf)
+    depth[:, : r // 2 + 2] = 1.2  # a wall 1.2 m ahead over the left half of the view and just past the centre
+    pred.reason_current = lambda enc: (depth, None)
+    plain = P.plan(pred, img[None], img, img, config=P.PlannerConfig(scorer="goal"), memory=NavMemory(SPACING, MemoryConfig.from_parts("bumps")))
+    assert plain.index == 0  # straight ahead, into the wall
+    mem = NavMemory(SPACING, MemoryConfig.from_parts("map"))
+    mem.move([0.0, 0.0, 0.0])
+    r2 = P.plan(pred, img[None], img, img, config=P.PlannerConfig(scorer="goal"), memory=mem)
+    assert len(mem.views) == 1 and len(mem.views[0]) > 0
+    assert r2.index == 2  # the candidate that turns away before the wall (the other two end inside it, grown by the body)

@@ -47,6 +47,15 @@ explore  Where the robot has been: the odometry positions of its past decisions.
          `explore_weight` x exp(-d^2 / (2 explore_radius^2)), d its end's distance to the nearest
          such place: when the goal is not in view and its estimate is a guess, this keeps the robot
          from returning to a dead end it already tried. Off by default.
+map      Where the robot has seen obstacles: the points of each decision's current-frame depth
+         (world reasoning, the safety term's `obstacle_points`) and the bumps, kept in the odometry
+         frame for the newest `map_views` decisions. The goal term then measures each candidate's
+         end by its *geodesic* distance to the goal estimate around those obstacles (grown by
+         `map_inflate`) on a `map_cell` grid of half-width `map_extent` around the robot (Dijkstra,
+         8-connected; unseen cells are free, so the field is optimistic), instead of the straight
+         line: a goal behind a wall that was seen is approached around the wall's end, the way a
+         bug algorithm follows an obstacle. A goal beyond the grid is reached through the grid cell
+         nearest to it (plus the straight rest). Off by default.
 escape   When every candidate would touch a known obstacle (clearance below the body radius) and
          the last decision ended in contact, turn in place instead: `escape_turn` radians over the
          plan's N waypoints, towards the side whose straight probe path keeps more clearance (the
@@ -65,11 +74,14 @@ import hashlib
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from navwm.geometry import to_local, wrap_angle
 
-PARTS = ("goal", "bumps", "escape", "explore")
+PARTS = ("goal", "bumps", "escape", "explore", "map")
 
 
 @dataclass
@@ -95,6 +107,11 @@ class MemoryConfig:
     explore_weight: float = 2.0  # foresight-score units (the goal term moves by ~2 per spacing unit with the shipped weights)
     explore_radius: float = 0.5  # metres
     explore_skip: int = 2  # the newest decisions' places are not "visited before" (the robot is still there)
+    map: bool = False
+    map_cell: float = 0.1  # metres: the geodesic field's grid
+    map_extent: float = 6.0  # metres: the field covers the square of this half-width around the robot
+    map_inflate: float = 0.3  # metres: obstacles grow by this (the body radius) before the field is computed
+    map_views: int = 40  # decisions whose obstacle points are kept, the newest
 
     def __post_init__(self):
         a, b = self.range_sigma
@@ -107,6 +124,9 @@ class MemoryConfig:
             raise ValueError(f"MemoryConfig: invalid escape settings {self}")
         if self.explore_weight < 0 or self.explore_radius <= 0 or self.explore_skip < 0:
             raise ValueError(f"MemoryConfig: invalid exploration settings {self}")
+        if not (0 < self.map_cell <= self.map_extent / 4 and self.map_inflate >= 0 and self.map_views >= 1):
+            raise ValueError(f"MemoryConfig: invalid map settings (map_cell {self.map_cell}, map_extent {self.map_extent}, "
+                             f"map_inflate {self.map_inflate}, map_views {self.map_views})")
 
     @classmethod
     def from_parts(cls, text: str) -> "MemoryConfig | None":
@@ -177,6 +197,7 @@ class NavMemory:
         self.visited: list[np.ndarray] = []  # (2,) world metres, the pose of each decision
         self.tracks: dict[str, _Track] = {}
         self.bumps: list[np.ndarray] = []  # (P, 2) world points per contact
+        self.views: list[np.ndarray] = []  # (M, 2) world points of the obstacles seen at each decision (map)
         self.contact_since_move = False  # a contact during the steps since the last `move`
         self.last_contact = False  # ... and during the decision before (what the escape rule reads)
         self.log: list[dict] = []
@@ -248,6 +269,74 @@ class NavMemory:
         local, _ = to_local(pts, np.zeros(len(pts)), self.pose[:2], float(self.pose[2]))
         return local
 
+    # ----------------------------------------------------------------- map
+    def add_view(self, points_m) -> None:
+        """The obstacle points (M, 2) metres (forward, left) seen from the current pose (map)."""
+        if not self.config.map:
+            return
+        pts = np.asarray(points_m, np.float64).reshape(-1, 2)
+        pts = pts[np.isfinite(pts).all(1)]
+        c, s_ = math.cos(self.pose[2]), math.sin(self.pose[2])
+        world = self.pose[:2] + pts @ np.array([[c, s_], [-s_, c]])  # rows: R(yaw) p
+        self.views.append(world)
+        del self.views[: -self.config.map_views]
+
+    def map_points(self) -> np.ndarray:
+        """(M, 2) the mapped obstacle points (views and bumps) in the current robot frame, metres."""
+        pts = self.views + self.bumps
+        if not pts:
+            return np.zeros((0, 2))
+        world = np.concatenate(pts)
+        local, _ = to_local(world, np.zeros(len(world)), self.pose[:2], float(self.pose[2]))
+        return local
+
+    def goal_field(self, goal_m):
+        """The geodesic distance to the goal at `goal_m` (2,) metres, robot frame, around the mapped
+        obstacles: a function (K, 2) metres robot frame -> (K,) metres (module docstring, map).
+        Points inside an obstacle get the largest finite distance plus their straight distance; if
+        the goal cannot be reached on the grid at all, the straight distance."""
+        cfg = self.config
+        goal = np.asarray(goal_m, np.float64).reshape(2)
+        n = int(round(2 * cfg.map_extent / cfg.map_cell))
+        blocked = np.zeros((n, n), np.uint8)
+        pts = self.map_points()
+        if len(pts):
+            ij = np.floor((pts + cfg.map_extent) / cfg.map_cell).astype(np.int64)
+            ok = ((ij >= 0) & (ij < n)).all(1)
+            blocked[ij[ok, 0], ij[ok, 1]] = 1
+            r = int(math.ceil(cfg.map_inflate / cfg.map_cell))
+            if r > 0:
+                blocked = cv2.dilate(blocked, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        free = blocked == 0
+        # The goal, or where it leaves the grid: clip along its direction, the rest is a straight line.
+        lim = cfg.map_extent - cfg.map_cell
+        scale = min(1.0, lim / max(float(np.abs(goal).max()), 1e-9))
+        entry = goal * scale
+        rest = float(np.linalg.norm(goal - entry))
+        gi = np.clip(np.floor((entry + cfg.map_extent) / cfg.map_cell).astype(np.int64), 0, n - 1)
+        if not free[gi[0], gi[1]]:  # the goal lies in an obstacle: its nearest free cell
+            fi, fj = np.nonzero(free)
+            if len(fi) == 0:
+                return lambda q: np.linalg.norm(np.asarray(q, np.float64).reshape(-1, 2) - goal, axis=1)
+            k = int(np.argmin((fi - gi[0]) ** 2 + (fj - gi[1]) ** 2))
+            gi = np.array([fi[k], fj[k]])
+        dist = _grid_geodesic(free, (int(gi[0]), int(gi[1])), cfg.map_cell) + rest  # (n, n) metres, inf where blocked / cut off
+        finite = np.isfinite(dist)
+        worst = float(dist[finite].max()) if finite.any() else 0.0
+
+        def field(q) -> np.ndarray:
+            q = np.asarray(q, np.float64).reshape(-1, 2)
+            straight = np.linalg.norm(q - goal, axis=1)
+            ij = np.floor((q + cfg.map_extent) / cfg.map_cell).astype(np.int64)
+            inside = ((ij >= 0) & (ij < n)).all(1)
+            out = straight.copy()
+            d = np.full(len(q), np.inf)
+            d[inside] = dist[ij[inside, 0], ij[inside, 1]]
+            out[inside] = np.where(np.isfinite(d[inside]), d[inside], worst + straight[inside])
+            return out
+
+        return field
+
     # ----------------------------------------------------------------- escape
     def escape_waypoints(self, clearance_fn, n: int, goal_xy=None) -> tuple[np.ndarray, str]:
         """The turn in place (N, 3) spacing units of the escape rule and why. `clearance_fn((2, S, 2)
@@ -268,3 +357,29 @@ class NavMemory:
                    f"(probe clearance left {c_left:.2f} m, right {c_right:.2f} m)"  # fmt: skip
 
 
+
+
+def _grid_geodesic(free: np.ndarray, source: tuple[int, int], cell: float) -> np.ndarray:
+    """Shortest-path lengths (n, n) metres from cell `source` over the `free` (n, n) bool cells,
+    8-connected (a diagonal step costs sqrt(2) cells and needs both side cells free, so paths never
+    squeeze between two diagonal obstacle cells); inf where blocked or unreachable."""
+    n0, n1 = free.shape
+    idx = np.arange(n0 * n1).reshape(n0, n1)
+    rows, cols, w = [], [], []
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = free[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)]
+        b = free[max(0, di) : n0 - max(0, -di) + (0 if di >= 0 else 0), max(0, dj) : n1 - max(0, -dj)]
+        ok = a & b
+        if di and dj:  # no corner cutting
+            ok &= free[max(0, -di) : n0 - max(0, di), max(0, dj) : n1 - max(0, -dj)]
+            ok &= free[max(0, di) : n0 - max(0, -di), max(0, -dj) : n1 - max(0, dj)]
+        ia = idx[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)][ok]
+        ib = idx[max(0, di) : n0 - max(0, -di), max(0, dj) : n1 - max(0, -dj)][ok]
+        rows += [ia, ib]
+        cols += [ib, ia]
+        w += [np.full(2 * len(ia), cell * (math.sqrt(2.0) if di and dj else 1.0))]
+    g = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n0 * n1, n0 * n1)).tocsr()
+    d = dijkstra(g, directed=False, indices=source[0] * n1 + source[1])
+    d = d.reshape(n0, n1)
+    d[~free] = np.inf
+    return d

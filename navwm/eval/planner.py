@@ -380,6 +380,11 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
             pred.goal_measurement = pred.goal_estimate
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
         inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight, memory)
+        if memory is not None and memory.config.map:
+            if inputs.current_depth is not None:
+                memory.add_view(scoring.obstacle_points(inputs.current_depth, inputs.current_semantic, inputs.geometry))
+            if pred.goal_estimate is not None:
+                inputs.goal_distance = memory.goal_field(np.asarray(pred.goal_estimate, np.float64)[:2] * sp)
         raw = scoring.score(cfg.scorer, inputs)
         if memory is not None and memory.config.explore:
             raw = raw + memory.explore_scores(np.asarray(pred.waypoints, np.float64)[:, -1, :2] * sp)

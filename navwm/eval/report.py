@@ -713,7 +713,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory", default=None, type=_memory, metavar="PARTS",
                    help="what the foresight planner remembers between decisions (navwm.eval.memory), comma-separated from "
                         "goal (odometry-fused goal tracking), bumps (contact memory), escape (turn in place when every candidate is blocked), "
-                        "explore (a penalty on returning to visited places); default off")
+                        "explore (a penalty on returning to visited places), map (the goal term measures the geodesic distance "
+                        "around the obstacles seen so far); default off")
     p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--primitives", default=(), type=_primitives, metavar="V:W,...",

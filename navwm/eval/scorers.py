@@ -17,7 +17,9 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  (`path_clearance`); without those, the smallest forward
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
-                                                 to the candidates' reach: steer towards where the goal is believed to be
+                                                 to the candidates' reach: steer towards where the goal is believed to be;
+                                                 with the memory's map (`goal_distance`), -G(end_k) / spacing, G the geodesic
+                                                 distance to T around the obstacles seen so far (navwm.eval.memory)
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k + w_g goal_k,
                    intent, critic                the weights and the critic's trust radius R (steps) from a
                    (goal estimate if w_g > 0)    `ForesightWeights` file chosen on the validation split carved
@@ -77,6 +79,9 @@ class ScoreInputs:
     # Obstacles the robot remembers touching (navwm.eval.memory), robot frame: the safety term reads
     # them beside those of the current frame.
     extra_obstacles: np.ndarray | None = None  # (M, 2) metres (forward, left)
+    # The memory's geodesic distance to the goal estimate (NavMemory.goal_field): (K, 2) metres robot
+    # frame -> (K,) metres; the goal term reads it instead of the straight line when set.
+    goal_distance: "Callable[[np.ndarray], np.ndarray] | None" = None
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -353,6 +358,9 @@ def score_foresight(inp: ScoreInputs) -> np.ndarray:
 def score_goal(inp: ScoreInputs) -> np.ndarray:
     (wp, est) = _need(inp, "goal", "waypoints", "goal_estimate")
     ends = np.asarray(wp, np.float64)[:, -1, :2]  # (K, 2)
+    if inp.goal_distance is not None:
+        (sp,) = _need(inp, "goal", "spacing")
+        return -np.asarray(inp.goal_distance(ends * sp), np.float64) / sp
     target = np.asarray(est, np.float64)[:2]
     reach = float(np.linalg.norm(ends, axis=1).max())
     norm = float(np.linalg.norm(target))
