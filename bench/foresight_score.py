@@ -20,6 +20,18 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+def _weights_digest(folder) -> str:
+    """A digest of the checkpoint's policy and critic weights: saved predictions are reused only for
+    the same weights (a folder whose critic was replaced predicts other goal estimates)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=6)
+    for name in ("model.safetensors", "critic/model.safetensors"):
+        f = Path(folder) / name
+        h.update(name.encode() + (f.read_bytes() if f.is_file() else b"-"))
+    return h.hexdigest()
+
+
 def main() -> None:
     import torch
 
@@ -43,7 +55,7 @@ def main() -> None:
               f"'{w.chosen_on.get('split')}' ({w.chosen_on.get('samples')} samples of held-out training scenes)")  # fmt: skip
     tag = f"g{a.goal_offset[0]}-{a.goal_offset[1]}" if a.goal_offset else "gdefault"
     for group in a.groups.split(","):
-        npz = Path(a.out) / f"{Path(a.ckpt).name}__{group}__{tag}__n{a.max_samples}.npz"
+        npz = Path(a.out) / f"{Path(a.ckpt).name}-{_weights_digest(a.ckpt)}__{group}__{tag}__n{a.max_samples}.npz"
         if not npz.is_file():
             cfg = OfflineConfig(max_samples=a.max_samples, group=group, goal_offset=tuple(a.goal_offset) if a.goal_offset else None,
                                 planner_scorer="foresight" if w is not None and pred.critic is not None else "latent_intent")  # fmt: skip
