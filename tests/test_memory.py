@@ -259,3 +259,19 @@ def test_planner_reads_the_current_depth_into_the_map_and_goes_round_the_wall():
     r2 = P.plan(pred, img[None], img, img, config=P.PlannerConfig(scorer="goal"), memory=mem)
     assert len(mem.views) == 1 and len(mem.views[0]) > 0
     assert r2.index == 2  # the candidate that turns away before the wall (the other two end inside it, grown by the body)
+
+
+def test_without_obstacles_the_geodesic_goal_term_ranks_like_the_straight_one():
+    """Pulled in to the candidates' reach (as score_goal does), the map's goal term equals the
+    straight-line one up to the grid's discretisation when nothing is mapped."""
+    m = NavMemory(0.25, MemoryConfig.from_parts("map"))
+    m.move(np.array([0.0, 0.0, 0.0]))
+    rng = np.random.default_rng(0)
+    ends = np.stack([rng.uniform(1.0, 5.5, 8), rng.uniform(-2.0, 2.0, 8)], 1)  # spacing units
+    wp = np.repeat(ends[:, None], 2, 1)
+    est = np.array([11.0, 5.0, 0.0, 12.0])
+    straight = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est))
+    reach = float(np.linalg.norm(ends, axis=1).max()) * 0.25
+    geo = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est, spacing=0.25, goal_distance=m.goal_field(est[:2] * 0.25, reach)))
+    np.testing.assert_allclose(geo, straight, atol=0.1 / 0.25 * 1.2)  # a few cells of 0.1 m, in spacing units
+    assert np.argmax(geo) == np.argmax(straight)

@@ -54,8 +54,10 @@ map      Where the robot has seen obstacles: the points of each decision's curre
          `map_inflate`) on a `map_cell` grid of half-width `map_extent` around the robot (Dijkstra,
          8-connected; unseen cells are free, so the field is optimistic), instead of the straight
          line: a goal behind a wall that was seen is approached around the wall's end, the way a
-         bug algorithm follows an obstacle. A goal beyond the grid is reached through the grid cell
-         nearest to it (plus the straight rest). Off by default.
+         bug algorithm follows an obstacle. The goal is pulled in to the candidates' reach along
+         its bearing first, as the straight-line term does, so the two agree where nothing is in
+         the way (routed to the full estimate, the term rewarded the longest candidates and lost 7
+         of 23 validation successes). Off by default.
 escape   When every candidate would touch a known obstacle (clearance below the body radius) and
          the last decision ended in contact, turn in place instead: `escape_turn` radians over the
          plan's N waypoints, towards the side whose straight probe path keeps more clearance (the
@@ -290,13 +292,19 @@ class NavMemory:
         local, _ = to_local(world, np.zeros(len(world)), self.pose[:2], float(self.pose[2]))
         return local
 
-    def goal_field(self, goal_m):
+    def goal_field(self, goal_m, reach_m: float | None = None):
         """The geodesic distance to the goal at `goal_m` (2,) metres, robot frame, around the mapped
         obstacles: a function (K, 2) metres robot frame -> (K,) metres (module docstring, map).
-        Points inside an obstacle get the largest finite distance plus their straight distance; if
-        the goal cannot be reached on the grid at all, the straight distance."""
+        With `reach_m`, a goal farther than that is pulled in along its bearing to it, as the
+        straight-line goal term does (`navwm.eval.scorers.score_goal`), so that without obstacles in
+        the way both rank the candidates alike. Points inside an obstacle get the largest finite
+        distance plus their straight distance; if the goal cannot be reached on the grid at all, the
+        straight distance."""
         cfg = self.config
         goal = np.asarray(goal_m, np.float64).reshape(2)
+        far = float(np.linalg.norm(goal))
+        if reach_m is not None and far > reach_m > 0:
+            goal = goal * (reach_m / far)
         n = int(round(2 * cfg.map_extent / cfg.map_cell))
         blocked = np.zeros((n, n), np.uint8)
         pts = self.map_points()
