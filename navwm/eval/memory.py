@@ -374,15 +374,13 @@ def _grid_geodesic(free: np.ndarray, source: tuple[int, int], cell: float) -> np
     n0, n1 = free.shape
     idx = np.arange(n0 * n1).reshape(n0, n1)
     rows, cols, w = [], [], []
-    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        a = free[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)]
-        b = free[max(0, di) : n0 - max(0, -di) + (0 if di >= 0 else 0), max(0, dj) : n1 - max(0, -dj)]
-        ok = a & b
-        if di and dj:  # no corner cutting
-            ok &= free[max(0, -di) : n0 - max(0, di), max(0, dj) : n1 - max(0, -dj)]
-            ok &= free[max(0, di) : n0 - max(0, -di), max(0, -dj) : n1 - max(0, dj)]
-        ia = idx[max(0, -di) : n0 - max(0, di), max(0, -dj) : n1 - max(0, dj)][ok]
-        ib = idx[max(0, di) : n0 - max(0, -di), max(0, dj) : n1 - max(0, -dj)][ok]
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):  # each undirected neighbour pair once: cell a, cell b = a + (di, dj)
+        ra, rb = slice(0, n0 - di), slice(di, n0)  # di >= 0
+        ca, cb = slice(max(0, -dj), n1 - max(0, dj)), slice(max(0, dj), n1 - max(0, -dj))
+        ok = free[ra, ca] & free[rb, cb]
+        if di and dj:  # no corner cutting: both side cells (a + (di, 0), a + (0, dj)) free too
+            ok &= free[rb, ca] & free[ra, cb]
+        ia, ib = idx[ra, ca][ok], idx[rb, cb][ok]
         rows += [ia, ib]
         cols += [ib, ia]
         w += [np.full(2 * len(ia), cell * (math.sqrt(2.0) if di and dj else 1.0))]
