@@ -229,7 +229,8 @@ class Predictor:
         `extra_waypoints` (P, N, 3) spacing units: candidates of the caller's own (the planner's motion
         primitives) appended after the K proposals, imagined and reasoned about like them. They have no
         intent probability of their own; each gets the smallest of the K proposals' (the intent term
-        then never favours them), so `probs` no longer sums to 1, and `targets` holds their last waypoint."""
+        then never favours them), so `probs` no longer sums to 1; `targets` holds their last waypoint, and
+        `anchors` keeps the K codebook rows only."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
