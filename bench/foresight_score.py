@@ -54,8 +54,9 @@ def main() -> None:
         print(f"foresight weights: progress {w.progress}, safety {w.safety}, intent {w.intent}, goal {w.goal}; chosen on split "
               f"'{w.chosen_on.get('split')}' ({w.chosen_on.get('samples')} samples of held-out training scenes)")  # fmt: skip
     tag = f"g{a.goal_offset[0]}-{a.goal_offset[1]}" if a.goal_offset else "gdefault"
+    digest = _weights_digest(a.ckpt)
     for group in a.groups.split(","):
-        npz = Path(a.out) / f"{Path(a.ckpt).name}-{_weights_digest(a.ckpt)}__{group}__{tag}__n{a.max_samples}.npz"
+        npz = Path(a.out) / f"{Path(a.ckpt).name}-{digest}__{group}__{tag}__n{a.max_samples}.npz"
         if not npz.is_file():
             cfg = OfflineConfig(max_samples=a.max_samples, group=group, goal_offset=tuple(a.goal_offset) if a.goal_offset else None,
                                 planner_scorer="foresight" if w is not None and pred.critic is not None else "latent_intent")  # fmt: skip

@@ -229,7 +229,7 @@ def test_the_map_steers_the_goal_term_round_a_seen_wall():
     straight = S.score_goal(S.ScoreInputs(waypoints=np.repeat(ends[:, None] / 0.25, 2, 1), goal_estimate=np.array([12.0, 0.0, 0.0, 12.0])))
     assert int(np.argmax(straight)) == 0
     inp = S.ScoreInputs(waypoints=np.repeat(ends[:, None] / 0.25, 2, 1), goal_estimate=np.array([12.0, 0.0, 0.0, 12.0]), spacing=0.25,
-                        goal_distance=m.goal_field([3.0, 0.0]))
+                        goal_field=lambda target: m.goal_field([3.0, 0.0]))
     geo = S.score_goal(inp)
     assert int(np.argmax(geo)) == 1 and geo[0] == geo.min()
     m.move(np.array([0.0, 0.0, math.pi / 2]))  # turned left in place: the wall is now on the right
@@ -271,7 +271,6 @@ def test_without_obstacles_the_geodesic_goal_term_ranks_like_the_straight_one():
     wp = np.repeat(ends[:, None], 2, 1)
     est = np.array([11.0, 5.0, 0.0, 12.0])
     straight = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est))
-    reach = float(np.linalg.norm(ends, axis=1).max()) * 0.25
-    geo = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est, spacing=0.25, goal_distance=m.goal_field(est[:2] * 0.25, reach)))
+    geo = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est, spacing=0.25, goal_field=m.goal_field))
     np.testing.assert_allclose(geo, straight, atol=0.1 / 0.25 * 1.2)  # a few cells of 0.1 m, in spacing units
     assert np.argmax(geo) == np.argmax(straight)

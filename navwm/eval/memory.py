@@ -81,7 +81,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from navwm.geometry import to_local, wrap_angle
+from navwm.geometry import to_local, to_world, wrap_angle
 
 PARTS = ("goal", "bumps", "escape", "explore", "map")
 
@@ -278,8 +278,7 @@ class NavMemory:
             return
         pts = np.asarray(points_m, np.float64).reshape(-1, 2)
         pts = pts[np.isfinite(pts).all(1)]
-        c, s_ = math.cos(self.pose[2]), math.sin(self.pose[2])
-        world = self.pose[:2] + pts @ np.array([[c, s_], [-s_, c]])  # rows: R(yaw) p
+        world, _ = to_world(pts, np.zeros(len(pts)), self.pose[:2], float(self.pose[2]))
         self.views.append(world)
         del self.views[: -self.config.map_views]
 
@@ -292,19 +291,14 @@ class NavMemory:
         local, _ = to_local(world, np.zeros(len(world)), self.pose[:2], float(self.pose[2]))
         return local
 
-    def goal_field(self, goal_m, reach_m: float | None = None):
+    def goal_field(self, goal_m):
         """The geodesic distance to the goal at `goal_m` (2,) metres, robot frame, around the mapped
-        obstacles: a function (K, 2) metres robot frame -> (K,) metres (module docstring, map).
-        With `reach_m`, a goal farther than that is pulled in along its bearing to it, as the
-        straight-line goal term does (`navwm.eval.scorers.score_goal`), so that without obstacles in
-        the way both rank the candidates alike. Points inside an obstacle get the largest finite
-        distance plus their straight distance; if the goal cannot be reached on the grid at all, the
-        straight distance."""
+        obstacles: a function (K, 2) metres robot frame -> (K,) metres (module docstring, map). The
+        goal term (`navwm.eval.scorers.score_goal`) calls it with its target already pulled in to the
+        candidates' reach. Points inside an obstacle get the largest finite distance plus their
+        straight distance; if the goal cannot be reached on the grid at all, the straight distance."""
         cfg = self.config
         goal = np.asarray(goal_m, np.float64).reshape(2)
-        far = float(np.linalg.norm(goal))
-        if reach_m is not None and far > reach_m > 0:
-            goal = goal * (reach_m / far)
         n = int(round(2 * cfg.map_extent / cfg.map_cell))
         blocked = np.zeros((n, n), np.uint8)
         pts = self.map_points()
@@ -363,8 +357,6 @@ class NavMemory:
         wp = np.stack([np.zeros(n), np.zeros(n), wrap_angle(yaw)], 1)
         return wp, f"escape: every candidate touches a known obstacle after a contact, turn in place {math.degrees(cfg.escape_turn):.0f} deg {why} " \
                    f"(probe clearance left {c_left:.2f} m, right {c_right:.2f} m)"  # fmt: skip
-
-
 
 
 def _grid_geodesic(free: np.ndarray, source: tuple[int, int], cell: float) -> np.ndarray:

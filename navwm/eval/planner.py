@@ -383,9 +383,7 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if memory is not None and memory.config.map:
             if inputs.current_depth is not None:
                 memory.add_view(scoring.obstacle_points(inputs.current_depth, inputs.current_semantic, inputs.geometry))
-            if pred.goal_estimate is not None:
-                reach = float(np.linalg.norm(np.asarray(pred.waypoints, np.float64)[:, -1, :2], axis=1).max()) * sp  # metres, as score_goal's
-                inputs.goal_distance = memory.goal_field(np.asarray(pred.goal_estimate, np.float64)[:2] * sp, reach)
+            inputs.goal_field = memory.goal_field
         raw = scoring.score(cfg.scorer, inputs)
         if memory is not None and memory.config.explore:
             raw = raw + memory.explore_scores(np.asarray(pred.waypoints, np.float64)[:, -1, :2] * sp)

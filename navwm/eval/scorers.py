@@ -18,7 +18,7 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
                                                  to the candidates' reach: steer towards where the goal is believed to be;
-                                                 with the memory's map (`goal_distance`), -G(end_k) / spacing, G the geodesic
+                                                 with the memory's map (`goal_field`), -G(end_k) / spacing, G the geodesic
                                                  distance to T around the obstacles seen so far (navwm.eval.memory)
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k + w_g goal_k,
                    intent, critic                the weights and the critic's trust radius R (steps) from a
@@ -79,9 +79,10 @@ class ScoreInputs:
     # Obstacles the robot remembers touching (navwm.eval.memory), robot frame: the safety term reads
     # them beside those of the current frame.
     extra_obstacles: np.ndarray | None = None  # (M, 2) metres (forward, left)
-    # The memory's geodesic distance to the goal estimate (NavMemory.goal_field): (K, 2) metres robot
-    # frame -> (K,) metres; the goal term reads it instead of the straight line when set.
-    goal_distance: "Callable[[np.ndarray], np.ndarray] | None" = None
+    # The memory's geodesic distance field (NavMemory.goal_field): target (2,) metres robot frame ->
+    # a function (K, 2) metres -> (K,) metres; when set, the goal term measures its candidates' ends
+    # with it instead of the straight line (the same target, pulled in to their reach).
+    goal_field: "Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None" = None
 
 
 # --------------------------------------------------------------------------- safety geometry
@@ -358,14 +359,14 @@ def score_foresight(inp: ScoreInputs) -> np.ndarray:
 def score_goal(inp: ScoreInputs) -> np.ndarray:
     (wp, est) = _need(inp, "goal", "waypoints", "goal_estimate")
     ends = np.asarray(wp, np.float64)[:, -1, :2]  # (K, 2)
-    if inp.goal_distance is not None:
-        (sp,) = _need(inp, "goal", "spacing")
-        return -np.asarray(inp.goal_distance(ends * sp), np.float64) / sp
     target = np.asarray(est, np.float64)[:2]
     reach = float(np.linalg.norm(ends, axis=1).max())
     norm = float(np.linalg.norm(target))
     if norm > reach > 0:  # a goal beyond the horizon: head for the point of its direction within reach
         target = target * (reach / norm)
+    if inp.goal_field is not None:  # round the mapped obstacles (navwm.eval.memory, map), in metres
+        (sp,) = _need(inp, "goal", "spacing")
+        return -np.asarray(inp.goal_field(target * sp)(ends * sp), np.float64) / sp
     return -np.linalg.norm(ends - target, axis=1)
 
 
