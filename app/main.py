@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from app.session import Session
+from navwm.inference import default_precision  # the CPU's default (also app.main.default_precision)
 
 DEFAULT_CHECKPOINT = "checkpoints/navwm"
 DEFAULT_DATA = "data/benchmark"
@@ -119,15 +120,6 @@ class AppConfig:
     def open_roots(self) -> tuple[Path, ...]:
         """Real paths under which "Open GNM folder" may open a folder."""
         return tuple(dict.fromkeys(Path(os.path.realpath(p.expanduser())) for p in (*self.data_roots, *self.allow_roots)))
-
-
-def default_precision(cpuinfo: str = "/proc/cpuinfo") -> str:
-    """"bfloat16" when the CPU lists bfloat16 matrix units (amx_bf16 or avx512_bf16 in its flags), else "float32"."""
-    try:
-        flags = Path(cpuinfo).read_text(errors="replace")
-    except OSError:
-        return "float32"
-    return "bfloat16" if ("amx_bf16" in flags or "avx512_bf16" in flags) else "float32"
 
 
 # --------------------------------------------------------------------------- serving checks

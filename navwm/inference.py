@@ -21,8 +21,10 @@ in [0, 1] (3, H, W); waypoints are (x, y, yaw) in spacing units in the current r
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -55,6 +57,21 @@ class Prediction:
 
 
 PRECISIONS = ("float32", "bfloat16")
+
+
+def default_precision(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str:
+    """"bfloat16" when the CPU lists bfloat16 matrix units (amx_bf16 or avx512_bf16 in its flags), else
+    "float32": the default of the app, `scripts/train-recipe` and `scripts/eval-report`
+    (`python -m navwm.inference --default-precision` prints it for the scripts).
+
+    Without those units torch emulates bfloat16 and it is the slower one: on a 2-core AMD EPYC (Zen 1,
+    AVX2, no AVX-512) a teleop frame of checkpoints/navwm took 380 ms at bfloat16 against 80 ms at
+    float32 (one thread, December 2026, docs/results.md "fifth stop")."""
+    try:
+        flags = Path(cpuinfo).read_text(errors="replace")
+    except OSError:
+        return "float32"
+    return "bfloat16" if ("amx_bf16" in flags or "avx512_bf16" in flags) else "float32"
 
 
 def check_precision(precision: str) -> str:
@@ -456,3 +473,11 @@ class TeleopSession:
         self.history.append(frame)
         self.since_anchor += 1
         return frame
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--default-precision"]:
+        raise SystemExit("usage: python -m navwm.inference --default-precision")
+    print(default_precision())

@@ -119,3 +119,22 @@ def test_train_precisions_follow_the_same_loss_curve(tmp_path):
     assert len(a) == len(b) == 6
     np.testing.assert_allclose(b, a, rtol=0.05, atol=0.05)
     assert not np.array_equal(a, b)
+
+
+def test_default_precision_follows_the_cpu_flags_and_the_scripts_read_it(tmp_path):
+    """bfloat16 only with bfloat16 matrix units; an unreadable cpuinfo means float32. The recipe
+    scripts read the same choice from `python -m navwm.inference --default-precision`."""
+    import subprocess
+    import sys
+
+    from navwm.inference import default_precision
+
+    (tmp_path / "avx512").write_text("flags : fpu sse avx512f avx512_bf16\n")
+    (tmp_path / "zen1").write_text("flags : fpu sse avx2 fma sha_ni\n")
+    assert default_precision(tmp_path / "avx512") == "bfloat16"
+    assert default_precision(tmp_path / "zen1") == "float32"
+    assert default_precision(tmp_path / "missing") == "float32"
+    out = subprocess.run([sys.executable, "-m", "navwm.inference", "--default-precision"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == default_precision()
+    bad = subprocess.run([sys.executable, "-m", "navwm.inference", "--oops"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "usage" in bad.stderr
