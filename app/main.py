@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from app.session import Session
-from navwm.inference import default_precision  # the CPU's default (also app.main.default_precision)
+from navwm.inference import default_precision
 
 DEFAULT_CHECKPOINT = "checkpoints/navwm"
 DEFAULT_DATA = "data/benchmark"

@@ -64,9 +64,7 @@ def default_precision(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str:
     "float32": the default of the app, `scripts/train-recipe` and `scripts/eval-report`
     (`python -m navwm.inference --default-precision` prints it for the scripts).
 
-    Without those units torch emulates bfloat16 and it is the slower one: on a 2-core AMD EPYC (Zen 1,
-    AVX2, no AVX-512) a teleop frame of checkpoints/navwm took 380 ms at bfloat16 against 80 ms at
-    float32 (one thread, December 2026, docs/results.md "fifth stop")."""
+    Without those units torch emulates bfloat16 and it is the slower one (docs/results.md, "fifth stop")."""
     try:
         flags = Path(cpuinfo).read_text(errors="replace")
     except OSError:
