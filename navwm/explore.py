@@ -14,12 +14,19 @@ Order of work for the proposal-based planners, each network part run once per de
     encode        context, current frame and goal through the VAE in one batch, the goal latent kept
                   for scoring (`Predictor.encode` + the planner's own goal encode did it twice)
     propose       the trajectory head: K candidates + intent probabilities
-    imagine       the CDiT: latents of all K x N future frames in one batch (`imagine_latents`)
     reason        depth / semantics of every candidate's future poses (`reason_candidates`)
+    imagine       the CDiT: the frames the scorer reads (`navwm.eval.scorers.frames_read`), in one
+                  batch: each candidate's last frame for the latent and pixel scorers, all K x N for
+                  progress, none for intent / safety / goal or the foresight weights while their
+                  progress term does not count
     score         the scorer registry (navwm.eval.scorers) on the latents; pixel scorers (ssim, psnr)
                   get the decoded last frame of every candidate only
-    decode        the chosen candidate's N frames, then `on_chosen(decision)`, then the other
-                  (K - 1) x N frames
+    decode        the chosen candidate's N frames (its frames not imagined yet imagined first), then
+                  `on_chosen(decision)`, then the other candidates' frames (imagined, then decoded)
+
+Every frame is imagined with its own row of the z_0 that one batch of all K x N frames draws from
+the decision's seed (`_Imagined`), so the order changes no frame: only how soon the chosen candidate
+is on screen.
 
 Two options for a caller that shows the decision as it arrives (the explorer), neither of which
 changes a number: `encoded` hands in `encode_decision`'s result for these very images (the app
@@ -38,6 +45,7 @@ Waypoints are (x, y, yaw) in spacing units in the current robot frame.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -154,26 +162,82 @@ def _goal_frame(goal, size: int) -> np.ndarray:
 
 
 class _Imagined:
-    """Imagined latents of K x N frames and their prior; decodes candidates on demand into `d`."""
+    """The K x N imagined frames of one decision, imagined on demand: the rows a caller asks for
+    (`ensure`) run through the world model in one batch, each with its own row of the z_0 that one
+    batch of all K x N frames would draw from the decision's seed, so the frames do not depend on
+    what was imagined first (NavWM.imagine: each frame depends on its pose and z_0 alone). Decodes
+    candidates on demand into `d`. Rows are k * N + n."""
 
-    def __init__(self, predictor: Predictor, d: Decision, lat: torch.Tensor, prior):
-        self.p, self.d, self.lat, self.prior = predictor, d, lat, prior  # lat (K, N, C, h, w)
-        k, n = lat.shape[:2]
+    def __init__(self, predictor: Predictor, d: Decision, enc: Encoded, waypoints: torch.Tensor, spacing: float,
+                 steps: int | None, seed: int, clock: _Clock | None = None):  # fmt: skip
+        self.p, self.d, self.enc, self.spacing, self.steps, self.clock = predictor, d, enc, spacing, steps, clock
+        self.wp = waypoints  # (K, N, 3) spacing units
+        k, n = waypoints.shape[:2]
+        c, h = predictor.cfg.vae.latent_channels, predictor.cfg.latent_size
+        gen = torch.Generator(device=predictor.device).manual_seed(int(seed))
+        # The very draw NavWM.imagine makes for one batch of all K x N frames.
+        self.noise = torch.randn(k * n, c, h, h, generator=gen, device=predictor.device, dtype=waypoints.dtype)
+        self.lat = torch.zeros(k, n, c, h, h, device=predictor.device)  # (K, N, C, h, w), valid where `done`
+        self.done = torch.zeros(k * n, dtype=torch.bool)
+        self.prior = None  # navwm.model.warp.Warp with fields (K*N, ...), valid where `done`
         s = predictor.cfg.frames.image_size
         d.frames = np.zeros((k, n, s, s, 3), np.uint8)
         d.ready = np.zeros(k, bool)
-        if prior is not None:
+        self.has_prior = predictor.model.has_prior
+        if self.has_prior:
             d.prior_frames = np.zeros((k, n, s, s, 3), np.uint8)
             d.prior_visible = np.zeros((k, n, s, s), bool)
 
-    def decode(self, cands) -> None:
+    def rows_of(self, cands) -> torch.Tensor:
+        n = self.wp.shape[1]
+        c = torch.as_tensor([int(x) for x in cands], dtype=torch.long)
+        return (c[:, None] * n + torch.arange(n)[None]).reshape(-1)
+
+    def last_rows(self) -> torch.Tensor:
+        k, n = self.wp.shape[:2]
+        return torch.arange(k) * n + (n - 1)
+
+    def ensure(self, rows, lap: str = "imagine") -> None:
+        """Imagine the rows (flat indices k * N + n) not imagined yet, in one batch."""
+        rows = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        todo = rows[~self.done[rows]].unique()
+        if len(todo) == 0:
+            return
+        n = self.wp.shape[1]
+        poses = self.wp.reshape(-1, 3)[todo][None, None]  # (1, 1, P, 3)
+        lat, prior = self.p.imagine_latents(self.enc, poses, self.spacing, self.steps, noise=self.noise[todo])
+        self.lat.view(-1, *self.lat.shape[2:])[todo] = lat[0, 0]
+        if prior is not None:
+            if self.prior is None:
+                total = self.lat.shape[0] * n
+                self.prior = dataclasses.replace(prior, **{f.name: getattr(prior, f.name).new_zeros((total, *getattr(prior, f.name).shape[1:]))
+                                                           for f in dataclasses.fields(prior)})  # fmt: skip
+            for f in dataclasses.fields(prior):
+                getattr(self.prior, f.name)[todo] = getattr(prior, f.name)
+        self.done[todo] = True
+        if self.clock is not None:
+            self.clock.lap(lap)
+
+    def latents(self, which: str) -> torch.Tensor | None:
+        """What a scorer reads (navwm.eval.scorers.frames_read): "all" (K, N, C, h, w), "last"
+        (K, 1, C, h, w), "none" None; imagined first where missing."""
+        if which == "none":
+            return None
+        if which == "last":
+            self.ensure(self.last_rows())
+            return self.lat[:, -1:]
+        self.ensure(torch.arange(len(self.done)))
+        return self.lat
+
+    def decode(self, cands, lap: str = "imagine") -> None:
         cands = [int(c) for c in cands if not self.d.ready[c]]
         if not cands:
             return
-        k, n = self.lat.shape[:2]
-        c = torch.as_tensor(cands)
-        rows = (c[:, None] * n + torch.arange(n)[None]).reshape(-1)  # (len(cands) * N,)
+        n = self.wp.shape[1]
+        rows = self.rows_of(cands)  # (len(cands) * N,)
+        self.ensure(rows, lap)
         sub = _rows(self.prior, rows)
+        c = torch.as_tensor(cands)
         shown, _, warped = self.p.render_imagined(self.lat[c].flatten(0, 1), sub)
         self.d.frames[cands] = shown.reshape(len(cands), n, *shown.shape[1:])
         if sub is not None:
@@ -183,17 +247,19 @@ class _Imagined:
 
     def last_frames(self) -> np.ndarray:
         """(K, 1, S, S, 3) the last imagined frame of every candidate as shown (pixel scorers read only these)."""
-        k, n = self.lat.shape[:2]
-        rows = torch.arange(k) * n + (n - 1)
+        rows = self.last_rows()
+        self.ensure(rows)
         return self.p.render_imagined(self.lat[:, -1], _rows(self.prior, rows))[0][:, None]
 
 
 def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, settings: Settings, spacing: float,
                    on_chosen: Callable[[Decision], None] | None = None, reason: bool = True, clock: _Clock | None = None,
-                   late_reasoning: bool = False) -> Decision:  # fmt: skip
+                   late_reasoning: bool = False, imagine_all_first: bool = False) -> Decision:  # fmt: skip
     """The visual-foresight planner on an encoded state, chosen candidate decoded first (see the module
     docstring); raises navwm.eval.planner.PlannerError for what the checkpoint cannot run. With
-    `late_reasoning`, reasoning the scorer does not read runs after `on_chosen`."""
+    `late_reasoning`, reasoning the scorer does not read runs after `on_chosen`; `imagine_all_first`
+    imagines all K x N frames before choosing whatever the scorer reads (the order before issue 15's
+    staging, kept for bench/decision.py: the same decision, later)."""
     clock = clock or _Clock()
     sc = scoring.get(settings.scorer)
     if not predictor.has_trajectory:
@@ -211,8 +277,18 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
         raise planning.PlannerError(f"scorer {settings.scorer!r} needs {', '.join(missing)}, which this checkpoint lacks")
     late = late_reasoning and reason and not sc.needs_reasoning
     d, imagined = _proposals(predictor, enc, settings, spacing, (reason or sc.needs_reasoning) and not late, clock)
+    # Imagine what the scorer reads before the choice (the last frame of each candidate for the
+    # latent / pixel scorers, none for the foresight weights without their progress term), the
+    # chosen candidate's other frames next and the rest after `on_chosen` (_finish).
+    d0 = None
+    if settings.scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
+        d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
+    reads = "all" if imagine_all_first else scoring.frames_read(settings.scorer, weights, d0)
     pred = Prediction(waypoints=d.candidates, probs=d.probs, targets=d.candidates[:, -1, :2], anchors=d.anchors, spacing=spacing,
-                      latents=imagined.lat if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
+                      latents=imagined.latents(reads) if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
+    if predictor.has_goal_estimate:  # the goal term of the foresight weights (and the goal scorer) steer by it
+        pred.goal_estimate = (predictor.goal_estimate(enc) if predictor.has_goal_head
+                              else predictor.critic_goal_estimate(enc.obs_latent, goal_latent[None]))  # fmt: skip
     if sc.needs_world_model:
         if settings.scorer in ("ssim", "psnr"):  # pixel scorers: the last frame of each candidate is all they read
             pred.frames = imagined.last_frames()
@@ -240,11 +316,8 @@ def _proposals(predictor: Predictor, enc: Encoded, settings: Settings, spacing: 
                  anchors=anchors.cpu().numpy() if anchors is not None else None)  # fmt: skip
     wp = torch.as_tensor(np.asarray(candidates, np.float32), device=predictor.device)
     imagined = None
-    if predictor.has_world_model:
-        gen = torch.Generator(device=predictor.device).manual_seed(int(settings.seed))
-        lat, prior = predictor.imagine_latents(enc, wp[None], spacing, settings.steps, gen)
-        imagined = _Imagined(predictor, d, lat[0], prior)
-        clock.lap("imagine")
+    if predictor.has_world_model:  # nothing imagined yet: each caller asks for the frames it needs first
+        imagined = _Imagined(predictor, d, enc, wp, spacing, settings.steps, settings.seed, clock)
     if reason:
         _reason(predictor, enc, d, clock)
     return d, imagined
@@ -270,7 +343,7 @@ def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock,
         on_chosen(d)
         clock.t = time.perf_counter()  # the caller's drawing is not the model's time
     if imagined is not None:
-        imagined.decode(range(len(d.candidates)))
+        imagined.decode(range(len(d.candidates)), lap="imagine_rest")
         clock.lap("decode_rest")
     if late_reason is not None:
         _reason(*late_reason, d, clock)
@@ -279,12 +352,15 @@ def _finish(d: Decision, imagined: "_Imagined | None", on_chosen, clock: _Clock,
 
 def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing: float | None = None,
            on_chosen: Callable[[Decision], None] | None = None, rng: np.random.Generator | None = None,
-           encoded: tuple[Encoded, torch.Tensor | None] | None = None, late_reasoning: bool = False) -> Decision:  # fmt: skip
+           encoded: tuple[Encoded, torch.Tensor | None] | None = None, late_reasoning: bool = False,
+           imagine_all_first: bool = False) -> Decision:  # fmt: skip
     """One decision for (context (M, H, W, 3), obs (H, W, 3), goal (H, W, 3) or None) images.
 
     `encoded`: `encode_decision(predictor, context, obs, goal)` of these very images, if the caller
     has it (the VAE is then skipped; nothing else changes). `late_reasoning`: the candidates' depth /
     semantics are made after `on_chosen` unless the scorer reads them (see the module docstring).
+    `imagine_all_first`: the foresight planner imagines every frame before it chooses (see
+    `foresight_plan`; nothing else changes).
     A planner the checkpoint cannot run (PlannerError) falls back to the goal-free proposals, the
     explanation says why; a checkpoint without a trajectory head then raises ValueError.
     """
@@ -301,7 +377,8 @@ def decide(predictor: Predictor, context, obs, goal, settings: Settings, spacing
     if goal is not None:
         try:
             if settings.policy == "foresight":
-                return foresight_plan(predictor, enc, goal_latent, goal, obs, settings, sp, on_chosen, clock=clock, late_reasoning=late_reasoning)
+                return foresight_plan(predictor, enc, goal_latent, goal, obs, settings, sp, on_chosen, clock=clock, late_reasoning=late_reasoning,
+                                      imagine_all_first=imagine_all_first)  # fmt: skip
             if settings.policy == "cem":
                 cfg = planning.CEMConfig(scorer=settings.cem_scorer, steps=settings.steps, seed=settings.seed)
                 res = planning.cem_plan(predictor, context, obs, goal, sp, cfg, encoded=enc)

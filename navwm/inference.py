@@ -195,11 +195,11 @@ class Predictor:
 
     @torch.no_grad()
     def imagine_latents(self, enc: Encoded, waypoints: torch.Tensor, spacing, steps: int | None = None,
-                        generator: torch.Generator | None = None) -> tuple[torch.Tensor, Warp | None]:
+                        generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, Warp | None]:
         """waypoints (B, K, N, 3) spacing units -> imagined latents (B, K, N, C, h, w) float32 and their
-        geometric prior (None without one): `NavWM.imagine` at the set precision."""
+        geometric prior (None without one): `NavWM.imagine` at the set precision (`noise`: its z_0)."""
         with self.autocast():
-            lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True)
+            lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True, noise=noise)
         return _f32(lat), prior
 
     # ------------------------------------------------------------------ predictions

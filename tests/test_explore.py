@@ -125,3 +125,66 @@ def test_late_reasoning_is_kept_when_the_scorer_reads_it(predictor):
     seen = []
     d = decide(predictor, ctx, obs, goal, Settings(scorer=name, steps=1), late_reasoning=True, on_chosen=lambda d: seen.append(d.depth))
     assert seen[0] is not None and d.planner == "foresight"
+
+
+def _counting(predictor, monkeypatch):
+    """Record the number of frames of each imagine_latents call."""
+    calls = []
+    real = predictor.imagine_latents
+
+    def counted(enc, waypoints, *a, **kw):
+        calls.append(int(np.prod(waypoints.shape[:3])))
+        return real(enc, waypoints, *a, **kw)
+
+    monkeypatch.setattr(predictor, "imagine_latents", counted)
+    return calls
+
+
+@pytest.mark.parametrize("scorer,before", [("latent_intent", "last"), ("intent", "none"), ("safety", "none")])
+def test_only_what_the_scorer_reads_is_imagined_before_the_choice(predictor, monkeypatch, scorer, before):
+    """Issue 15: the frames a scorer reads are imagined before the choice, the chosen candidate's
+    other frames next, the rest after on_chosen; the frames are those of one batch of all K x N."""
+    ctx, obs, goal = images(predictor, 8)
+    st = Settings(policy="foresight", scorer=scorer, top_k=None, steps=1, seed=5)
+    ref = decide(predictor, ctx, obs, goal, st)
+    calls = _counting(predictor, monkeypatch)
+    at_choice = []
+    d = decide(predictor, ctx, obs, goal, st, on_chosen=lambda d: at_choice.append(list(calls)))
+    k, n = d.candidates.shape[:2]
+    first = {"last": [k, n - 1], "none": [n]}[before]
+    assert at_choice == [first] and calls == first + [(k - 1) * n if before == "none" else (k - 1) * (n - 1)]
+    _same(d, ref)  # what was imagined first changes no frame
+    # One batch of all K x N frames from the decision's seed: the frames of the staged decision.
+    enc = predictor.encode(ctx, obs, goal)
+    gen = torch.Generator().manual_seed(5)
+    lat, prior = predictor.imagine_latents(enc, torch.as_tensor(d.candidates, dtype=torch.float32)[None], d.spacing, 1, gen)
+    shown = predictor.render_imagined(lat[0].flatten(0, 1), prior)[0].reshape(d.frames.shape)
+    assert np.abs(shown.astype(int) - d.frames.astype(int)).max() <= 1  # uint8 rounding of equal floats
+
+
+def test_the_shipped_foresight_weights_imagine_only_within_the_critics_trust(monkeypatch):
+    """The shipped weights count goal progress only while the critic puts the goal within their trust
+    radius: beyond it nothing is imagined before the choice, within it every frame; the staged choice
+    equals the planner's (navwm.eval.planner.plan imagines everything) either way."""
+    from pathlib import Path
+
+    from navwm.eval import scorers as scoring
+
+    p = Predictor.from_pretrained(Path(__file__).resolve().parents[1] / "checkpoints" / "navwm")
+    w = p.foresight_weights
+    assert w.progress > 0 and np.isfinite(w.trust_steps)
+    ctx, obs, goal = images(p, 9)
+    st = Settings(policy="foresight", scorer="foresight", steps=1, seed=2)
+    enc = p.encode(ctx, obs, goal)
+    d0 = scoring.current_distance(p.critic, enc.obs_latent[0], enc.goal_latent[0])
+    for trust in (0.5 * d0, 2.0 * d0):
+        monkeypatch.setattr(p, "foresight_weights", scoring.ForesightWeights(**{**w.__dict__, "trust_steps": trust}))
+        calls = _counting(p, monkeypatch)
+        at_choice = []
+        d = decide(p, ctx, obs, goal, st, on_chosen=lambda d: at_choice.append(list(calls)))
+        k, n = d.candidates.shape[:2]
+        assert at_choice == ([[n]] if trust < d0 else [[k * n]])
+        ref = planning.plan(p, ctx, obs, goal, None, planning.PlannerConfig(scorer="foresight", steps=1, seed=2), encoded=enc)
+        assert d.chosen == ref.index
+        np.testing.assert_allclose(d.scores, ref.scores, rtol=1e-4, atol=1e-4)
+        monkeypatch.undo()

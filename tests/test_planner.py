@@ -127,8 +127,8 @@ def test_real_model_with_monkeypatched_imagination_and_eval_counts(tiny, monkeyp
     goal_latent = tiny.encode_images(goal)[0]
     real = tiny.model.imagine
 
-    def imagine(enc, waypoints, spacing, steps=None, generator=None, return_prior=False):
-        z, prior = real(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True)  # (1, K, N, C, h, w)
+    def imagine(enc, waypoints, spacing, steps=None, generator=None, return_prior=False, noise=None):
+        z, prior = real(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True, noise=noise)  # (1, K, N, C, h, w)
         z[0, 2, -1] = goal_latent  # candidate 2 ends exactly at the goal
         return (z, prior) if return_prior else z
 

@@ -340,3 +340,25 @@ def test_foresight_goal_term_older_weight_files_and_its_grid(tmp_path):
              "goal": np.tile([[-3.0, 0.0]], (s, 1))}  # fmt: skip
     res = grid_search(terms, wps, gt, np.exp(terms["intent"]))
     assert res["best"]["goal"] > 0 and res["best"]["ate"] == 0.0 < res["intent_only"]["ate"]
+
+
+def test_frames_read_names_what_each_score_reads():
+    """navwm.explore imagines only these before choosing (issue 15); for the foresight weights it
+    follows score_foresight's own rule (progress counts within the trust radius)."""
+    assert {n: S.frames_read(n) for n in ("latent", "latent_intent", "ssim", "psnr", "progress", "intent", "safety", "goal")} == {
+        "latent": "last", "latent_intent": "last", "ssim": "last", "psnr": "last", "progress": "all",
+        "intent": "none", "safety": "none", "goal": "none"}  # fmt: skip
+    w = S.ForesightWeights(progress=1.0, safety=0.0, intent=1.0, trust_steps=10.0, chosen_on={"split": "x"})
+    assert S.frames_read("foresight", w, 5.0) == "all" and S.frames_read("foresight", w, 15.0) == "none"
+    assert S.frames_read("foresight", w, None) == "none"  # unknown distance: score_foresight leaves progress out too
+    assert S.frames_read("foresight", S.ForesightWeights(progress=0.0, chosen_on={"split": "x"}), 1.0) == "none"
+    assert S.frames_read("foresight", S.ForesightWeights(progress=1.0, chosen_on={"split": "x"}), None) == "all"  # no trust radius
+    with pytest.raises(S.ScorerError, match="depends on its weights"):
+        S.frames_read("foresight")
+    # A foresight score beyond the trust radius reads no imagined latents at all.
+    g, o = torch.randn(C, H, H, generator=torch.Generator().manual_seed(1)), torch.zeros(C, H, H)
+    d0 = float(DistanceCritic().route_distance(o[None], g[None])[0])
+    far = S.ForesightWeights(progress=1.0, safety=0.0, intent=1.0, trust_steps=0.5 * d0, chosen_on={"split": "x"})
+    probs = np.array([0.5, 0.3, 0.2])
+    s = S.score("foresight", S.ScoreInputs(latents=None, goal_latent=g, obs_latent=o, critic=DistanceCritic(), probs=probs, weights=far))
+    np.testing.assert_allclose(s, np.log(probs))

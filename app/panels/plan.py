@@ -307,7 +307,7 @@ class PlanPanel:
                                        f"({view.planner} on the '{view.scorer or 'intent'}' scorer, no world model)")  # fmt: skip
             return
         first = f"**{t['chosen_sent']:.0f} ms** click → chosen candidate's frames sent · " if "chosen_sent" in t else ""
-        model = " · ".join(f"{k} {t[k]:.0f}" for k in ("encode", "propose", "imagine", "reason", "score", "decode_chosen", "decode_rest", "cem") if k in t)
+        model = " · ".join(f"{k} {t[k]:.0f}" for k in ("encode", "propose", "reason", "imagine", "score", "decode_chosen", "imagine_rest", "decode_rest", "cem") if k in t)
         if t.get("encode") == 0.0:
             model += " (observation encoded when selected)"
         if "threads" in t:

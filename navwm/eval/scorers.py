@@ -341,13 +341,31 @@ def known_obstacles(inp: ScoreInputs, geo: FootprintGeometry) -> np.ndarray:
     return np.concatenate(pts) if pts else np.zeros((0, 2))
 
 
+def progress_counts(w: ForesightWeights, d0: float | None) -> bool:
+    """Whether the foresight score's progress term counts, given the critic's steps D(z_obs, g) from
+    the current frame to the goal (None: unknown)."""
+    return w.progress > 0 and (math.isinf(w.trust_steps) or (d0 is not None and d0 <= w.trust_steps))
+
+
+@torch.no_grad()
+def current_distance(critic, obs_latent, goal_latent) -> float:
+    """D(z_obs, g): the critic's steps from the current frame's latent (C, h, w) to the goal's."""
+    c, h = critic.config.latent_channels, critic.config.latent_size
+    for what, z in (("goal", goal_latent), ("current frame", obs_latent)):
+        if tuple(torch.as_tensor(z).shape) != (c, h, h):
+            raise ScorerError(f"the critic needs a {what} latent of shape {(c, h, h)}, got {tuple(torch.as_tensor(z).shape)} (an image of the wrong size?)")
+    return float(critic.route_distance(torch.as_tensor(obs_latent).float()[None], torch.as_tensor(goal_latent).float()[None])[0])
+
+
 def score_foresight(inp: ScoreInputs) -> np.ndarray:
     (w,) = _need(inp, "foresight", "weights")
     total = w.intent * score_intent(inp)
     if w.progress > 0:
-        lat, goal, critic = _need(inp, "foresight", "latents", "goal_latent", "critic")
-        d, d0 = critic_distances(critic, lat, goal, inp.obs_latent)
-        if math.isinf(w.trust_steps) or (d0 is not None and d0 <= w.trust_steps):
+        goal, critic = _need(inp, "foresight", "goal_latent", "critic")
+        d0 = current_distance(critic, inp.obs_latent, goal) if inp.obs_latent is not None else None
+        if progress_counts(w, d0):  # only then are the imagined frames read (frames_read)
+            (lat,) = _need(inp, "foresight", "latents")
+            d, _ = critic_distances(critic, lat, goal)
             total = total + w.progress * ((d0 if d0 is not None else 0.0) - d.mean(1))
     if w.safety > 0:
         total = total + w.safety * score_safety(inp)
@@ -379,6 +397,9 @@ class Scorer:
     needs_critic: bool = False
     needs_reasoning: bool = False
     needs_goal_head: bool = False
+    # The imagined frames the score reads: "last" (each candidate's frame N), "all", "none", or
+    # "weights" (foresight: all of them while its progress term counts, else none; `frames_read`).
+    reads: str = "none"
 
     @property
     def imagines(self) -> bool:
@@ -391,15 +412,15 @@ class Scorer:
 
 
 REGISTRY: dict[str, Scorer] = {s.name: s for s in (
-    Scorer("latent", score_latent, needs_world_model=True),
-    Scorer("latent_intent", score_latent_intent, needs_world_model=True, needs_intent=True),
-    Scorer("ssim", score_ssim, needs_world_model=True),
-    Scorer("psnr", score_psnr, needs_world_model=True),
+    Scorer("latent", score_latent, needs_world_model=True, reads="last"),
+    Scorer("latent_intent", score_latent_intent, needs_world_model=True, needs_intent=True, reads="last"),
+    Scorer("ssim", score_ssim, needs_world_model=True, reads="last"),
+    Scorer("psnr", score_psnr, needs_world_model=True, reads="last"),
     Scorer("intent", score_intent, needs_intent=True),
-    Scorer("progress", score_progress, needs_world_model=True, needs_critic=True),
+    Scorer("progress", score_progress, needs_world_model=True, needs_critic=True, reads="all"),
     Scorer("safety", score_safety, needs_reasoning=True),
     Scorer("goal", score_goal, needs_goal_head=True),
-    Scorer("foresight", score_foresight, needs_world_model=True, needs_intent=True, needs_critic=True, needs_reasoning=True),
+    Scorer("foresight", score_foresight, needs_world_model=True, needs_intent=True, needs_critic=True, needs_reasoning=True, reads="weights"),
 )}  # fmt: skip
 SCORERS = tuple(REGISTRY)
 
@@ -408,6 +429,19 @@ def get(name: str) -> Scorer:
     if name not in REGISTRY:
         raise ScorerError(f"unknown scorer {name!r}; choose from {SCORERS}")
     return REGISTRY[name]
+
+
+def frames_read(name: str, weights: ForesightWeights | None = None, d0: float | None = None) -> str:
+    """Which imagined frames scorer `name` reads for one decision: "last", "all" or "none" (for
+    "foresight", from its `weights` and the critic's D(z_obs, g) = `d0`, as `score_foresight` decides).
+    A planner that imagines only these before it chooses (navwm.explore) picks what imagining every
+    frame would pick."""
+    s = get(name)
+    if s.reads != "weights":
+        return s.reads
+    if weights is None:
+        raise ScorerError(f"scorer {name!r}: which frames it reads depends on its weights, none given")
+    return "all" if progress_counts(weights, d0) else "none"
 
 
 def missing_needs(name: str, *, world_model: bool, intent: bool, critic: bool, reasoning: bool, goal_head: bool = False) -> list[str]:

@@ -289,13 +289,18 @@ class NavWM(nn.Module):
 
     @torch.no_grad()
     def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None,
-                return_prior: bool = False) -> torch.Tensor | tuple[torch.Tensor, Warp | None]:
+                return_prior: bool = False, noise: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, Warp | None]:
         """Imagine the latents of every candidate's future frames in one batch.
 
         waypoints (B, K, N, 3) spacing units in the current frame; spacing (B,) or float metres.
         Returns (B, K, N, C, h, w) scaled VAE latents; with `return_prior` also the geometric prior's
         pixel-space `Warp` of every frame (fields (B*K*N, ...)), or None without a prior. The prior and
         the ray field are made once per frame, not once per Euler step.
+
+        `noise` (B*K*N, C, h, w), if given, is the flow's starting point z_0 instead of a draw from
+        `generator`. Every frame depends on its own pose and z_0 alone (the encoded state is shared), so
+        imagining a subset of a batch's frames with the matching rows of that batch's z_0 gives the
+        frames the whole batch gives (navwm.explore imagines what the scorer reads first).
         """
         b, k, n, _ = waypoints.shape
         steps = steps or self.config.world_model.sample_steps
@@ -305,7 +310,12 @@ class NavWM(nn.Module):
         ctx = enc.context[idx]  # (B*K*N, S, D)
         obs = enc.obs_latent[idx]  # (B*K*N, C, h, w)
         c, h = self.config.vae.latent_channels, self.config.latent_size
-        z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
+        if noise is None:
+            z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
+        elif tuple(noise.shape) != (b * k * n, c, h, h):
+            raise ValueError(f"imagine: noise must be ({b * k * n}, {c}, {h}, {h}) for waypoints {tuple(waypoints.shape)}, got {tuple(noise.shape)}")
+        else:
+            z0 = noise.to(device=waypoints.device, dtype=waypoints.dtype)
         rel = rel.reshape(b * k * n, 3)
         prior, wp = None, None
         if self.has_prior:
