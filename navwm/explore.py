@@ -149,13 +149,6 @@ def encode_decision(predictor: Predictor, context, obs, goal=None) -> tuple[Enco
     return enc.float(), (g[0] if g is not None else None)
 
 
-def _rows(prior, idx: torch.Tensor):
-    """The geometric prior (a navwm.model.warp.Warp, fields (K*N, ...)) at rows idx."""
-    if prior is None:
-        return None
-    return dataclasses.replace(prior, **{f.name: getattr(prior, f.name)[idx] for f in dataclasses.fields(prior)})
-
-
 def _goal_frame(goal, size: int) -> np.ndarray:
     g = np.asarray(goal)
     return g if g.shape[:2] == (size, size) else cv2.resize(g, (size, size), interpolation=cv2.INTER_AREA)
@@ -236,7 +229,7 @@ class _Imagined:
         n = self.wp.shape[1]
         rows = self.rows_of(cands)  # (len(cands) * N,)
         self.ensure(rows, lap)
-        sub = _rows(self.prior, rows)
+        sub = planning.warp_rows(self.prior, rows)
         c = torch.as_tensor(cands)
         shown, _, warped = self.p.render_imagined(self.lat[c].flatten(0, 1), sub)
         self.d.frames[cands] = shown.reshape(len(cands), n, *shown.shape[1:])
@@ -249,7 +242,7 @@ class _Imagined:
         """(K, 1, S, S, 3) the last imagined frame of every candidate as shown (pixel scorers read only these)."""
         rows = self.last_rows()
         self.ensure(rows)
-        return self.p.render_imagined(self.lat[:, -1], _rows(self.prior, rows))[0][:, None]
+        return self.p.render_imagined(self.lat[:, -1], planning.warp_rows(self.prior, rows))[0][:, None]
 
 
 def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, settings: Settings, spacing: float,

@@ -187,4 +187,8 @@ def test_the_shipped_foresight_weights_imagine_only_within_the_critics_trust(mon
         ref = planning.plan(p, ctx, obs, goal, None, planning.PlannerConfig(scorer="foresight", steps=1, seed=2), encoded=enc)
         assert d.chosen == ref.index
         np.testing.assert_allclose(d.scores, ref.scores, rtol=1e-4, atol=1e-4)
+        # The closed loop's planner (imagine "scored") imagines as little and picks the same.
+        lazy = planning.plan(p, ctx, obs, goal, None, planning.PlannerConfig(scorer="foresight", steps=1, seed=2, imagine="scored"), encoded=enc)
+        assert lazy.index == ref.index and lazy.cost.cdit_frames == (0 if trust < d0 else k * n)
+        np.testing.assert_allclose(lazy.scores, ref.scores, rtol=1e-4, atol=1e-4)
         monkeypatch.undo()

@@ -299,3 +299,24 @@ def test_motion_primitives_compete_beside_the_proposals_and_win_when_the_goal_is
     for bad in ("0:0.6:1", "x:1", "3:0"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(base_args + ["--primitives", bad])
+
+
+@pytest.mark.parametrize("scorer,frames", [("latent", 1), ("latent_intent", 1), ("ssim", 1), ("intent", 0)])
+def test_imagine_scored_chooses_what_imagining_everything_chooses(tiny, scorer, frames):
+    """PlannerConfig.imagine "scored" (the closed-loop rollouts): only the frames the scorer reads,
+    each with its row of the one-batch z_0, so the same pick and scores with fewer CDiT frames."""
+    s, m = tiny.cfg.frames.image_size, tiny.cfg.frames.context
+    rng = np.random.default_rng(4)
+    ctx, obs, goal = rng.integers(0, 256, (m, s, s, 3), dtype=np.uint8), rng.integers(0, 256, (s, s, 3), dtype=np.uint8), rng.integers(0, 256, (s, s, 3), dtype=np.uint8)
+    prims = ((0.0, 0.5), (1.0, -0.3))
+    full = P.plan(tiny, ctx, obs, goal, config=P.PlannerConfig(scorer=scorer, seed=3, primitives=prims))
+    lazy = P.plan(tiny, ctx, obs, goal, config=P.PlannerConfig(scorer=scorer, seed=3, primitives=prims, imagine="scored"))
+    k, n = full.candidates.shape[:2]
+    steps = tiny.cfg.world_model.sample_steps
+    assert lazy.index == full.index
+    np.testing.assert_allclose(lazy.scores, full.scores, rtol=1e-5, atol=1e-6)
+    assert full.cost.cdit_frames == steps * (k * n if scorer != "intent" else 0) and lazy.cost.cdit_frames == steps * k * frames
+    if frames:
+        torch.testing.assert_close(lazy.latents[:, -1], full.latents[:, -1], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="imagine must be 'all' or 'scored'"):
+        P.PlannerConfig(imagine="some")

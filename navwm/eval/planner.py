@@ -25,6 +25,8 @@ Waypoints are (x, y, yaw) in spacing units in the current robot frame (navwm.geo
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
@@ -103,8 +105,16 @@ class PlannerConfig:
     # compete beside the K proposals: the proposals all drive 0.5-1.4 m forward within +-45 degrees,
     # so a goal beside or behind the robot, or a wall ahead, leaves no candidate that turns. () = off.
     primitives: tuple[tuple[float, float], ...] = ()
+    # "all": every candidate's N frames imagined and decoded (the pictures, the imagined-mode rollouts
+    # and the arrival rule show or read them); "scored": only the frames the scorer reads
+    # (navwm.eval.scorers.frames_read: each candidate's last frame for the latent / pixel scorers,
+    # none beyond the foresight weights' trust radius), decoded only for the pixel scorers. The same
+    # choice, sooner: closed-loop rollouts use it (navwm-eval), where nothing looks at the frames.
+    imagine: str = "all"
 
     def __post_init__(self):
+        if self.imagine not in ("all", "scored"):
+            raise ValueError(f"PlannerConfig.imagine must be 'all' or 'scored', got {self.imagine!r}")
         self.primitives = tuple((float(v), float(w)) for v, w in self.primitives)
         for v, w in self.primitives:
             if not (np.isfinite(v) and np.isfinite(w) and 0.0 <= v <= 2.0 and abs(w) <= 1.0):
@@ -342,6 +352,38 @@ def score_inputs(predictor, pred, goal_latent, goal_frame, enc=None, weights=Non
                        extra_obstacles=memory.obstacles() if memory is not None and memory.config.bumps else None)  # fmt: skip
 
 
+def _imagine_scored(predictor, enc, pred, goal_latent, cfg: PlannerConfig, weights, sp: float) -> None:
+    """PlannerConfig.imagine "scored": imagine into `pred` only the frames the scorer reads, each with
+    its row of the z_0 that `Predictor.predict` draws for all of them from cfg.seed (NavWM.imagine:
+    a frame depends on its pose and z_0 alone), so the scores are those of imagining everything."""
+    d0 = None
+    if cfg.scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
+        d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
+    reads = scoring.frames_read(cfg.scorer, weights, d0)
+    if reads == "none":
+        return
+    wp = torch.as_tensor(np.asarray(pred.waypoints, np.float32), device=predictor.device)  # (K, N, 3)
+    k, n = wp.shape[:2]
+    c, h = predictor.cfg.vae.latent_channels, predictor.cfg.latent_size
+    gen = torch.Generator(device=predictor.device).manual_seed(int(cfg.seed))
+    noise = torch.randn(k * n, c, h, h, generator=gen, device=predictor.device, dtype=wp.dtype)  # predict's draw
+    rows = torch.arange(k * n) if reads == "all" else torch.arange(k) * n + (n - 1)
+    lat, prior = predictor.imagine_latents(enc, wp.reshape(-1, 3)[rows][None, None], sp, cfg.steps, noise=noise[rows])
+    f = n if reads == "all" else 1
+    pred.latents = lat[0, 0].reshape(k, f, *lat.shape[-3:])  # (K, F, C, h, w): F = N, or 1 (the last frames)
+    if cfg.scorer in ("ssim", "psnr"):  # the pixel scorers read the last frame as shown
+        last = torch.arange(k) * f + (f - 1)
+        shown = predictor.render_imagined(pred.latents[:, -1], warp_rows(prior, last))[0]
+        pred.frames = shown[:, None]  # (K, 1, S, S, 3)
+
+
+def warp_rows(prior, idx: torch.Tensor):
+    """The geometric prior (a navwm.model.warp.Warp, fields (P, ...)) at rows idx (None stays None)."""
+    if prior is None:
+        return None
+    return dataclasses.replace(prior, **{f.name: getattr(prior, f.name)[idx] for f in dataclasses.fields(prior)})
+
+
 def plan(predictor, context, obs, goal, spacing: float | None = None, config: PlannerConfig | None = None, encoded=None,
          memory=None) -> PlanResult:  # fmt: skip
     """The visual-foresight planner: one decision for (context (M, H, W, 3), obs, goal) images.
@@ -369,12 +411,15 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if cfg.primitives:
             v, w = np.array(cfg.primitives).T
             extra["extra_waypoints"] = straight_line_waypoints(v, w, predictor.cfg.frames.horizon)  # (P, N, 3)
-        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model, reason=sc.needs_reasoning, steps=cfg.steps,
-                                 seed=cfg.seed, encoded=enc, **extra)  # fmt: skip
+        scored = cfg.imagine == "scored" and cfg.arrival is None  # the arrival rule reads every frame
+        pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model and not scored, reason=sc.needs_reasoning,
+                                 steps=cfg.steps, seed=cfg.seed, encoded=enc, **extra)  # fmt: skip
         goal_latent = None
         if sc.needs_world_model:  # (C, h, w), encoded once per decision
             g = getattr(enc, "goal_latent", None)
             goal_latent = g[0] if g is not None else predictor.encode_images(goal)[0]
+            if scored:
+                _imagine_scored(predictor, enc, pred, goal_latent, cfg, weights, sp)
         goal_frame = _as_model_frame(goal, size)
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate
@@ -387,8 +432,8 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         raw = scoring.score(cfg.scorer, inputs)
         if memory is not None and memory.config.explore:
             raw = raw + memory.explore_scores(np.asarray(pred.waypoints, np.float64)[:, -1, :2] * sp)
-    if pred.frames is not None:
-        cost.frames_imagined = int(np.prod(pred.frames.shape[:2]))
+    if pred.latents is not None:
+        cost.frames_imagined = int(np.prod(pred.latents.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
     stop, why = None, explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs)
     override = None

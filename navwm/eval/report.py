@@ -31,6 +31,7 @@ point to local TorchScript weights (navwm.eval.metrics.load_perceptual_metric).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -144,6 +145,8 @@ def run_suite(args) -> Path:
 
     def rollouts(name, kind, mode, policy, eps, planner=pcfg):
         t0 = time.perf_counter()
+        if mode == "closed_loop":  # nothing looks at the imagined frames: only what the scorer reads (the same choices)
+            planner = dataclasses.replace(planner, imagine="scored")
         rc = RolloutConfig(mode=mode, policy=policy, execute=args.execute, budget_factor=args.budget_factor, planner=planner, cem=ccfg, seed=args.seed,
                            memory=args.memory)  # fmt: skip
         res = [run_rollout(d, predictors[name], rc) for d in eps]
@@ -177,8 +180,8 @@ def run_suite(args) -> Path:
                 continue
             for pol in [q for q in _policies_for(info[name], policies) if q != "cem"]:
                 t0 = time.perf_counter()
-                rc = RolloutConfig(mode="closed_loop", policy=pol, execute=args.execute, budget_factor=args.budget_factor, planner=pcfg,
-                                   cem=ccfg, seed=args.seed, memory=args.memory)  # fmt: skip
+                rc = RolloutConfig(mode="closed_loop", policy=pol, execute=args.execute, budget_factor=args.budget_factor,
+                                   planner=dataclasses.replace(pcfg, imagine="scored"), cem=ccfg, seed=args.seed, memory=args.memory)  # fmt: skip
                 res = [topological_rollout(d, p, rc, TopoConfig()) for d in data]
                 tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
                 tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
