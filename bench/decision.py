@@ -12,7 +12,10 @@ ahead; random images without the data), two orders alternating run by run in one
     all      all K x N frames imagined before the choice (the order before; `imagine_all_first`)
 
 Both give the same decision and frames (tests/test_explore.py). Prints the medians of each and the
-ratio staged / all; bench/app.py measures the same through the browser.
+ratio staged / all; bench/app.py measures the same through the browser. Then the closed loop's
+planner, `navwm.eval.planner.plan` with `PlannerConfig.imagine` "scored" (only what the scorer
+reads, nothing decoded) against "all" (every frame imagined and decoded), alternating likewise:
+the same pick (tests/test_planner.py), the time one closed-loop decision takes.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from navwm.eval import planner as planning
 from navwm.explore import Settings, decide, encode_decision
 from navwm.inference import Predictor, default_precision, kept_casts
 
@@ -81,7 +85,20 @@ def main() -> None:
             print(f"{scorer:14s} chosen frames: staged {med['staged'][0]:.0f} ms, all first {med['all'][0]:.0f} ms "
                   f"(x{med['staged'][0] / med['all'][0]:.2f});  all frames: staged {med['staged'][1]:.0f} ms, "
                   f"all first {med['all'][1]:.0f} ms (x{med['staged'][1] / med['all'][1]:.2f})")  # fmt: skip
-    print(json.dumps({k: {o: [round(x, 1) for x in v] for o, v in r.items()} for k, r in report.items()}))
+        for scorer in a.scorers.split(","):
+            times = {"scored": [], "all": []}
+            for rep in range(a.repeats + 1):
+                ctx, obs, goal = np.stack(fr[rep : rep + m]), fr[rep + m], fr[rep + m + 20]
+                enc = pred.encode(ctx, obs, goal)  # a rollout encodes each observation once
+                for mode in (("scored", "all") if rep % 2 else ("all", "scored")):
+                    t0 = time.perf_counter()
+                    planning.plan(pred, ctx, obs, goal, None, planning.PlannerConfig(scorer=scorer, imagine=mode), encoded=enc)
+                    if rep:
+                        times[mode].append(1e3 * (time.perf_counter() - t0))
+            med = {o: statistics.median(t) for o, t in times.items()}
+            report[f"plan/{scorer}"] = med
+            print(f"{scorer:14s} closed-loop decision (plan, encoded): scored {med['scored']:.0f} ms, all {med['all']:.0f} ms (x{med['scored'] / med['all']:.2f})")
+    print(json.dumps({k: ({o: [round(x, 1) for x in v] if isinstance(v, tuple) else round(v, 1) for o, v in r.items()}) for k, r in report.items()}))
 
 
 if __name__ == "__main__":

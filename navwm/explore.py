@@ -277,6 +277,10 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
     if settings.scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
         d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
     reads = "all" if imagine_all_first else scoring.frames_read(settings.scorer, weights, d0)
+    if reads == "last" and imagined is not None:
+        # With the last frames, the most probable candidate's others in the same batch: the latent
+        # scorers keep it on most decisions, and then nothing is left to imagine before it is shown.
+        imagined.ensure(torch.cat([imagined.last_rows(), imagined.rows_of([int(np.argmax(d.probs))])]))
     pred = Prediction(waypoints=d.candidates, probs=d.probs, targets=d.candidates[:, -1, :2], anchors=d.anchors, spacing=spacing,
                       latents=imagined.latents(reads) if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
     if predictor.has_goal_estimate:  # the goal term of the foresight weights (and the goal scorer) steer by it

@@ -151,8 +151,12 @@ def test_only_what_the_scorer_reads_is_imagined_before_the_choice(predictor, mon
     at_choice = []
     d = decide(predictor, ctx, obs, goal, st, on_chosen=lambda d: at_choice.append(list(calls)))
     k, n = d.candidates.shape[:2]
-    first = {"last": [k, n - 1], "none": [n]}[before]
-    assert at_choice == [first] and calls == first + [(k - 1) * n if before == "none" else (k - 1) * (n - 1)]
+    # "last": each candidate's last frame and the most probable one's others in one batch (then the
+    # chosen candidate's others, unless it is the most probable one); "none": the chosen one's N.
+    top = int(np.argmax(d.probs))
+    first = {"last": [k + n - 1] + ([] if d.chosen == top else [n - 1]), "none": [n]}[before]
+    rest = (k - 1) * n if before == "none" else (k - 1) * (n - 1) - (0 if d.chosen == top else n - 1)
+    assert at_choice == [first] and calls == first + [rest]
     _same(d, ref)  # what was imagined first changes no frame
     # One batch of all K x N frames from the decision's seed: the frames of the staged decision.
     enc = predictor.encode(ctx, obs, goal)
