@@ -45,7 +45,6 @@ Waypoints are (x, y, yaw) in spacing units in the current robot frame.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -166,18 +165,15 @@ class _Imagined:
         self.p, self.d, self.enc, self.spacing, self.steps, self.clock = predictor, d, enc, spacing, steps, clock
         self.wp = waypoints  # (K, N, 3) spacing units
         k, n = waypoints.shape[:2]
-        c, h = predictor.cfg.vae.latent_channels, predictor.cfg.latent_size
         gen = torch.Generator(device=predictor.device).manual_seed(int(seed))
-        # The very draw NavWM.imagine makes for one batch of all K x N frames.
-        self.noise = torch.randn(k * n, c, h, h, generator=gen, device=predictor.device, dtype=waypoints.dtype)
-        self.lat = torch.zeros(k, n, c, h, h, device=predictor.device)  # (K, N, C, h, w), valid where `done`
+        self.noise = predictor.imagine_noise(k * n, gen)  # one batch's z_0
+        self.lat = torch.zeros(k, n, *self.noise.shape[1:], device=predictor.device)  # (K, N, C, h, w), valid where `done`
         self.done = torch.zeros(k * n, dtype=torch.bool)
         self.prior = None  # navwm.model.warp.Warp with fields (K*N, ...), valid where `done`
         s = predictor.cfg.frames.image_size
         d.frames = np.zeros((k, n, s, s, 3), np.uint8)
         d.ready = np.zeros(k, bool)
-        self.has_prior = predictor.model.has_prior
-        if self.has_prior:
+        if predictor.model.has_prior:
             d.prior_frames = np.zeros((k, n, s, s, 3), np.uint8)
             d.prior_visible = np.zeros((k, n, s, s), bool)
 
@@ -273,10 +269,7 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
     # Imagine what the scorer reads before the choice (the last frame of each candidate for the
     # latent / pixel scorers, none for the foresight weights without their progress term), the
     # chosen candidate's other frames next and the rest after `on_chosen` (_finish).
-    d0 = None
-    if settings.scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
-        d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
-    reads = "all" if imagine_all_first else scoring.frames_read(settings.scorer, weights, d0)
+    reads = "all" if imagine_all_first else planning.frames_to_imagine(predictor, settings.scorer, weights, enc, goal_latent)
     if reads == "last" and imagined is not None:
         # With the last frames, the most probable candidate's others in the same batch: the latent
         # scorers keep it on most decisions, and then nothing is left to imagine before it is shown.

@@ -202,6 +202,11 @@ class Predictor:
             lat, prior = self.model.imagine(enc, waypoints, spacing, steps=steps, generator=generator, return_prior=True, noise=noise)
         return _f32(lat), prior
 
+    def imagine_noise(self, frames: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The z_0 (frames, C, h, w) float32 that `imagine_latents` draws from `generator` for a batch of
+        `frames` frames: pass rows of it as `noise` to imagine a subset with the frames of the batch."""
+        return self.model.imagine_noise(frames, generator, self.device, torch.float32)
+
     # ------------------------------------------------------------------ predictions
     @torch.no_grad()
     def goal_estimate(self, enc: Encoded) -> np.ndarray:

@@ -196,3 +196,11 @@ def test_the_shipped_foresight_weights_imagine_only_within_the_critics_trust(mon
         assert lazy.index == ref.index and lazy.cost.cdit_frames == (0 if trust < d0 else k * n)
         np.testing.assert_allclose(lazy.scores, ref.scores, rtol=1e-4, atol=1e-4)
         monkeypatch.undo()
+
+
+def test_imagine_refuses_noise_of_the_wrong_shape(predictor):
+    ctx, obs, goal = images(predictor, 10)
+    enc = predictor.encode(ctx, obs, goal)
+    wp = torch.zeros(1, 1, 3, 3)
+    with pytest.raises(ValueError, match=r"noise must be \(3, "):
+        predictor.imagine_latents(enc, wp, 0.25, noise=predictor.imagine_noise(2))

@@ -356,25 +356,27 @@ def _imagine_scored(predictor, enc, pred, goal_latent, cfg: PlannerConfig, weigh
     """PlannerConfig.imagine "scored": imagine into `pred` only the frames the scorer reads, each with
     its row of the z_0 that `Predictor.predict` draws for all of them from cfg.seed (NavWM.imagine:
     a frame depends on its pose and z_0 alone), so the scores are those of imagining everything."""
-    d0 = None
-    if cfg.scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
-        d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
-    reads = scoring.frames_read(cfg.scorer, weights, d0)
+    reads = frames_to_imagine(predictor, cfg.scorer, weights, enc, goal_latent)
     if reads == "none":
         return
     wp = torch.as_tensor(np.asarray(pred.waypoints, np.float32), device=predictor.device)  # (K, N, 3)
     k, n = wp.shape[:2]
-    c, h = predictor.cfg.vae.latent_channels, predictor.cfg.latent_size
     gen = torch.Generator(device=predictor.device).manual_seed(int(cfg.seed))
-    noise = torch.randn(k * n, c, h, h, generator=gen, device=predictor.device, dtype=wp.dtype)  # predict's draw
+    noise = predictor.imagine_noise(k * n, gen)  # predict's draw
     rows = torch.arange(k * n) if reads == "all" else torch.arange(k) * n + (n - 1)
     lat, prior = predictor.imagine_latents(enc, wp.reshape(-1, 3)[rows][None, None], sp, cfg.steps, noise=noise[rows])
-    f = n if reads == "all" else 1
-    pred.latents = lat[0, 0].reshape(k, f, *lat.shape[-3:])  # (K, F, C, h, w): F = N, or 1 (the last frames)
-    if cfg.scorer in ("ssim", "psnr"):  # the pixel scorers read the last frame as shown
-        last = torch.arange(k) * f + (f - 1)
-        shown = predictor.render_imagined(pred.latents[:, -1], warp_rows(prior, last))[0]
-        pred.frames = shown[:, None]  # (K, 1, S, S, 3)
+    pred.latents = lat[0, 0].reshape(k, -1, *lat.shape[-3:])  # (K, F, C, h, w): F = N, or 1 (the last frames)
+    if cfg.scorer in ("ssim", "psnr"):  # the pixel scorers read the last frames ("last": what was imagined), as shown
+        pred.frames = predictor.render_imagined(lat[0, 0], prior)[0][:, None]  # (K, 1, S, S, 3)
+
+
+def frames_to_imagine(predictor, scorer: str, weights, enc, goal_latent) -> str:
+    """`navwm.eval.scorers.frames_read` for one decision: "last", "all" or "none"; for the foresight
+    weights it asks the critic how far the goal is from the current frame (their trust radius)."""
+    d0 = None
+    if scorer == "foresight" and weights.progress > 0 and predictor.critic is not None and not math.isinf(weights.trust_steps):
+        d0 = scoring.current_distance(predictor.critic, enc.obs_latent[0], goal_latent)
+    return scoring.frames_read(scorer, weights, d0)
 
 
 def warp_rows(prior, idx: torch.Tensor):

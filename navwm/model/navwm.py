@@ -287,6 +287,11 @@ class NavWM(nn.Module):
         g = self.config.world_model.cdit.ray_grid
         return plucker_ray_field(rel_pose_m, self.intrinsics, (g, g), camera_height=self.config.frames.camera_height)
 
+    def imagine_noise(self, frames: int, generator: torch.Generator | None = None, device=None, dtype=torch.float32) -> torch.Tensor:
+        """The flow's starting points z_0 (frames, C, h, w) that `imagine` draws for a batch of `frames`."""
+        c, h = self.config.vae.latent_channels, self.config.latent_size
+        return torch.randn(frames, c, h, h, generator=generator, device=device, dtype=dtype)
+
     @torch.no_grad()
     def imagine(self, enc: Encoded, waypoints: torch.Tensor, spacing: torch.Tensor | float, steps: int | None = None, generator: torch.Generator | None = None,
                 return_prior: bool = False, noise: torch.Tensor | None = None) -> torch.Tensor | tuple[torch.Tensor, Warp | None]:
@@ -311,7 +316,7 @@ class NavWM(nn.Module):
         obs = enc.obs_latent[idx]  # (B*K*N, C, h, w)
         c, h = self.config.vae.latent_channels, self.config.latent_size
         if noise is None:
-            z0 = torch.randn(b * k * n, c, h, h, generator=generator, device=waypoints.device, dtype=waypoints.dtype)
+            z0 = self.imagine_noise(b * k * n, generator, waypoints.device, waypoints.dtype)
         elif tuple(noise.shape) != (b * k * n, c, h, h):
             raise ValueError(f"imagine: noise must be ({b * k * n}, {c}, {h}, {h}) for waypoints {tuple(waypoints.shape)}, got {tuple(noise.shape)}")
         else:
