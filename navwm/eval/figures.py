@@ -453,16 +453,14 @@ def _skip(report: dict, figure: str, why: str, log) -> None:
 def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFAULT_EPISODES, log=print) -> dict:
     """Draw every figure of the module docstring for checkpoint `ckpt` on GNM root `data` into `out`;
     returns (and writes) the figures.json content."""
-    import torch
-
     from navwm.eval.planner import DEFAULT_SCORER, PlannerConfig, plan
     from navwm.inference import Predictor
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     predictor = Predictor.from_pretrained(ckpt)
-    model, cfg = predictor.model, predictor.cfg
-    has_traj, has_wm, has_wr = model.trajectory is not None, model.world_model is not None, model.reasoning is not None
+    cfg = predictor.cfg
+    has_traj, has_wm, has_wr = predictor.has_trajectory, predictor.has_world_model, predictor.has_reasoning
     n = cfg.frames.horizon
     report: dict = {"version": FIGURES_VERSION, "checkpoint": str(ckpt), "data": str(data), "seed": seed,
                     "scorer": DEFAULT_SCORER if has_traj and has_wm else None,
@@ -535,12 +533,9 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
         if not has_wr:
             _skip(report, name, "the checkpoint has no world reasoning (reasoning.enabled = false)", log)
         else:
-            with torch.no_grad():
-                poses = torch.as_tensor(gt_wp, dtype=torch.float32, device=predictor.device)[None]  # (1, N, 3)
-                depth, sem = model.reason(enc, poses)  # (1, N, r, r), (1, N, S, r, r)
+            depth, sem = predictor.reason_candidates(enc, np.asarray(gt_wp, np.float32)[None])  # (1, N, r, r), (1, N, r, r) ids or (1, N, S, r, r)
             mode = cfg.reasoning.semantic_mode
-            pred_depth = depth[0].cpu().numpy()
-            pred_sem = sem[0].argmax(1).to(torch.uint8).cpu().numpy() if mode == "classes" else sem[0].cpu().numpy()
+            pred_depth, pred_sem = depth[0], sem[0]
             r = pred_depth.shape[-1]
             gt_depth, gt_sem = _labels(tr, t, n, r)
             rel = depth_abs_rel(pred_depth, gt_depth) if gt_depth is not None else float("nan")

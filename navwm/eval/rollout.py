@@ -199,7 +199,7 @@ def start_rollout(data: EpisodeData, predictor=None, config: RolloutConfig | Non
     cfg = config or RolloutConfig()
     if cfg.mode != "replay" and predictor is None and cfg.policy != EXPERT:
         raise ValueError(f"a {cfg.mode} rollout needs a predictor")
-    if cfg.mode == "imagined" and getattr(predictor.model, "world_model", None) is None:
+    if cfg.mode == "imagined" and not predictor.has_world_model:
         raise ValueError("an imagined rollout needs a checkpoint with a world model (world_model.enabled = false here)")
     renderer = contact = expert = None
     if cfg.mode == "closed_loop":
@@ -402,7 +402,7 @@ def switch_mode(state: RolloutState, mode: str) -> RolloutState:
             raise ValueError(f"episode {d.id}: reality needs the scene and camera intrinsics (real robot data has none)")
         st.contact = st.contact or _contact_model(d)
         st.renderer = st.renderer or _renderer(d)
-    elif st.predictor is None or getattr(st.predictor.model, "world_model", None) is None:
+    elif st.predictor is None or not st.predictor.has_world_model:
         raise ValueError("imagination needs a checkpoint with a world model (world_model.enabled = false here)")
     st.config = dataclasses.replace(st.config, mode=mode)
     if mode == "closed_loop":
