@@ -362,3 +362,35 @@ def test_frames_read_names_what_each_score_reads():
     probs = np.array([0.5, 0.3, 0.2])
     s = S.score("foresight", S.ScoreInputs(latents=None, goal_latent=g, obs_latent=o, critic=DistanceCritic(), probs=probs, weights=far))
     np.testing.assert_allclose(s, np.log(probs))
+
+
+def test_closed_loop_goal_sweep_choice_and_refusals():
+    """navwm-choose-weights step 4: the goal weight with the most closed-loop successes wins, ties go
+    to fewer contacts a step, then to the offline weight; test episodes and bad weight lists are refused."""
+    from types import SimpleNamespace
+
+    from navwm.eval import choose_weights as CW
+
+    outcomes = {0.5: [(True, 4, 20), (False, 2, 30)], 1.0: [(True, 1, 20), (True, 9, 30)], 2.0: [(True, 0, 20), (True, 2, 30)]}
+    asked = []
+
+    def run(w):
+        asked.append(w)
+        return [{"success": s, "collisions": c, "steps": n} for s, c, n in outcomes[w]]
+
+    res = CW.closed_loop_sweep(run, (0.5, 1.0, 2.0), offline_goal=0.5)
+    assert asked == [0.5, 1.0, 2.0] and res["chosen"] == 2.0  # 2/2 each for 1.0 and 2.0: fewer contacts wins
+    assert [r["successes"] for r in res["compared"]] == [1, 2, 2] and res["compared"][2]["contacts_per_step"] == 2 / 50
+    outcomes[4.0] = outcomes[2.0]
+    assert CW.closed_loop_sweep(run, (4.0, 2.0), offline_goal=1.0)["chosen"] == 2.0  # a full tie: nearest the offline weight
+    assert CW.parse_goal_weights("0.5, 1,2") == (0.5, 1.0, 2.0)
+    for bad in ("", "1,x", "1,-1", "1,1", "nan"):
+        with pytest.raises(ValueError, match="--closed-loop-goal"):
+            CW.parse_goal_weights(bad)
+    carve = SimpleNamespace(val={"navwm_office": ["office_a", "office_b"]})
+    ep = lambda i, ds, t: SimpleNamespace(id=i, dataset=ds, traj=t)  # noqa: E731
+    CW.check_validation_episodes([ep("v0", "navwm_office", "office_a"), ep("v1", "navwm_office", "office_b")], carve)
+    with pytest.raises(ValueError, match=r"1 of 2 episodes .*\(e.g. t0\)"):
+        CW.check_validation_episodes([ep("v0", "navwm_office", "office_a"), ep("t0", "navwm_office", "office_test")], carve)
+    with pytest.raises(ValueError, match="e.g. u0"):
+        CW.check_validation_episodes([ep("u0", "navwm_forest", "office_a")], carve)

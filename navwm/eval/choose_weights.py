@@ -14,6 +14,14 @@ the TRAINING scenes (navwm.data.validation), never on test.
    Ties go to the smaller total weight (the simpler score).
 3. The weights file records the split (the carve's held-out scenes), the goal offsets, the sample
    count, the objective of the chosen weights and of the intent prior alone, and the grid.
+4. `--closed-loop-goal W,...` (optional) then chooses the goal weight in the closed loop, on
+   validation episodes (`navwm-episodes --validation`: the same carve's held-out TRAINING scenes,
+   checked episode by episode): the offline choice's other weights are kept, each goal weight drives
+   the foresight planner through the episodes (`navwm.eval.rollout`, slide contacts), and the most
+   successes win, then the fewest contacts a step, then the offline goal weight. The offline ATE
+   (the recorded 4-step path) and the closed loop (reaching the goal) pull the goal weight apart:
+   the shipped 2.0 was chosen this way where the ATE chose 0.5. `closed_loop_sweep` does it; the
+   weights file records every weight's SR and contacts under `chosen_on["closed_loop"]`.
 """
 
 from __future__ import annotations
@@ -66,6 +74,41 @@ def grid_search(terms: dict[str, np.ndarray], waypoints: np.ndarray, gt: np.ndar
     return {"best": rows[0], "intent_only": intent_only, "grid": rows}
 
 
+def parse_goal_weights(text: str) -> tuple[float, ...]:
+    """"0.5,1,2" -> (0.5, 1.0, 2.0): finite, >= 0, at least one, no repeats."""
+    try:
+        ws = tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ValueError(f"--closed-loop-goal takes comma-separated goal weights, e.g. 0.5,1,2,4; got {text!r}") from None
+    if not ws or any(not np.isfinite(w) or w < 0 for w in ws) or len(set(ws)) != len(ws):
+        raise ValueError(f"--closed-loop-goal takes distinct finite goal weights >= 0, got {text!r}")
+    return ws
+
+
+def check_validation_episodes(episodes, carve) -> None:
+    """Refuse episodes outside the carve's held-out training scenes (e.g. the test episodes)."""
+    held = {(ds, t) for ds, names in carve.val.items() for t in names}
+    outside = [ep.id for ep in episodes if (ep.dataset, ep.traj) not in held]
+    if outside:
+        raise ValueError(f"{len(outside)} of {len(episodes)} episodes are not on the validation carve's held-out training scenes "
+                         f"(e.g. {outside[0]}): cut them with navwm-episodes --validation, never from test")  # fmt: skip
+
+
+def closed_loop_sweep(run_episodes, goals: tuple[float, ...], offline_goal: float) -> dict:
+    """run_episodes(goal weight) -> rollout summaries (dicts with success, collisions, steps), for each
+    weight; the most successes win, then the fewest contacts a step, then the weight nearest the
+    offline choice. Returns {"chosen": w, "compared": [{goal, successes, episodes, sr, contacts_per_step}]}."""
+    rows = []
+    for w in goals:
+        res = run_episodes(w)
+        steps = sum(int(r["steps"]) for r in res)
+        rows.append({"goal": float(w), "successes": int(sum(bool(r["success"]) for r in res)), "episodes": len(res),
+                     "sr": metrics.success_rate([r["success"] for r in res]) if res else float("nan"),
+                     "contacts_per_step": float(sum(int(r["collisions"]) for r in res) / max(steps, 1))})  # fmt: skip
+    best = min(rows, key=lambda r: (-r["successes"], round(r["contacts_per_step"], 9), abs(r["goal"] - offline_goal)))
+    return {"chosen": best["goal"], "compared": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="navwm-choose-weights", description="Choose the foresight scorer's weights on the validation split of the training scenes.")
     p.add_argument("--ckpt", required=True, help="NavWM checkpoint folder")
@@ -79,7 +122,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=None, help="Euler steps of the world model")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    g = p.add_argument_group("the goal weight in the closed loop (step 4)")
+    g.add_argument("--closed-loop-goal", default=None, metavar="W,...", help="goal weights to compare in the closed loop, e.g. 0.5,1,2,4")
+    g.add_argument("--episodes", default=None, help="validation episodes (navwm-episodes --validation); needed with --closed-loop-goal")
+    g.add_argument("--max-episodes", type=int, default=12, help="evenly spaced episodes of each group of --episodes")
+    g.add_argument("--execute", type=int, default=2, help="waypoints executed per decision")
+    g.add_argument("--precision", default="float32", choices=("float32", "bfloat16"))
     a = p.parse_args(argv)
+    goals = None
+    if a.closed_loop_goal is not None:
+        try:
+            goals = parse_goal_weights(a.closed_loop_goal)
+        except ValueError as e:
+            print(f"navwm-choose-weights: {e}", file=sys.stderr)
+            return 2
+        if not a.episodes or not Path(a.episodes).is_file():
+            print(f"navwm-choose-weights: --closed-loop-goal needs --episodes, a validation episodes file (got {a.episodes!r})", file=sys.stderr)
+            return 2
+        from navwm.data.validation import carve_validation
+        from navwm.eval.episodes import load_episodes
+
+        try:  # before any model runs: episodes from test are refused
+            episodes = load_episodes(a.episodes, limit=a.max_episodes)
+            check_validation_episodes(episodes, carve_validation(a.data, a.val_scenes, a.seed))
+        except ValueError as e:
+            print(f"navwm-choose-weights: {a.episodes}: {e}", file=sys.stderr)
+            return 2
     import torch
 
     from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline
@@ -125,11 +193,55 @@ def main(argv: list[str] | None = None) -> int:
                  "intent_only_ate": res["intent_only"]["ate"], "predictions": str(npz), "checkpoint": str(a.ckpt),
                  "grid": {"progress": PROGRESS_GRID, "safety": SAFETY_GRID, "intent": INTENT_GRID, "goal": GOAL_GRID if "goal" in terms else (0.0,)}}  # fmt: skip
     chosen_on["grid"]["trust_steps"] = [None if np.isinf(t) else t for t in (TRUST_GRID if "d0" in terms else (float("inf"),))]
-    ForesightWeights(progress=b["progress"], safety=b["safety"], intent=b["intent"], goal=b["goal"], trust_steps=b["trust_steps"], chosen_on=chosen_on).save(out)
-    print(f"navwm-choose-weights: {out}: progress {b['progress']}, safety {b['safety']}, intent {b['intent']}, goal {b['goal']}, trust {b['trust_steps']} steps; "
+    goal = b["goal"]
+    if goals is not None:
+        try:
+            goal, chosen_on["closed_loop"] = _closed_loop_goal(a, b, chosen_on, goals, episodes)
+        except ValueError as e:
+            print(f"navwm-choose-weights: {e}", file=sys.stderr)
+            return 2
+        print(f"navwm-choose-weights: closed loop: " + ", ".join(f"goal {r['goal']:g} {r['successes']}/{r['episodes']}" for r in chosen_on["closed_loop"]["compared"])
+              + f" -> goal {goal:g}", flush=True)  # fmt: skip
+    ForesightWeights(progress=b["progress"], safety=b["safety"], intent=b["intent"], goal=goal, trust_steps=b["trust_steps"], chosen_on=chosen_on).save(out)
+    print(f"navwm-choose-weights: {out}: progress {b['progress']}, safety {b['safety']}, intent {b['intent']}, goal {goal}, trust {b['trust_steps']} steps; "
           f"validation ATE {b['ate']:.3f} "
           f"(intent alone {res['intent_only']['ate']:.3f}), leaves the top-1 intent candidate on {100 * b['leaves_top1']:.0f} % of {len(arr['gt'])} samples")  # fmt: skip
     return 0
+
+
+def _closed_loop_goal(a, best: dict, chosen_on: dict, goals: tuple[float, ...], episodes) -> tuple[float, dict]:
+    """Step 4: the goal weight that drives the foresight planner to the most validation goals."""
+    import dataclasses
+
+    from navwm.data.gnm import GNMRoot
+    from navwm.eval.planner import PlannerConfig
+    from navwm.eval.rollout import RolloutConfig, load_episode_data, run_rollout
+    from navwm.eval.scorers import ForesightWeights
+    from navwm.inference import Predictor
+    from navwm.model.critic import GoalDistanceCritic
+
+    pred = Predictor.from_pretrained(a.ckpt, precision=a.precision)
+    if a.critic:
+        pred.attach_critic(GoalDistanceCritic.from_pretrained(a.critic))
+    if pred.critic is None:
+        raise ValueError(f"{a.ckpt} has no critic/ folder and no --critic was given")
+    gnm = GNMRoot(a.data)
+    data = [load_episode_data(ep, gnm, pred.cfg.frames.context) for ep in episodes]
+    rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, seed=a.seed,
+                       planner=PlannerConfig(scorer="foresight", steps=a.steps, seed=a.seed, imagine="scored"))  # fmt: skip
+
+    def run(w: float) -> list[dict]:
+        weights = ForesightWeights(progress=best["progress"], safety=best["safety"], intent=best["intent"], goal=w,
+                                   trust_steps=best["trust_steps"], chosen_on=chosen_on)  # fmt: skip
+        res = [run_rollout(d, pred, dataclasses.replace(rc, planner=dataclasses.replace(rc.planner, weights=weights))) for d in data]
+        print(f"navwm-choose-weights: closed loop, goal {w:g}: {sum(r['success'] for r in res)}/{len(res)}", flush=True)
+        return res
+
+    sweep = closed_loop_sweep(run, goals, best["goal"])
+    sweep.update(objective="successes (goal within 0.5 m), then contacts per step", offline_goal=best["goal"],
+                 episodes=f"{len(episodes)} evenly spaced of {a.episodes}",
+                 protocol=f"closed loop, foresight planner, execute {a.execute}, {a.precision}, slide contacts")  # fmt: skip
+    return sweep["chosen"], sweep
 
 
 if __name__ == "__main__":
