@@ -43,6 +43,18 @@ def policy_samples(data: str, split: str, goal_offset: tuple[int, int], count: i
     return ds, [pool[j] for j in np.unique(np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int))]
 
 
+def expert_future(ds, index: int, horizon: int):
+    """The expert's next `horizon` waypoints (N, 3) from sample `index`'s frame (the data's expert.npz;
+    spacing units, its robot frame), or None for a trajectory without expert labels."""
+    from navwm.data.gnm import read_expert_poses
+    from navwm.geometry import expert_waypoints
+
+    k, t = ds.location(index)
+    tr = ds.trajectories[k]
+    ex = read_expert_poses(tr.directory, len(tr))
+    return None if ex is None else expert_waypoints(ex, tr.position, tr.yaw, t, horizon, ds.spacings[ds.dataset_of(k)])
+
+
 def named_folders(specs: list[str], prog: str, flag: str = "--ckpt") -> list[tuple[str, str]]:
     """(name, folder) of NAME=FOLDER arguments; one clear error naming the bad one."""
     out = []

@@ -7,14 +7,16 @@ test`: the seen test split), goal offsets 4-20: the spread (std, spacing units) 
 candidate's endpoint across samples beside the real endpoints' spread, its endpoint error beside
 that of always answering the mean real endpoint, and how often each candidate index is the top-1.
 A policy that reads its inputs spreads its endpoints like the real ones and beats the mean endpoint;
-the shipped checkpoints of December 2026 did neither (docs/results.md).
+the shipped checkpoints of December 2026 did neither (docs/results.md). "Real" is the recorded
+future (the noisy driver's) and, where the data hold expert labels, the expert's future from the
+same frame (what `navwm-train --targets expert` trains on), each against its own mean endpoint.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from benchutil import named_folders, policy_probe_parser, policy_samples
+from benchutil import expert_future, named_folders, policy_probe_parser, policy_samples
 
 
 def main() -> None:
@@ -22,16 +24,20 @@ def main() -> None:
     import torch
 
     from navwm.eval.offline import _u8
-    from navwm.inference import Predictor
+    from navwm.inference import Predictor, default_precision
 
     torch.set_num_threads(a.threads)
     ds, idx = policy_samples(a.data, a.split, (4, 20), a.samples)
     items = [ds[i] for i in idx]
-    real = np.stack([it["waypoints"].numpy()[-1, :2] for it in items])
-    mean_err = np.linalg.norm(real - real.mean(0), axis=1).mean()
-    print(f"{a.split}: {len(items)} samples; real endpoint spread x {real[:, 0].std():.3f} y {real[:, 1].std():.3f}; the mean endpoint's error {mean_err:.3f}")
+    futures = {"recorded": np.stack([it["waypoints"].numpy()[-1, :2] for it in items])}
+    experts = [expert_future(ds, i, items[0]["waypoints"].shape[0]) for i in idx]
+    if all(x is not None for x in experts):
+        futures["expert"] = np.stack([x[-1, :2] for x in experts])
+    for kind, real in futures.items():
+        mean_err = np.linalg.norm(real - real.mean(0), axis=1).mean()
+        print(f"{a.split}: {len(items)} samples; {kind} endpoint spread x {real[:, 0].std():.3f} y {real[:, 1].std():.3f}; the mean endpoint's error {mean_err:.3f}")
     for name, folder in named_folders(a.ckpt, "bench/proposal_spread.py"):
-        pr = Predictor.from_pretrained(folder, precision="bfloat16")
+        pr = Predictor.from_pretrained(folder, precision=default_precision())
         ends, tops = [], []
         for it in items:
             pred = pr.predict(_u8(it["context"]), _u8(it["obs"]), _u8(it["goal"]), spacing=float(it["spacing"]), imagine=False, reason=False, seed=0)
@@ -40,7 +46,8 @@ def main() -> None:
             ends.append(pred.waypoints[t, -1, :2])
         e = np.array(ends)
         k = len(pred.probs)
-        print(f"{name}: top-1 endpoint spread x {e[:, 0].std():.3f} y {e[:, 1].std():.3f}; endpoint error {np.linalg.norm(e - real, axis=1).mean():.3f}; "
+        errs = "; ".join(f"endpoint error vs {kind} {np.linalg.norm(e - real, axis=1).mean():.3f}" for kind, real in futures.items())
+        print(f"{name}: top-1 endpoint spread x {e[:, 0].std():.3f} y {e[:, 1].std():.3f}; {errs}; "
               f"top-1 index counts {np.bincount(tops, minlength=k).tolist()}", flush=True)  # fmt: skip
 
 

@@ -59,6 +59,15 @@ def future_waypoints(positions: np.ndarray, yaws: np.ndarray, t: int, n: int, sp
     return np.concatenate([xy / spacing, yaw[:, None]], axis=-1)
 
 
+def expert_waypoints(expert: np.ndarray, positions: np.ndarray, yaws: np.ndarray, t: int, n: int, spacing: float) -> np.ndarray:
+    """Waypoints (n, 3) of the expert's next n poses from pose t (expert (T, H, 3) world, the data's
+    expert.npz) in the frame of pose t; x, y in spacing units, as `future_waypoints` gives the recorded ones."""
+    if n > expert.shape[1]:
+        raise ValueError(f"expert_waypoints: the expert labels hold {expert.shape[1]} poses per frame, the model's horizon is {n}")
+    xy, yaw = to_local(expert[t, :n, :2], expert[t, :n, 2], positions[t], float(yaws[t]))
+    return np.concatenate([xy / spacing, yaw[:, None]], axis=-1)
+
+
 def waypoints_to_actions(waypoints: np.ndarray) -> np.ndarray:
     """Per-step actions (n, 3) from waypoints (n, 3): a_k = w_k - w_{k-1} with w_0 = 0, yaw wrapped."""
     w = np.asarray(waypoints, dtype=np.float64)

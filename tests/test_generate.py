@@ -161,3 +161,48 @@ def test_shipped_benchmark_spec_is_valid():
     assert len(seen) >= 4 and all(f.train_seeds and f.test_seeds for f in seen)
     cfg = yaml.safe_dump({f.dataset: 1 for f in spec.families.values()})
     assert "navwm_office" in cfg
+
+
+def test_expert_labels_beside_every_trajectory_and_added_to_older_data(first_run, tmp_path):
+    """issue 14's expert labels: every trajectory has expert.npz (the expert's next poses from each
+    recorded pose along the drive's plan); data written before them gain them on the next run
+    without rendering, byte-identical to a fresh run; a folder whose poses are not the generator's
+    drive is refused by name."""
+    import pickle
+    import shutil
+
+    from navwm.data.gnm import EXPERT_FILE, read_expert_poses, read_traj_data
+
+    spec, out, _ = first_run
+    root = GNMRoot(out)
+    for ds in root.datasets:
+        for split in ("train", "test"):
+            for n in root.traj_names(ds, split):
+                tr = root.load_trajectory(ds, n)
+                ex = read_expert_poses(tr.directory, len(tr))
+                assert ex is not None and ex.shape == (len(tr), gen.EXPERT_HORIZON, 3)
+                # One expert step from each pose moves about the drive's own step length, never backwards.
+                step = np.linalg.norm(ex[:-1, 0, :2] - tr.position[:-1], axis=1)
+                assert np.median(step) == pytest.approx(np.linalg.norm(np.diff(tr.position, axis=0), axis=1).mean(), rel=0.3)
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    for f in old.glob(f"navwm_*/*/{EXPERT_FILE}"):
+        f.unlink()
+    for m in old.glob(f"{gen.MANIFEST_DIR}/*/*.json"):
+        d = json.loads(m.read_text())
+        del d["expert_labels"]
+        m.write_text(json.dumps(d))
+    results = gen.generate(spec, old, workers=1, progress=False)
+    assert sum(r.rendered for r in results) == 0
+    a, b = _tree(out), _tree(old)
+    assert sorted(a) == sorted(b) and all(a[k] == b[k] for k in a)
+    # A trajectory whose poses differ from the drive (edited, or another generator's) is named.
+    victim = sorted(old.glob(f"navwm_warehouse/*/{EXPERT_FILE}"))[0].parent
+    (victim / EXPERT_FILE).unlink()
+    td = read_traj_data(victim)
+    with open(victim / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": td.position + 0.01, "yaw": td.yaw}, f, protocol=4)
+    for m in old.glob(f"{gen.MANIFEST_DIR}/navwm_warehouse/*.json"):
+        m.unlink()
+    with pytest.raises(RuntimeError, match=victim.name):
+        gen.generate(spec, old, workers=1, progress=False)

@@ -91,3 +91,39 @@ def test_train_on_cached_benchmark(pipeline, tmp_path):
     assert train_main(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data", str(data), "--cache", str(cache),
                        "--vae", str(base / "vae" / "final"), "--steps", "3", "--batch", "4"]) == 0
     assert (tmp_path / "run" / "stage1" / "final" / "model.safetensors").is_file()
+
+
+def test_expert_targets_train_the_heads_on_the_experts_poses(pipeline, tmp_path):
+    """TrajectoryConfig.targets = "expert" (issue 14): samples carry the expert's next poses from
+    frame t (the data's expert.npz) as the heads' targets, the world model keeps the recorded ones,
+    the anchors come from the expert's ends; a benchmark folder without expert.npz is refused."""
+    import shutil
+
+    from navwm.data.gnm import EXPERT_FILE, read_expert_poses
+    from navwm.geometry import expert_waypoints
+
+    base, data, cache = pipeline
+    vae = load_vae(base / "vae" / "final")
+    cfg = preset("tiny", vae=vae.config)
+    cfg_e = preset("tiny", vae=vae.config, trajectory=dataclasses.replace(cfg.trajectory, targets="expert"))
+    ds, de = LatentNavDataset(data, cache, "train", cfg, seed=5), LatentNavDataset(data, cache, "train", cfg_e, seed=5)
+    assert "target_waypoints" not in ds.item(3, 0)
+    a, e = ds.item(3, 0), de.item(3, 0)
+    np.testing.assert_array_equal(a["waypoints"], e["waypoints"])  # the world model's poses: recorded
+    k, t = de.samples.location(3)
+    tr = de.samples.trajectories[k]
+    want = expert_waypoints(read_expert_poses(tr.directory, len(tr)), tr.position, tr.yaw, t, cfg.frames.horizon, de.samples.spacings[0])
+    np.testing.assert_allclose(e["target_waypoints"], want, atol=1e-6)
+    assert not np.allclose(e["target_waypoints"], e["waypoints"], atol=1e-3)  # the noisy driver's future is another
+    np.testing.assert_allclose(de.anchor_targets()[3], want[-1, :2], atol=1e-6)
+    assert train_main(["--preset", "tiny", "--out", str(tmp_path / "run"), "--data", str(data), "--cache", str(cache),
+                       "--vae", str(base / "vae" / "final"), "--steps", "2", "--batch", "4", "--targets", "expert"]) == 0
+    assert json.loads((tmp_path / "run" / "stage1" / "final" / "config.json").read_text())["trajectory"]["targets"] == "expert"
+    bare = tmp_path / "bare"
+    shutil.copytree(data, bare)
+    victim = next(bare.glob(f"navwm_office/*/{EXPERT_FILE}"))
+    victim.unlink()
+    with pytest.raises(CacheError, match=f"{victim.parent.name}.*navwm-generate"):
+        LatentNavDataset(bare, cache, "train", cfg_e, seed=5)
+    with pytest.raises(ValueError, match="targets"):
+        dataclasses.replace(cfg.trajectory, targets="planned")

@@ -231,3 +231,31 @@ def test_drive_without_long_routes_raises():
                   OccupancyGrid(occ, np.zeros(2), 0.1), 0.3, 0.5, True)  # fmt: skip
     with pytest.raises(ValueError, match="tiny-0"):
         drive_route(scene, np.random.default_rng(0), DriverConfig(max_tries=5))
+
+
+def test_expert_relabelling_returns_to_the_route_at_the_drives_speed_and_stops_at_its_end():
+    """navwm.robot.expert.relabel_poses (issue 14): from a recorded pose that drifted off the
+    planned path the expert's labels head back to it, advance about the drive's step per step,
+    and hold still once the path's end is reached; bad input is refused."""
+    from navwm.robot.expert import relabel_poses
+
+    occ = np.zeros((80, 200), bool)  # 4 m x 10 m at 5 cm, walls round the border
+    occ[[0, -1], :] = True
+    occ[:, [0, -1]] = True
+    grid = OccupancyGrid(occ, np.zeros(2), 0.05)
+    path = np.stack([np.linspace(1.0, 9.0, 33), np.full(33, 2.0)], 1)
+    poses = np.array([[1.0, 2.0, 0.0], [3.0, 2.5, 0.3], [8.9, 2.0, 0.0]])
+    out = relabel_poses(grid, path, poses, 4, step_m=0.25)
+    assert out.shape == (3, 4, 3) and np.isfinite(out).all()
+    steps = np.linalg.norm(np.diff(np.concatenate([poses[:1, :2], out[0, :, :2]]), axis=0), axis=1)
+    np.testing.assert_allclose(steps, 0.25, atol=0.02)  # on the path: the drive's step, straight on
+    np.testing.assert_allclose(out[0, :, 1], 2.0, atol=0.02)
+    assert abs(out[1, -1, 1] - 2.0) < 0.5 - 0.1 and out[1, -1, 2] < 0.3  # drifted 0.5 m off: turning back
+    assert np.ptp(out[2], axis=0).max() == 0.0 and np.linalg.norm(out[2, 0, :2] - path[-1]) < 0.4  # at the end: holds
+    for bad in (np.full((2, 3), np.nan), np.zeros((2, 2))):
+        with pytest.raises(ValueError, match="poses"):
+            relabel_poses(grid, path, bad, 4)
+    with pytest.raises(ValueError, match="horizon"):
+        relabel_poses(grid, path, poses, 0)
+    with pytest.raises(ValueError, match="path"):
+        relabel_poses(grid, path[:1], poses, 4)

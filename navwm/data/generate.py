@@ -18,6 +18,14 @@ on the recovery share). Resume: a trajectory folder exists only once complete (a
 and a per-scene manifest `_manifests/<dataset>/scene_<seed>.json` records a finished scene (and
 its recovery share), so an interrupted run continues where it stopped.
 
+Expert labels (issue 14): every trajectory folder also holds `expert.npz`, the privileged expert's
+next `EXPERT_HORIZON` poses from each recorded pose along the drive's own planned path
+(`navwm.robot.expert.relabel_poses`; "poses" (T, H, 3) float32 world x, y, yaw, "path" (P, 2) the
+plan, "step_m"), which `TrajectoryConfig.targets = "expert"` trains the proposal heads on. A scene
+whose manifest predates them (no `expert_labels` entry) is driven again without rendering: each
+existing trajectory's stored poses must equal the drive's (determinism, else a clear error naming
+it), and its missing `expert.npz` is written (atomically).
+
 Trajectory names: `<family>_s<seed>_r<route>_p<piece>` (piece = index after the GNM filter split);
 recovery recordings are one piece each, `<family>_s<seed>_rec<k>_p0`; their meta.json `route`
 has a `recovery` entry (kind, goal, clearance ahead at the start, recovery-phase steps).
@@ -28,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import shutil
 import sys
 import time
@@ -37,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from navwm.data.gnm import atomic_write_text, write_data_config, write_splits, write_trajectory
+from navwm.data.gnm import EXPERT_FILE, atomic_write_text, write_data_config, write_splits, write_trajectory
 from navwm.data.spec import BenchmarkSpec, SpecError, load_spec
 
 GENERATOR_VERSION = "navwm-benchmark-1"
@@ -45,6 +54,8 @@ MANIFEST_DIR = "_manifests"
 RENDER_BATCH = 64
 MIN_DRIVE_FRAMES = 12  # a drive whose kept pieces have fewer frames in total is re-driven
 MAX_DRIVE_ATTEMPTS = 8
+EXPERT_HORIZON = 4  # expert poses stored per frame: the horizon of every preset (a longer one needs a new EXPERT_LABELS_VERSION)
+EXPERT_LABELS_VERSION = 1
 
 
 def route_rng(global_seed: int, family: str, scene_seed: int, route: int) -> np.random.Generator:
@@ -100,9 +111,50 @@ def _read_manifest(path: Path, out: Path, dataset: str, recovery_share: float = 
         return None
     if m.get("recovery_share", 0.0) != recovery_share:
         return None
-    if not all((out / dataset / n / "traj_data.pkl").is_file() for n in m.get("names", [])):
+    if m.get("expert_labels") != EXPERT_LABELS_VERSION:
+        return None  # drive the scene again to add the expert labels (nothing is rendered again)
+    if not all((out / dataset / n / "traj_data.pkl").is_file() and (out / dataset / n / EXPERT_FILE).is_file() for n in m.get("names", [])):
         return None
     return m
+
+
+def expert_labels(scene, piece, cfg, horizon: int = EXPERT_HORIZON) -> dict[str, np.ndarray]:
+    """The content of a trajectory's expert.npz (module docstring) for one recorded piece."""
+    from navwm.robot.expert import relabel_poses
+
+    poses = np.concatenate([piece.positions, piece.yaws[:, None]], axis=1)
+    steps = np.linalg.norm(np.diff(piece.positions, axis=0), axis=1)
+    step_m = float(np.mean(steps)) if len(steps) else float(np.mean(cfg.speed_range))
+    out = relabel_poses(scene.occupancy, piece.path, poses, horizon, cfg, step_m=step_m)
+    return {"poses": out.astype(np.float32), "path": np.asarray(piece.path, np.float64), "step_m": np.float64(step_m),
+            "version": np.int64(EXPERT_LABELS_VERSION)}  # fmt: skip
+
+
+def write_expert_labels(traj_dir: Path, scene, piece, cfg) -> None:
+    """Write `traj_dir`/expert.npz atomically (a temporary file renamed into place)."""
+    import io
+    import zipfile
+
+    arrays = expert_labels(scene, piece, cfg)
+    tmp = traj_dir / f".{EXPERT_FILE}.tmp"
+    # np.savez stamps each member with the time of writing; fixed stamps keep two runs byte-identical.
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.save(buf, arrays[name], allow_pickle=False)
+            z.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
+    os.replace(tmp, traj_dir / EXPERT_FILE)
+
+
+def _check_same_drive(traj_dir: Path, piece) -> None:
+    """A trajectory on disk must be the drive the generator makes now (its expert labels follow that drive's plan)."""
+    from navwm.data.gnm import read_traj_data
+
+    td = read_traj_data(traj_dir)
+    if td.position.shape != piece.positions.shape or not (np.allclose(td.position, piece.positions, atol=1e-9, rtol=0)
+                                                          and np.allclose(td.yaw, piece.yaws, atol=1e-9, rtol=0)):  # fmt: skip
+        raise RuntimeError(f"{traj_dir}: its poses are not the drive this generator makes for it, so no expert labels can be "
+                           f"made for it; regenerate the data (navwm-generate --force) or delete the folder")  # fmt: skip
 
 
 def generate_scene(job: SceneJob) -> SceneResult:
@@ -145,9 +197,12 @@ def generate_scene(job: SceneJob) -> SceneResult:
         frames += len(piece)
         steps += len(piece) - 1
         step_sum += float(np.linalg.norm(np.diff(piece.positions, axis=0), axis=1).sum())
-        if not job.force and (ddir / name / "traj_data.pkl").is_file():
-            return
         poses = np.concatenate([piece.positions, piece.yaws[:, None]], axis=1)  # (T, 3)
+        if not job.force and (ddir / name / "traj_data.pkl").is_file():
+            if not (ddir / name / EXPERT_FILE).is_file():
+                _check_same_drive(ddir / name, piece)
+                write_expert_labels(ddir / name, scene, piece, cfg)
+            return
         chunks = [renderer.render(poses[i : i + RENDER_BATCH], intr) for i in range(0, len(poses), RENDER_BATCH)]
         meta = {
             "scene": {"family": job.family, "seed": job.seed},
@@ -167,6 +222,7 @@ def generate_scene(job: SceneJob) -> SceneResult:
             semantic=np.concatenate([c.semantic for c in chunks]),
             meta=meta,
         )  # fmt: skip
+        write_expert_labels(ddir / name, scene, piece, cfg)
         rendered += len(piece)
 
     for r in range(fam.routes_per_scene):
@@ -191,7 +247,7 @@ def generate_scene(job: SceneJob) -> SceneResult:
         info = {"kind": rec.kind, "goal": [round(float(v), 9) for v in rec.goal], "front_clearance_m": round(rec.front_clearance_m, 6),
                 "recovery_steps": rec.recovery_steps}  # fmt: skip
         record(recovery_name(job.family, job.seed, k), rec, {"index": k, "piece": 0, "detour": False, "recovery": info})
-    manifest = {"names": names, "frames": frames, "step_sum": round(step_sum, 9), "steps": steps}
+    manifest = {"names": names, "frames": frames, "step_sum": round(step_sum, 9), "steps": steps, "expert_labels": EXPERT_LABELS_VERSION}
     if spec.recovery_share:
         manifest |= {"recovery_share": spec.recovery_share, "recovery_routes": n_rec, "recovery_missing": missing}
     atomic_write_text(mpath, json.dumps(manifest, sort_keys=True, indent=1) + "\n")

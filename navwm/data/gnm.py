@@ -43,6 +43,7 @@ DATA_SPLITS_DIR = "data_splits"
 DATA_CONFIG_FILE = "data_config.yaml"
 TRAJ_DATA_FILE = "traj_data.pkl"
 META_FILE = "meta.json"
+EXPERT_FILE = "expert.npz"  # ours: the privileged expert's next poses from every frame (navwm.data.generate)
 SEMANTIC_FEATURES_DIR = "semantic_features"  # navwm-label's SAM feature maps (navwm.data.labels)
 JPEG_QUALITY = 95
 _DEPTH_MAX_MM = np.iinfo(np.uint16).max
@@ -230,6 +231,22 @@ def load_trajectory_dir(directory: str | os.PathLike, dataset: str = "", name: s
                       position=traj.position, yaw=traj.yaw, frames=frames,
                       depth=optional("depth", "png"), semantic=optional("semantic", "png"), meta=meta,
                       semantic_features=optional(SEMANTIC_FEATURES_DIR, "npy"))  # fmt: skip
+
+
+def read_expert_poses(traj_dir: str | os.PathLike, length: int) -> np.ndarray | None:
+    """The expert poses (T, H, 3) float64 world x, y, yaw of a trajectory folder's expert.npz (the
+    privileged expert's next H poses from each recorded pose), None when the folder has none."""
+    path = Path(traj_dir) / EXPERT_FILE
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            poses = np.asarray(z["poses"], np.float64)
+    except (OSError, ValueError, KeyError) as e:
+        raise GNMFormatError(f"{path}: unreadable expert labels ({e})") from e
+    if poses.ndim != 3 or poses.shape[0] != length or poses.shape[2] != 3 or not np.isfinite(poses).all():
+        raise GNMFormatError(f"{path}: expert poses must be finite ({length}, H, 3) for the folder's {length} frames, got {poses.shape}")
+    return poses
 
 
 def read_data_config(path: str | os.PathLike) -> dict[str, dict]:

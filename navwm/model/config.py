@@ -26,6 +26,7 @@ CONFIG_VERSION = 1
 # Trajectory proposal heads (navwm.model.heads / navwm.model.proposals). "anchor" is the paper's
 # (3.4); the others are the Table 1/4 baselines, trained through the same loop and data.
 PROPOSAL_HEADS = ("anchor", "gmm", "diffusion", "regression")
+TRAJECTORY_TARGETS = ("executed", "expert")  # TrajectoryConfig.targets
 
 
 @dataclass
@@ -169,8 +170,18 @@ class TrajectoryConfig:
     # another sample's goal the top-1 candidate was the same on 100 % of samples, ATE unchanged), because
     # 4 future waypoints are mostly predictable from the current view alone. False keeps older checkpoints loadable.
     goal_head: bool = False
+    # What the proposal heads learn to predict (issue 14). "executed": the recorded poses t+1..t+N, what
+    # the noisy driver did (heading noise, a drifting bias, speed jitter: a 4-step future the inputs
+    # barely determine; measured: every shipped policy collapsed onto the mean trajectory). "expert":
+    # the privileged expert's next N poses from pose t along the drive's planned path (the
+    # generator's expert.npz, navwm.robot.expert.relabel_poses), DAgger-style relabelling. The world
+    # model and world reasoning keep the recorded poses either way: the recorded future frames are
+    # what they render. "executed" keeps older checkpoints loadable.
+    targets: str = "executed"
 
     def __post_init__(self):
+        if self.targets not in TRAJECTORY_TARGETS:
+            raise ValueError(f"trajectory targets must be one of {TRAJECTORY_TARGETS}, got {self.targets!r}")
         if self.head not in PROPOSAL_HEADS:
             raise ValueError(f"trajectory head must be one of {PROPOSAL_HEADS}, got {self.head!r}")
         if self.num_anchors < 1:

@@ -367,7 +367,10 @@ class NavWM(nn.Module):
             with torch.set_grad_enabled(stage == 1 and torch.is_grad_enabled()):
                 prop = self.propose(enc, noise=draws.get("sample_noise"))
             if stage == 1:
-                l_action, head_logs, matched = head.loss(prop, wp, noise=draws.get("train_noise"), tau=draws.get("train_tau"))
+                # The heads learn TrajectoryConfig.targets: the expert's poses where the batch has them
+                # ("target_waypoints"), else the recorded ones; the world model below keeps the recorded.
+                target = batch.get("target_waypoints", wp)
+                l_action, head_logs, matched = head.loss(prop, target, noise=draws.get("train_noise"), tau=draws.get("train_tau"))
                 losses["action"] = l_action
                 logs.update({k: float(v) for k, v in head_logs.items()})
             else:

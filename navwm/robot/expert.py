@@ -9,6 +9,13 @@ manoeuvres of `navwm.robot.recovery.escape_command` on the scene grid; as a last
 in place. Whatever SR a policy reaches on the same episodes, under the same contact model and
 step budget, this is what a planner with perfect knowledge of the scene reaches.
 
+`relabel_poses` is the same expert as a labeller (issue 14, DAgger-style relabelling of the expert's
+own route): from every recorded pose of a drive it simulates the next poses the expert would drive
+along that drive's planned path, at the drive's own mean step length. The noisy driver's recorded
+future is what a policy sees happen; the expert's is what the route asks for from where the robot
+is, which the observation and the goal determine far better (no heading noise, no drifting bias, no
+speed jitter, and a return to the route after a drift).
+
 Shapes: poses (3,) world x, y metres and yaw radians; plans (k, 3).
 """
 
@@ -32,7 +39,8 @@ class PrivilegedExpert:
     """A* + clean pure pursuit from `start_xy` to `goal_xy` on `grid` (module docstring)."""
 
     def __init__(self, grid: OccupancyGrid, start_xy: np.ndarray, goal_xy: np.ndarray, cfg: DriverConfig | None = None,
-                 step_m: float | None = None):  # fmt: skip
+                 step_m: float | None = None, path: np.ndarray | None = None):  # fmt: skip
+        """`path` (P, 2): follow this path (e.g. a recorded drive's own plan) instead of planning one."""
         self.cfg = cfg or DriverConfig()
         kin = self.cfg.kinematics
         # The nominal step: the middle of the driver's per-route speed range (~0.25 m at 4 Hz).
@@ -41,7 +49,12 @@ class PrivilegedExpert:
             raise ValueError(f"PrivilegedExpert: step_m {self.step_m} outside the kinematic limits [{kin.min_step}, {kin.max_step}]")
         self.grid = grid
         self.exec_grid = dilate(grid, self.cfg.exec_margin_m)
-        self.path = Planner(grid, self.cfg.planner).plan_via_free(np.asarray(start_xy, np.float64), np.asarray(goal_xy, np.float64), grid)
+        if path is None:
+            self.path = Planner(grid, self.cfg.planner).plan_via_free(np.asarray(start_xy, np.float64), np.asarray(goal_xy, np.float64), grid)
+        else:
+            self.path = np.asarray(path, np.float64)
+            if self.path.ndim != 2 or self.path.shape[1] != 2 or len(self.path) < 2 or not np.isfinite(self.path).all():
+                raise ValueError(f"PrivilegedExpert: path must be finite (P >= 2, 2) world metres, got shape {self.path.shape}")
         self.follow = PathFollower(self.path, grid) if self.path is not None else None
 
     @property
@@ -78,3 +91,42 @@ class PrivilegedExpert:
             out.append(p.copy())
         self.follow.idx = idx_after_first
         return np.stack(out)
+
+
+def relabel_poses(grid: OccupancyGrid, path: np.ndarray, poses: np.ndarray, horizon: int, cfg: DriverConfig | None = None,
+                  step_m: float | None = None) -> np.ndarray:  # fmt: skip
+    """The expert's next `horizon` poses from every recorded pose: (T, horizon, 3) world.
+
+    poses (T, 3): a recorded drive along `path` (P, 2), the plan its driver followed. The expert
+    (`PrivilegedExpert` on that path) starts at each recorded pose; its progress along the path
+    is carried from frame to frame (the recording advances along it), starting from the path point
+    nearest the first pose (a later piece of a split drive starts mid-path). `step_m` defaults to
+    the drive's mean recorded step, clipped to the kinematic limits, so the labels keep the
+    recording's speed, which the context frames show. Once the expert is within the driver's goal
+    tolerance of the path's end it stays there (the drive is over)."""
+    cfg = cfg or DriverConfig()
+    kin = cfg.kinematics
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 2 or poses.shape[1] != 3 or len(poses) < 1 or not np.isfinite(poses).all():
+        raise ValueError(f"relabel_poses: poses must be finite (T >= 1, 3), got shape {poses.shape}")
+    if horizon < 1:
+        raise ValueError(f"relabel_poses: horizon must be >= 1, got {horizon}")
+    if step_m is None:
+        steps = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+        step_m = float(np.mean(steps)) if len(steps) else float(np.mean(cfg.speed_range))
+    step_m = float(np.clip(step_m, kin.min_step, kin.max_step))
+    ex = PrivilegedExpert(grid, poses[0, :2], poses[0, :2], cfg, step_m=step_m, path=path)
+    ref = ex.follow.ref
+    ex.follow.idx = int(np.argmin(np.linalg.norm(ref - poses[0, :2], axis=1)))
+    end = ref[-1]
+    out = np.empty((len(poses), horizon, 3))
+    for i, pose in enumerate(poses):
+        plan = ex.plan(pose, horizon)  # advances the progress by its first step only
+        # Stay at the end once there (a pursuit of the last point would circle it).
+        seq = np.concatenate([pose[None], plan])
+        near = np.linalg.norm(seq[:, :2] - end, axis=1) < cfg.goal_tolerance_m
+        if near.any():
+            j = int(np.argmax(near))
+            plan[max(j - 1, 0) :] = seq[j]
+        out[i] = plan
+    return out

@@ -109,7 +109,8 @@ def stage1_overrides(a: argparse.Namespace) -> dict:
     head = head or cfg0.trajectory.head
     k = a.num_anchors or (1 if head == "regression" else cfg0.trajectory.num_anchors)
     over = {"trajectory": dataclasses.replace(cfg0.trajectory, enabled=not a.no_trajectory, head=head, num_anchors=k,
-                                              goal_head=bool(getattr(a, "goal_head", False)))}  # fmt: skip
+                                              goal_head=bool(getattr(a, "goal_head", False)),
+                                              targets=getattr(a, "targets", None) or cfg0.trajectory.targets)}  # fmt: skip
     mode = getattr(a, "semantic_mode", None) or cfg0.reasoning.semantic_mode
     channels = getattr(a, "semantic_channels", None)
     if channels is not None and mode != "features":
@@ -164,6 +165,9 @@ def train_main(argv: list[str] | None = None) -> int:
                    help="stage 1: how the goal frame enters the backbone (late: its own tokens, the paper's; early: ViNT's fusion with the current frame; issue 14)")
     p.add_argument("--goal-head", action="store_true",
                    help="stage 1: train the goal head (where the goal frame is and how many steps ahead; ViNT's distance head widened; issue 14)")
+    p.add_argument("--targets", default=None, choices=("executed", "expert"),
+                   help="stage 1: what the proposal heads learn (executed: the recorded poses, the default; expert: the "
+                        "privileged expert's poses from each frame along the drive's plan, the data's expert.npz; issue 14)")
     p.add_argument("--no-trajectory", action="store_true", help="ablation: without action prediction")
     p.add_argument("--no-world-model", action="store_true", help="ablation: without the world model")
     p.add_argument("--goal-offset-max", type=int, default=None,

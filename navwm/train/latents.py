@@ -39,9 +39,9 @@ from tqdm import tqdm
 
 from navwm.constants import IGNORE_CLASS
 from navwm.data.dataset import NavSampleDataset, local_goal_pose
-from navwm.data.gnm import SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text
+from navwm.data.gnm import EXPERT_FILE, SEMANTIC_FEATURES_DIR, GNMRoot, atomic_write_text, read_expert_poses
 from navwm.data.labels import MARKER_FILE
-from navwm.geometry import future_waypoints
+from navwm.geometry import expert_waypoints, future_waypoints
 from navwm.model.config import NavWMConfig
 from navwm.train.data import collate, flow_matching_draws
 
@@ -165,6 +165,18 @@ class LatentNavDataset:
         rc = config.reasoning
         self.semantic_key = "semantic" if rc.semantic_mode == "classes" else "features"
         self.r, self.seed = r, seed
+        # The proposal heads' targets (TrajectoryConfig.targets): the expert's poses where the data hold
+        # them (every benchmark trajectory, navwm-generate); a folder without a meta.json (upstream GNM
+        # data, real robots: no map to plan on) keeps its recorded poses.
+        self.expert: list[np.ndarray | None] = [None] * len(self.samples.trajectories)
+        if config.trajectory.enabled and config.trajectory.targets == "expert":
+            for i, tr in enumerate(self.samples.trajectories):
+                self.expert[i] = read_expert_poses(tr.directory, len(tr))
+                if self.expert[i] is None and tr.meta is not None:
+                    raise CacheError(f"{tr.directory}: no {EXPERT_FILE}, which trajectory targets 'expert' train on "
+                                     f"(rerun navwm-generate on {root}: it adds them without rendering)")  # fmt: skip
+                if self.expert[i] is not None and self.expert[i].shape[1] < fc.horizon:
+                    raise CacheError(f"{tr.directory / EXPERT_FILE}: {self.expert[i].shape[1]} expert poses per frame, the model's horizon is {fc.horizon}")
         self.arrays = []
         for tr in self.samples.trajectories:
             f = cache / tr.dataset / f"{tr.name}.npz"
@@ -217,6 +229,7 @@ class LatentNavDataset:
             "goal_mask": np.bool_(masked),
             "future": lat[t + 1 : t + 1 + n].astype(np.float32),
             "waypoints": future_waypoints(tr.position, tr.yaw, t, n, spacing).astype(np.float32),
+            **({"target_waypoints": self._targets(k, t)} if self.expert_targets else {}),
             "spacing": np.float32(spacing),
             "future_depth": depth[1:],
             "future_semantic": sem[1:],
@@ -227,15 +240,33 @@ class LatentNavDataset:
             "fm_frame": np.int64(frame), "fm_tau": np.float32(tau), "fm_noise": noise,
         }
 
+    @property
+    def expert_targets(self) -> bool:
+        """Whether the samples carry "target_waypoints" (TrajectoryConfig.targets = "expert")."""
+        return self.cfg.trajectory.enabled and self.cfg.trajectory.targets == "expert"
+
+    def _targets(self, k: int, t: int) -> np.ndarray:
+        """The proposal heads' target (N, 3) for anchor frame t of trajectory k: the expert's poses, or
+        the recorded ones for a trajectory without expert labels."""
+        tr, n = self.samples.trajectories[k], self.cfg.frames.horizon
+        spacing = self.samples.spacings[self.samples.dataset_of(k)]
+        if self.expert[k] is None:
+            return future_waypoints(tr.position, tr.yaw, t, n, spacing).astype(np.float32)
+        return expert_waypoints(self.expert[k], tr.position, tr.yaw, t, n, spacing).astype(np.float32)
+
     def batch(self, indices: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
         return collate([self.item(int(i), epoch) for i in indices])
 
     def anchor_targets(self) -> np.ndarray:
-        """Ground-truth targets (S, 2): the last future waypoint of every training sample."""
+        """Ground-truth targets (S, 2): the last waypoint the proposal heads learn of every training
+        sample (the expert's with targets "expert")."""
         n = self.cfg.frames.horizon
         out = []
         for i in range(len(self.samples)):
             k, t = self.samples.location(i)
+            if self.expert_targets:
+                out.append(self._targets(k, t)[-1, :2])
+                continue
             tr = self.samples.trajectories[k]
             out.append(future_waypoints(tr.position, tr.yaw, t, n, self.samples.spacings[self.samples.dataset_of(k)])[-1, :2])
         return np.asarray(out, dtype=np.float32)
