@@ -105,3 +105,22 @@ def test_compile_wraps_the_forward_and_keeps_the_weights(tmp_path):
     tr = Trainer(model, FrameSource(_frames()), tc)
     assert isinstance(tr.forward, torch._dynamo.eval_frame.OptimizedModule) and tr.forward._orig_mod is model
     assert Trainer(model, FrameSource(_frames()), TrainConfig(run_dir=str(tmp_path / "run2"), steps=2, batch_size=4)).forward is model
+
+
+def test_a_vae_exported_before_its_scaling_is_calibrated_is_refused(tmp_path):
+    """navwm-train-vae writes final/ when training ends and again with the calibrated scaling factor;
+    a reader in between (a chained job watching for model.safetensors) must not encode latents at
+    scale 1.0: the latent cache refuses such a folder by name (found in December 2026)."""
+    from navwm.train.latents import CacheError, build_latent_cache
+
+    torch.manual_seed(0)
+    tc = TrainConfig(run_dir=str(tmp_path / "run"), steps=1, batch_size=4, lr=1e-3, ckpt_every=1, log_every=1, ema_decay=0.99)
+    out = Trainer(VAETrainable(KLAutoencoder(TINY)), FrameSource(_frames()), tc).fit()  # the trainer's export alone
+    with pytest.raises(ValueError, match="calibrated"):
+        train_vae.check_calibrated(out)
+    with pytest.raises(CacheError, match=f"{out}.*rerun the same navwm-train-vae"):
+        build_latent_cache(tmp_path / "no-data", out, tmp_path / "cache", 8, 32)
+    info = json.loads((out / "train_info.json").read_text())
+    (out / "train_info.json").write_text(json.dumps({**info, "scaling_factor": 0.5}))
+    train_vae.check_calibrated(out)  # calibrated: accepted
+    train_vae.check_calibrated(tmp_path)  # a folder without train_info.json (older exports): accepted

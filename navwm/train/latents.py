@@ -100,9 +100,13 @@ def _cache_is_current(npz: Path, traj_dir: Path) -> bool:
 def build_latent_cache(root: str | os.PathLike, vae_dir: str | os.PathLike, out: str | os.PathLike, reason_size: int,
                        image_size: int, splits: tuple[str, ...] = ("train", "test"), batch: int = 256) -> Path:
     """Encode all trajectories of `splits` of every dataset of `root`; returns the cache folder."""
-    from navwm.train.vae import load_vae
+    from navwm.train.vae import check_calibrated, load_vae
 
     out = Path(out)
+    try:
+        check_calibrated(vae_dir)
+    except ValueError as e:
+        raise CacheError(str(e)) from e
     vae = load_vae(vae_dir)
     digest = file_digest(Path(vae_dir) / "model.safetensors")
     manifest = {"vae_sha256": digest, "reason_size": reason_size, "image_size": image_size, "scaling_factor": vae.config.scaling_factor}

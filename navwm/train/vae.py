@@ -53,6 +53,18 @@ def save_vae(vae: KLAutoencoder, path: str | os.PathLike, extra: dict | None = N
     return atomic_directory(path, write)
 
 
+def check_calibrated(path: str | os.PathLike) -> None:
+    """Refuse a VAE folder that navwm-train-vae exported before calibrating its latent scaling.
+
+    The trainer writes `final/` when training ends; `main` then measures the scaling factor and writes
+    `final/` again with it (train_info.json gains "scaling_factor"). A reader in between (or after a
+    kill in between) would encode latents at scale 1.0 under a model that expects another."""
+    info = Path(path) / "train_info.json"
+    if info.is_file() and "scaling_factor" not in json.loads(info.read_text()):
+        raise ValueError(f"{path}: this VAE was exported before its latent scaling was calibrated (navwm-train-vae is still "
+                         f"calibrating, or was stopped in between): wait for it, or rerun the same navwm-train-vae command")  # fmt: skip
+
+
 def load_vae(path: str | os.PathLike) -> KLAutoencoder:
     """Rebuild a `KLAutoencoder` from a VAE checkpoint folder; strict load, clear errors."""
     path = Path(path)
