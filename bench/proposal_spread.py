@@ -10,6 +10,9 @@ A policy that reads its inputs spreads its endpoints like the real ones and beat
 the shipped checkpoints of December 2026 did neither (docs/results.md). "Real" is the recorded
 future (the noisy driver's) and, where the data hold expert labels, the expert's future from the
 same frame (what `navwm-train --targets expert` trains on), each against its own mean endpoint.
+Then the candidate set: the intent prior's mean top probability and entropy (a peaked prior leaves a
+weighted foresight score little to decide), the K endpoints' spread within one sample, and the best
+of the K candidates' endpoint error (what a perfect chooser would get).
 """
 
 from __future__ import annotations
@@ -38,17 +41,25 @@ def main() -> None:
         print(f"{a.split}: {len(items)} samples; {kind} endpoint spread x {real[:, 0].std():.3f} y {real[:, 1].std():.3f}; the mean endpoint's error {mean_err:.3f}")
     for name, folder in named_folders(a.ckpt, "bench/proposal_spread.py"):
         pr = Predictor.from_pretrained(folder, precision=default_precision())
-        ends, tops = [], []
+        ends, tops, all_ends, probs = [], [], [], []
         for it in items:
             pred = pr.predict(_u8(it["context"]), _u8(it["obs"]), _u8(it["goal"]), spacing=float(it["spacing"]), imagine=False, reason=False, seed=0)
             t = int(np.argmax(pred.probs))
             tops.append(t)
             ends.append(pred.waypoints[t, -1, :2])
-        e = np.array(ends)
-        k = len(pred.probs)
+            all_ends.append(pred.waypoints[:, -1, :2])
+            probs.append(np.asarray(pred.probs, np.float64))
+        e, ek, pk = np.array(ends), np.array(all_ends), np.array(probs)  # (S, 2), (S, K, 2), (S, K)
+        k = pk.shape[1]
         errs = "; ".join(f"endpoint error vs {kind} {np.linalg.norm(e - real, axis=1).mean():.3f}" for kind, real in futures.items())
         print(f"{name}: top-1 endpoint spread x {e[:, 0].std():.3f} y {e[:, 1].std():.3f}; {errs}; "
               f"top-1 index counts {np.bincount(tops, minlength=k).tolist()}", flush=True)  # fmt: skip
+        # The candidate set and its prior: how peaked the intent is, how far the K endpoints spread within
+        # one sample, and the best candidate in hindsight (what a perfect chooser would get).
+        best = "; ".join(f"vs {kind} {np.linalg.norm(ek - real[:, None], axis=2).min(1).mean():.3f}" for kind, real in futures.items())
+        entropy = -(pk * np.log(np.clip(pk, 1e-12, None))).sum(1).mean()
+        print(f"{name}: intent max probability {pk.max(1).mean():.3f}, entropy {entropy:.3f} nats (uniform {np.log(k):.3f}); "
+              f"candidates' endpoint std within a sample {ek.std(1).mean():.3f}; best-of-{k} endpoint error {best}", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":
