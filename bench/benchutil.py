@@ -17,6 +17,13 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
     return statistics.median(times)
 
 
+def held_out(data: str) -> set[tuple[str, str]]:
+    """(dataset, trajectory name) of the validation carve of the TRAINING scenes (the probes' "val")."""
+    from navwm.data.validation import carve_validation
+
+    return {(d, t) for d, names in carve_validation(data, 2, 0).val.items() for t in names}
+
+
 def policy_samples(data: str, split: str, goal_offset: tuple[int, int], count: int, context: int = 4, horizon: int = 4, image_size: int = 64):
     """(dataset, indices) of `count` evenly spaced nominal samples (recovery recordings left out) for
     probing a policy: split "val" takes them from the validation carve of the TRAINING scenes
@@ -31,7 +38,7 @@ def policy_samples(data: str, split: str, goal_offset: tuple[int, int], count: i
     if split == "val":
         carve = carve_validation(data, 2, 0)
         ds = NavSampleDataset(data, "train", datasets=sorted(carve.val), **kw)
-        held = {(d, t) for d, names in carve.val.items() for t in names}
+        held = held_out(data)
         pool = [i for i in range(len(ds)) if ds.entry(i)[:2] in held and "_rec" not in ds.entry(i)[1]]
     elif split == "test":
         ds = NavSampleDataset(data, "test", datasets=group_datasets(data, "seen"), **kw)

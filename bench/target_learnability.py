@@ -47,9 +47,9 @@ def main() -> None:
     import torch
     import torch.nn as nn
 
-    from navwm.data.validation import carve_validation
+    from benchutil import held_out
     from navwm.model.config import NavWMConfig
-    from navwm.train.latents import LatentNavDataset
+    from navwm.train.latents import CacheError, LatentNavDataset
 
     torch.set_num_threads(1)
     torch.manual_seed(a.seed)
@@ -58,9 +58,12 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, targets=a.targets))
     targets = cfg.trajectory.targets
     key = "target_waypoints" if targets == "expert" else "waypoints"
-    ds = LatentNavDataset(a.data, a.cache, "train", cfg, seed=a.seed, goal_mask_prob=0.0)
-    held = {(d, t) for d, names in carve_validation(a.data, 2, 0).val.items() for t in names}
-    entries = [ds.samples.entry(i) for i in range(len(ds))]
+    try:
+        ds = LatentNavDataset(a.data, a.cache, "train", cfg, seed=a.seed, goal_mask_prob=0.0)
+    except (CacheError, FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"bench/target_learnability.py: {e}") from e
+    held = held_out(a.data)
+    entries = ds.samples.entries
     train = [i for i, e in enumerate(entries) if e[:2] not in held]
     val = [i for i, e in enumerate(entries) if e[:2] in held and "_rec" not in e[1]]
     if not train or not val:
