@@ -75,3 +75,24 @@ def test_only_keeps_the_named_trajectories_and_split(root):
     eps = E.make_episodes(root, E.EpisodeSpec(), only=keep, unseen=("navwm_b",))
     assert {(e.dataset, e.traj) for e in eps} == {("navwm_a", "t1"), ("navwm_a", "t3"), ("navwm_b", "t2")}
     assert E.make_episodes(root, E.EpisodeSpec(), split="train") == []  # every trajectory is in test here
+
+
+def test_goal_visibility_in_view_beside_hidden_and_bad_input():
+    """The start view's goal classes on a grid with one wall (x in [2, 2.2), y in [-1, 1])."""
+    from navwm.scenes.scene import OccupancyGrid
+
+    res = 0.1
+    occ = np.zeros((60, 60), bool)  # 6 m x 6 m, origin (-3, -3)
+    occ[20:40, 50:52] = True  # the wall: rows y -1..1, cols x 2..2.2
+    grid = OccupancyGrid(occupied=occ, origin=np.array([-3.0, -3.0]), resolution=res)
+    start = (0.0, 0.0, 0.0)
+    assert E.goal_visibility(start, (1.5, 0.3), grid, 90.0) == "in_view"
+    assert E.goal_visibility(start, (2.8, 0.0), grid, 90.0) == "hidden"  # behind the wall
+    assert E.goal_visibility(start, (0.0, 2.0), grid, 90.0) == "beside"  # 90 degrees left, free
+    assert E.goal_visibility((0.0, 0.0, np.pi / 2), (0.0, 2.0), grid, 90.0) == "in_view"  # turned towards it
+    assert E.goal_visibility(start, (1.0, 1.2), grid, 90.0) == "beside"  # 50 degrees: outside a 90-degree view
+    assert E.goal_visibility(start, (1.0, 1.2), grid, 120.0) == "in_view"
+    with pytest.raises(ValueError, match="finite"):
+        E.goal_visibility((0.0, float("nan"), 0.0), (1.0, 0.0), grid, 90.0)
+    with pytest.raises(ValueError, match="hfov_deg"):
+        E.goal_visibility(start, (1.0, 0.0), grid, 0.0)

@@ -103,6 +103,15 @@ def test_whole_suite_writes_the_report(bench):
     ceiling = next(line for line in closed.splitlines() if line.startswith("| privileged expert"))
     assert ceiling.split("|")[2].strip().startswith("1.00 [") and ceiling.split("|")[-3].strip() == "0"
     assert "slid along it" in closed
+    # Successes split by whether the goal stood in the start view: every episode counted once.
+    import re
+
+    for row in (line for line in closed.splitlines() if line.startswith("| navwm + ")):
+        for cell in row.split("|")[-6:-4]:
+            won_in, n_in, won_out, n_out = map(int, re.fullmatch(r"\s*(\d+)/(\d+) · (\d+)/(\d+)\s*", cell).groups())
+            assert n_in + n_out == 1 and won_in <= n_in and won_out <= n_out, row
+    loop = json.loads(next((out / "rollouts").glob("navwm__*__closed_loop__*.json")).read_text())
+    assert all(e["goal_at_start"] in E.GOAL_VISIBILITY for e in loop["episodes"])
     # The header states the protocol the rollout files record, not the last call's defaults.
     head = md.split("## ")[0]
     assert "executed waypoints per decision: 1;" in head and "episodes per group: 1 seen, 1 unseen" in head

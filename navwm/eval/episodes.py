@@ -222,6 +222,37 @@ def load_episodes(path: str | os.PathLike = DEFAULT_EPISODES, groups: tuple[str,
     return out
 
 
+GOAL_VISIBILITY = ("in_view", "beside", "hidden")
+
+
+def goal_visibility(start_pose, goal_pose, occupancy, hfov_deg: float, step: float = 0.05) -> str:
+    """Where an episode's goal stands as seen from its start (what limits a single-goal policy):
+
+    in_view  inside the camera's horizontal field of view, and the straight segment start -> goal
+             stays in free space;
+    beside   the segment is free but the goal lies outside the field of view (a turn shows it);
+    hidden   the segment crosses an obstacle: no turn on the spot shows the goal, it has to be
+             found round something.
+
+    Free space is the scene's occupancy grid, which is inflated by the robot's radius: "free" means
+    the robot could drive the straight line, a little stricter than a line of sight (a gap narrower
+    than the robot counts as blocked). Poses are world (x, y, yaw) in metres / radians.
+    """
+    s = np.asarray(start_pose, dtype=np.float64).reshape(-1)
+    g = np.asarray(goal_pose, dtype=np.float64).reshape(-1)
+    if s.size < 3 or g.size < 2 or not (np.all(np.isfinite(s[:3])) and np.all(np.isfinite(g[:2]))):
+        raise ValueError(f"goal_visibility: start pose {s.tolist()} / goal {g.tolist()} must be finite (x, y, yaw) / (x, y)")
+    if not (0.0 < float(hfov_deg) < 360.0) or not (step > 0.0):
+        raise ValueError(f"goal_visibility: hfov_deg={hfov_deg!r} must lie in (0, 360) and step={step!r} be positive")
+    d = g[:2] - s[:2]
+    dist = float(np.hypot(*d))
+    pts = s[None, :2] + np.linspace(0.0, 1.0, max(2, int(np.ceil(dist / step)) + 1))[:, None] * d
+    if not bool(np.all(occupancy.is_free(pts))):
+        return "hidden"
+    bearing = (np.arctan2(d[1], d[0]) - s[2] + np.pi) % (2 * np.pi) - np.pi
+    return "in_view" if abs(np.degrees(bearing)) <= hfov_deg / 2.0 else "beside"
+
+
 def check_episode(ep: Episode, traj: Trajectory) -> None:
     """Raise EpisodeError unless the trajectory still has the episode's frames and poses."""
     if ep.goal >= len(traj):

@@ -313,6 +313,19 @@ def _group_stats(eps: list[dict], group: str) -> dict:
             "decision_ms": float(np.mean([e["mean_decision_ms"] for e in mine]))}  # fmt: skip
 
 
+def _by_goal_view(eps: list[dict], group: str) -> str:
+    """Successes / episodes of `group` with the goal in the start view, then without, e.g. "9/21 · 1/19"
+    ("–" for rollouts recorded before `goal_at_start` was)."""
+    mine = [e for e in eps if e["group"] == group]
+    if not mine or any(e.get("goal_at_start") is None for e in mine):
+        return DASH
+    cells = []
+    for view in (True, False):
+        part = [e for e in mine if (e["goal_at_start"] == "in_view") == view]
+        cells.append(f"{sum(bool(e['success']) for e in part)}/{len(part)}")
+    return " · ".join(cells)
+
+
 def _sr_cell(s: dict) -> str:
     """SR with its 95 % Wilson interval, e.g. "0.45 [0.31, 0.60]"."""
     if not s["n"]:
@@ -455,6 +468,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             for s in st:
                 cells += [_sr_cell(s), fmt(s["ate"]), fmt(s["rpe"])]
             if mode == "closed_loop":
+                cells += [_by_goal_view(r["episodes"], g) for g in GROUPS]
                 cells += [fmt(metrics.finite_mean([s["collisions"] for s in st if s["n"]]), 2),
                           fmt(100 * metrics.finite_mean([s["blocked"] for s in st if s["n"]]), 0)]  # fmt: skip
             cells += [fmt(metrics.finite_mean([s.get("decision_ms", float("nan")) for s in st if s["n"]]), 0)]
@@ -462,7 +476,7 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
         title = {"imagined": "imagined observations (the paper's protocol)", "closed_loop": "closed loop in the simulator",
                  "replay": "replay of the recorded path (oracle check)"}[mode]  # fmt: skip
         head = ["Method", "Seen SR ↑", "Seen ATE ↓", "Seen RPE ↓", "Unseen SR ↑", "Unseen ATE ↓", "Unseen RPE ↓"]
-        head += ["contacts / episode", "contact steps %"] if mode == "closed_loop" else []
+        head += ["Seen reached: goal in view · not", "Unseen reached: goal in view · not", "contacts / episode", "contact steps %"] if mode == "closed_loop" else []
         head += ["ms / decision"]
         n_ep = {g: sorted({_group_stats(r["episodes"], g)["n"] for r in mine}) for g in GROUPS}
         note = ""
@@ -471,7 +485,9 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
             how = {"slide": "the robot stopped at the obstacle and slid along it with the tangential part of the step "
                             "(navwm.eval.contact)",
                    "freeze": "the robot kept its place (the contact model before issue 14)"}  # fmt: skip
-            note = (" Contacts and contact steps are means over both groups; a contact step ran into an obstacle: "
+            note = (" Reached: successes of the episodes whose goal was in the start view (inside the field of view, the straight line "
+                    "to it free) and of the others (navwm.eval.episodes.goal_visibility): a single goal image says where to go only "
+                    "for the first. Contacts and contact steps are means over both groups; a contact step ran into an obstacle: "
                     + "; ".join(f"{how.get(m, m)}" for m in sorted(models)) + "; it took the step's new heading.")  # fmt: skip
         ep_txt = ", ".join(f"{'/'.join(map(str, n_ep[g]))} {g}" for g in GROUPS)
         md += [f"## Table 2: image-goal rollouts, {title}", "", _table(head, rows), "",

@@ -54,7 +54,7 @@ import numpy as np
 from navwm.data.gnm import GNMRoot, read_frame
 from navwm.eval import metrics
 from navwm.eval.contact import CONTACT_MODEL
-from navwm.eval.episodes import Episode, check_episode
+from navwm.eval.episodes import Episode, check_episode, goal_visibility
 from navwm.eval.memory import MemoryConfig, NavMemory
 from navwm.eval.planner import POLICIES, CEMConfig, PlannerConfig, PlanResult, make_plan
 from navwm.geometry import to_local, to_world
@@ -467,7 +467,15 @@ def summarize(st: RolloutState) -> dict:
         "escapes": int(sum(bool(dl.get("escape")) for dl in st.decisions_log)),
         # Decisions won by the planner's motion primitives (candidates past the proposals' K).
         "primitive_picks": int(sum(_is_primitive(dl) for dl in st.decisions_log)),
+        # in_view / beside / hidden (navwm.eval.episodes.goal_visibility); None without the scene.
+        "goal_at_start": _goal_at_start(st.data),
     }  # fmt: skip
+
+
+def _goal_at_start(data: EpisodeData) -> str | None:
+    if data.scene is None or data.intrinsics is None:
+        return None
+    return goal_visibility(data.start_pose, data.goal_pose, data.scene.occupancy, data.intrinsics.hfov_deg)
 
 
 def _is_primitive(dl: dict) -> bool:
