@@ -226,3 +226,18 @@ def test_memory_switch_is_recorded_in_the_run_files_and_the_report(bench, tmp_pa
     assert "| navwm + foresight (latent), memory: bumps+escape |" in closed
     with pytest.raises(SystemExit):
         report.main([*argv[:-4], "--memory", "goal,wings"])
+
+
+def test_describe_counts_where_the_goals_stand(bench, capsys, tmp_path):
+    """`navwm-episodes --describe` classifies every episode's goal from its scene, and writes nothing."""
+    base, data, eps, _ = bench
+    rows = E.describe_goals(eps, data)
+    assert [r["id"] for r in rows] == [e.id for e in eps] and all(r["goal"] in E.GOAL_VISIBILITY for r in rows)
+    assert E.main(["--describe", str(base / "episodes.json"), "--data", str(data), "--out", str(tmp_path / "x.json")]) == 0
+    text = capsys.readouterr().out
+    for g in ("seen", "unseen"):
+        line = next(x for x in text.splitlines() if x.startswith(f"{g} (all)"))
+        assert f"{sum(e.group == g for e in eps):4d} episodes" in line, line
+    assert not (tmp_path / "x.json").exists()
+    assert E.main(["--describe", str(tmp_path / "missing.json"), "--data", str(data)]) == 2
+    assert "missing.json" in capsys.readouterr().err

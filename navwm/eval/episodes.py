@@ -264,6 +264,43 @@ def check_episode(ep: Episode, traj: Trajectory) -> None:
                                f"{list(pose)}; the data changed since the list was made (regenerate it)")  # fmt: skip
 
 
+def describe_goals(episodes: list[Episode], gnm: GNMRoot | str | os.PathLike) -> list[dict]:
+    """Per episode: id, group, family and where its goal stands from the start (`goal_visibility`),
+    from the episode's scene (rebuilt from the trajectory's meta) and camera. EpisodeError names an
+    episode whose trajectory records no scene or camera."""
+    from navwm.camera import CameraIntrinsics
+    from navwm.scenes import build_scene
+
+    gnm = gnm if isinstance(gnm, GNMRoot) else GNMRoot(gnm)
+    scenes: dict[tuple[str, int], object] = {}
+    out = []
+    for ep in episodes:
+        tr = gnm.load_trajectory(ep.dataset, ep.traj)
+        check_episode(ep, tr)
+        meta = tr.meta or {}
+        if "scene" not in meta or "camera" not in meta:
+            raise EpisodeError(f"episode {ep.id}: {tr.directory}/meta.json has no scene / camera, so where its goal stands is unknown")
+        key = (str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+        if key not in scenes:
+            scenes[key] = build_scene(*key)
+        hfov = CameraIntrinsics.from_dict(meta["camera"]).hfov_deg
+        out.append({"id": ep.id, "group": ep.group, "family": key[0],
+                    "goal": goal_visibility(ep.start_pose, ep.goal_pose, scenes[key].occupancy, hfov)})  # fmt: skip
+    return out
+
+
+def _print_described(rows: list[dict]) -> None:
+    for g in GROUPS:
+        mine = [r for r in rows if r["group"] == g]
+        if not mine:
+            continue
+        for fam in sorted({r["family"] for r in mine}) + [None]:
+            part = [r for r in mine if fam is None or r["family"] == fam]
+            n = {v: sum(r["goal"] == v for r in part) for v in GOAL_VISIBILITY}
+            name = f"{g} (all)" if fam is None else f"{g} {fam}"
+            print(f"{name:20s} {len(part):4d} episodes: goal in view {n['in_view']}, beside {n['beside']}, hidden {n['hidden']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m navwm.eval.episodes", description="Cut the fixed rollout episode list from a GNM root.")
     p.add_argument("--data", default="data/benchmark", help="GNM root")
@@ -282,7 +319,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-per-group", type=int, default=MIN_PER_GROUP,
                    help="raise --per-trajectory until every group has this many episodes (0: take --per-trajectory as given)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing episode list (e.g. the committed one, after the data changed)")
+    p.add_argument("--describe", metavar="EPISODES", default=None,
+                   help="write nothing: print where the goals of an episode list stand from their starts (in view / beside / "
+                        "hidden behind an obstacle), per group and family; --max-per-group takes the evaluation's evenly spaced subset")
     a = p.parse_args(argv)
+    if a.describe is not None:
+        try:
+            _print_described(describe_goals(load_episodes(a.describe, limit=a.max_per_group), a.data))
+        except (EpisodeError, GNMFormatError) as e:
+            print(f"python -m navwm.eval.episodes: error: {e}", file=sys.stderr)
+            return 2
+        return 0
     out = Path(a.out)
     if out.exists() and not a.overwrite:
         print(f"python -m navwm.eval.episodes: error: {out} exists; rollout numbers are tied to it (write a new file, or --overwrite "
