@@ -473,9 +473,12 @@ def summarize(st: RolloutState) -> dict:
 
 
 def _goal_at_start(data: EpisodeData) -> str | None:
-    if data.scene is None or data.intrinsics is None:
+    if data.scene is None or data.intrinsics is None or getattr(data.scene, "occupancy", None) is None:
         return None
-    return goal_visibility(data.start_pose, data.goal_pose, data.scene.occupancy, data.intrinsics.hfov_deg)
+    try:
+        return goal_visibility(data.start_pose, data.goal_pose, data.scene.occupancy, data.intrinsics.hfov_deg)
+    except ValueError:  # a hand-built episode with a non-finite pose: the summary still goes out, without this
+        return None
 
 
 def _is_primitive(dl: dict) -> bool:
