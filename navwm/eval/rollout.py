@@ -473,7 +473,7 @@ def summarize(st: RolloutState) -> dict:
 
 
 def _goal_at_start(data: EpisodeData) -> str | None:
-    if data.scene is None or data.intrinsics is None or getattr(data.scene, "occupancy", None) is None:
+    if data.scene is None or data.intrinsics is None:
         return None
     try:
         return goal_visibility(data.start_pose, data.goal_pose, data.scene.occupancy, data.intrinsics.hfov_deg)
