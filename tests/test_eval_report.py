@@ -241,3 +241,42 @@ def test_describe_counts_where_the_goals_stand(bench, capsys, tmp_path):
     assert not (tmp_path / "x.json").exists()
     assert E.main(["--describe", str(tmp_path / "missing.json"), "--data", str(data)]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+def test_split_runs_fill_one_folder_and_the_k_sweep_runs_alone(bench, tmp_path):
+    """scripts/eval-report runs NavWM's suite in resumable pieces: the offline pass, one closed-loop
+    policy, and the K sweep alone (`--modes ""`), which still rolls out in the simulator. They merge
+    into one folder: every piece's rollouts and checkpoints stay, and the report has them all."""
+    base, data, _, ck = bench
+    out = tmp_path / "report"
+    common = ["--ckpt", f"navwm={ck['navwm']}", "--data", str(data), "--episodes", str(base / "episodes.json"), "--out", str(out),
+              "--max-episodes", "1", "--budget-factor", "1.0", "--threads", "1", "--scorer", "latent"]  # fmt: skip
+    assert report.main([*common, "--offline-groups", "seen", "--max-samples", "2", "--modes", "", "--policies", ""]) == 0
+    assert report.main([*common, "--offline-groups", "", "--modes", "closed_loop", "--policies", "intent"]) == 0
+    assert report.main([*common, "--offline-groups", "", "--modes", "", "--policies", "", "--k-values", "1,2"]) == 0
+    files = sorted(p.name for p in (out / "rollouts").glob("*.json"))
+    assert files == ["navwm__ksweep__closed_loop__foresight__latent__k1.json", "navwm__ksweep__closed_loop__foresight__latent__k2.json",
+                     "navwm__main__closed_loop__intent.json"], files  # fmt: skip
+    sweep = json.loads((out / "rollouts" / files[0]).read_text())
+    assert sweep["episodes"] and all(e["steps"] > 0 for e in sweep["episodes"])
+    text = (out / "report.md").read_text()
+    assert "Fig. 5" in text and "| navwm + intent |" in text and "Table 1" in text
+
+
+def _merge_many(args):
+    path, key = args
+    for i in range(25):
+        report._merge_json(path, lambda old, i=i: {"checkpoints": (old or {}).get("checkpoints", {}) | {f"{key}{i}": i}})
+
+
+def test_concurrent_merges_lose_no_entry(tmp_path):
+    """Two lanes of navwm-eval merge into one checkpoints.json: under the lock, four processes each
+    adding 25 entries at once leave all 100, and no temporary file behind."""
+    import multiprocessing as mp
+
+    path = tmp_path / "checkpoints.json"
+    with mp.get_context("spawn").Pool(4) as pool:
+        pool.map(_merge_many, [(path, k) for k in "abcd"])
+    got = json.loads(path.read_text())["checkpoints"]
+    assert len(got) == 100 and got["c24"] == 24
+    assert not list(tmp_path.glob("*.tmp"))

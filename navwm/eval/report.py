@@ -91,6 +91,24 @@ def _write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
+def _merge_json(path: Path, update) -> dict:
+    """Read `path` (None when missing), write `update(old)` in its place, under an exclusive lock:
+    several navwm-eval processes merge into one folder's checkpoints.json / planning_cost.json, and
+    two of them starting at once must not lose each other's entries."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = json.loads(path.read_text()) if path.is_file() else None
+        new = update(old)
+        if new is not None:
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(new, indent=1, default=_jsonable) + "\n")
+            os.replace(tmp, path)
+        return new if new is not None else old
+
+
 def run_suite(args) -> Path:
     """Run every stage for the checkpoints of `args` and write the files listed in the module docstring."""
     import torch
@@ -115,9 +133,8 @@ def run_suite(args) -> Path:
             raise SystemExit(f"navwm-eval: --planner-wm {args.planner_wm!r} has no world model")
     for name in info:
         info[name]["planner_wm"] = wm_name if (imaginer is not None and info[name]["ap"] and not info[name]["wm"]) else None
-    ck_file = out / "checkpoints.json"
-    merged = json.loads(ck_file.read_text())["checkpoints"] if ck_file.is_file() else {}
-    _write_json(ck_file, {"checkpoints": merged | info, "args": {k: v for k, v in vars(args).items() if k != "func"}})
+    run_args = {k: v for k, v in vars(args).items() if k != "func"}
+    _merge_json(out / "checkpoints.json", lambda old: {"checkpoints": (old or {}).get("checkpoints", {}) | info, "args": run_args})
     t_all = time.perf_counter()
 
     # Offline evaluation (Tables 1, 3, 4), per family group.
@@ -136,7 +153,10 @@ def run_suite(args) -> Path:
     episodes = load_episodes(args.episodes, limit=args.max_episodes)
     ctx = max((i["context"] for i in info.values()), default=EpisodeSpec().context)
     modes = [m for m in args.modes.split(",") if m]
-    need_scene = "closed_loop" in modes or args.expert or args.topological
+    # A scene for every closed-loop rollout: the main ones, the expert's, the topological mode's, and the
+    # scorer comparison / K sweep, which run in the first mode (closed loop when --modes is empty).
+    sweeps_closed = bool(args.k_values or args.compare_scorers) and (modes[:1] or ["closed_loop"])[0] == "closed_loop"
+    need_scene = "closed_loop" in modes or args.expert or args.topological or sweeps_closed
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives)
@@ -240,12 +260,14 @@ def run_suite(args) -> Path:
                 row[label] = r.cost.as_dict()
             cost[name] = row
     # Merged with an earlier process's file, so parallel / successive runs can fill one folder.
-    cost_file = out / "planning_cost.json"
-    old = json.loads(cost_file.read_text()) if cost_file.is_file() else None
-    if old is None or cost:
-        _write_json(cost_file, {"episode": data[0].id if data else old and old.get("episode"), "threads": torch.get_num_threads(),
-                                "cem": {"samples": ccfg.samples, "iterations": ccfg.iterations, "elites": ccfg.elites},
-                                "costs": (old or {}).get("costs", {}) | cost})  # fmt: skip
+    def merge_cost(old):
+        if old is not None and not cost:
+            return None  # nothing new: leave the file as it is
+        return {"episode": data[0].id if data else old and old.get("episode"), "threads": torch.get_num_threads(),
+                "cem": {"samples": ccfg.samples, "iterations": ccfg.iterations, "elites": ccfg.elites},
+                "costs": (old or {}).get("costs", {}) | cost}  # fmt: skip
+
+    _merge_json(out / "planning_cost.json", merge_cost)
     print(f"navwm-eval: suite ran in {time.perf_counter() - t_all:.1f} s", flush=True)
     return out
 
