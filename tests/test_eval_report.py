@@ -88,6 +88,10 @@ def test_whole_suite_writes_the_report(bench):
                   "Table 3: module ablations", "Table 4: proposal heads", "Fig. 5", "Foresight scorers", "Planning cost"):  # fmt: skip
         assert title in md, title
     assert "| navwm (sampled) |" in md and "| no_wm (sampled) |" in md and "copy current frame" in md
+    # The targets come first, each with this folder's figure; here: offline and closed loop (no foresight_prior.json).
+    targets = md.split("## Against the targets of issues 13 and 14")[1].split("## ")[0]
+    assert md.index("Against the targets") < md.index("Table 1") and "| 14 offline | the pick leaves" in targets
+    assert "| 14 closed loop | NavWM + foresight" in targets and "13 foresight" not in targets
     assert "n/a" in md  # LPIPS / DreamSim without weights
     # SR vs K: K=1 from its sweep rollouts, K=4 (every candidate) from the main foresight rollouts.
     fig5 = md.split("## Fig. 5")[1].split("## ")[0]
@@ -280,3 +284,58 @@ def test_concurrent_merges_lose_no_entry(tmp_path):
     got = json.loads(path.read_text())["checkpoints"]
     assert len(got) == 100 and got["c24"] == 24
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def _ep(group, success, collisions=0, steps=10, view="in_view"):
+    return {"group": group, "success": success, "ate": 1.0, "rpe": 1.0, "collisions": collisions, "steps": steps,
+            "mean_decision_ms": 1.0, "goal_at_start": view, "id": f"{group}{success}{collisions}"}  # fmt: skip
+
+
+def test_targets_section_says_met_and_missed_with_the_figures():
+    """The report's first table: each target of issues 13 and 14 with this folder's figure. Crafted
+    inputs where the answer is known: the planner beats intent seen but not unseen, leaves the top-1
+    on 25 % / 5 %, the K sweep falls everywhere seen and not unseen; SR 0.75 seen (met) and 0.25
+    unseen (missed), 0.25 / 0.0 above the baseline; the foresight rows from a prior JSON."""
+    info = {"navwm": {"ap": True, "wm": True, "wr": True, "k": 3, "sample_steps": 1},
+            "abl": {"ap": True, "wm": True, "wr": False, "k": 3, "sample_steps": 4},
+            "vint": {"ap": True, "wm": False, "wr": False, "k": 1, "sample_steps": None}}  # fmt: skip
+
+    def off(planner, intent, leaves, sweep):
+        return {"meta": {"planner_scorer": "foresight", "num_candidates": 3}, "planner": {"ate": planner}, "chosen": {"intent": {"ate": intent}},
+                "leaves_top1": {"foresight": leaves}, "k_sweep": {k: {"ate": a} for k, a in zip((1, 2, 3), sweep)}}  # fmt: skip
+
+    vint = {"meta": {"num_candidates": 1}, "sampled": {"ate": 0.70}}
+    off_g = {"seen": {"navwm": off(0.60, 0.70, 0.25, (0.70, 0.65, 0.60)), "vint": vint},
+             "unseen": {"navwm": off(0.80, 0.70, 0.05, (0.70, 0.70, 0.80)), "vint": vint}}  # fmt: skip
+    fs = [_ep("seen", True), _ep("seen", True), _ep("seen", True), _ep("seen", False, collisions=5),
+          _ep("unseen", True), _ep("unseen", False), _ep("unseen", False), _ep("unseen", False)]  # fmt: skip
+    base = [_ep("seen", True), _ep("seen", False), _ep("unseen", True), _ep("unseen", False), _ep("unseen", False), _ep("unseen", False)]
+    runs = [{"checkpoint": "navwm", "kind": "main", "mode": "closed_loop", "policy": "foresight", "scorer": "foresight", "episodes": fs},
+            {"checkpoint": "vint", "kind": "main", "mode": "closed_loop", "policy": "sample", "scorer": "intent", "episodes": base}]  # fmt: skip
+    rows = {"copy": {"psnr": [19.0, 17.0], "ssim": [0.4, 0.3], "sharpness": [1.0, 1.0]},
+            "navwm@1": {"psnr": [24.0, 20.5], "ssim": [0.7, 0.55], "sharpness": [0.6, 0.55]},
+            "abl@4": {"psnr": [20.0, 19.0], "ssim": [0.5, 0.4], "sharpness": [0.1, 0.1]}}  # fmt: skip
+    prior = {"seen": {"rows": rows}, "unseen": {"rows": rows}}
+    md = "\n".join(report.targets_section(info, off_g, runs, prior))
+    line = {r.split(" | ")[1]: r for r in md.splitlines() if r.startswith("| 1")}
+
+    def cells(prefix):
+        (key,) = [k for k in line if k.startswith(prefix)]
+        return line[key].strip("| ").split(" | ")[2:]
+
+    assert cells("NavWM + planner (foresight) ATE below the most") == ["0.600 vs 0.700: met", "0.800 vs 0.700: **missed**"]
+    assert cells("NavWM + planner ATE below ViNT") == ["0.600 vs 0.700: met", "0.800 vs 0.700: **missed**"]
+    assert cells("the pick leaves") == ["25 %: met", "5 %: **missed**"]
+    assert cells("ATE falls")[0].endswith("falls at 2 of 2 steps: met") and cells("ATE falls")[1].endswith("**missed**")
+    sr = cells("NavWM + foresight (foresight): SR >= 0.6")
+    assert sr[0].startswith("0.75 [") and sr[0].endswith("met") and sr[1].startswith("0.25 [") and sr[1].endswith("**missed**")
+    assert cells("NavWM + foresight (foresight): SR above") == ["+0.25 over vint + sample (0.50): met", "+0.00 over vint + sample (0.25): **missed**"]
+    assert cells("NavWM + foresight (foresight): contact")[0] == "12.5 %: **missed**"
+    assert cells("navwm@1: PSNR") == ["20.50 vs copy 17.00 (+3.50 dB): met", "20.50 vs copy 17.00 (+3.50 dB): met"]
+    assert cells("navwm@1: SSIM") == ["0.550: met", "0.550"]
+    assert cells("navwm@1: sharpness") == ["0.55: **missed**"] * 2
+    assert cells("world reasoning")[0] == "+1.50 dB (20.50 vs 19.00, abl@4): met"
+    # Nothing measured for a target: it is left out, and so is the whole section without a planner.
+    no_prior = "\n".join(report.targets_section(info, off_g, [], None))
+    assert "14 offline" in no_prior and "13 foresight" not in no_prior and "14 closed loop" not in no_prior
+    assert report.targets_section({"vint": info["vint"]}, {"seen": {"vint": vint}, "unseen": {}}, [], None) == []

@@ -61,7 +61,8 @@ def _modules(model) -> dict:
     cfg = model.config
     return {"wr": model.reasoning is not None, "ap": model.trajectory is not None, "wm": model.world_model is not None,
             "head": getattr(cfg.trajectory, "head", "anchor"), "k": int(cfg.trajectory.num_anchors) if model.trajectory is not None else 0,
-            "context": cfg.frames.context, "horizon": cfg.frames.horizon, "image_size": cfg.frames.image_size, "preset": cfg.name}  # fmt: skip
+            "context": cfg.frames.context, "horizon": cfg.frames.horizon, "image_size": cfg.frames.image_size, "preset": cfg.name,
+            "sample_steps": int(cfg.world_model.sample_steps) if model.world_model is not None else None}  # fmt: skip
 
 
 def _policies_for(mods: dict, wanted: list[str]) -> list[str]:
@@ -122,7 +123,7 @@ def run_suite(args) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     ckpts = dict(_parse_ckpt(c) for c in args.ckpt)
     predictors = {name: Predictor.from_pretrained(path, precision=args.precision) for name, path in ckpts.items()}
-    info = {name: {"path": str(ckpts[name]), **_modules(p.model)} for name, p in predictors.items()}
+    info = {name: {"path": str(ckpts[name]), **_modules(p.model), "critic": p.critic is not None} for name, p in predictors.items()}
     imaginer, wm_name = None, None
     if args.planner_wm:
         wm_name, wm_path = args.planner_wm.split("=", 1) if "=" in args.planner_wm else (args.planner_wm, None)
@@ -384,6 +385,148 @@ def _protocol(runs: list[dict]) -> str:
             + (f"; closed-loop contact model: {', '.join(sorted(contact))}" if contact else ""))  # fmt: skip
 
 
+def _verdict(ok: bool | None) -> str:
+    return "" if ok is None else ("met" if ok else "**missed**")
+
+
+def _cell(text: str, ok: bool | None) -> str:
+    return f"{text}: {_verdict(ok)}" if ok is not None else text
+
+
+def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | None = None) -> list[str]:
+    """Issue 13's and 14's targets, each with the figure measured in this folder and whether it is met.
+
+    `info` / `off_g` / `runs` as `build_report` reads them (checkpoints.json, the scored predictions per
+    group, the rollout files); `prior` the JSON of bench/foresight_prior.py (phase 3 of
+    scripts/eval-report), or None. The planning checkpoint is the first with proposals and a world
+    model; ViNT-like is the single-trajectory checkpoint; the ablation is the other checkpoint with a
+    world model and no world reasoning. A target whose figure is not in the folder is left out."""
+    plan = next((n for n, i in info.items() if i.get("ap") and i.get("wm")), None)
+    if plan is None:
+        return []
+    rows: list[list[str]] = []
+
+    def both(issue: str, target: str, fn) -> None:
+        cells = [fn(g) for g in GROUPS]
+        if any(c is not None for c in cells):
+            rows.append([issue, target] + [DASH if c is None else _cell(*c) for c in cells])
+
+    def offline(g: str, name: str = plan) -> dict | None:
+        return off_g.get(g, {}).get(name)
+
+    def single(g: str) -> dict | None:
+        return next((r for r in off_g.get(g, {}).values() if r.get("meta", {}).get("num_candidates", 2) == 1 and "sampled" in r), None)
+
+    def vs_intent(g):
+        r = offline(g)
+        if not r or "planner" not in r or "intent" not in r.get("chosen", {}):
+            return None
+        a, b = r["planner"]["ate"], r["chosen"]["intent"]["ate"]
+        return f"{fmt(a)} vs {fmt(b)}", a < b
+
+    def vs_vint(g):
+        r, v = offline(g), single(g)
+        if not r or "planner" not in r or v is None:
+            return None
+        a, b = r["planner"]["ate"], v["sampled"]["ate"]
+        return f"{fmt(a)} vs {fmt(b)}", a < b
+
+    def leaves(g):
+        r = offline(g)
+        share = r.get("leaves_top1", {}).get(r["meta"].get("planner_scorer")) if r else None
+        return None if share is None else (f"{100 * share:.0f} %", share >= 0.2)
+
+    def k_falls(g):
+        r = offline(g)
+        if not r or not r.get("k_sweep"):
+            return None
+        sweep = {int(k): v["ate"] for k, v in r["k_sweep"].items()}
+        ks = sorted(sweep)
+        falls = sum(sweep[b] < sweep[a] for a, b in zip(ks, ks[1:]))
+        return f"K={ks[0]} {fmt(sweep[ks[0]])} ... K={ks[-1]} {fmt(sweep[ks[-1]])}, falls at {falls} of {len(ks) - 1} steps", falls == len(ks) - 1
+
+    scorer = next((r["meta"].get("planner_scorer") for g in GROUPS if (r := offline(g))), "?")
+    both("14 offline", f"NavWM + planner ({scorer}) ATE below the most probable candidate's", vs_intent)
+    both("14 offline", "NavWM + planner ATE below ViNT-like's", vs_vint)
+    both("14 offline", "the pick leaves the top-1 intent candidate on >= 20 % of samples", leaves)
+    both("14 offline", "ATE falls monotonically from K = 1 to K = 8", k_falls)
+
+    closed = [r for r in runs if r["mode"] == "closed_loop"]
+    fs = [r for r in closed if r["kind"] == "main" and r["checkpoint"] == plan and r["policy"] == "foresight"]
+    others = [r for r in closed if r["kind"] == "main" and r["checkpoint"] not in (plan, EXPERT) and r["policy"] != EXPERT and r["checkpoint"] in info]
+    for r in fs:
+        mem = next((e.get("memory") for e in r["episodes"] if e.get("memory")), None)
+        tag = f"NavWM + foresight ({r['scorer']})" + (f", memory {mem}" if mem else "")
+        st = {g: _group_stats(r["episodes"], g) for g in GROUPS}
+        floor = {"seen": 0.6, "unseen": 0.4}
+        both("14 closed loop", f"{tag}: SR >= 0.6 seen, >= 0.4 unseen (single goal)",
+             lambda g: (_sr_cell(st[g]), st[g]["sr"] >= floor[g]) if st[g]["n"] else None)  # fmt: skip
+
+        def margin(g, st=st):
+            best = max(((_group_stats(o["episodes"], g)["sr"], f"{o['checkpoint']} + {o['policy']}") for o in others
+                        if _group_stats(o["episodes"], g)["n"]), default=None)  # fmt: skip
+            if best is None or not st[g]["n"]:
+                return None
+            return f"{st[g]['sr'] - best[0]:+.2f} over {best[1]} ({best[0]:.2f})", st[g]["sr"] - best[0] >= 0.1 - 1e-9
+
+        both("14 closed loop", f"{tag}: SR above every baseline by >= 0.1", margin)
+        both("14 closed loop", f"{tag}: contact steps below 10 %",
+             lambda g, st=st: (f"{100 * st[g]['blocked']:.1f} %", st[g]["blocked"] < 0.1) if st[g]["n"] else None)  # fmt: skip
+    for r in closed:
+        if r["policy"] == EXPERT or (r["kind"] == "topological" and r["checkpoint"] == plan and r["policy"] == "foresight"):
+            st = {g: _group_stats(r["episodes"], g) for g in GROUPS}
+            what = "privileged expert (A* with the map): the ceiling" if r["policy"] == EXPERT else "NavWM + foresight, topological graph"
+            both("14 closed loop", f"for reference, no target: {what}", lambda g, st=st: (_sr_cell(st[g]), None) if st[g]["n"] else None)
+
+    if prior:
+        def row_of(name: str) -> str | None:
+            steps = info.get(name, {}).get("sample_steps")
+            have = {k for g in GROUPS for k in prior.get(g, {}).get("rows", {})}
+            return f"{name}@{steps}" if f"{name}@{steps}" in have else (name if name in have else None)
+
+        key = row_of(plan)
+        ablation = next((n for n, i in info.items() if n != plan and i.get("wm") and not i.get("wr")), None)
+        abl_key = row_of(ablation) if ablation else None
+
+        def last(g, k, what):
+            v = prior.get(g, {}).get("rows", {}).get(k)
+            return v[what][-1] if v else None
+
+        gain = {"seen": 3.0, "unseen": 1.5}
+
+        def psnr(g):
+            a, c = last(g, key, "psnr"), last(g, "copy", "psnr")
+            return None if a is None or c is None else (f"{a:.2f} vs copy {c:.2f} ({a - c:+.2f} dB)", a - c >= gain[g])
+
+        def ssim(g):
+            a = last(g, key, "ssim")
+            return None if a is None else (f"{a:.3f}", a >= 0.5 if g == "seen" else None)
+
+        def sharp(g):
+            a = last(g, key, "sharpness")
+            return None if a is None else (f"{a:.2f}", a >= 0.7)
+
+        def reasoning(g):
+            a, b = last(g, key, "psnr"), last(g, abl_key, "psnr") if abl_key else None
+            return None if a is None or b is None else (f"{a - b:+.2f} dB ({a:.2f} vs {b:.2f}, {abl_key})", a - b >= 1.0)
+
+        if key:
+            n = len(next(iter(prior.get("seen", prior.get("unseen", {})).get("rows", {}).values()), {}).get("psnr", [])) or "N"
+            both("13 foresight", f"{key}: PSNR at t+{n} >= copy + 3 dB seen, + 1.5 dB unseen", psnr)
+            both("13 foresight", f"{key}: SSIM at t+{n} >= 0.50 seen", ssim)
+            both("13 foresight", f"{key}: sharpness at t+{n} >= 0.7 (image-gradient energy, imagined / real)", sharp)
+            both("13 foresight", f"world reasoning raises PSNR at t+{n} by >= 1 dB over the ablation", reasoning)
+    if not rows:
+        return []
+    n_met = sum(c.endswith(": met") for r in rows for c in r[2:])
+    n_missed = sum(c.endswith("**missed**") for r in rows for c in r[2:])
+    return ["## Against the targets of issues 13 and 14", "",
+            _table(["Issue", "Target", "Seen", "Unseen"], rows), "",
+            f"{n_met} met, {n_missed} missed. Offline figures from predictions/ (planner: `{plan}`), closed loop from "
+            "rollouts/, foresight from foresight_prior.json (bench/foresight_prior.py, phase 3 of scripts/eval-report) "
+            "when it is in this folder. Each figure is this folder's; the tables below hold the rest.", ""]  # fmt: skip
+
+
 def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str | None = None) -> Path:
     """Read predictions, rollouts and costs under `out`; write report.md, results.json and plots."""
     out = Path(out)
@@ -424,6 +567,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                                            f"WR {CHECK if i['wr'] else CROSS} AP {CHECK if i['ap'] else CROSS} WM {CHECK if i['wm'] else CROSS})"
                                            for n, i in info.items()) or "none (model-free rollouts only)"))  # fmt: skip
     md.append("")
+    prior_file = out / "foresight_prior.json"
+    md += targets_section(info, off_g, runs, json.loads(prior_file.read_text()) if prior_file.is_file() else None)
 
     # Table 1.
     for group in GROUPS:
