@@ -274,3 +274,44 @@ def test_without_obstacles_the_geodesic_goal_term_ranks_like_the_straight_one():
     geo = S.score_goal(S.ScoreInputs(waypoints=wp, goal_estimate=est, spacing=0.25, goal_field=m.goal_field))
     np.testing.assert_allclose(geo, straight, atol=0.1 / 0.25 * 1.2)  # a few cells of 0.1 m, in spacing units
     assert np.argmax(geo) == np.argmax(straight)
+
+
+def test_goal_reset_restarts_the_track_when_a_reading_disagrees_and_keeps_agreeing_ones():
+    """goal_reset: readings that agree with the track keep fusing (the fused goal is steadier than
+    each); a reading far outside its own error scales restarts the track, so the estimate is that
+    reading; with the reset off the same reading is outvoted by the old ones."""
+    goal = np.array([3.0, 0.0])
+    noisy = [np.array([0.3, 0.2]), np.array([-0.3, -0.2]), np.array([0.2, -0.3])]  # spacing units
+    on, off = NavMemory(SPACING, MemoryConfig(goal_reset=1.0)), NavMemory(SPACING)
+    for t, e in enumerate(noisy):
+        pose = np.array([0.2 * t, 0.0, 0.0])
+        for mem in (on, off):
+            mem.move(pose)
+            mem.goal_estimate("g", np.r_[_local(goal, pose) + e, 0.0, 5.0])
+    assert not any(e["reset"] for e in on.log) and len(on.tracks["g"].ranges) == 3
+    np.testing.assert_allclose(on.log[-1]["fused"], off.log[-1]["fused"])  # no reset: the same fusion
+    # The reading swings 40 degrees (the goal 2 m to the side: a goal out of view whose reading wanders):
+    # 1.8 of its own scales off the track (the lateral scale is 0.2 r + 1 spacing units).
+    pose = np.array([0.6, 0.0, 0.0])
+    far = np.r_[_local(goal + [0.0, 2.0], pose), 0.0, 5.0]
+    for mem in (on, off):
+        mem.move(pose)
+    assert 1.5 < on._innovation(on.tracks["g"], pose[:2] / SPACING, far[:2]) < 2.0
+    np.testing.assert_allclose(on.goal_estimate("g", far)[:2], far[:2], atol=1e-9)
+    assert on.log[-1]["reset"] and len(on.tracks["g"].ranges) == 1
+    kept = off.goal_estimate("g", far)[:2]
+    assert np.hypot(*(kept - far[:2])) > 2.0  # without the reset, the three old readings outvote it
+
+
+def test_memory_settings_parse_describe_and_refuse_bad_values():
+    cfg = MemoryConfig.from_parts("goal,bumps,escape,goal_reset=3")
+    assert cfg.goal_reset == 3.0 and cfg.describe() == "goal+bumps+escape+goal_reset=3"
+    assert MemoryConfig.from_parts("bumps,escape").describe() == "bumps+escape"
+    with pytest.raises(ValueError, match="'wingspan'"):
+        MemoryConfig.from_parts("goal,wingspan=3")
+    with pytest.raises(ValueError, match="'goal_reset=x'"):
+        MemoryConfig.from_parts("goal,goal_reset=x")
+    with pytest.raises(ValueError, match="without a part"):
+        MemoryConfig.from_parts("goal_reset=3")
+    with pytest.raises(ValueError, match="goal_reset"):
+        MemoryConfig(goal_reset=-1.0)

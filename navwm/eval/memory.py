@@ -84,6 +84,7 @@ from scipy.sparse.csgraph import dijkstra
 from navwm.geometry import to_local, to_world, wrap_angle
 
 PARTS = ("goal", "bumps", "escape", "explore", "map")
+SETTINGS = ("goal_reset", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
 
 
 @dataclass
@@ -99,6 +100,12 @@ class MemoryConfig:
     lateral_floor: float = 1.0  # spacing units: l_0 of s_l
     robust_scale: float = 1.5  # c of the Cauchy loss, in units of each residual's own scale
     max_measurements: int = 64  # per track, the newest kept
+    # Innovation reset (off at 0): a new measurement whose point lies more than this many of its own
+    # error scales from the fused goal (sqrt(z_l^2 + z_r^2), the scales s_l, s_r of the docstring)
+    # restarts the track from it. For a goal in view the pose head's readings agree and the fusion
+    # steadies them; for a goal out of view they wander as the robot moves, and a fused guess is a
+    # steady wrong target (docs/results.md, third stop): the reset lets the newest reading lead there.
+    goal_reset: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
     bump_points: int = 5
@@ -120,6 +127,8 @@ class MemoryConfig:
         if not (self.bearing_sigma > 0 and a > 0 and b >= 0 and self.range_saturation > 0 and self.saturated_scale >= 1 and self.robust_scale > 0
                 and self.lateral_floor > 0):
             raise ValueError(f"MemoryConfig: invalid goal-tracking noise model {self}")
+        if not self.goal_reset >= 0:
+            raise ValueError(f"MemoryConfig: goal_reset must be >= 0 (0: off), got {self.goal_reset}")
         if self.max_measurements < 1 or self.max_bumps < 0 or self.bump_points < 1 or self.body_radius <= 0 or self.bump_width < 0:
             raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
         if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
@@ -132,15 +141,34 @@ class MemoryConfig:
 
     @classmethod
     def from_parts(cls, text: str) -> "MemoryConfig | None":
-        """'goal,bumps,escape' (any subset, comma-separated) -> a config with those parts on; '' -> None."""
-        parts = [p.strip() for p in text.split(",") if p.strip()]
+        """'goal,bumps,escape' (any subset, comma-separated) -> a config with those parts on; '' -> None.
+        A NAME=VALUE item sets a numeric setting, e.g. 'goal,bumps,escape,goal_reset=3'."""
+        items = [p.strip() for p in text.split(",") if p.strip()]
+        parts = [p for p in items if "=" not in p]
         bad = [p for p in parts if p not in PARTS]
         if bad:
-            raise ValueError(f"memory parts {bad} unknown; choose from {PARTS}")
-        return cls(**{p: p in parts for p in PARTS}) if parts else None
+            raise ValueError(f"memory parts {bad} unknown; choose from {PARTS} (or NAME=VALUE of {SETTINGS})")
+        settings = {}
+        for item in (p for p in items if "=" in p):
+            name, value = (x.strip() for x in item.split("=", 1))
+            if name not in SETTINGS:
+                raise ValueError(f"memory setting {name!r} in {item!r} unknown; choose from {SETTINGS}")
+            try:
+                settings[name] = type(getattr(cls(), name))(float(value))
+            except ValueError:
+                raise ValueError(f"memory setting {item!r}: {value!r} is not a number") from None
+        if not parts:
+            if settings:
+                raise ValueError(f"memory settings {sorted(settings)} given without a part to apply to; add one of {PARTS}")
+            return None
+        return cls(**{p: p in parts for p in PARTS}, **settings)
 
     def describe(self) -> str:
-        return "+".join(p for p in PARTS if getattr(self, p)) or "none"
+        """The parts that are on, then every numeric setting that differs from its default, e.g.
+        'goal+bumps+escape+goal_reset=3' (rollout file tags and report rows)."""
+        base = MemoryConfig()
+        changed = [f"{n}={getattr(self, n):g}" for n in SETTINGS if getattr(self, n) != getattr(base, n)]
+        return "+".join([p for p in PARTS if getattr(self, p)] + changed) or "none"
 
 
 def goal_key(image) -> str:
@@ -235,6 +263,12 @@ class NavMemory:
         tr = self.tracks.setdefault(key, _Track())
         here = self.pose[:2] / self.spacing
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
+        reset = False
+        if used and self.config.goal_reset > 0 and tr.ranges:
+            z = self._innovation(tr, here, m[:2])
+            if z > self.config.goal_reset:  # the reading disagrees with the track: restart from it
+                tr.positions.clear(), tr.bearings.clear(), tr.ranges.clear()
+                reset = True
         if used:
             tr.positions.append(here)
             tr.bearings.append(float(math.atan2(m[1], m[0]) + self.pose[2]))
@@ -243,8 +277,24 @@ class NavMemory:
         g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
         local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
         out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
-        self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used})
+        self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used,
+                         "reset": reset})  # fmt: skip
         return out
+
+    def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray) -> float:
+        """How far the reading `xy` (2,) spacing units, robot frame, taken at `here` lies from the
+        track's fused goal, in units of the reading's own error scales (s_l across, s_r along)."""
+        cfg = self.config
+        g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), cfg)
+        r = float(np.hypot(xy[0], xy[1]))
+        th = float(math.atan2(xy[1], xy[0]) + self.pose[2])
+        u = np.array([math.cos(th), math.sin(th)])
+        nrm = np.array([-u[1], u[0]])
+        d = g - (here + u * r)
+        a, b = cfg.range_sigma
+        s_r = (a + b * r) * (cfg.saturated_scale if r > cfg.range_saturation else 1.0)
+        s_l = cfg.bearing_sigma * r + cfg.lateral_floor
+        return float(math.hypot(float(d @ nrm) / s_l, float(d @ u) / s_r))
 
     # ----------------------------------------------------------------- contacts
     def add_contact(self, start_xy, commanded_xy, reached_xy) -> None:
