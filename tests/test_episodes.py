@@ -96,3 +96,24 @@ def test_goal_visibility_in_view_beside_hidden_and_bad_input():
         E.goal_visibility((0.0, float("nan"), 0.0), (1.0, 0.0), grid, 90.0)
     with pytest.raises(ValueError, match="hfov_deg"):
         E.goal_visibility(start, (1.0, 0.0), grid, 0.0)
+
+
+def test_route_detour_straight_and_round_a_wall():
+    """route_detour on the wall grid above: a goal in the open is reached straight (detour 1, no lead
+    angle); one behind the wall needs a longer path that first heads off the goal's bearing."""
+    from navwm.scenes.scene import OccupancyGrid
+
+    occ = np.zeros((60, 60), bool)
+    occ[20:40, 50:52] = True  # x in [2, 2.2), y in [-1, 1]
+    occ[[0, -1], :] = occ[:, [0, -1]] = True  # a closed room
+    grid = OccupancyGrid(occupied=occ, origin=np.array([-3.0, -3.0]), resolution=0.1)
+    free = E.route_detour((-1.0, 0.0, 0.0), (1.5, 0.5), grid)
+    assert free["detour"] < 1.05 and free["lead_off_deg"] < 8.0 and abs(free["straight_m"] - np.hypot(2.5, 0.5)) < 1e-9
+    behind = E.route_detour((1.0, 0.0, 0.0), (2.7, 0.0), grid)
+    # Round the wall's end at y = +-1: at least 2 x hypot(1.1, 1.0) against 1.7 straight.
+    assert behind["detour"] > 2 * np.hypot(1.1, 1.0) / 1.7 * 0.95 and behind["lead_off_deg"] > 30.0
+    walled = np.ones((60, 60), bool)
+    walled[28:32, 10:20] = False  # the start's pocket; the goal in another
+    walled[28:32, 40:50] = False
+    cut = E.route_detour((-1.5, 0.0, 0.0), (1.5, 0.0), OccupancyGrid(occupied=walled, origin=np.array([-3.0, -3.0]), resolution=0.1))
+    assert cut["detour"] is None and cut["lead_off_deg"] is None

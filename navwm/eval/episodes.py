@@ -284,9 +284,36 @@ def describe_goals(episodes: list[Episode], gnm: GNMRoot | str | os.PathLike) ->
         if key not in scenes:
             scenes[key] = build_scene(*key)
         hfov = CameraIntrinsics.from_dict(meta["camera"]).hfov_deg
-        out.append({"id": ep.id, "group": ep.group, "family": key[0],
-                    "goal": goal_visibility(ep.start_pose, ep.goal_pose, scenes[key].occupancy, hfov)})  # fmt: skip
+        row = {"id": ep.id, "group": ep.group, "family": key[0], "goal": goal_visibility(ep.start_pose, ep.goal_pose, scenes[key].occupancy, hfov)}
+        out.append(row | route_detour(ep.start_pose, ep.goal_pose, scenes[key].occupancy))
     return out
+
+
+def route_detour(start_pose, goal_pose, occupancy, lead_m: float = 1.5) -> dict:
+    """How far round an obstacle the way to the goal goes: the privileged planner's shortest path
+    (A* on the occupancy grid, navwm.robot.planner) from start to goal, as
+
+    detour        its length / the straight distance (1.0: straight there);
+    lead_off_deg  the angle between the straight bearing to the goal and the path's direction to its
+                  point `lead_m` metres along: how far off the goal's bearing the robot must first
+                  drive;
+    straight_m    the straight distance.
+
+    None values where the planner finds no path."""
+    from navwm.robot.planner import Planner, PlannerConfig
+
+    s = np.asarray(start_pose, np.float64).reshape(-1)[:2]
+    g = np.asarray(goal_pose, np.float64).reshape(-1)[:2]
+    straight = float(np.hypot(*(g - s)))
+    path = Planner(occupancy, PlannerConfig()).plan_via_free(s, g, occupancy)
+    if path is None or len(path) < 2 or straight < 1e-9:
+        return {"detour": None, "lead_off_deg": None, "straight_m": straight}
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    cum = np.r_[0.0, np.cumsum(seg)]
+    q = path[min(int(np.searchsorted(cum, min(lead_m, cum[-1]))), len(path) - 1)]
+    a_path, a_goal = np.arctan2(*(q - s)[::-1]), np.arctan2(*(g - s)[::-1])
+    off = abs((a_path - a_goal + np.pi) % (2 * np.pi) - np.pi)
+    return {"detour": float(cum[-1] / straight), "lead_off_deg": float(np.degrees(off)), "straight_m": straight}
 
 
 def _print_described(rows: list[dict]) -> None:
@@ -299,6 +326,13 @@ def _print_described(rows: list[dict]) -> None:
             n = {v: sum(r["goal"] == v for r in part) for v in GOAL_VISIBILITY}
             name = f"{g} (all)" if fam is None else f"{g} {fam}"
             print(f"{name:20s} {len(part):4d} episodes: goal in view {n['in_view']}, beside {n['beside']}, hidden {n['hidden']}")
+        for v in GOAL_VISIBILITY:  # how far round something the way goes, per class (route_detour)
+            part = [r for r in mine if r["goal"] == v and r.get("detour") is not None]
+            if part:
+                det, off = np.array([r["detour"] for r in part]), np.array([r["lead_off_deg"] for r in part])
+                print(f"{'':20s} {v:8s} {len(part):3d}: path / straight distance median {np.median(det):.2f} (max {det.max():.2f}); "
+                      f"the first 1.5 m off the goal's bearing median {np.median(off):.0f} deg, > 30 deg on {int((off > 30).sum())}, "
+                      f"straight distance median {np.median([r['straight_m'] for r in part]):.1f} m")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
