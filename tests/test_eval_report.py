@@ -339,3 +339,29 @@ def test_targets_section_says_met_and_missed_with_the_figures():
     no_prior = "\n".join(report.targets_section(info, off_g, [], None))
     assert "14 offline" in no_prior and "13 foresight" not in no_prior and "14 closed loop" not in no_prior
     assert report.targets_section({"vint": info["vint"]}, {"seen": {"vint": vint}, "unseen": {}}, [], None) == []
+
+
+def test_lent_world_model_scores_foresight_with_its_critics_goal_estimate(bench, tmp_path):
+    """Table 4 under issue 14's foresight score: a checkpoint without a world model or a goal estimate of
+    its own (no_wm) gets its candidates imagined and scored by NavWM's, whose critic (with its pose head)
+    also says where the goal is for the foresight score's goal term."""
+    import shutil
+
+    from navwm.eval.scorers import WEIGHTS_NAME, ForesightWeights
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    base, data, _, ck = bench
+    folder = tmp_path / "navwm_planner"
+    shutil.copytree(ck["navwm"], folder)
+    cfg = NavWM.from_pretrained(folder).config
+    torch.manual_seed(0)
+    GoalDistanceCritic(CriticConfig(latent_channels=cfg.vae.latent_channels, latent_size=cfg.latent_size, channels=(8, 8),
+                                    pose_head=True)).save_pretrained(folder / "critic")  # fmt: skip
+    ForesightWeights(progress=0.2, safety=0.0, intent=1.0, goal=2.0, chosen_on={"split": "fixture"}).save(folder / WEIGHTS_NAME)
+    out = tmp_path / "report"
+    argv = ["--ckpt", f"no_wm={ck['no_wm']}", "--planner-wm", f"navwm={folder}", "--data", str(data), "--out", str(out),
+            "--episodes", str(base / "episodes.json"), "--max-episodes", "1", "--offline-groups", "seen", "--max-samples", "2", "--modes", "", "--policies", "", "--scorer", "foresight", "--threads", "1"]  # fmt: skip
+    assert report.main(argv) == 0
+    meta, a = load_predictions(out / "predictions" / "no_wm.npz")
+    assert meta["planner_scorer"] == "foresight" and meta["planner_world_model"] == "navwm" and meta["foresight_weights"]["goal"] == 2.0
+    assert {"scores_foresight", "scores_goal"} <= set(a) and np.isfinite(a["scores_foresight"]).all()

@@ -152,14 +152,21 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
     # safety with world reasoning (the proposer's own, else the imaginer's).
     reasoner = predictor if predictor.has_reasoning else (shared if shared is not None and shared.has_reasoning else None)
     weights = shared.foresight_weights if shared is not None else None
+    # Where the goal is (the goal scorer's input, and the foresight score's goal term): the proposer's own
+    # estimate (goal head or critic pose head), else the lent imaginer's critic reading the same frames.
+    goal_source = predictor if getattr(predictor, "has_goal_estimate", False) else (
+        shared if shared is not None and getattr(shared, "has_goal_estimate", False) else None)
     run_scorers = [s for s in scoring.SCORERS
                    if not scoring.missing_needs(s, world_model=plans, intent=has_traj, critic=plans and shared.critic is not None, reasoning=reasoner is not None,
-                                                goal_head=bool(getattr(predictor, "has_goal_estimate", False)))
-                   and (s != "foresight" or weights is not None)]  # fmt: skip
+                                                goal_head=goal_source is not None)
+                   # foresight needs its weights, and the goal estimate when its goal term has a weight (score_foresight)
+                   and (s != "foresight" or (weights is not None and (weights.goal == 0 or goal_source is not None)))]  # fmt: skip
+    needs_goal = "goal" in run_scorers or ("foresight" in run_scorers and weights.goal != 0)
     needs_reason = any(scoring.REGISTRY[s].needs_reasoning for s in run_scorers)
     if plans and cfg.planner_scorer not in run_scorers:
         raise ValueError(f"predict_offline: this checkpoint cannot run the planner scorer {cfg.planner_scorer!r} "
-                         f"(it can: {run_scorers}; progress / foresight need a critic/, foresight a foresight_weights.json)")  # fmt: skip
+                         f"(it can: {run_scorers}; progress / foresight need a critic/, foresight a foresight_weights.json and, with a goal weight, "
+                         "a goal estimate: a goal head or a critic with a pose head)")  # fmt: skip
     if has_traj:
         rec.update(waypoints=[], probs=[], sampled=[])
         rec.update({f"scores_{s}": [] for s in run_scorers})
@@ -183,14 +190,14 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
             rec["waypoints"].append(pred.waypoints)
             rec["probs"].append(pred.probs)
             rec["sampled"].append(int(rng.choice(len(pred.probs), p=pred.probs / pred.probs.sum())))
-            if "goal" in run_scorers:
-                pred.goal_estimate = predictor.estimate_goal(enc, item["goal"])
             enc_s = enc
             if plans and shared is not predictor:
                 enc_s = shared.encode(item["context"], item["obs"], item["goal"])
                 wp = torch.as_tensor(pred.waypoints, dtype=torch.float32, device=shared.device)[None]
                 gen = torch.Generator(device=shared.device).manual_seed(cfg.seed + int(i))
                 pred.latents, pred.frames = shared.imagine_frames(enc_s, wp, sp, steps=cfg.steps, generator=gen)
+            if needs_goal:
+                pred.goal_estimate = goal_source.estimate_goal(enc if goal_source is predictor else enc_s, item["goal"])
             if needs_reason:
                 pred.depth, pred.semantic = reasoner.reason_candidates(enc if reasoner is predictor else enc_s, pred.waypoints)
             goal_lat = shared.encode_images(item["goal"])[0] if plans else None
