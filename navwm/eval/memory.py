@@ -182,6 +182,15 @@ def _cauchy_weight(z: np.ndarray, c: float) -> np.ndarray:
     return 1.0 / (1.0 + (np.asarray(z) / c) ** 2)
 
 
+def _error_scales(r, cfg: MemoryConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The pose head's error scales of readings at ranges `r`: s_r along the bearing (grown past the
+    range saturation, where a range is a lower bound) and s_l across it (module docstring)."""
+    r = np.asarray(r, np.float64)
+    a, b = cfg.range_sigma
+    s_r = (a + b * r) * np.where(r > cfg.range_saturation, cfg.saturated_scale, 1.0)
+    return s_r, cfg.bearing_sigma * r + cfg.lateral_floor
+
+
 def fuse_goal(positions: np.ndarray, bearings: np.ndarray, ranges: np.ndarray, cfg: MemoryConfig, iterations: int = 10) -> np.ndarray:
     """The goal point (2,) from measurements taken at `positions` (M, 2) with world bearings (M,) rad
     and ranges (M,), all lengths in one unit (spacing units): the robust least squares of the module
@@ -194,9 +203,7 @@ def fuse_goal(positions: np.ndarray, bearings: np.ndarray, ranges: np.ndarray, c
     u = np.stack([np.cos(th), np.sin(th)], 1)  # (M, 2)
     n = np.stack([-u[:, 1], u[:, 0]], 1)
     m = p + u * r[:, None]  # (M, 2) the measured points
-    a, b = cfg.range_sigma
-    s_r = (a + b * r) * np.where(r > cfg.range_saturation, cfg.saturated_scale, 1.0)  # (M,) along the bearing
-    s_l = cfg.bearing_sigma * r + cfg.lateral_floor  # (M,) across it
+    s_r, s_l = _error_scales(r, cfg)  # (M,) along the bearing, across it
     wr, wl = 1.0 / s_r**2, 1.0 / s_l**2
     g = m[np.argmin(s_r)]
     for _ in range(iterations):
@@ -291,9 +298,7 @@ class NavMemory:
         u = np.array([math.cos(th), math.sin(th)])
         nrm = np.array([-u[1], u[0]])
         d = g - (here + u * r)
-        a, b = cfg.range_sigma
-        s_r = (a + b * r) * (cfg.saturated_scale if r > cfg.range_saturation else 1.0)
-        s_l = cfg.bearing_sigma * r + cfg.lateral_floor
+        s_r, s_l = (float(v) for v in _error_scales(r, cfg))
         return float(math.hypot(float(d @ nrm) / s_l, float(d @ u) / s_r))
 
     # ----------------------------------------------------------------- contacts

@@ -86,8 +86,9 @@ def _jsonable(o):
 
 
 def _write_json(path: Path, obj) -> None:
+    """Write, then rename (a per-process temporary: several navwm-eval processes share a folder)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, indent=1, default=_jsonable) + "\n")
     os.replace(tmp, path)
 
@@ -104,9 +105,7 @@ def _merge_json(path: Path, update) -> dict:
         old = json.loads(path.read_text()) if path.is_file() else None
         new = update(old)
         if new is not None:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps(new, indent=1, default=_jsonable) + "\n")
-            os.replace(tmp, path)
+            _write_json(path, new)
         return new if new is not None else old
 
 
@@ -123,7 +122,7 @@ def run_suite(args) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     ckpts = dict(_parse_ckpt(c) for c in args.ckpt)
     predictors = {name: Predictor.from_pretrained(path, precision=args.precision) for name, path in ckpts.items()}
-    info = {name: {"path": str(ckpts[name]), **_modules(p.model), "critic": p.critic is not None} for name, p in predictors.items()}
+    info = {name: {"path": str(ckpts[name]), **_modules(p.model)} for name, p in predictors.items()}
     imaginer, wm_name = None, None
     if args.planner_wm:
         wm_name, wm_path = args.planner_wm.split("=", 1) if "=" in args.planner_wm else (args.planner_wm, None)
@@ -385,12 +384,9 @@ def _protocol(runs: list[dict]) -> str:
             + (f"; closed-loop contact model: {', '.join(sorted(contact))}" if contact else ""))  # fmt: skip
 
 
-def _verdict(ok: bool | None) -> str:
-    return "" if ok is None else ("met" if ok else "**missed**")
-
-
 def _cell(text: str, ok: bool | None) -> str:
-    return f"{text}: {_verdict(ok)}" if ok is not None else text
+    """A target's figure with its verdict ("met" / "**missed**"; none for a figure without a target)."""
+    return text if ok is None else f"{text}: {'met' if ok else '**missed**'}"
 
 
 def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | None = None) -> list[str]:
@@ -463,8 +459,8 @@ def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | Non
              lambda g: (_sr_cell(st[g]), st[g]["sr"] >= floor[g]) if st[g]["n"] else None)  # fmt: skip
 
         def margin(g, st=st):
-            best = max(((_group_stats(o["episodes"], g)["sr"], f"{o['checkpoint']} + {o['policy']}") for o in others
-                        if _group_stats(o["episodes"], g)["n"]), default=None)  # fmt: skip
+            base = [(_group_stats(o["episodes"], g), f"{o['checkpoint']} + {o['policy']}") for o in others]
+            best = max(((b["sr"], name) for b, name in base if b["n"]), default=None)
             if best is None or not st[g]["n"]:
                 return None
             return f"{st[g]['sr'] - best[0]:+.2f} over {best[1]} ({best[0]:.2f})", st[g]["sr"] - best[0] >= 0.1 - 1e-9
