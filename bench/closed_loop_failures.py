@@ -25,13 +25,17 @@ def main() -> None:
     p.add_argument("--wall", type=float, default=0.3, help="share of contact steps that makes a failure 'wall'")
     a = p.parse_args()
     runs: dict[str, list[dict]] = {}
-    for path in a.paths:
-        folder = re.sub(r"_\d+$", "", Path(path).name) if Path(path).is_dir() else ""
-        for name, run in load_rollout_files([path]):
-            runs.setdefault(f"{folder}: {name}" if folder else name, []).extend(run["episodes"])
+    try:
+        for path in a.paths:
+            folder = re.sub(r"_\d+$", "", Path(path).name) if Path(path).is_dir() else ""
+            for name, run in load_rollout_files([path]):
+                runs.setdefault(f"{folder}: {name}" if folder else name, []).extend(run["episodes"])
+        summaries = {name: summarize_outcomes(eps, near_m=a.near, wall_share=a.wall) for name, eps in runs.items()}
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"bench/closed_loop_failures.py: error: {e}") from None
     print(f"{'folder: run':60s} {'goal':8s} {'n':>4s} " + " ".join(f"{o:>9s}" for o in OUTCOMES) + "  near-miss closest  overshoot")
-    for name, eps in runs.items():
-        for view, s in summarize_outcomes(eps, near_m=a.near, wall_share=a.wall).items():
+    for name, summary in summaries.items():
+        for view, s in summary.items():
             print(f"{name[:60]:60s} {view:8s} {s['n']:4d} " + " ".join(f"{s[o]:9d}" for o in OUTCOMES)
                   + f"  {s['near_miss_closest_m']:17.2f}  {s['overshoot_m']:9.2f}")  # fmt: skip
 
