@@ -11,7 +11,7 @@ estimated three ways and compared with the recorded one (metres):
 Printed per range bucket of the true goal distance: the median error, the share within 0.5 m (the
 success radius), and the alignment's median time.
 
-Measured on 2026-12-23 (docs/results.md, tenth stop), shipped checkpoints/navwm, 40 validation samples,
+Measured on 2026-12-23 (docs/history.md, tenth stop), shipped checkpoints/navwm, 40 validation samples,
 goals 2-6 steps ahead (0.5-2 m), 16 px coarse / 32 px fine search, L1 cost: the pose head's median error
 0.35 m (70 % within 0.5 m), alignment with the recorded depth 0.17 m (65 %), with the predicted depth
 0.28 m (60 %); beyond 1 m and with the gradient cost the alignment was worse. Not a lever: it stays a
@@ -20,7 +20,7 @@ probe here, not a part of the planner.
 The alignment:
 
 The closed loop loses goals that are in view to near misses: the robot passes a median 0.65 m from
-the goal (success needs 0.5 m) and drives on (docs/results.md, ninth stop), because the critic's pose
+the goal (success needs 0.5 m) and drives on (docs/history.md, ninth stop), because the critic's pose
 head reads the goal's range to within 1-1.5 m at 1-2 m. World reasoning already predicts the current
 frame's metric depth, and the world model's geometric prior (navwm.model.warp) moves the current frame
 to any pose by it. So the goal's pose can be *measured*: the goal image is what the current frame

@@ -64,7 +64,7 @@ def default_precision(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str:
     "float32": the default of the app, `scripts/train-recipe` and `scripts/eval-report`
     (`python -m navwm.inference --default-precision` prints it for the scripts).
 
-    Without those units torch emulates bfloat16 and it is the slower one (docs/results.md, "fifth stop")."""
+    Without those units torch emulates bfloat16 and it is the slower one (docs/history.md, fifth stop)."""
     try:
         flags = Path(cpuinfo).read_text(errors="replace")
     except OSError:

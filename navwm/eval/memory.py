@@ -2,7 +2,7 @@
 tracking, a contact memory, and the escape turn.
 
 NavWM plans each decision from the images alone. Three failures of the closed loop come from
-forgetting what the robot already knew one decision before (`docs/results.md`, closed loop):
+forgetting what the robot already knew one decision before (`docs/history.md`, second to fourth stops):
 
 * **passing the goal.** The critic's pose head reads where the goal stands from each new frame.
   Its bearing is good (median error 5-11 degrees at every range on the validation carve) but its
@@ -104,7 +104,7 @@ class MemoryConfig:
     # error scales from the fused goal (sqrt(z_l^2 + z_r^2), the scales s_l, s_r of the docstring)
     # restarts the track from it. For a goal in view the pose head's readings agree and the fusion
     # steadies them; for a goal out of view they wander as the robot moves, and a fused guess is a
-    # steady wrong target (docs/results.md, third stop): the reset lets the newest reading lead there.
+    # steady wrong target (docs/history.md, third stop): the reset lets the newest reading lead there.
     goal_reset: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
