@@ -303,6 +303,30 @@ def test_goal_scorer_steers_towards_the_estimated_goal_within_reach():
     assert S.missing_needs("goal", world_model=False, intent=False, critic=False, reasoning=False, goal_head=True) == []
 
 
+def test_goal_term_by_closest_approach_prefers_driving_through_the_goal():
+    """goal_measure "path": a goal within reach is measured from each candidate's polyline (start, then
+    its waypoints), so the straight candidate through the goal beats one ending beside it; beyond reach,
+    and with "end", the last waypoints decide as before."""
+    n = 4
+    straight = np.stack([np.linspace(1, 4, n), np.zeros(n), np.zeros(n)], 1)  # (N, 3) through (2, 0), ends at (4, 0)
+    veer = np.stack([np.linspace(0.5, 2, n), np.linspace(0.3, 1.2, n), np.zeros(n)], 1)  # ends at (2, 1.2)
+    wp = np.stack([straight, veer])  # (2, N, 3)
+    goal = np.array([2.0, 0.0, 0.0, 8.0])
+    end = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=goal))
+    path = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=goal, goal_measure="path"))
+    assert int(np.argmax(end)) == 1 and int(np.argmax(path)) == 0 and path[0] == pytest.approx(0.0)
+    # the veer runs along y = 0.6 x: its closest approach to (2, 0) is the distance to that line
+    np.testing.assert_allclose(S.closest_approach(wp[..., :2], np.array([2.0, 0.0])), [0.0, 1.2 / np.sqrt(1.36)], atol=1e-9)
+    assert S.closest_approach(np.array([[[2.0, 0.0]]]), np.array([1.0, 1.0]))[0] == pytest.approx(1.0)  # the segment from the start
+    far = np.array([40.0, -1.0, 0.0, 50.0])  # beyond reach: the pulled-in target and the ends, whatever the measure
+    np.testing.assert_array_equal(S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=far, goal_measure="path")),
+                                  S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=far)))  # fmt: skip
+    with pytest.raises(S.ScorerError, match="goal_measure"):
+        S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=goal, goal_measure="middle"))
+    with pytest.raises(ValueError, match="goal_measure"):
+        P.PlannerConfig(goal_measure="middle")
+
+
 def test_foresight_goal_term_older_weight_files_and_its_grid(tmp_path):
     """The foresight score's goal term (issue 14): added with its weight; a weights file written before
     the term existed loads with goal 0; the grid search finds the goal weight where the goal scorer

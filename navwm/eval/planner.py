@@ -111,8 +111,13 @@ class PlannerConfig:
     # none beyond the foresight weights' trust radius), decoded only for the pixel scorers. The same
     # choice, sooner: closed-loop rollouts use it (navwm-eval), where nothing looks at the frames.
     imagine: str = "all"
+    # How the goal term measures a candidate (navwm.eval.scorers, goal): "end" (its last waypoint) or
+    # "path" (its closest approach, while the goal lies within the candidates' reach).
+    goal_measure: str = "end"
 
     def __post_init__(self):
+        if self.goal_measure not in scoring.GOAL_MEASURES:
+            raise ValueError(f"PlannerConfig.goal_measure must be one of {scoring.GOAL_MEASURES}, got {self.goal_measure!r}")
         if self.imagine not in ("all", "scored"):
             raise ValueError(f"PlannerConfig.imagine must be 'all' or 'scored', got {self.imagine!r}")
         self.primitives = tuple((float(v), float(w)) for v, w in self.primitives)
@@ -427,6 +432,7 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
             pred.goal_measurement = pred.goal_estimate
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
         inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight, memory)
+        inputs.goal_measure = cfg.goal_measure
         if memory is not None and memory.config.map:
             if inputs.current_depth is not None:
                 memory.add_view(scoring.obstacle_points(inputs.current_depth, inputs.current_semantic, inputs.geometry))

@@ -47,6 +47,7 @@ from navwm.eval.metrics import NOT_AVAILABLE, fmt
 from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline, score_offline
 from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, CEMConfig, PlannerConfig, cem_plan, plan
 from navwm.eval.rollout import EXPERT, MODES, RolloutConfig, load_episode_data, run_rollout
+from navwm.eval.scorers import GOAL_MEASURES
 
 DASH = "–"
 CHECK = "✓"
@@ -159,7 +160,8 @@ def run_suite(args) -> Path:
     need_scene = "closed_loop" in modes or args.expert or args.topological or sweeps_closed
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
-    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives)
+    pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
+                         goal_measure=args.goal_measure)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -173,10 +175,12 @@ def run_suite(args) -> Path:
         tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
         tag += f"__mem-{args.memory.describe()}" if args.memory is not None and policy == "foresight" else ""
         tag += f"__prim{len(planner.primitives)}" if planner.primitives and policy == "foresight" else ""
+        tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" and policy == "foresight" else ""
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
                                                        "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
                                                        "primitives": [list(q) for q in planner.primitives] if policy == "foresight" else [],
+                                                       "goal_measure": planner.goal_measure if policy == "foresight" else None,
                                                        "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
         sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
         print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
@@ -206,8 +210,10 @@ def run_suite(args) -> Path:
                 tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
                 tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
                 tag += f"__prim{len(pcfg.primitives)}" if pcfg.primitives and pol == "foresight" else ""
+                tag += f"__goal-{pcfg.goal_measure}" if pcfg.goal_measure != "end" and pol == "foresight" else ""
                 _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
                                                                "primitives": [list(q) for q in pcfg.primitives] if pol == "foresight" else [],
+                                                               "goal_measure": pcfg.goal_measure if pol == "foresight" else None,
                                                                "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
                                                                "execute": args.execute, "budget_factor": args.budget_factor,
                                                                "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
@@ -626,6 +632,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label += f", memory: {mem}"
             if r.get("primitives"):
                 label += f", {len(r['primitives'])} motion primitives beside the proposals"
+            if r.get("goal_measure") == "path":
+                label += ", goal term: closest approach"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -902,6 +910,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--primitives", default=(), type=_primitives, metavar="V:W,...",
                    help="motion primitives that compete beside the proposals (navwm.eval.planner.PlannerConfig.primitives): "
                         "forward step V spacing units and turn W rad per step, held for the horizon, e.g. 0:0.6,0:-0.6,0.6:0.5,0.6:-0.5; default none")
+    p.add_argument("--goal-measure", default="end", choices=GOAL_MEASURES,
+                   help="how the goal term measures a candidate (navwm.eval.scorers, goal): end (its last waypoint, the default) "
+                        "or path (its closest approach while the goal estimate lies within the candidates' reach)")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")

@@ -18,8 +18,11 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
                                                  to the candidates' reach: steer towards where the goal is believed to be;
-                                                 with the memory's map (`goal_field`), -G(end_k) / spacing, G the geodesic
-                                                 distance to T around the obstacles seen so far (navwm.eval.memory)
+                                                 with `goal_measure` "path" and T within reach, -min_s ||path_k(s) - T|| instead, the
+                                                 closest approach of the candidate's polyline (the robot's start, then its waypoints):
+                                                 success is checked along the path, so a candidate driving through the goal is as
+                                                 good as one ending on it; with the memory's map (`goal_field`), -G(end_k) / spacing,
+                                                 G the geodesic distance to T around the obstacles seen so far (navwm.eval.memory)
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k + w_g goal_k,
                    intent, critic                the weights and the critic's trust radius R (steps) from a
                    (goal estimate if w_g > 0)    `ForesightWeights` file chosen on the validation split carved
@@ -46,6 +49,9 @@ import torch
 
 from navwm.constants import CLASS_ID
 from navwm.eval import metrics
+
+
+GOAL_MEASURES = ("end", "path")  # ScoreInputs.goal_measure: how the goal term measures a candidate (the goal row above)
 
 
 class ScorerError(ValueError):
@@ -76,6 +82,7 @@ class ScoreInputs:
     current_semantic: np.ndarray | None = None  # (r, r) class ids
     waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
     goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead)
+    goal_measure: str = "end"  # the goal term's distance: "end" (each candidate's last waypoint) or "path" (its closest approach)
     # Obstacles the robot remembers touching (navwm.eval.memory), robot frame: the safety term reads
     # them beside those of the current frame.
     extra_obstacles: np.ndarray | None = None  # (M, 2) metres (forward, left)
@@ -382,10 +389,26 @@ def score_goal(inp: ScoreInputs) -> np.ndarray:
     norm = float(np.linalg.norm(target))
     if norm > reach > 0:  # a goal beyond the horizon: head for the point of its direction within reach
         target = target * (reach / norm)
+    if inp.goal_measure not in GOAL_MEASURES:
+        raise ScorerError(f"goal_measure must be one of {GOAL_MEASURES}, got {inp.goal_measure!r}")
     if inp.goal_field is not None:  # round the mapped obstacles (navwm.eval.memory, map), in metres
         (sp,) = _need(inp, "goal", "spacing")
         return -np.asarray(inp.goal_field(target * sp)(ends * sp), np.float64) / sp
+    if inp.goal_measure == "path" and norm <= reach:
+        return -closest_approach(np.asarray(wp, np.float64)[..., :2], target)
     return -np.linalg.norm(ends - target, axis=1)
+
+
+def closest_approach(paths: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(K,) the distance from `point` (2,) to each polyline of `paths` (K, N, 2) that starts at the
+    origin (the robot) and runs through its N waypoints: min over its segments of the point-segment
+    distance (same units as the inputs)."""
+    p = np.asarray(paths, np.float64)
+    q = np.asarray(point, np.float64).reshape(1, 1, 2)
+    a = np.concatenate([np.zeros((len(p), 1, 2)), p[:, :-1]], 1)  # (K, N, 2) segment starts
+    d = p - a  # (K, N, 2)
+    t = np.clip(((q - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)  # (K, N)
+    return np.linalg.norm(a + t[..., None] * d - q, axis=-1).min(1)
 
 
 @dataclass(frozen=True)
