@@ -314,7 +314,10 @@ def test_goal_term_by_closest_approach_prefers_driving_through_the_goal():
     goal = np.array([2.0, 0.0, 0.0, 8.0])
     end = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=goal))
     path = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=goal, goal_measure="path"))
-    assert int(np.argmax(end)) == 1 and int(np.argmax(path)) == 0 and path[0] == pytest.approx(0.0)
+    assert int(np.argmax(end)) == 1 and int(np.argmax(path)) == 0 and path[0] == pytest.approx(-S.PATH_END_WEIGHT * 2.0)
+    behind = np.array([-1.0, 0.0, 0.0, 4.0])  # nearest both paths at their start: the ends break the tie
+    tie = S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=behind, goal_measure="path"))
+    assert int(np.argmax(tie)) == int(np.argmax(S.score("goal", S.ScoreInputs(waypoints=wp, goal_estimate=behind)))) == 1
     # the veer runs along y = 0.6 x: its closest approach to (2, 0) is the distance to that line
     np.testing.assert_allclose(S.closest_approach(wp[..., :2], np.array([2.0, 0.0])), [0.0, 1.2 / np.sqrt(1.36)], atol=1e-9)
     assert S.closest_approach(np.array([[[2.0, 0.0]]]), np.array([1.0, 1.0]))[0] == pytest.approx(1.0)  # the segment from the start

@@ -18,10 +18,11 @@ explorer and bench/ choose from. Higher scores are better; each scorer maps one 
                                                  clearance of its future-pose maps (`footprint_clearance`)
     goal           goal estimate                 -||end_k - T||, T the goal position the goal head (or the critic's pose head) estimates (issue 14), pulled in
                                                  to the candidates' reach: steer towards where the goal is believed to be;
-                                                 with `goal_measure` "path" and T within reach, -min_s ||path_k(s) - T|| instead, the
-                                                 closest approach of the candidate's polyline (the robot's start, then its waypoints):
-                                                 success is checked along the path, so a candidate driving through the goal is as
-                                                 good as one ending on it; with the memory's map (`goal_field`), -G(end_k) / spacing,
+                                                 with `goal_measure` "path" and T within reach, -(min_s ||path_k(s) - T|| + 0.1 ||end_k - T||)
+                                                 instead: the closest approach of the candidate's polyline (the robot's start, then its
+                                                 waypoints), as success is checked along the path, so a candidate driving through the
+                                                 goal beats one ending beside it (the end's share breaks the tie of a goal behind,
+                                                 nearest every path at its start); with the memory's map (`goal_field`), -G(end_k) / spacing,
                                                  G the geodesic distance to T around the obstacles seen so far (navwm.eval.memory)
     foresight      world model, reasoning,       w_p [D(z_obs, g) <= R] progress_k + w_s safety_k + w_i log p_k + w_g goal_k,
                    intent, critic                the weights and the critic's trust radius R (steps) from a
@@ -52,6 +53,7 @@ from navwm.eval import metrics
 
 
 GOAL_MEASURES = ("end", "path")  # ScoreInputs.goal_measure: how the goal term measures a candidate (the goal row above)
+PATH_END_WEIGHT = 0.1  # "path": the end distance's share, the tie-break of a goal behind the robot
 
 
 class ScorerError(ValueError):
@@ -395,7 +397,9 @@ def score_goal(inp: ScoreInputs) -> np.ndarray:
         (sp,) = _need(inp, "goal", "spacing")
         return -np.asarray(inp.goal_field(target * sp)(ends * sp), np.float64) / sp
     if inp.goal_measure == "path" and norm <= reach:
-        return -closest_approach(np.asarray(wp, np.float64)[..., :2], target)
+        # + a tenth of the end's distance: a goal behind the robot is nearest every path at its start, and
+        # the ends then break the tie as the "end" measure would
+        return -(closest_approach(np.asarray(wp, np.float64)[..., :2], target) + PATH_END_WEIGHT * np.linalg.norm(ends - target, axis=1))
     return -np.linalg.norm(ends - target, axis=1)
 
 
