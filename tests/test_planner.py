@@ -228,6 +228,38 @@ def test_goal_scorer_steers_by_the_critics_pose_head(tiny):
         tiny.critic = None
 
 
+def test_final_approach_executes_one_waypoint_within_the_radius(tiny):
+    """PlannerConfig.approach_radius: with the goal estimated nearer than the radius the pick executes one
+    waypoint (stop_after 1, said in the explanation); farther, or off, the caller's `execute` stands."""
+    from navwm.eval.report import build_parser
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(5).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with torch.no_grad():  # "the goal is at (2, 0) spacing units"
+        critic.mlp[-1].weight.zero_()
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, 2.0, 0.0, 0.0]))
+    try:
+        tiny.attach_critic(critic)
+        sp = 0.25  # 2 spacing units = 0.5 m
+        near = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="goal", approach_radius=1.0))
+        assert near.stop_after == 1 and "final approach" in near.explanation
+        far = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="goal", approach_radius=0.4))
+        off = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="goal"))
+        assert far.stop_after is None and off.stop_after is None and far.index == off.index == near.index
+    finally:
+        tiny.critic = None
+    with pytest.raises(ValueError, match="approach_radius"):
+        P.PlannerConfig(approach_radius=-1.0)
+    base = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base + ["--approach-radius", "1.5"]).approach_radius == 1.5
+    for bad in ("-1", "x", "inf"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base + ["--approach-radius", bad])
+
+
 def test_the_goal_image_is_encoded_once_per_decision(tiny, monkeypatch):
     """The goal's latent comes from the encode of the decision (Encoded.goal_latent): the critic's goal
     estimate and the world-model scorers reuse it instead of running the VAE on the goal again."""

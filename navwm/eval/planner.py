@@ -114,8 +114,14 @@ class PlannerConfig:
     # How the goal term measures a candidate (navwm.eval.scorers, goal): "end" (its last waypoint) or
     # "path" (its closest approach, while the goal lies within the candidates' reach).
     goal_measure: str = "end"
+    # Metres (0: off): while the goal estimate lies within this radius, only the pick's first waypoint is
+    # executed (PlanResult.stop_after = 1), so the robot replans at every step on its final approach
+    # instead of every `execute` steps: a goal passed 0.65 m to the side at 0.25 m a step is a goal missed.
+    approach_radius: float = 0.0
 
     def __post_init__(self):
+        if not (math.isfinite(self.approach_radius) and self.approach_radius >= 0):
+            raise ValueError(f"PlannerConfig.approach_radius must be a finite number of metres >= 0 (0: off), got {self.approach_radius!r}")
         if self.goal_measure not in scoring.GOAL_MEASURES:
             raise ValueError(f"PlannerConfig.goal_measure must be one of {scoring.GOAL_MEASURES}, got {self.goal_measure!r}")
         if self.imagine not in ("all", "scored"):
@@ -201,7 +207,7 @@ class PlanResult:
     cost: PlanCost = field(default_factory=PlanCost)
     encoded: object | None = field(default=None, repr=False)  # navwm.model.navwm.Encoded, reused by rollouts
     prediction: object | None = field(default=None, repr=False)  # navwm.inference.Prediction
-    stop_after: int | None = None  # waypoints to execute at most (the arrival rule's n*); None: the caller's choice
+    stop_after: int | None = None  # waypoints to execute at most (the arrival rule's n*, 1 on the final approach); None: the caller's choice
     # The memory's escape turn (navwm.eval.memory) replaced the chosen candidate: (N, 3) spacing units.
     override: np.ndarray | None = None
 
@@ -452,6 +458,11 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if float(clear.max()) < geo.radius:
             goal_xy = pred.goal_estimate[:2] if pred.goal_estimate is not None else None
             override, why = memory.escape_waypoints(lambda probes: scoring.path_clearance(pts, probes, geo), pred.waypoints.shape[1], goal_xy)
+    if cfg.approach_radius > 0 and pred.goal_estimate is not None and override is None:
+        rng = float(np.hypot(*pred.goal_estimate[:2])) * sp
+        if rng < cfg.approach_radius:
+            stop = 1
+            why = f"final approach: the goal is estimated {rng:.2f} m away, one waypoint before replanning; " + why
     if cfg.arrival is not None and pred.frames is not None:
         hit = apply_arrival(cfg.arrival, pred.frames, goal_frame, _as_model_frame(obs, size), scores)
         if hit is not None:

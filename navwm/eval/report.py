@@ -161,7 +161,7 @@ def run_suite(args) -> Path:
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
-                         goal_measure=args.goal_measure)  # fmt: skip
+                         goal_measure=args.goal_measure, approach_radius=args.approach_radius)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -176,11 +176,13 @@ def run_suite(args) -> Path:
         tag += f"__mem-{args.memory.describe()}" if args.memory is not None and policy == "foresight" else ""
         tag += f"__prim{len(planner.primitives)}" if planner.primitives and policy == "foresight" else ""
         tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" and policy == "foresight" else ""
+        tag += f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 and policy == "foresight" else ""
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
                                                        "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
                                                        "primitives": [list(q) for q in planner.primitives] if policy == "foresight" else [],
                                                        "goal_measure": planner.goal_measure if policy == "foresight" else None,
+                                                       "approach_radius": planner.approach_radius if policy == "foresight" else None,
                                                        "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
         sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
         print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
@@ -211,9 +213,11 @@ def run_suite(args) -> Path:
                 tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
                 tag += f"__prim{len(pcfg.primitives)}" if pcfg.primitives and pol == "foresight" else ""
                 tag += f"__goal-{pcfg.goal_measure}" if pcfg.goal_measure != "end" and pol == "foresight" else ""
+                tag += f"__appr{pcfg.approach_radius:g}" if pcfg.approach_radius > 0 and pol == "foresight" else ""
                 _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
                                                                "primitives": [list(q) for q in pcfg.primitives] if pol == "foresight" else [],
                                                                "goal_measure": pcfg.goal_measure if pol == "foresight" else None,
+                                                               "approach_radius": pcfg.approach_radius if pol == "foresight" else None,
                                                                "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
                                                                "execute": args.execute, "budget_factor": args.budget_factor,
                                                                "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
@@ -634,6 +638,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label += f", {len(r['primitives'])} motion primitives beside the proposals"
             if r.get("goal_measure") == "path":
                 label += ", goal term: closest approach"
+            if r.get("approach_radius"):
+                label += f", one waypoint a decision within {r['approach_radius']:g} m of the goal estimate"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -913,6 +919,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-measure", default="end", choices=GOAL_MEASURES,
                    help="how the goal term measures a candidate (navwm.eval.scorers, goal): end (its last waypoint, the default) "
                         "or path (its closest approach while the goal estimate lies within the candidates' reach)")
+    p.add_argument("--approach-radius", type=_approach_radius, default=0.0, metavar="M",
+                   help="metres: within this distance of the goal estimate the foresight planner executes one waypoint per decision "
+                        "(navwm.eval.planner.PlannerConfig.approach_radius); default 0 (off)")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -953,6 +962,14 @@ def _primitives(text: str) -> tuple[tuple[float, float], ...]:
         return prims
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"takes V:W,... (forward step spacing units : turn rad per step), got {text!r} ({e})") from e
+
+
+def _approach_radius(text: str) -> float:
+    """--approach-radius M -> metres, checked while the arguments are parsed."""
+    try:
+        return PlannerConfig(approach_radius=float(text)).approach_radius
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--approach-radius {text!r}: {e}") from None
 
 
 def _arrival(text: str):
