@@ -20,8 +20,9 @@ probe here, not a part of the planner.
 The alignment:
 
 The closed loop loses goals that are in view to near misses: the robot passes a median 0.65 m from
-the goal (success needs 0.5 m) and drives on (docs/history.md, ninth stop), because the critic's pose
-head reads the goal's range to within 1-1.5 m at 1-2 m. World reasoning already predicts the current
+the goal (success needs 0.5 m) and drives on (docs/history.md, ninth stop); navwm.eval.memory's notes
+put the critic's pose head 1-1.5 m off in range at 1-2 m (6000 same-route validation pairs), this
+probe 0.35 m median in position for goals 0.5-2 m ahead on the route. World reasoning already predicts the current
 frame's metric depth, and the world model's geometric prior (navwm.model.warp) moves the current frame
 to any pose by it. So the goal's pose can be *measured*: the goal image is what the current frame
 looks like from the goal pose, and
