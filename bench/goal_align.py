@@ -100,7 +100,6 @@ class AlignResult:
     cost: float  # mean |W - G| over visible pixels, RGB in [0, 1]
     coverage: float  # visible fraction of the goal view at that pose
     margin: float  # cost of the best pose farther than margin_radius from `pose`, minus `cost` (inf if none)
-    hypotheses: int  # poses warped
 
 
 def _grid(xs: np.ndarray, ys: np.ndarray, yaws: np.ndarray) -> np.ndarray:
@@ -175,7 +174,7 @@ def align_goal(obs: np.ndarray, depth: np.ndarray, goal: np.ndarray, hfov_deg: f
     order = np.argsort(c_cost)[: cfg.refine_top]
     order = order[np.isfinite(c_cost[order])]
     if len(order) == 0:
-        return AlignResult(pose=np.full(3, np.nan), cost=math.inf, coverage=0.0, margin=0.0, hypotheses=len(coarse))
+        return AlignResult(pose=np.full(3, np.nan), cost=math.inf, coverage=0.0, margin=0.0)
     img, dd, g, intr = at(min(cfg.fine_size, s))
     offs = np.arange(-cfg.refine_cells, cfg.refine_cells + 1)
     fine = np.concatenate([_grid(c[0] + offs * cfg.refine_step, c[1] + offs * cfg.refine_step, c[2] + offs * cfg.refine_yaw_step)
@@ -189,7 +188,7 @@ def align_goal(obs: np.ndarray, depth: np.ndarray, goal: np.ndarray, hfov_deg: f
     far = np.hypot(coarse[:, 0] - pose[0], coarse[:, 1] - pose[1]) > cfg.margin_radius
     near_best = c_cost[~far].min() if (~far).any() else math.inf
     margin = float(c_cost[far].min() - near_best) if far.any() and np.isfinite(c_cost[far]).any() else math.inf
-    return AlignResult(pose=pose, cost=float(f_cost[best]), coverage=float(f_cov[best]), margin=margin, hypotheses=len(coarse) + len(fine))
+    return AlignResult(pose=pose, cost=float(f_cost[best]), coverage=float(f_cov[best]), margin=margin)
 
 
 def main() -> None:
@@ -231,8 +230,7 @@ def main() -> None:
         r_pred = align_goal(obs, cur[0], goal, hfov, cfg) if cur is not None else None
         est = {"pose head": head, "align recorded": r_rec.pose[:2],
                "align predicted": r_pred.pose[:2] if r_pred is not None else np.full(2, np.nan)}  # fmt: skip
-        rows.append((float(np.hypot(*true)), {k: float(np.hypot(*(v - true))) for k, v in est.items()},
-                     {"recorded": r_rec.margin, "predicted": r_pred.margin if r_pred else np.nan}))  # fmt: skip
+        rows.append((float(np.hypot(*true)), {k: float(np.hypot(*(v - true))) for k, v in est.items()}))
         if j < a.show:
             print(f"sample {i}: true {true.round(2)} | " + " | ".join(f"{k} {np.round(v, 2)}" for k, v in est.items())
                   + f" | margins {r_rec.margin:.3f} / {r_pred.margin if r_pred else float('nan'):.3f}", flush=True)  # fmt: skip

@@ -47,3 +47,9 @@ def test_status_counts_what_is_left(tmp_path):
     _stage(stage, "navwm_no_reasoning")
     assert "left: ~0 min" in _dry(stage, "--status")
     assert "would run: scripts/train-recipe cache" not in _dry(stage)  # nothing left: no cache either
+
+
+def test_a_bad_minutes_left_is_refused_with_its_value(tmp_path):
+    env = dict(os.environ, STAGE=str(tmp_path / "stage"), DRY="1", MINUTES_LEFT="ninety")
+    res = subprocess.run([str(SCRIPT)], env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "MINUTES_LEFT must be a whole number of minutes, got 'ninety'" in res.stderr

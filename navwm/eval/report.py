@@ -173,16 +173,11 @@ def run_suite(args) -> Path:
                            memory=args.memory)  # fmt: skip
         res = [run_rollout(d, predictors[name], rc) for d in eps]
         tag = f"{name}__{kind}__{mode}__{policy}" + (f"__{planner.scorer}" if policy == "foresight" else "") + (f"__k{planner.top_k}" if planner.top_k else "")
-        tag += f"__mem-{args.memory.describe()}" if args.memory is not None and policy == "foresight" else ""
-        tag += f"__prim{len(planner.primitives)}" if planner.primitives and policy == "foresight" else ""
-        tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" and policy == "foresight" else ""
-        tag += f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 and policy == "foresight" else ""
+        tag += _planner_tag(planner, args.memory) if policy == "foresight" else ""
         _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": kind, "mode": mode, "policy": policy,
                                                        "scorer": planner.scorer if policy == "foresight" else (ccfg.scorer if policy == "cem" else "intent"),
                                                        "top_k": planner.top_k, "execute": args.execute, "budget_factor": args.budget_factor,
-                                                       "primitives": [list(q) for q in planner.primitives] if policy == "foresight" else [],
-                                                       "goal_measure": planner.goal_measure if policy == "foresight" else None,
-                                                       "approach_radius": planner.approach_radius if policy == "foresight" else None,
+                                                       **_planner_record(planner if policy == "foresight" else None),
                                                        "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
         sr = metrics.success_rate([r["success"] for r in res]) if res else float("nan")
         print(f"navwm-eval: {tag}: {len(res)} episodes, SR {sr:.2f}, {time.perf_counter() - t0:.1f} s", flush=True)
@@ -210,14 +205,9 @@ def run_suite(args) -> Path:
                                    planner=dataclasses.replace(pcfg, imagine="scored"), cem=ccfg, seed=args.seed, memory=args.memory)  # fmt: skip
                 res = [topological_rollout(d, p, rc, TopoConfig()) for d in data]
                 tag = f"{name}__topological__closed_loop__{pol}" + (f"__{pcfg.scorer}" if pol == "foresight" else "")
-                tag += f"__mem-{args.memory.describe()}" if args.memory is not None and pol == "foresight" else ""
-                tag += f"__prim{len(pcfg.primitives)}" if pcfg.primitives and pol == "foresight" else ""
-                tag += f"__goal-{pcfg.goal_measure}" if pcfg.goal_measure != "end" and pol == "foresight" else ""
-                tag += f"__appr{pcfg.approach_radius:g}" if pcfg.approach_radius > 0 and pol == "foresight" else ""
+                tag += _planner_tag(pcfg, args.memory) if pol == "foresight" else ""
                 _write_json(out / "rollouts" / f"{tag}.json", {"checkpoint": name, "kind": "topological", "mode": "closed_loop", "policy": pol,
-                                                               "primitives": [list(q) for q in pcfg.primitives] if pol == "foresight" else [],
-                                                               "goal_measure": pcfg.goal_measure if pol == "foresight" else None,
-                                                               "approach_radius": pcfg.approach_radius if pol == "foresight" else None,
+                                                               **_planner_record(pcfg if pol == "foresight" else None),
                                                                "scorer": pcfg.scorer if pol == "foresight" else "intent", "top_k": None,
                                                                "execute": args.execute, "budget_factor": args.budget_factor,
                                                                "episodes_file": str(args.episodes), "episodes": res})  # fmt: skip
@@ -962,6 +952,21 @@ def _primitives(text: str) -> tuple[tuple[float, float], ...]:
         return prims
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"takes V:W,... (forward step spacing units : turn rad per step), got {text!r} ({e})") from e
+
+
+def _planner_tag(planner: PlannerConfig, memory) -> str:
+    """The rollout file name's suffix of a foresight run's settings that differ from the defaults."""
+    tag = f"__mem-{memory.describe()}" if memory is not None else ""
+    tag += f"__prim{len(planner.primitives)}" if planner.primitives else ""
+    tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" else ""
+    return tag + (f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 else "")
+
+
+def _planner_record(planner: PlannerConfig | None) -> dict:
+    """A rollout file's record of the foresight planner's settings (None: not a foresight run)."""
+    if planner is None:
+        return {"primitives": [], "goal_measure": None, "approach_radius": None}
+    return {"primitives": [list(q) for q in planner.primitives], "goal_measure": planner.goal_measure, "approach_radius": planner.approach_radius}
 
 
 def _approach_radius(text: str) -> float:
