@@ -7,8 +7,11 @@ forgetting what the robot already knew one decision before (`docs/history.md`, s
 * **passing the goal.** The critic's pose head reads where the goal stands from each new frame.
   Its bearing is good (median error 5-11 degrees at every range on the validation carve) but its
   range is not: it saturates near 17 spacing units (goals beyond 24 steps were not trained on)
-  and is off by 1-1.5 m at 1-2 m. Each decision's estimate is used alone, so a robot 1 m from the
-  goal aims at a point 1 m off and drives past.
+  and is off by 1-1.5 m at 1-2 m (mean error: the third stop's critic on 6000 same-route
+  validation pairs 1-63 steps apart, docs/history.md; for goals 0.5-2 m ahead on the route, the
+  pairs a near miss comes from, `bench/goal_align.py` measured 0.35 m median position error with
+  the retrained critic: different pairs, different critics). Each decision's estimate is used
+  alone, so a robot 1 m from the goal aims at a point off the goal and drives past.
 * **pushing into a wall.** Facing a wall at 0.3 m, world reasoning puts it 1.5-2 m away (the
   training data never stands that close to one), so the safety term sees a free corridor and
   every decision drives into the same wall again.
