@@ -25,6 +25,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -243,14 +244,17 @@ class Predictor:
 
     @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
-                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | None = None) -> Prediction:
+                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | Callable | None = None) -> Prediction:
         """One decision's proposals, imagined frames and reasoning maps (see `Prediction`).
 
         `extra_waypoints` (P, N, 3) spacing units: candidates of the caller's own (the planner's motion
         primitives) appended after the K proposals, imagined and reasoned about like them. They have no
         intent probability of their own; each gets the smallest of the K proposals' (the intent term
         then never favours them), so `probs` no longer sums to 1; `targets` holds their last waypoint, and
-        `anchors` keeps the K codebook rows only."""
+        `anchors` keeps the K codebook rows only. Or a function of the proposals, (waypoints (K, N, 3),
+        probs (K,)) -> (extra (P, N, 3), extra_probs (P,) or None), for candidates made from them (the
+        planner's steered copies of the most probable one, which keep its probability); None probs: the
+        smallest, as above."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
@@ -259,11 +263,17 @@ class Predictor:
         wp = prop["waypoints"]  # (1, K, N, 3)
         probs, targets = prop["probs"][0].cpu().numpy(), prop["targets"][0].cpu().numpy()
         if extra_waypoints is not None:
-            extra = np.asarray(extra_waypoints, np.float32)
+            extra, extra_p = extra_waypoints(wp[0].cpu().numpy(), probs) if callable(extra_waypoints) else (extra_waypoints, None)
+            extra = np.asarray(extra, np.float32)
             if extra.ndim != 3 or extra.shape[1:] != tuple(wp.shape[2:]) or not np.isfinite(extra).all():
                 raise ValueError(f"extra_waypoints must be finite (P, {wp.shape[2]}, {wp.shape[3]}) spacing units, got shape {extra.shape}")
+            if extra_p is None:
+                extra_p = np.full(len(extra), probs.min(), probs.dtype)
+            extra_p = np.asarray(extra_p, probs.dtype).reshape(-1)
+            if len(extra_p) != len(extra) or not (np.isfinite(extra_p).all() and (extra_p >= 0).all()):
+                raise ValueError(f"extra_waypoints: the extra candidates' probabilities must be {len(extra)} finite values >= 0, got {extra_p!r}")
             wp = torch.cat([wp, torch.as_tensor(extra, dtype=wp.dtype, device=wp.device)[None]], 1)  # (1, K + P, N, 3)
-            probs = np.concatenate([probs, np.full(len(extra), probs.min(), probs.dtype)])
+            probs = np.concatenate([probs, extra_p])
             targets = np.concatenate([targets, extra[:, -1, :2].astype(targets.dtype)])
         anchors = self.model.trajectory.anchors
         pred = Prediction(

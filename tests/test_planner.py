@@ -352,3 +352,47 @@ def test_imagine_scored_chooses_what_imagining_everything_chooses(tiny, scorer, 
         torch.testing.assert_close(lazy.latents[:, -1], full.latents[:, -1], atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="imagine must be 'all' or 'scored'"):
         P.PlannerConfig(imagine="some")
+
+
+def test_steered_copies_of_the_most_probable_proposal_keep_its_probability_and_win_a_goal_beside_it(tiny):
+    """PlannerConfig.steer: the most probable proposal rotated about the robot by each angle is appended
+    after the K proposals (before any primitive), with its probability; the goal term picks the copy
+    that ends on the goal estimate. Bad angles and the CLI's magnitudes are checked."""
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(5).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    k, n = tiny.cfg.trajectory.num_anchors, tiny.cfg.frames.horizon
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    try:
+        tiny.attach_critic(critic)
+        base = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"))
+        top = int(np.argmax(base.probs))
+        want = P.rotate_waypoints(base.candidates[top], np.radians([12.0]))[0]
+        with torch.no_grad():  # a critic that always answers "the goal is where the top proposal ends, turned by 12 degrees"
+            critic.mlp[-1].weight.zero_()
+            critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, float(want[-1, 0]), float(want[-1, 1]), 0.0]))
+        cfg = P.PlannerConfig(scorer="goal", steer=(-12.0, 12.0), primitives=((0.0, 0.6),))
+        r = P.plan(tiny, ctx, img, img, config=cfg)
+        assert r.candidates.shape == (k + 3, n, 3)
+        np.testing.assert_allclose(r.candidates[:k], base.candidates, atol=1e-6)
+        np.testing.assert_allclose(r.candidates[k + 1], want, atol=1e-5)
+        np.testing.assert_allclose(r.probs[k:k + 2], base.probs[top])
+        np.testing.assert_allclose(r.probs[k + 2], base.probs.min())
+        np.testing.assert_allclose(r.candidates[k + 2], P.straight_line_waypoints([0.0], [0.6], n)[0], atol=1e-6)
+        assert r.index == k + 1
+    finally:
+        tiny.critic = None
+    # rotate_waypoints: a quarter turn maps forward onto left and adds to the yaw (wrapped)
+    np.testing.assert_allclose(P.rotate_waypoints(np.array([[1.0, 0.0, 3.0]]), [np.pi / 2])[0, 0], [0.0, 1.0, 3.0 + np.pi / 2 - 2 * np.pi], atol=1e-12)
+    for bad in ((0.0,), (50.0,), (float("nan"),)):
+        with pytest.raises(ValueError, match="steer"):
+            P.PlannerConfig(steer=bad)
+    from navwm.eval.report import build_parser
+
+    base_args = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base_args + ["--steer", "8,4"]).steer == (-8.0, -4.0, 4.0, 8.0)
+    for bad in ("0", "60", "x"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base_args + ["--steer", bad])

@@ -288,10 +288,13 @@ class GoalBehindStub(GoalAheadStub):
     def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None, extra_waypoints=None):
         p = super().predict(context, obs, goal, spacing, imagine, reason, steps, seed, encoded)
         if extra_waypoints is not None:
-            p.waypoints = np.concatenate([p.waypoints, extra_waypoints])
-            p.probs = np.concatenate([p.probs, np.full(len(extra_waypoints), p.probs.min())])
-        p.goal_estimate = np.array([-4.0, 0.0, 0.0, 4.0])
+            extra, ep = extra_waypoints(p.waypoints, p.probs) if callable(extra_waypoints) else (extra_waypoints, None)
+            p.waypoints = np.concatenate([p.waypoints, extra])
+            p.probs = np.concatenate([p.probs, ep if ep is not None else np.full(len(extra), p.probs.min())])
+        p.goal_estimate = self.goal_estimate
         return p
+
+    goal_estimate = np.array([-4.0, 0.0, 0.0, 4.0])
 
 
 def test_motion_primitives_let_the_robot_turn_round_to_a_goal_behind(scene):
@@ -311,3 +314,31 @@ def test_motion_primitives_let_the_robot_turn_round_to_a_goal_behind(scene):
     while not st.done:
         R.step(st)
     assert R.summarize(st)["primitive_picks"] >= 1
+
+
+class GoalLeftStub(GoalBehindStub):
+    """Every proposal and a goal estimate 20 degrees to the left of the straight one at 8 units."""
+
+    goal_estimate = np.array([8.0 * np.cos(np.radians(20.0)), 8.0 * np.sin(np.radians(20.0)), 0.0, 8.0])
+
+
+def test_steered_copies_of_the_top_proposal_turn_the_robot_to_a_goal_beside_its_path(scene):
+    """PlannerConfig.steer: rotated copies of the most probable proposal keep its probability, so the
+    goal term turns the robot toward a goal no proposal points at; the rollout counts those picks
+    apart from the primitives'."""
+    from navwm.eval.planner import PlannerConfig
+
+    data = episode(scene, (0.0, 0.0, 0.0), (3.0, 0.0, 0.0))
+    cfg = R.RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(scorer="goal", steer=(-10.0, 10.0, 20.0)))
+    st = R.start_rollout(data, GoalLeftStub(), cfg)
+    R.step(st)
+    dl = st.decisions_log[0]
+    assert dl["proposals"] == 3 and dl["steered"] == 3
+    assert st.last_plan.candidates.shape[0] == 6 and np.all(st.last_plan.probs[3:] == 0.6)  # the top proposal's probability
+    # The left proposal's end (1.9, 0.9) lies 25 degrees off: the straight one steered by +20 points at the goal.
+    assert dl["index"] == 5
+    np.testing.assert_allclose(st.path[1][2] - st.path[0][2], np.radians(20.0), atol=1e-6)
+    while not st.done:
+        R.step(st)
+    res = R.summarize(st)
+    assert res["steer_picks"] >= 1 and res["primitive_picks"] == 0

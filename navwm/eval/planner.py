@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -105,6 +106,13 @@ class PlannerConfig:
     # compete beside the K proposals: the proposals all drive 0.5-1.4 m forward within +-45 degrees,
     # so a goal beside or behind the robot, or a wall ahead, leaves no candidate that turns. () = off.
     primitives: tuple[tuple[float, float], ...] = ()
+    # Steered copies of the most probable proposal (degrees, each nonzero, |d| <= 45), appended after the
+    # proposals and before the primitives: the proposal's path rotated about the robot by d (each
+    # waypoint's position and yaw), keeping its intent probability, so the goal and safety terms can
+    # correct its heading at no cost to the intent term. Why: with expert targets the K proposals
+    # collapse onto one path (docs/history.md, eighth stop), and a goal 6-10 degrees off its heading at
+    # 4-5 m is passed 0.6 m to the side, the closed loop's near misses (eleventh stop). () = off.
+    steer: tuple[float, ...] = ()
     # "all": every candidate's N frames imagined and decoded (the pictures, the imagined-mode rollouts
     # and the arrival rule show or read them); "scored": only the frames the scorer reads
     # (navwm.eval.scorers.frames_read: each candidate's last frame for the latent / pixel scorers,
@@ -130,6 +138,10 @@ class PlannerConfig:
         for v, w in self.primitives:
             if not (np.isfinite(v) and np.isfinite(w) and 0.0 <= v <= 2.0 and abs(w) <= 1.0):
                 raise ValueError(f"PlannerConfig.primitives: each is (forward step in [0, 2] spacing units, turn in [-1, 1] rad per step), got {(v, w)}")
+        self.steer = tuple(float(d) for d in self.steer)
+        for d in self.steer:
+            if not (math.isfinite(d) and 0.0 < abs(d) <= 45.0):
+                raise ValueError(f"PlannerConfig.steer: each is a nonzero rotation of at most 45 degrees either way, got {d!r}")
         if self.scorer not in SCORERS:
             raise ValueError(f"PlannerConfig.scorer must be one of {SCORERS}, got {self.scorer!r}")
         if self.top_k is not None and self.top_k < 1:
@@ -421,9 +433,8 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         extra = {}
-        if cfg.primitives:
-            v, w = np.array(cfg.primitives).T
-            extra["extra_waypoints"] = straight_line_waypoints(v, w, predictor.cfg.frames.horizon)  # (P, N, 3)
+        if cfg.steer or cfg.primitives:
+            extra["extra_waypoints"] = functools.partial(_extra_candidates, cfg, predictor.cfg.frames.horizon)
         scored = cfg.imagine == "scored" and cfg.arrival is None  # the arrival rule reads every frame
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model and not scored, reason=sc.needs_reasoning,
                                  steps=cfg.steps, seed=cfg.seed, encoded=enc, **extra)  # fmt: skip
@@ -502,6 +513,33 @@ def policy_plan(predictor, context, obs, goal, policy: str, spacing: float | Non
 
 # ---------------------------------------------------------------------------------------------
 # CEM
+
+
+def _extra_candidates(cfg: PlannerConfig, n: int, waypoints: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The planner's own candidates after the K proposals (`Predictor.predict`'s extra_waypoints):
+    `cfg.steer`'s rotated copies of the most probable proposal, with its probability, then
+    `cfg.primitives`, with the smallest proposal probability."""
+    top = int(np.argmax(probs))
+    parts, p = [], []
+    if cfg.steer:
+        parts.append(rotate_waypoints(waypoints[top], np.radians(cfg.steer)))
+        p.append(np.full(len(cfg.steer), probs[top]))
+    if cfg.primitives:
+        v, w = np.array(cfg.primitives).T
+        parts.append(straight_line_waypoints(v, w, n))
+        p.append(np.full(len(cfg.primitives), probs.min()))
+    return np.concatenate(parts).astype(np.float32), np.concatenate(p)
+
+
+def rotate_waypoints(waypoints: np.ndarray, angles) -> np.ndarray:
+    """(A, N, 3) copies of the path `waypoints` (N, 3) (x forward, y left, yaw; robot frame) rotated
+    about the robot by each of `angles` (A,) radians: positions rotated, yaw + angle."""
+    wp = np.asarray(waypoints, np.float64)
+    a = np.asarray(angles, np.float64).reshape(-1, 1)  # (A, 1)
+    c, s = np.cos(a), np.sin(a)
+    x, y = wp[None, :, 0], wp[None, :, 1]
+    yaw = np.mod(wp[None, :, 2] + a + math.pi, 2 * math.pi) - math.pi
+    return np.stack([c * x - s * y, s * x + c * y, yaw], -1)
 
 
 def straight_line_waypoints(speed, turn, n: int) -> np.ndarray:

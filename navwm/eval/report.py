@@ -161,7 +161,7 @@ def run_suite(args) -> Path:
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
-                         goal_measure=args.goal_measure, approach_radius=args.approach_radius)  # fmt: skip
+                         steer=args.steer, goal_measure=args.goal_measure, approach_radius=args.approach_radius)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -626,6 +626,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label += f", memory: {mem}"
             if r.get("primitives"):
                 label += f", {len(r['primitives'])} motion primitives beside the proposals"
+            if r.get("steer"):
+                label += f", the most probable proposal steered by {'/'.join(f'{d:+g}' for d in r['steer'])} degrees beside it"
             if r.get("goal_measure") == "path":
                 label += ", goal term: closest approach"
             if r.get("approach_radius"):
@@ -906,6 +908,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--primitives", default=(), type=_primitives, metavar="V:W,...",
                    help="motion primitives that compete beside the proposals (navwm.eval.planner.PlannerConfig.primitives): "
                         "forward step V spacing units and turn W rad per step, held for the horizon, e.g. 0:0.6,0:-0.6,0.6:0.5,0.6:-0.5; default none")
+    p.add_argument("--steer", default=(), type=_steer, metavar="DEG,...",
+                   help="steered copies of the most probable proposal that compete beside the proposals, rotated about the robot "
+                        "by -DEG and +DEG for each DEG and keeping its probability (navwm.eval.planner.PlannerConfig.steer), "
+                        "e.g. 4,8 for -8,-4,+4,+8 degrees; default none")
     p.add_argument("--goal-measure", default="end", choices=GOAL_MEASURES,
                    help="how the goal term measures a candidate (navwm.eval.scorers, goal): end (its last waypoint, the default) "
                         "or path (its closest approach while the goal estimate lies within the candidates' reach)")
@@ -954,10 +960,21 @@ def _primitives(text: str) -> tuple[tuple[float, float], ...]:
         raise argparse.ArgumentTypeError(f"takes V:W,... (forward step spacing units : turn rad per step), got {text!r} ({e})") from e
 
 
+def _steer(text: str) -> tuple[float, ...]:
+    """--steer DEG,... -> (-DEG_n, ..., -DEG_1, DEG_1, ..., DEG_n) (() for ''): each magnitude both ways
+    (a leading minus would read as a flag), checked while the arguments are parsed."""
+    try:
+        mags = sorted({abs(float(x)) for x in text.split(",") if x.strip()})
+        return PlannerConfig(steer=tuple(-d for d in reversed(mags)) + tuple(mags)).steer
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"takes DEG,... (rotation magnitudes in (0, 45] degrees), got {text!r} ({e})") from e
+
+
 def _planner_tag(planner: PlannerConfig, memory) -> str:
     """The rollout file name's suffix of a foresight run's settings that differ from the defaults."""
     tag = f"__mem-{memory.describe()}" if memory is not None else ""
     tag += f"__prim{len(planner.primitives)}" if planner.primitives else ""
+    tag += f"__steer{len(planner.steer)}" if planner.steer else ""
     tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" else ""
     return tag + (f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 else "")
 
@@ -965,8 +982,9 @@ def _planner_tag(planner: PlannerConfig, memory) -> str:
 def _planner_record(planner: PlannerConfig | None) -> dict:
     """A rollout file's record of the foresight planner's settings (None: not a foresight run)."""
     if planner is None:
-        return {"primitives": [], "goal_measure": None, "approach_radius": None}
-    return {"primitives": [list(q) for q in planner.primitives], "goal_measure": planner.goal_measure, "approach_radius": planner.approach_radius}
+        return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None}
+    return {"primitives": [list(q) for q in planner.primitives], "steer": list(planner.steer), "goal_measure": planner.goal_measure,
+            "approach_radius": planner.approach_radius}
 
 
 def _approach_radius(text: str) -> float:

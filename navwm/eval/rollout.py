@@ -301,7 +301,8 @@ def step(state: RolloutState) -> RolloutState:
         else:  # CEM imagined only end frames, the raw policies nothing: imagine the executed steps
             imagined = st.predictor.imagine_poses(p.encoded, wp, d.spacing, steps=cfg.planner.steps, seed=cfg.seed + st.decisions)
     st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": full_xy.tolist(), "index": p.index,
-                             "proposals": len(p.candidates) - (len(st.config.planner.primitives) if p.planner == "foresight" else 0),
+                             "proposals": len(p.candidates) - (_extra_count(st.config.planner) if p.planner == "foresight" else 0),
+                             "steered": len(st.config.planner.steer) if p.planner == "foresight" else 0,
                              "explanation": p.explanation, "cost": p.cost.as_dict(), "escape": p.override is not None})  # fmt: skip
     for j in range(k):
         new = np.array([xy[j, 0], xy[j, 1], yaw[j]])
@@ -465,8 +466,10 @@ def summarize(st: RolloutState) -> dict:
         "mean_cdit_frames": float(np.mean([c["cdit_frames"] for c in costs])) if costs else 0.0,
         "memory": st.config.memory.describe() if st.config.memory is not None else None,
         "escapes": int(sum(bool(dl.get("escape")) for dl in st.decisions_log)),
-        # Decisions won by the planner's motion primitives (candidates past the proposals' K).
-        "primitive_picks": int(sum(_is_primitive(dl) for dl in st.decisions_log)),
+        # Decisions won by the planner's steered copies of the most probable proposal, and by its motion
+        # primitives (the candidates past the proposals' K: steered first, then primitives).
+        "steer_picks": int(sum(_extra_kind(dl) == "steer" for dl in st.decisions_log)),
+        "primitive_picks": int(sum(_extra_kind(dl) == "primitive" for dl in st.decisions_log)),
         # in_view / beside / hidden (navwm.eval.episodes.goal_visibility); None without the scene.
         "goal_at_start": _goal_at_start(st.data),
     }  # fmt: skip
@@ -481,9 +484,16 @@ def _goal_at_start(data: EpisodeData) -> str | None:
         return None
 
 
-def _is_primitive(dl: dict) -> bool:
+def _extra_count(planner: PlannerConfig) -> int:
+    return len(planner.steer) + len(planner.primitives)
+
+
+def _extra_kind(dl: dict) -> str | None:
+    """"steer" / "primitive" for a decision won by one of the planner's own candidates, else None."""
     k = dl.get("proposals")
-    return k is not None and dl["index"] >= k and not dl.get("escape")
+    if k is None or dl["index"] < k or dl.get("escape"):
+        return None
+    return "steer" if dl["index"] < k + dl.get("steered", 0) else "primitive"
 
 
 def _scorer_name(cfg: RolloutConfig) -> str:
