@@ -9,7 +9,8 @@ estimated three ways and compared with the recorded one (metres):
   align recorded direct alignment (navwm.eval.goal_align) with the recorded depth: the method's ceiling;
   align predicted the same with world reasoning's current-frame depth (what the closed loop has).
 Printed per range bucket of the true goal distance: the median error, the share within 0.5 m (the
-success radius), and the alignment's median time.
+success radius), the median bearing error (degrees: what steering by the estimate needs), and the
+alignment's median time. `--x-max M` widens the alignment's search forward for far goals.
 
 Measured on 2026-12-23 (docs/history.md, tenth stop), shipped checkpoints/navwm, 40 validation samples,
 goals 2-6 steps ahead (0.5-2 m), 16 px coarse / 32 px fine search, L1 cost: the pose head's median error
@@ -203,6 +204,7 @@ def main() -> None:
     p.add_argument("--coarse-size", type=int, default=32)
     p.add_argument("--fine-size", type=int, default=32)
     p.add_argument("--show", type=int, default=0, help="print the first N samples' estimates")
+    p.add_argument("--x-max", type=float, default=AlignConfig.x_range[1], help="metres: the alignment's search box reaches this far forward")
     a = p.parse_args()
     from navwm.eval.offline import _u8
     from navwm.inference import Predictor, default_precision
@@ -211,7 +213,7 @@ def main() -> None:
     ds, idx = policy_samples(a.data, a.split, tuple(a.offsets), a.samples)
     pr = Predictor.from_pretrained(a.ckpt, precision=default_precision()).attach_planning(a.ckpt)
     hfov = pr.cfg.frames.hfov_deg
-    cfg = AlignConfig(cost=a.cost, coarse_size=a.coarse_size, fine_size=a.fine_size)
+    cfg = AlignConfig(cost=a.cost, coarse_size=a.coarse_size, fine_size=a.fine_size, x_range=(AlignConfig.x_range[0], a.x_max))
     rows, times = [], []
     for j, i in enumerate(idx):
         it = ds[i]
@@ -230,7 +232,7 @@ def main() -> None:
         r_pred = align_goal(obs, cur[0], goal, hfov, cfg) if cur is not None else None
         est = {"pose head": head, "align recorded": r_rec.pose[:2],
                "align predicted": r_pred.pose[:2] if r_pred is not None else np.full(2, np.nan)}  # fmt: skip
-        rows.append((float(np.hypot(*true)), {k: float(np.hypot(*(v - true))) for k, v in est.items()}))
+        rows.append((float(np.hypot(*true)), {k: (float(np.hypot(*(v - true))), _bearing_error(v, true)) for k, v in est.items()}))
         if j < a.show:
             print(f"sample {i}: true {true.round(2)} | " + " | ".join(f"{k} {np.round(v, 2)}" for k, v in est.items())
                   + f" | margins {r_rec.margin:.3f} / {r_pred.margin if r_pred else float('nan'):.3f}", flush=True)  # fmt: skip
@@ -238,17 +240,24 @@ def main() -> None:
           f"alignment {statistics.median(times) * 1e3:.0f} ms median ({cfg.coarse_size} px coarse)")  # fmt: skip
     buckets = [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 99.0)]
     names = list(rows[0][1])
-    print(f"{'true range':>12} {'n':>3} " + " ".join(f"{n:>26}" for n in names))
+    print(f"{'true range':>12} {'n':>3} " + " ".join(f"{n + ' (position, bearing)':>35}" for n in names))
     for lo, hi in buckets + [(0.0, 99.0)]:
         sel = [r for r in rows if lo <= r[0] < hi]
         if not sel:
             continue
         cells = []
         for n in names:
-            e = np.array([r[1][n] for r in sel])
-            cells.append(f"{np.nanmedian(e):6.2f} m, {np.mean(e < 0.5) * 100:3.0f} % < 0.5 m")
+            e = np.array([r[1][n][0] for r in sel])
+            b = np.array([r[1][n][1] for r in sel])
+            cells.append(f"{np.nanmedian(e):5.2f} m, {np.mean(e < 0.5) * 100:3.0f} % < 0.5 m, {np.nanmedian(b):4.1f} deg")
         label = "all" if (lo, hi) == (0.0, 99.0) else f"{lo:.0f}-{hi:.0f} m" if hi < 99 else f">= {lo:.0f} m"
-        print(f"{label:>12} {len(sel):3d} " + " ".join(f"{c:>26}" for c in cells))
+        print(f"{label:>12} {len(sel):3d} " + " ".join(f"{c:>35}" for c in cells))
+
+
+def _bearing_error(est: np.ndarray, true: np.ndarray) -> float:
+    """Degrees between the estimated and the true goal's bearing from the robot (NaN for a NaN estimate)."""
+    d = math.atan2(est[1], est[0]) - math.atan2(true[1], true[0])
+    return abs(math.degrees((d + math.pi) % (2 * math.pi) - math.pi)) if np.isfinite(est).all() else float("nan")
 
 
 if __name__ == "__main__":
