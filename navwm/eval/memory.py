@@ -10,7 +10,7 @@ forgetting what the robot already knew one decision before (`docs/history.md`, s
   and is off by 1-1.5 m at 1-2 m (mean error: the third stop's critic on 6000 same-route
   validation pairs 1-63 steps apart, docs/history.md; for goals 0.5-2 m ahead on the route, the
   pairs a near miss comes from, `bench/goal_align.py` measured 0.35 m median position error with
-  the retrained critic: different pairs, different critics). Each decision's estimate is used
+  the shipped checkpoints/navwm: other pairs, another statistic). Each decision's estimate is used
   alone, so a robot 1 m from the goal aims at a point off the goal and drives past.
 * **pushing into a wall.** Facing a wall at 0.3 m, world reasoning puts it 1.5-2 m away (the
   training data never stands that close to one), so the safety term sees a free corridor and
