@@ -16,7 +16,9 @@ Measured on 2026-12-23 (docs/history.md, tenth stop), shipped checkpoints/navwm,
 goals 2-6 steps ahead (0.5-2 m), 16 px coarse / 32 px fine search, L1 cost: the pose head's median error
 0.35 m (70 % within 0.5 m), alignment with the recorded depth 0.17 m (65 %), with the predicted depth
 0.28 m (60 %); beyond 1 m and with the gradient cost the alignment was worse. Not a lever: it stays a
-probe here, not a part of the planner.
+probe here, not a part of the planner. Goals 8-20 steps ahead (1-5 m, `--offsets 8 20 --x-max 6`, the
+staged checkpoints-next/navwm, 2026-12-24, eleventh stop): the pose head's median bearing error 3-6 degrees
+(position 0.83 m), the alignment's 6-18 degrees beyond 2 m.
 
 The alignment:
 
