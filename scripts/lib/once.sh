@@ -1,0 +1,16 @@
+# once NAME CMD...: run CMD unless OUT/.done/NAME says it finished before; mark it when it succeeds.
+# Sourced by scripts/eval-report (needs OUT; calls keep_save when the caller defines it).
+# A lock per piece (OUT/.done/.NAME.lock): two calls over one folder that reach the same piece run it
+# once; the second waits for the first and then finds its marker. A failed CMD leaves no marker, so a
+# rerun runs it again.
+once() {
+  local name=$1; shift
+  mkdir -p "$OUT/.done"
+  (
+    flock 8
+    if [[ -f "$OUT/.done/$name" ]]; then echo "scripts/eval-report: $name done before, skipped"; exit 0; fi
+    "$@"
+    date +%FT%T > "$OUT/.done/$name.tmp" && mv "$OUT/.done/$name.tmp" "$OUT/.done/$name"
+  ) 8>"$OUT/.done/.$name.lock"
+  if declare -F keep_save >/dev/null; then keep_save; fi
+}
