@@ -58,6 +58,7 @@ def test_figures_of_a_full_checkpoint(bench, capsys):
     log = capsys.readouterr().out
     rep = json.loads((out / "figures.json").read_text())
     samples = rep["samples"]
+    assert rep["scorer"] == "latent_intent"  # no critic / foresight weights in this checkpoint: the paper's scorer
     assert [s["group"] for s in samples] == ["seen", "seen", "unseen"] and samples[-1]["family"] == "forest"
     assert samples[0]["entry"] != samples[1]["entry"]  # evenly spaced, not the same sample twice
     expected = [f"{kind}_{i}.png" for i in range(3) for kind in ("candidates", "reasoning")] + ["rollout.png"]
@@ -131,3 +132,15 @@ def test_helpers():
     assert canvas.shape == (8, 18, 3) and (canvas[:, :8] == 0).all() and (canvas[:, 8:] == 255).all()
     with pytest.raises(SystemExit, match="--samples must be >= 1"):
         figures.main(["--out", "/nonexistent", "--samples", "0"])
+
+
+def test_figures_take_the_scorer_they_are_given(bench):
+    """--scorer picks the planner's scorer of the candidate figures (eval-report passes the report's)."""
+    base, data, ck = bench
+    out = base / "ssim"
+    argv = ["--ckpt", str(ck["navwm"]), "--data", str(data), "--out", str(out), "--samples", "1", "--episodes", str(base / "episodes.json"),
+            "--scorer", "ssim"]
+    assert figures.main(argv) == 0
+    rep = json.loads((out / "figures.json").read_text())
+    assert rep["scorer"] == "ssim"
+    assert all(s["chosen"] == int(np.argmax(s["scores"])) for s in rep["samples"])

@@ -450,9 +450,11 @@ def _skip(report: dict, figure: str, why: str, log) -> None:
     log(f"navwm-figures: skipped {figure}: {why}")
 
 
-def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFAULT_EPISODES, log=print) -> dict:
+def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFAULT_EPISODES, log=print, scorer: str | None = None) -> dict:
     """Draw every figure of the module docstring for checkpoint `ckpt` on GNM root `data` into `out`;
-    returns (and writes) the figures.json content."""
+    returns (and writes) the figures.json content. `scorer`: the planner's (navwm.eval.scorers); None picks
+    the shipped planner's, `foresight`, when the checkpoint carries its critic and foresight weights, else
+    the paper's default."""
     from navwm.eval.planner import DEFAULT_SCORER, PlannerConfig, plan
     from navwm.inference import Predictor
 
@@ -462,8 +464,10 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
     cfg = predictor.cfg
     has_traj, has_wm, has_wr = predictor.has_trajectory, predictor.has_world_model, predictor.has_reasoning
     n = cfg.frames.horizon
+    if scorer is None:
+        scorer = "foresight" if predictor.critic is not None and predictor.foresight_weights is not None else DEFAULT_SCORER
     report: dict = {"version": FIGURES_VERSION, "checkpoint": str(ckpt), "data": str(data), "seed": seed,
-                    "scorer": DEFAULT_SCORER if has_traj and has_wm else None,
+                    "scorer": scorer if has_traj and has_wm else None,
                     "modules": {"trajectory": has_traj, "world_model": has_wm, "reasoning": has_wr,
                                 "head": getattr(cfg.trajectory, "head", "anchor"), "k": int(cfg.trajectory.num_anchors) if has_traj else 0},
                     "samples": [], "rollout": None, "files": [], "skipped": []}  # fmt: skip
@@ -497,9 +501,9 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
         else:
             psd = seed + idx  # the per-sample seed of navwm.eval.offline
             if has_wm:
-                res = plan(predictor, None, None, item["goal"], sp, PlannerConfig(seed=psd), encoded=enc)
+                res = plan(predictor, None, None, item["goal"], sp, PlannerConfig(scorer=scorer, seed=psd), encoded=enc)
                 pred, scores, chosen = res.prediction, res.scores, res.index
-                chosen_label, note = f"the planner's choice ({DEFAULT_SCORER} {scores[chosen]:.3f})", None
+                chosen_label, note = f"the planner's choice ({scorer} {scores[chosen]:.3f})", None
             else:
                 pred = predictor.predict(None, None, spacing=sp, imagine=False, reason=False, seed=psd, encoded=enc)
                 scores, chosen = None, int(np.argmax(pred.probs))
@@ -511,7 +515,7 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
             closest = int(np.argmin(ate))
             labels = []
             for j in range(len(wp)):
-                lab = f"cand. {j}  p={pred.probs[j]:.3f}" + (f"\n{DEFAULT_SCORER} {scores[j]:.3f}" if scores is not None else "")
+                lab = f"cand. {j}  p={pred.probs[j]:.3f}" + (f"\n{scorer} {scores[j]:.3f}" if scores is not None else "")
                 lab += "  CHOSEN" if j == chosen and scores is not None else ""
                 lab += "\n(closest to recorded)" if j == closest else ""
                 labels.append(lab)
@@ -520,7 +524,7 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
             past = tr.position[max(0, t - cfg.frames.context) : t]
             cand_xy = np.stack([_world_path(w, sp, pose) for w in wp])  # (K, N+1, 2)
             title = f"sample {i}: {where}, goal t={goal_t}\nK={len(wp)} candidates; " + (
-                f"foresight planner, scorer {DEFAULT_SCORER}" if has_wm else "no world model, so no foresight planner")
+                f"foresight planner, scorer {scorer}" if has_wm else "no world model, so no foresight planner")
             draw_candidates(out / name, title, _occupancy(tr.meta), pose, past, fut_xy, to_goal, cand_xy, pred.probs, chosen, chosen_label,
                             labels, obs, goal, future, pred.frames, note)  # fmt: skip
             entry["files"].append(name)
@@ -556,7 +560,7 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
         _skip(report, name, no_traj if not has_traj else no_wm, log)
     else:
         try:
-            report["rollout"] = rollout_figure(predictor, data, episodes, out / name, seed, log)
+            report["rollout"] = rollout_figure(predictor, data, episodes, out / name, seed, log, scorer)
             report["files"].append(name)
         except FiguresError as e:
             _skip(report, name, str(e), log)
@@ -564,7 +568,7 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
     return report
 
 
-def rollout_figure(predictor, data, episodes, path: Path, seed: int = 0, log=print) -> dict:
+def rollout_figure(predictor, data, episodes, path: Path, seed: int = 0, log=print, scorer: str | None = None) -> dict:
     """Run the foresight planner in closed loop on the first seen episode of `episodes`, draw
     rollout.png, print the one-line summary; returns the summary (navwm.eval.rollout.summarize without
     the pose lists) for figures.json. FiguresError when the episode cannot run on `data`."""
@@ -581,7 +585,7 @@ def rollout_figure(predictor, data, episodes, path: Path, seed: int = 0, log=pri
         d = load_episode_data(ep, GNMRoot(data), predictor.cfg.frames.context, with_scene=True)
     except ValueError as e:  # EpisodeError (the data changed), GNMFormatError, no scene meta
         raise FiguresError(f"episode {ep.id} of {episodes} cannot run in closed loop on {data}: {e}") from e
-    rc = RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(seed=seed), seed=seed)
+    rc = RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(scorer=scorer or DEFAULT_SCORER, seed=seed), seed=seed)
     t0 = time.perf_counter()
     st = start_rollout(d, predictor, rc)  # run_rollout's loop, keeping the state: its history holds the rendered frames
     while not st.done:
@@ -592,7 +596,7 @@ def rollout_figure(predictor, data, episodes, path: Path, seed: int = 0, log=pri
     obs_along = st.history[len(d.context) :]  # the observation at each pose of the path, the start frame first
     marks = sorted(set(np.linspace(0, len(path_xy) - 1, min(FILMSTRIP_FRAMES, len(path_xy))).round().astype(int).tolist()))
     strip = [(m, obs_along[m], float(np.hypot(*(path_xy[m] - d.goal_pose[:2])))) for m in marks]
-    title = (f"closed loop, foresight planner ({DEFAULT_SCORER}): {ep.id}\nsuccess {summ['success']} ({summ['reason']}), {summ['steps']} steps, "
+    title = (f"closed loop, foresight planner ({scorer or DEFAULT_SCORER}): {ep.id}\nsuccess {summ['success']} ({summ['reason']}), {summ['steps']} steps, "
              f"{summ['collisions']} collisions, {summ['final_distance_m']:.2f} m from the goal; ATE {metrics.fmt(summ['ate'])} spacing units")  # fmt: skip
     draw_rollout(path, title, d.scene.occupancy, np.asarray(d.gt_poses)[:, :2], path_xy, d.goal_pose[:2], rc.success_radius, strip, d.goal_frame)
     log(f"navwm-figures: rollout {ep.id}: success {summ['success']}, ATE {metrics.fmt(summ['ate'])}, RPE {metrics.fmt(summ['rpe'])}, "
@@ -609,6 +613,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="dataset draws and world-model noise")
     p.add_argument("--episodes", default=str(DEFAULT_EPISODES), help="episode list; the rollout runs its first seen episode")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--scorer", default=None, help="the planner's scorer (default: foresight when the checkpoint has its critic and weights, else the paper's)")
     return p
 
 
@@ -626,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     try:
-        rep = make_figures(a.ckpt, a.data, a.out, a.samples, a.seed, a.episodes)
+        rep = make_figures(a.ckpt, a.data, a.out, a.samples, a.seed, a.episodes, scorer=a.scorer)
     except (CheckpointError, GNMFormatError, EpisodeError, FiguresError, FileNotFoundError) as e:
         raise SystemExit(f"navwm-figures: {e}") from e
     print(f"navwm-figures: {len(rep['files'])} figures -> {a.out} ({len(rep['skipped'])} skipped) in {time.perf_counter() - t0:.1f} s")
