@@ -339,6 +339,11 @@ def test_targets_section_says_met_and_missed_with_the_figures():
     no_prior = "\n".join(report.targets_section(info, off_g, [], None))
     assert "14 offline" in no_prior and "13 foresight" not in no_prior and "14 closed loop" not in no_prior
     assert report.targets_section({"vint": info["vint"]}, {"seen": {"vint": vint}, "unseen": {}}, [], None) == []
+    # scripts/eval-report measures the ablation first: NavWM (with world reasoning) is still the planner.
+    abl_first = {"abl": info["abl"], "vint": info["vint"], "navwm": info["navwm"]}
+    off_abl = {g: dict(v, abl=off(0.90, 0.90, 0.0, (0.9, 0.9, 0.9))) for g, v in off_g.items()}
+    md = "\n".join(report.targets_section(abl_first, off_abl, runs, prior))
+    assert "planner: `navwm`" in md and "0.600 vs 0.700: met" in md and "0.900 vs 0.900" not in md
 
 
 def test_lent_world_model_scores_foresight_with_its_critics_goal_estimate(bench, tmp_path):

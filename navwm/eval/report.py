@@ -394,10 +394,13 @@ def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | Non
 
     `info` / `off_g` / `runs` as `build_report` reads them (checkpoints.json, the scored predictions per
     group, the rollout files); `prior` the JSON of bench/foresight_prior.py (phase 3 of
-    scripts/eval-report), or None. The planning checkpoint is the first with proposals and a world
-    model; ViNT-like is the single-trajectory checkpoint; the ablation is the other checkpoint with a
-    world model and no world reasoning. A target whose figure is not in the folder is left out."""
-    plan = next((n for n, i in info.items() if i.get("ap") and i.get("wm")), None)
+    scripts/eval-report), or None. The planning checkpoint is NavWM: the first with proposals, a world
+    model and world reasoning (else the first with proposals and a world model), wherever the evaluation
+    put it in checkpoints.json (scripts/eval-report measures the ablation first); ViNT-like is the
+    single-trajectory checkpoint; the ablation is the other checkpoint with a world model and no world
+    reasoning. A target whose figure is not in the folder is left out."""
+    plan = next((n for n, i in info.items() if i.get("ap") and i.get("wm") and i.get("wr")), None)
+    plan = plan or next((n for n, i in info.items() if i.get("ap") and i.get("wm")), None)
     if plan is None:
         return []
     rows: list[list[str]] = []
