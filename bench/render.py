@@ -1,10 +1,12 @@
 """Renderer throughput: frames/s for 64x64 RGB + depth + semantics, per scene family.
 
-Usage: `python bench/render.py [--repeats 7] [--size 64] [--families office,forest]`
+Usage: `python bench/render.py [--repeats 7] [--size 64] [--families office,forest] [--threads N]`
 
 For each family (seed 0) it renders batches of 1 and 32 poses drawn from free cells and
 prints the median over repeats of wall-clock frames/s (what a caller sees) and of
-process-CPU frames/s (less sensitive to other jobs sharing the machine's cores).
+process-CPU frames/s (less sensitive to other jobs sharing the machine's cores; this process's
+only, so with forked helpers it reads about the wall rate), then batch 32 on one core and the
+speed-up of all cores over it (issue 15).
 Target (DESIGN.md section 2 / task brief): >= 1000 frames/s at batch 32 on 2 CPU cores.
 """
 
@@ -49,20 +51,25 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--hfov", type=float, default=90.0)
     ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--threads", type=int, default=None,
+                    help="cores to render a batch on (default: the renderer's own, all cores); also measures 1 for the ratio")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         raise SystemExit(f"--repeats={args.repeats} must be >= 1")
     k = CameraIntrinsics.from_fov(args.size, args.size, args.hfov)
     fams = [f for f in args.families.split(",") if f]
     print(f"{args.size}x{args.size} RGB+depth+semantics, hfov {args.hfov:g} deg, median of {args.repeats} repeats")
-    print(f"{'family':10s} {'faces':>6s} {'b=1 wall':>9s} {'b=1 cpu':>8s} {'b=32 wall':>10s} {'b=32 cpu':>9s}  (frames/s)")
+    print(f"{'family':10s} {'faces':>6s} {'b=1 wall':>9s} {'b=1 cpu':>8s} {'b=32 wall':>10s} {'b=32 cpu':>9s} {'b=32 1 core':>12s} {'ratio':>6s}  (frames/s)")
     for fam in fams:
         scene = build_scene(fam, 0)
-        r = Renderer(scene)
+        r = Renderer(scene, threads=args.threads)
+        one = Renderer(scene, threads=1)  # the one-core path, for the ratio (cpu = wall there)
         rng = np.random.default_rng(0)
         w1, c1 = measure(r, free_poses(scene, 1, rng), k, args.repeats * 4)
-        w32, c32 = measure(r, free_poses(scene, 32, rng), k, args.repeats)
-        print(f"{fam:10s} {len(scene.mesh.faces):6d} {w1:9.0f} {c1:8.0f} {w32:10.0f} {c32:9.0f}")
+        poses = free_poses(scene, 32, rng)
+        w32, c32 = measure(r, poses, k, args.repeats)
+        s32, _ = measure(one, poses, k, args.repeats)
+        print(f"{fam:10s} {len(scene.mesh.faces):6d} {w1:9.0f} {c1:8.0f} {w32:10.0f} {c32:9.0f} {s32:12.0f} {w32 / s32:5.2f}x")
 
 
 if __name__ == "__main__":
