@@ -370,3 +370,14 @@ def test_lent_world_model_scores_foresight_with_its_critics_goal_estimate(bench,
     meta, a = load_predictions(out / "predictions" / "no_wm.npz")
     assert meta["planner_scorer"] == "foresight" and meta["planner_world_model"] == "navwm" and meta["foresight_weights"]["goal"] == 2.0
     assert {"scores_foresight", "scores_goal"} <= set(a) and np.isfinite(a["scores_foresight"]).all()
+
+
+def test_protocol_names_the_repositorys_episode_list_by_its_relative_path(tmp_path):
+    """The report's header names the episode list the rollouts recorded: the shipped one by its path in the
+    repository (not this machine's absolute path), any other as it was given."""
+    inside = str(report._REPO / "navwm" / "eval" / "episodes.json")
+    run = {"kind": "main", "mode": "closed_loop", "execute": 2, "budget_factor": 1.5, "checkpoint": "navwm", "policy": "foresight",
+           "episodes": [{"group": "seen", "id": "a", "contact_model": "slide"}]}
+    assert "(episode list `navwm/eval/episodes.json`)" in report._protocol([dict(run, episodes_file=inside)])
+    other = str(tmp_path / "eps.json")
+    assert f"(episode list `{other}`)" in report._protocol([dict(run, episodes_file=other)])

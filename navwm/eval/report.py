@@ -367,6 +367,9 @@ def _values(runs: list[dict], key: str, default=None) -> str:
     return "; ".join(f"{v} ({', '.join(sorted(set(names)))})" for v, names in by.items())
 
 
+_REPO = Path(__file__).resolve().parents[2]  # the checkout: paths inside it are printed relative to it
+
+
 def _protocol(runs: list[dict]) -> str:
     """The rollout protocol the files under rollouts/ record (what actually ran)."""
     loop = [r for r in runs if r["kind"] != "replay"]
@@ -378,7 +381,7 @@ def _protocol(runs: list[dict]) -> str:
             eps[e["group"]].add(e["id"])
     # Per-episode records say which contact model ran (absent: the rollout predates the slide model).
     contact = {e.get("contact_model") or "freeze" for r in loop if r["mode"] == "closed_loop" for e in r["episodes"]}
-    files = _values(loop, "episodes_file")
+    files = _values(loop, "episodes_file").replace(f"{_REPO}/", "")  # the repository's own list by its relative path
     return (f"executed waypoints per decision: {_values(loop, 'execute', 1)}; step budget: {_values(loop, 'budget_factor', '?')} x the "
             f"episode length; episodes per group: {len(eps['seen'])} seen, {len(eps['unseen'])} unseen (episode list `{files}`)"
             + (f"; closed-loop contact model: {', '.join(sorted(contact))}" if contact else ""))  # fmt: skip
