@@ -70,6 +70,8 @@ class Capabilities:
                   rollouts and teleop
     reasoning     the depth / semantics head; `semantic_mode` "classes" or "features"
     goal_head     a goal estimate (the goal head, or the critic's pose head; issue 14) the "goal" scorer steers by
+    foresight     the critic and the foresight weights the shipped planner's "foresight" scorer needs (what
+                  scripts/eval-report's rollouts use): the Plan tab's default scorer then
     """
 
     head: str
@@ -79,6 +81,7 @@ class Capabilities:
     reasoning: bool
     semantic_mode: str
     goal_head: bool = False
+    foresight: bool = False
 
     @classmethod
     def of(cls, predictor) -> "Capabilities":
@@ -87,7 +90,8 @@ class Capabilities:
         return cls(head=c.trajectory.head if traj is not None else "none", proposals=traj is not None,
                    anchors=traj is not None and getattr(traj, "anchors", None) is not None,
                    world_model=getattr(m, "world_model", None) is not None, reasoning=getattr(m, "reasoning", None) is not None,
-                   semantic_mode=c.reasoning.semantic_mode, goal_head=bool(getattr(predictor, "has_goal_estimate", False)))  # fmt: skip
+                   semantic_mode=c.reasoning.semantic_mode, goal_head=bool(getattr(predictor, "has_goal_estimate", False)),
+                   foresight=getattr(predictor, "critic", None) is not None and getattr(predictor, "foresight_weights", None) is not None)  # fmt: skip
 
     def missing(self) -> list[str]:
         """One line per switched-off feature, saying why (empty for a full NavWM)."""

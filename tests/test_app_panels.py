@@ -278,3 +278,20 @@ def test_the_rollout_memory_menu_reaches_the_rollout(tab):
         assert (st.memory is not None) == (parts is not None) and s.errors == []
     s._set(ro.ro_mode, value="imagined (paper)")
     ro.request("reset")
+
+
+def test_the_plan_tab_defaults_to_the_shipped_planners_scorer_where_the_checkpoint_has_it():
+    """A checkpoint with its critic and foresight weights plans by `foresight` by default (the scorer the
+    report's rollouts use); without them, by the paper's `latent_intent`; a baseline without a world model
+    by its intent prior."""
+    from app.panels.plan import planner_options
+    from app.resources import Capabilities
+
+    full = Capabilities(head="anchor", proposals=True, anchors=True, world_model=True, reasoning=True, semantic_mode="classes",
+                        goal_head=True, foresight=True)
+    _, scorers, default = planner_options(full)
+    assert default == "foresight" and "latent_intent" in scorers
+    no_critic = Capabilities(head="anchor", proposals=True, anchors=True, world_model=True, reasoning=True, semantic_mode="classes")
+    assert planner_options(no_critic)[2] == "latent_intent"
+    no_wm = Capabilities(head="gmm", proposals=True, anchors=False, world_model=False, reasoning=True, semantic_mode="classes", foresight=True)
+    assert planner_options(no_wm)[1:] == (("intent",), "intent")

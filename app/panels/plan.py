@@ -40,7 +40,9 @@ VIEW_SIZES = {"small": 360, "large": 720, "huge": 1080}  # first-person view pan
 
 def planner_options(caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
     """(policies, scorers, default scorer) the checkpoint supports (`caps`: app.resources.Capabilities,
-    None without a checkpoint: everything is listed and planning says why it cannot run)."""
+    None without a checkpoint: everything is listed and planning says why it cannot run). The default is
+    the shipped planner's `foresight` where the checkpoint carries its critic and weights (the scorer the
+    report's rollouts use), else the paper's `latent_intent`."""
     policies, scorers = tuple(planning.POLICIES), tuple(planning.SCORERS)
     if caps is not None:
         if not getattr(caps, "goal_head", False):  # the goal scorer steers by the goal head's estimate
@@ -53,6 +55,8 @@ def planner_options(caps) -> tuple[tuple[str, ...], tuple[str, ...], str]:
             scorers = tuple(sc for sc in scorers if sc in planning.CEM_SCORERS)
         if not policies or not scorers:
             return ("unavailable",), ("unavailable",), "unavailable"
+    if caps is not None and getattr(caps, "foresight", False) and "foresight" in scorers:
+        return policies, scorers, "foresight"
     return policies, scorers, planning.DEFAULT_SCORER if planning.DEFAULT_SCORER in scorers else scorers[0]
 
 
