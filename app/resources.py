@@ -91,7 +91,7 @@ class Capabilities:
                    anchors=traj is not None and getattr(traj, "anchors", None) is not None,
                    world_model=getattr(m, "world_model", None) is not None, reasoning=getattr(m, "reasoning", None) is not None,
                    semantic_mode=c.reasoning.semantic_mode, goal_head=bool(getattr(predictor, "has_goal_estimate", False)),
-                   foresight=getattr(predictor, "critic", None) is not None and getattr(predictor, "foresight_weights", None) is not None)  # fmt: skip
+                   foresight=bool(getattr(predictor, "has_foresight_scorer", False)))  # fmt: skip
 
     def missing(self) -> list[str]:
         """One line per switched-off feature, saying why (empty for a full NavWM)."""

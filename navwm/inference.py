@@ -355,6 +355,12 @@ class Predictor:
         goal head, else from an attached critic's pose head."""
         return self.has_goal_head or (self.critic is not None and bool(getattr(self.critic.config, "pose_head", False)))
 
+    @property
+    def has_foresight_scorer(self) -> bool:
+        """Whether the shipped planner's `foresight` scorer can run: an attached critic and foresight weights
+        (a checkpoint folder's critic/ and foresight_weights.json)."""
+        return self.critic is not None and self.foresight_weights is not None
+
     def network_modules(self) -> dict[str, torch.nn.Module]:
         """The networks whose forward calls a decision's cost counts: "backbone" and, if present, "world_model" (the CDiT)."""
         return {k: m for k, m in (("backbone", self.model.backbone), ("world_model", self.model.world_model)) if m is not None}

@@ -33,3 +33,13 @@ def test_a_failed_piece_leaves_no_marker_and_fails_the_caller(tmp_path):
     p.communicate(timeout=30)
     assert p.returncode != 0
     assert not (out / ".done" / "broken").exists()
+
+
+def test_keep_save_runs_after_a_piece_that_ran_not_after_a_skipped_one(tmp_path):
+    """scripts/eval-report's keep_save (KEEP) commits what a finished piece wrote; a skipped piece adds nothing."""
+    out, saves = tmp_path / "eval", tmp_path / "saves.txt"
+    script = (f'set -euo pipefail; OUT="{out}"; keep_save() {{ echo save >> {saves}; }}; . "{ONCE}"; '
+              'once piece true; once piece true; echo after')
+    res = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0 and res.stdout.strip().endswith("after"), res.stderr
+    assert saves.read_text().splitlines() == ["save"]

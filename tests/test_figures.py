@@ -144,3 +144,15 @@ def test_figures_take_the_scorer_they_are_given(bench):
     rep = json.loads((out / "figures.json").read_text())
     assert rep["scorer"] == "ssim"
     assert all(s["chosen"] == int(np.argmax(s["scores"])) for s in rep["samples"])
+
+
+def test_a_scorer_the_checkpoint_cannot_run_or_does_not_know_is_one_message(bench, capsys):
+    """--scorer foresight on a checkpoint without its critic / weights, or an unknown name: a clear exit."""
+    base, data, ck = bench
+    argv = ["--ckpt", str(ck["navwm"]), "--data", str(data), "--out", str(base / "bad"), "--samples", "1", "--episodes", str(base / "episodes.json")]
+    with pytest.raises(SystemExit) as e:
+        figures.main(argv + ["--scorer", "foresight"])
+    assert str(e.value).startswith("navwm-figures: ") and "foresight" in str(e.value)
+    with pytest.raises(SystemExit) as e:
+        figures.main(argv + ["--scorer", "nonsense"])
+    assert e.value.code == 2 and "invalid choice: 'nonsense'" in capsys.readouterr().err

@@ -52,3 +52,8 @@ def test_a_base_that_is_not_a_commit_is_named(tmp_path):
     _git(repo, "init", "-q")
     res = _size(repo, "nosuchbase")
     assert res.returncode == 2 and "'nosuchbase' is not a commit" in res.stderr
+    (repo / "f.txt").write_text("x")
+    _git(repo, "add", "f.txt")
+    _git(repo, "commit", "-q", "-m", "one")
+    res = _size(repo, "HEAD", "--worktre")
+    assert res.returncode == 2 and "usage: scripts/submission-size BASE [--worktree] (got: HEAD --worktre)" in res.stderr

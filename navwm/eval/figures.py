@@ -465,7 +465,7 @@ def make_figures(ckpt, data, out, samples: int = 3, seed: int = 0, episodes=DEFA
     has_traj, has_wm, has_wr = predictor.has_trajectory, predictor.has_world_model, predictor.has_reasoning
     n = cfg.frames.horizon
     if scorer is None:
-        scorer = "foresight" if predictor.critic is not None and predictor.foresight_weights is not None else DEFAULT_SCORER
+        scorer = "foresight" if predictor.has_foresight_scorer else DEFAULT_SCORER
     report: dict = {"version": FIGURES_VERSION, "checkpoint": str(ckpt), "data": str(data), "seed": seed,
                     "scorer": scorer if has_traj and has_wm else None,
                     "modules": {"trajectory": has_traj, "world_model": has_wm, "reasoning": has_wr,
@@ -605,6 +605,8 @@ def rollout_figure(predictor, data, episodes, path: Path, seed: int = 0, log=pri
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from navwm.eval.scorers import SCORERS
+
     p = argparse.ArgumentParser(prog="navwm-figures", description="Draw the report's candidate, world-reasoning and rollout figures for one checkpoint.")
     p.add_argument("--ckpt", default="checkpoints/navwm", help="NavWM checkpoint folder")
     p.add_argument("--data", default="data/benchmark", help="GNM root")
@@ -613,7 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="dataset draws and world-model noise")
     p.add_argument("--episodes", default=str(DEFAULT_EPISODES), help="episode list; the rollout runs its first seen episode")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (0: torch's default)")
-    p.add_argument("--scorer", default=None, help="the planner's scorer (default: foresight when the checkpoint has its critic and weights, else the paper's)")
+    p.add_argument("--scorer", default=None, choices=SCORERS, help="the planner's scorer (default: foresight when the checkpoint has its critic and weights, else the paper's)")
     return p
 
 
@@ -627,12 +629,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     from navwm.data.gnm import GNMFormatError
     from navwm.eval.episodes import EpisodeError
+    from navwm.eval.planner import PlannerError
     from navwm.model.navwm import CheckpointError
 
     t0 = time.perf_counter()
     try:
         rep = make_figures(a.ckpt, a.data, a.out, a.samples, a.seed, a.episodes, scorer=a.scorer)
-    except (CheckpointError, GNMFormatError, EpisodeError, FiguresError, FileNotFoundError) as e:
+    except (CheckpointError, GNMFormatError, EpisodeError, FiguresError, PlannerError, FileNotFoundError) as e:  # PlannerError: a scorer the checkpoint cannot run
         raise SystemExit(f"navwm-figures: {e}") from e
     print(f"navwm-figures: {len(rep['files'])} figures -> {a.out} ({len(rep['skipped'])} skipped) in {time.perf_counter() - t0:.1f} s")
     return 0

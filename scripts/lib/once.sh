@@ -6,11 +6,14 @@
 once() {
   local name=$1; shift
   mkdir -p "$OUT/.done"
+  local rc=0
   (
     flock 8
-    if [[ -f "$OUT/.done/$name" ]]; then echo "scripts/eval-report: $name done before, skipped"; exit 0; fi
-    "$@"
+    if [[ -f "$OUT/.done/$name" ]]; then echo "scripts/eval-report: $name done before, skipped"; exit 99; fi
+    "$@" || exit $?  # explicit: errexit does not hold inside a subshell tested by ||
     date +%FT%T > "$OUT/.done/$name.tmp" && mv "$OUT/.done/$name.tmp" "$OUT/.done/$name"
-  ) 8>"$OUT/.done/.$name.lock"
+  ) 8>"$OUT/.done/.$name.lock" || rc=$?
+  (( rc == 99 )) && return 0  # skipped: nothing new to keep
+  (( rc == 0 )) || return "$rc"
   if declare -F keep_save >/dev/null; then keep_save; fi
 }
