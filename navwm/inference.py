@@ -167,6 +167,8 @@ class Predictor:
         with self.autocast():
             enc = self.model.encode(ctx[None], o, g, None, obs_image=x)
         enc.goal_latent = g
+        if enc.obs_image is None:  # kept for the goal reader where no geometric prior keeps it
+            enc.obs_image = x
         return enc.float()
 
     @torch.no_grad()
@@ -221,12 +223,26 @@ class Predictor:
         return np.array([float(xy[0]), float(xy[1]), float(torch.atan2(out[3], out[2])), float(torch.expm1(out[4].clamp_min(0)))])
 
     def estimate_goal(self, enc: Encoded, goal) -> np.ndarray:
-        """(4,) the goal estimate of `goal_estimate` from the model's goal head, else from the critic's
-        pose head reading the goal image `goal` (H, W, 3) against the encoded current frame."""
+        """(4,) the goal estimate of `goal_estimate` from the model's goal head, else from the attached
+        goal reader (navwm.model.goal_reader: the goal image `goal` (H, W, 3) read against the current
+        frame, both RGB), else from the critic's pose head reading the two frames' latents."""
         if self.has_goal_head:
             return self.goal_estimate(enc)
+        if self.goal_reader is not None and enc.obs_image is not None:
+            return self.reader_goal_estimate(enc.obs_image, goal)
         g = enc.goal_latent if enc.goal_latent is not None else self.encode_images(goal)  # encoded once per decision
         return self.critic_goal_estimate(enc.obs_latent, g)
+
+    @torch.no_grad()
+    def reader_goal_estimate(self, obs_image: torch.Tensor, goal) -> np.ndarray:
+        """(4,) where the goal reader puts the goal, seen from the current frame `obs_image` (1, 3, S, S)
+        in [0, 1], given the goal image `goal` (H, W, 3) uint8: x, y (spacing units), yaw (rad), steps."""
+        if self.goal_reader is None:
+            raise ValueError("no goal reader attached (a checkpoint folder's goal_reader/, navwm-train-goal-reader)")
+        g = self.to_tensor(goal)
+        if g.shape[-2:] != obs_image.shape[-2:]:
+            raise ValueError(f"goal image {tuple(g.shape[-2:])} and current frame {tuple(obs_image.shape[-2:])} differ in size")
+        return self.goal_reader.estimate(obs_image.float(), g.float())[0].cpu().numpy().astype(np.float64)
 
     @torch.no_grad()
     def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:
@@ -331,6 +347,7 @@ class Predictor:
     # ------------------------------------------------------------------ capabilities, encoded-state calls, planning extras (issue 14)
     # The planner and the offline evaluation ask these, never `predictor.model`.
     critic = None  # navwm.model.critic.GoalDistanceCritic, from <checkpoint>/critic/ (attach_planning)
+    goal_reader = None  # navwm.model.goal_reader.GoalReader, from <checkpoint>/goal_reader/ (attach_planning)
     foresight_weights = None  # navwm.eval.scorers.ForesightWeights, from <checkpoint>/foresight_weights.json
 
     @property
@@ -352,8 +369,8 @@ class Predictor:
     @property
     def has_goal_estimate(self) -> bool:
         """Whether `predict` estimates where the goal is (the `goal` scorer's input): from the model's
-        goal head, else from an attached critic's pose head."""
-        return self.has_goal_head or (self.critic is not None and bool(getattr(self.critic.config, "pose_head", False)))
+        goal head, else from an attached goal reader or critic pose head."""
+        return self.has_goal_head or self.goal_reader is not None or (self.critic is not None and bool(getattr(self.critic.config, "pose_head", False)))
 
     @property
     def has_foresight_scorer(self) -> bool:
@@ -367,16 +384,20 @@ class Predictor:
 
     def attach_planning(self, folder) -> "Predictor":
         """Load the planning extras a checkpoint folder may hold beside the model: the goal-progress
-        critic (`critic/`) and the foresight scorer's weights (`foresight_weights.json`). Absent files
-        leave them None; present but broken ones raise, naming the file."""
+        critic (`critic/`), the goal reader (`goal_reader/`) and the foresight scorer's weights
+        (`foresight_weights.json`). Absent files leave them None; present but broken ones raise,
+        naming the file."""
         from pathlib import Path
 
         from navwm.eval.scorers import WEIGHTS_NAME, ForesightWeights
         from navwm.model.critic import GoalDistanceCritic
+        from navwm.model.goal_reader import GoalReader
 
         folder = Path(folder)
         if (folder / "critic").is_dir():
             self.attach_critic(GoalDistanceCritic.from_pretrained(folder / "critic", map_location=str(self.device)))
+        if (folder / "goal_reader").is_dir():
+            self.attach_goal_reader(GoalReader.from_pretrained(folder / "goal_reader", map_location=str(self.device)))
         if (folder / WEIGHTS_NAME).is_file():
             self.foresight_weights = ForesightWeights.load(folder / WEIGHTS_NAME)
         return self
@@ -388,6 +409,13 @@ class Predictor:
             raise ValueError(f"the critic reads {critic.config.latent_channels}x{critic.config.latent_size}^2 latents, "
                              f"this model makes {c}x{h}^2")  # fmt: skip
         self.critic = critic.to(self.device).eval()
+        return self
+
+    def attach_goal_reader(self, reader) -> "Predictor":
+        """Use `reader` (a GoalReader on frames of this model's size) for the goal estimate; None detaches."""
+        if reader is not None and reader.config.image_size != self.cfg.frames.image_size:
+            raise ValueError(f"the goal reader reads {reader.config.image_size}^2 frames, this model {self.cfg.frames.image_size}^2")
+        self.goal_reader = reader.to(self.device).eval() if reader is not None else None
         return self
 
     @torch.no_grad()

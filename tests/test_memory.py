@@ -315,3 +315,31 @@ def test_memory_settings_parse_describe_and_refuse_bad_values():
         MemoryConfig.from_parts("goal_reset=3")
     with pytest.raises(ValueError, match="goal_reset"):
         MemoryConfig(goal_reset=-1.0)
+
+
+def test_view_gate_keeps_a_goal_out_of_view_on_odometry_and_reads_it_again_in_view():
+    """view_gate: once the tracked goal lies beyond the gate angle of the heading, a reading (which
+    then says "ahead" whatever the truth) is left out and the estimate follows the robot's motion;
+    with the goal back in view, readings fuse again. Off (0), the wrong reading is fused."""
+    goal = np.array([4.0, 0.0])
+    gated, plain = NavMemory(SPACING, MemoryConfig(view_gate=40.0)), NavMemory(SPACING)
+    for mem in (gated, plain):
+        mem.move(np.zeros(3))
+        mem.goal_estimate("g", np.r_[_local(goal, np.zeros(3)), 0.0, 5.0])
+    # The robot turns 90 degrees left: the goal is now to its right, out of view; the reader says "ahead".
+    pose = np.array([0.0, 0.0, np.pi / 2])
+    ahead = np.array([3.0, 0.0, 0.0, 5.0])
+    for mem in (gated, plain):
+        mem.move(pose)
+    est = gated.goal_estimate("g", ahead)
+    np.testing.assert_allclose(est[:2], _local(goal, pose), atol=1e-6)  # carried by odometry
+    assert gated.log[-1]["gated"] and not gated.log[-1]["used"] and len(gated.tracks["g"].ranges) == 1
+    assert np.hypot(*(plain.goal_estimate("g", ahead)[:2] - _local(goal, pose))) > 1.0  # fused: pulled off the goal
+    # Facing the goal again, a reading is used.
+    pose = np.array([0.5, 0.0, 0.1])
+    gated.move(pose)
+    gated.goal_estimate("g", np.r_[_local(goal, pose), 0.0, 5.0])
+    assert gated.log[-1]["used"] and not gated.log[-1]["gated"] and len(gated.tracks["g"].ranges) == 2
+    assert MemoryConfig.from_parts("goal,view_gate=40").describe() == "goal+view_gate=40"
+    with pytest.raises(ValueError, match="view_gate"):
+        MemoryConfig(view_gate=200.0)

@@ -87,7 +87,7 @@ from scipy.sparse.csgraph import dijkstra
 from navwm.geometry import to_local, to_world, wrap_angle
 
 PARTS = ("goal", "bumps", "escape", "explore", "map")
-SETTINGS = ("goal_reset", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
+SETTINGS = ("goal_reset", "view_gate", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
 
 
 @dataclass
@@ -109,6 +109,13 @@ class MemoryConfig:
     # steadies them; for a goal out of view they wander as the robot moves, and a fused guess is a
     # steady wrong target (docs/history.md, third stop): the reset lets the newest reading lead there.
     goal_reset: float = 0.0
+    # View gate (off at 0), degrees: a reading is fused only while the track's goal lies within this
+    # angle of the heading. A goal out of the camera's view cannot be read from the frame: measured
+    # along closed-loop rollouts (bench/goal_oracle.py, the RGB goal reader), the bearing error is
+    # 5 degrees for goals within 15 degrees of the heading, 20 at 15-45, 60 at 45-90 and 112 behind:
+    # the reader answers "ahead" for a goal it cannot see. Gated, the track carries such a goal by
+    # odometry until it is back in view.
+    view_gate: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
     bump_points: int = 5
@@ -132,6 +139,8 @@ class MemoryConfig:
             raise ValueError(f"MemoryConfig: invalid goal-tracking noise model {self}")
         if not self.goal_reset >= 0:
             raise ValueError(f"MemoryConfig: goal_reset must be >= 0 (0: off), got {self.goal_reset}")
+        if not 0 <= self.view_gate <= 180:
+            raise ValueError(f"MemoryConfig: view_gate must lie in [0, 180] degrees (0: off), got {self.view_gate}")
         if self.max_measurements < 1 or self.max_bumps < 0 or self.bump_points < 1 or self.body_radius <= 0 or self.bump_width < 0:
             raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
         if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
@@ -273,6 +282,12 @@ class NavMemory:
         tr = self.tracks.setdefault(key, _Track())
         here = self.pose[:2] / self.spacing
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
+        gated = False
+        if used and self.config.view_gate > 0 and tr.ranges:  # the tracked goal out of view: the frame cannot show it
+            g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
+            d = g - here
+            gated = abs(math.degrees(wrap_angle(math.atan2(d[1], d[0]) - float(self.pose[2])))) > self.config.view_gate
+            used = not gated
         reset = False
         if used and self.config.goal_reset > 0 and tr.ranges:
             z = self._innovation(tr, here, m[:2])
@@ -288,7 +303,7 @@ class NavMemory:
         local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
         out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
         self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used,
-                         "reset": reset})  # fmt: skip
+                         "reset": reset, "gated": gated})  # fmt: skip
         return out
 
     def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray) -> float:

@@ -1,0 +1,146 @@
+"""How much would a better goal reader win in the closed loop? (issue 14)
+
+    python bench/goal_oracle.py --ckpt checkpoints/navwm --reading model true true:3 --group seen [--max-episodes 40]
+
+The foresight planner steers by the goal estimate (the critic's pose head reading the goal image
+against the current frame; navwm.inference.Predictor.estimate_goal). This probe replaces that reading,
+in the closed loop on the committed test episodes, by
+
+    model        the checkpoint's own reading (the report's run)
+    reader=DIR   a goal reader folder (navwm-train-goal-reader) attached in place of the checkpoint's
+    true         the goal's true pose in the robot frame (privileged: what a perfect goal reader gives)
+    true:S       the true pose with Gaussian bearing noise of S degrees and range noise of S % per
+                 decision (a reader of that accuracy)
+
+and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
+off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
+the ceiling of the goal term and the accuracy a goal reader needs are measured before one is trained. Everything else is the
+report's closed loop (execute 2, slide contacts, 1.5 x budget, `imagine="scored"`). Options --memory
+and --steer as in navwm-eval. One process; run one group per core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", default="checkpoints/navwm")
+    p.add_argument("--data", default="data/benchmark")
+    p.add_argument("--episodes", default=None, help="episode list (default: the committed one)")
+    p.add_argument("--group", default="seen", choices=("seen", "unseen"))
+    p.add_argument("--max-episodes", type=int, default=40, help="evenly spaced episodes of the group (the report's 40)")
+    p.add_argument("--reading", nargs="+", default=["model", "true"])
+    p.add_argument("--memory", default=None, help="e.g. bumps,escape (navwm-eval --memory)")
+    p.add_argument("--steer", default="", help="e.g. 4,8 (navwm-eval --steer)")
+    p.add_argument("--execute", type=int, default=2)
+    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", default=None, help="write the per-episode outcomes here")
+    a = p.parse_args()
+
+    import torch
+
+    from navwm.data.gnm import GNMRoot
+    from navwm.eval import metrics
+    from navwm.eval.episodes import DEFAULT_EPISODES, load_episodes
+    from navwm.eval.memory import MemoryConfig
+    from navwm.eval.planner import PlannerConfig
+    from navwm.eval.rollout import RolloutConfig, load_episode_data, start_rollout, step, summarize
+    from navwm.geometry import to_local, wrap_angle
+    from navwm.inference import Predictor, default_precision
+
+    torch.set_num_threads(a.threads)
+    pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
+    gnm = GNMRoot(a.data)
+    eps = load_episodes(a.episodes or DEFAULT_EPISODES, groups=(a.group,), limit=a.max_episodes)  # evenly spaced, as navwm-eval
+    data = [load_episode_data(e, gnm, pr.cfg.frames.context, with_scene=True) for e in eps]
+    steer = tuple(float(x) for x in a.steer.split(",") if x)
+    steer = tuple(-d for d in reversed(steer)) + steer
+    planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer)
+    memory = MemoryConfig.from_parts(a.memory) if a.memory else None
+    rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
+    model_estimate = pr.estimate_goal
+    shipped_reader = pr.goal_reader
+    rows, out = [], {}
+    for reading in a.reading:
+        kind, _, noise = reading.partition(":")
+        if kind.startswith("reader="):
+            from navwm.model.goal_reader import GoalReader
+
+            pr.attach_goal_reader(GoalReader.from_pretrained(kind.split("=", 1)[1]))
+            kind = "model"
+        else:
+            pr.attach_goal_reader(shipped_reader)
+        if kind not in ("model", "true"):
+            raise SystemExit(f"bench/goal_oracle.py: --reading {reading!r}: model, reader=DIR, true or true:S")
+        sigma = float(noise or 0.0)
+        errors = []  # (bearing error deg, range read / true) per decision
+        rng = np.random.default_rng(0)
+        res = []
+        t0 = time.perf_counter()
+        for d in data:
+            state = {}
+
+            def truth(d, st):
+                pose = st.pose
+                xy, yaw = to_local(d.goal_pose[None, :2], np.array([d.goal_pose[2]]), pose[:2], float(pose[2]))
+                return xy[0], float(wrap_angle(yaw[0]))
+
+            def logged(enc, goal, d=d, state=state):
+                est = model_estimate(enc, goal)
+                xy, _ = truth(d, state["st"])
+                r = float(np.hypot(*xy))
+                if r >= 1.0:
+                    db = np.arctan2(est[1], est[0]) - np.arctan2(xy[1], xy[0])
+                    errors.append((abs(np.degrees(np.arctan2(np.sin(db), np.cos(db)))), float(np.hypot(*est[:2])) * d.spacing / r,
+                                   r, float(np.degrees(np.arctan2(xy[1], xy[0]))), state["st"].steps))  # fmt: skip
+                return est
+
+            def true_estimate(enc, goal, d=d, state=state):
+                xy, yaw = truth(d, state["st"])
+                r, b = float(np.hypot(*xy)), float(np.arctan2(xy[1], xy[0]))
+                if sigma:
+                    r *= max(0.05, 1.0 + rng.normal(0.0, sigma / 100.0))
+                    b += np.deg2rad(rng.normal(0.0, sigma))
+                x, y = r * np.cos(b) / d.spacing, r * np.sin(b) / d.spacing
+                return np.array([x, y, yaw, r / d.spacing])
+
+            def provider(st, obs, d=d, state=state):
+                state["st"] = st
+                return d.goal_frame
+
+            pr.estimate_goal = logged if kind == "model" else true_estimate
+            st = start_rollout(d, pr, rc, goal_provider=provider)
+            while not st.done:
+                step(st)
+            res.append(summarize(st))
+        pr.estimate_goal = model_estimate
+        pr.attach_goal_reader(shipped_reader)
+        ok = [r["success"] for r in res]
+        sr = metrics.success_rate(ok)
+        lo, hi = metrics.wilson_interval(int(sum(ok)), len(ok))
+        views = [r.get("goal_at_start") for r in res]
+        inv = sum(1 for s, v in zip(ok, views) if s and v == "in_view"), views.count("in_view")
+        other = sum(1 for s, v in zip(ok, views) if s and v != "in_view"), len(views) - views.count("in_view")
+        contact = float(np.mean([r["collisions"] / r["steps"] if r["steps"] else 0.0 for r in res]))
+        rows.append((reading, sr, lo, hi, inv, other, contact, time.perf_counter() - t0))
+        err = np.asarray(errors).reshape(-1, 5)  # bearing error deg, range ratio, true range m, true bearing deg, step
+        out[reading] = {"episodes": [{"id": e.id, "success": bool(r["success"]), "goal_at_start": r.get("goal_at_start")} for e, r in zip(eps, res)],
+                        "readings": err.tolist()}  # fmt: skip
+        off = f"  reading off by {np.median(err[:, 0]):.1f} deg, range x{np.median(err[:, 1]):.2f} ({len(err)} decisions)" if len(err) else ""
+        print(f"{reading:10s} SR {sr:.2f} [{lo:.2f}, {hi:.2f}]  in view {inv[0]}/{inv[1]}  other {other[0]}/{other[1]}  "
+              f"contact steps {100 * contact:.1f} %{off}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"ckpt": a.ckpt, "group": a.group, "memory": a.memory, "steer": a.steer, "runs": out}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
