@@ -64,6 +64,31 @@ def test_route_and_scene_pairs_are_labelled_with_the_goal_pose():
         T.sample_pairs(r, 10, np.random.default_rng(0), max_offset=12, offsets=(50, 60))
 
 
+def test_view_pairs_read_the_rendered_view_and_label_from_its_pose():
+    import dataclasses
+
+    r = fake_routes([30, 20], ["a", "a"])
+    rng = np.random.default_rng(0)
+    vt, vj = np.array([3, 10, 0]), np.array([0, 0, 1])
+    vpose = np.stack([np.r_[r.position[r.start[j] + t] + [0.3, -0.2], r.yaw[r.start[j] + t] + 1.0] for j, t in zip(vj, vt)])
+    views = np.full((3, 16, 16, 3), 7, np.uint8) + np.arange(3, dtype=np.uint8)[:, None, None, None]
+    r = dataclasses.replace(r, view_frames=views, view_pose=vpose, view_traj=vj, view_t=vt)
+    p = T.sample_pairs(r, 600, rng, max_offset=12, scene_share=0.2, view_share=0.5)
+    assert abs(p.view.mean() - 0.5) < 0.07 and (p.steps[p.view] == -1).all() and abs((p.steps < 0).mean() - 0.7) < 0.07  # scene_share is of all pairs
+    for i in np.flatnonzero(p.view)[:30]:
+        v = p.rz[i]
+        j, g = vj[v], p.rg[i]
+        assert r.start[j] + vt[v] <= g < r.start[j] + r.lengths[j]  # the goal: the view's route, at or after its frame
+        xy, yaw = to_local(r.position[g][None], r.yaw[g][None], vpose[v, :2], float(vpose[v, 2]))
+        np.testing.assert_allclose(p.pose[i], [xy[0, 0] / 0.25, xy[0, 1] / 0.25, yaw[0]], atol=1e-4)
+    obs, goal, _, _ = T.batch_tensors(r, p)
+    np.testing.assert_allclose(obs[p.view, 0, 0, 0].numpy() * 255, 7 + p.rz[p.view], atol=1e-3)  # the view's own pixels
+    np.testing.assert_allclose(obs[~p.view].numpy(), torch.from_numpy(r.frames[p.rz[~p.view]]).permute(0, 3, 1, 2).numpy() / 255.0)
+    assert "views" in T.eval_pairs(r, 32, 12, 0)
+    with pytest.raises(ValueError, match="no rendered views"):
+        T.sample_view_pairs(fake_routes([10], ["a"]), 4, rng, 5)
+
+
 def test_mirroring_flips_both_frames_and_negates_lateral_pose():
     r = fake_routes([30, 30], ["a", "a"])
     p = T.sample_pairs(r, 64, np.random.default_rng(0), max_offset=10)
@@ -106,6 +131,12 @@ def test_reader_round_trip_strict_load_and_bad_input(tmp_path):
     back = GoalReader.from_pretrained(tmp_path / "r")
     torch.testing.assert_close(back.estimate(obs, goal), est, atol=0, rtol=0)
     assert json.loads((tmp_path / "r" / "metrics.json").read_text()) == {"step": 1}
+    T.main(["--export", str(tmp_path / "r"), str(tmp_path / "half")])  # the shipped copy: float16 weights, read back as float32
+    half = GoalReader.from_pretrained(tmp_path / "half")
+    assert all(v.dtype == torch.float32 for v in half.state_dict().values())
+    torch.testing.assert_close(half.estimate(obs, goal), est, atol=2e-2, rtol=2e-2)
+    assert json.loads((tmp_path / "half" / "metrics.json").read_text())["weights"] == "float16"
+    assert (tmp_path / "half" / "model.safetensors").stat().st_size < 0.6 * (tmp_path / "r" / "model.safetensors").stat().st_size
     with pytest.raises(ValueError, match=r"obs must be \(B, 3, 16, 16\)"):
         m(torch.rand(2, 3, 32, 32), goal)
     with pytest.raises(ValueError, match="goal must be"):

@@ -136,12 +136,15 @@ class GoalReader(nn.Module):
         return self.decode(self(obs, goal).float())
 
     # ------------------------------------------------------------------ checkpoints
-    def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None) -> Path:
-        """Write `path/` = config.json, model.safetensors, metrics.json, atomically."""
+    def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:
+        """Write `path/` = config.json, model.safetensors (optionally `dtype`, e.g. float16: the shipped
+        copy), metrics.json, atomically. Loading casts the weights back to float32."""
 
         def write(tmp: Path) -> None:
             (tmp / CONFIG_NAME).write_text(self.config.to_json())
             state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+            if dtype is not None:
+                state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": READER_TYPE})
             if metrics is not None:
                 (tmp / METRICS_NAME).write_text(json.dumps(metrics, indent=1, sort_keys=True))

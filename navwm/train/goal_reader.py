@@ -15,6 +15,14 @@ selected trajectories are read once into memory (uint8, ~12 KB a frame). Pairs (
             sampling): views of the goal from off its route, as the closed loop has them once the
             robot strays; labelled with the pose, steps unknown
 
+    view    with chance `view_share`: the frame is a rendered view from a pose perturbed off a
+            route frame t (`render_views`: position N(0, view_lateral_m) per axis, in free space;
+            heading the route's plus N(0, 30 deg) or, with chance 1/2, any heading), the goal a
+            route frame t + o, o ~ U{0..max_offset}: what the closed loop shows once the robot
+            leaves the route or turns (measured along rollouts, a reader trained on route pairs
+            alone is off by 5 degrees for goals ahead, by 60-110 beside or behind); labelled with
+            the pose, steps unknown
+
 Augmentation: both frames mirrored left-right with chance 1/2 (y and yaw negated), and a brightness /
 contrast jitter drawn per frame. AdamW, linear warm-up then cosine, bfloat16 autocast where the CPU
 has bfloat16 units. Every `val_every` steps the validation pairs are scored; the weights with the
@@ -58,6 +66,9 @@ class ReaderTrainConfig:
     weight_decay: float = 1e-4
     warmup: int = 200
     scene_share: float = 0.3
+    view_share: float = 0.0
+    views_per_traj: int = 24
+    view_lateral_m: float = 0.6
     max_range_m: float = 12.0
     jitter: float = 0.15  # brightness / contrast jitter amplitude
     val_every: int = 500
@@ -70,7 +81,11 @@ class ReaderTrainConfig:
         for n in ("steps", "batch", "val_every", "ckpt_every", "val_pairs", "val_scenes"):
             if getattr(self, n) < 1:
                 raise ValueError(f"ReaderTrainConfig.{n} must be >= 1, got {getattr(self, n)}")
-        if not 0.0 <= self.scene_share <= 1.0 or self.lr <= 0 or self.max_range_m <= 0 or self.jitter < 0:
+        if not (0.0 <= self.scene_share <= 1.0 and 0.0 <= self.view_share <= 1.0 and self.scene_share + self.view_share <= 1.0):
+            raise ValueError(f"ReaderTrainConfig: scene_share and view_share must lie in [0, 1] and sum to at most 1, got {self.scene_share}, {self.view_share}")
+        if self.views_per_traj < 0 or self.view_lateral_m < 0:
+            raise ValueError(f"ReaderTrainConfig: views_per_traj and view_lateral_m must be >= 0, got {self.views_per_traj}, {self.view_lateral_m}")
+        if self.lr <= 0 or self.max_range_m <= 0 or self.jitter < 0:
             raise ValueError(f"ReaderTrainConfig: need scene_share in [0, 1], lr > 0, max_range_m > 0, jitter >= 0; got "
                              f"{self.scene_share}, {self.lr}, {self.max_range_m}, {self.jitter}")  # fmt: skip
 
@@ -88,6 +103,12 @@ class Routes:
     yaw: np.ndarray  # (R,)
     spacing: np.ndarray  # (J,) metres per spacing unit
     frames: np.ndarray  # (R, S, S, 3) uint8
+    # Rendered off-route views (render_views), V of them: frame view_frames[v] seen from view_pose[v]
+    # (world x, y, yaw), made beside frame view_t[v] of trajectory view_traj[v].
+    view_frames: np.ndarray | None = None  # (V, S, S, 3) uint8
+    view_pose: np.ndarray | None = None  # (V, 3)
+    view_traj: np.ndarray | None = None  # (V,)
+    view_t: np.ndarray | None = None  # (V,)
 
     def rows(self, j: np.ndarray, t: np.ndarray) -> np.ndarray:
         return self.start[j] + t
@@ -127,18 +148,94 @@ def load_routes(data: str | GNMRoot, names: dict[str, list[str]], image_size: in
                   frames=np.concatenate(frames))  # fmt: skip
 
 
+def render_views(data: str | GNMRoot, routes: Routes, per_traj: int, rng: np.random.Generator, lateral_m: float = 0.6,
+                 progress: bool = True) -> Routes:  # fmt: skip
+    """`routes` with `per_traj` rendered off-route views of each trajectory (module docstring, "view"),
+    from the trajectory's scene (meta.json family / seed, rebuilt by navwm.scenes) with its camera."""
+    import cv2
+
+    from navwm.eval.rollout import scene_and_renderer
+    from navwm.render import CameraIntrinsics
+
+    gnm = data if isinstance(data, GNMRoot) else GNMRoot(data)
+    s = routes.frames.shape[1]
+    frames, poses, trajs, ts = [], [], [], []
+    t0 = time.perf_counter()
+    order = sorted(range(len(routes.ids)), key=lambda j: json.dumps((gnm.load_trajectory(*routes.ids[j]).meta or {}).get("scene", {}), sort_keys=True))
+    for j in order:
+        tr = gnm.load_trajectory(*routes.ids[j])
+        meta = tr.meta or {}
+        if "scene" not in meta or "camera" not in meta:
+            continue  # upstream data: no scene to render from
+        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+        intr = CameraIntrinsics.from_dict(meta["camera"])
+        cam_h = float(meta.get("camera_height", scene.camera_height))
+        picked = []
+        for _ in range(per_traj * 4):
+            if len(picked) == per_traj:
+                break
+            t = int(rng.integers(len(tr)))
+            xy = tr.position[t] + rng.normal(0.0, lateral_m, 2)
+            if not bool(scene.occupancy.is_free(xy)):
+                continue
+            dyaw = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.normal(0.0, math.radians(30.0))
+            picked.append((t, np.array([xy[0], xy[1], float(np.arctan2(np.sin(tr.yaw[t] + dyaw), np.cos(tr.yaw[t] + dyaw)))])))
+        if not picked:
+            continue
+        pose = np.stack([p for _, p in picked])
+        rgb = renderer.render(pose, intr, cam_h).rgb  # (P, H, W, 3)
+        if rgb.shape[1:3] != (s, s):
+            rgb = np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in rgb])
+        frames.append(rgb), poses.append(pose)
+        trajs += [j] * len(picked)
+        ts += [t for t, _ in picked]
+    if not frames:
+        raise ValueError(f"{gnm.root}: no trajectory with a scene to render views from")
+    if progress:
+        print(f"navwm-train-goal-reader: {len(ts)} off-route views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
+    import dataclasses
+
+    return dataclasses.replace(routes, view_frames=np.concatenate(frames), view_pose=np.concatenate(poses),
+                               view_traj=np.asarray(trajs, np.int64), view_t=np.asarray(ts, np.int64))  # fmt: skip
+
+
 # --------------------------------------------------------------------------- pairs
 @dataclass
 class Pairs:
-    rz: np.ndarray  # (B,) frame rows
+    rz: np.ndarray  # (B,) frame rows (of Routes.view_frames where `view`)
     rg: np.ndarray  # (B,) goal rows
     pose: np.ndarray  # (B, 3) goal pose in the frame's robot frame (spacing units, rad)
-    steps: np.ndarray  # (B,) route steps, -1 for scene pairs
+    steps: np.ndarray  # (B,) route steps, -1 for scene and view pairs
+    view: np.ndarray | None = None  # (B,) bool: the frame is a rendered view; None: none is
+
+
+def sample_view_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: int) -> Pairs:
+    """n view pairs (module docstring): a rendered view v and the route frame t_v + o of its trajectory."""
+    if routes.view_frames is None or not len(routes.view_frames):
+        raise ValueError("sample_view_pairs: the routes have no rendered views (render_views)")
+    v = rng.integers(len(routes.view_frames), size=n)
+    j, t = routes.view_traj[v], routes.view_t[v]
+    g = routes.start[j] + np.minimum(t + rng.integers(0, max_offset + 1, n), routes.lengths[j] - 1)  # (n,)
+    pose = np.empty((n, 3), np.float32)
+    for i in range(n):
+        xy, yaw = to_local(routes.position[g[i] : g[i] + 1], routes.yaw[g[i] : g[i] + 1], routes.view_pose[v[i], :2], float(routes.view_pose[v[i], 2]))
+        pose[i] = (xy[0, 0] / routes.spacing[j[i]], xy[0, 1] / routes.spacing[j[i]], yaw[0])
+    return Pairs(v.astype(np.int64), g.astype(np.int64), pose, np.full(n, -1, np.int64), np.ones(n, bool))
+
+
+def _concat(a: Pairs, b: Pairs) -> Pairs:
+    va = a.view if a.view is not None else np.zeros(len(a.rz), bool)
+    vb = b.view if b.view is not None else np.zeros(len(b.rz), bool)
+    return Pairs(*(np.concatenate([x, y]) for x, y in ((a.rz, b.rz), (a.rg, b.rg), (a.pose, b.pose), (a.steps, b.steps), (va, vb))))
 
 
 def sample_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: int, scene_share: float = 0.0,
-                 max_range_m: float = 12.0, offsets: tuple[int, int] | None = None) -> Pairs:  # fmt: skip
+                 max_range_m: float = 12.0, offsets: tuple[int, int] | None = None, view_share: float = 0.0) -> Pairs:  # fmt: skip
     """n pairs (module docstring); `offsets` (lo, hi) narrows the route offsets (evaluation bands)."""
+    if view_share > 0:
+        n_view = int(rng.binomial(n, view_share))
+        rest = sample_pairs(routes, n - n_view, rng, max_offset, scene_share / max(1e-9, 1.0 - view_share), max_range_m, offsets)
+        return _concat(rest, sample_view_pairs(routes, n_view, rng, max_offset))
     lengths = routes.lengths
     if lengths.max() < 2:
         raise ValueError("sample_pairs: every trajectory is shorter than 2 frames")
@@ -175,7 +272,9 @@ def sample_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: i
 def batch_tensors(routes: Routes, pairs: Pairs, rng: np.random.Generator | None = None, jitter: float = 0.0):
     """-> obs (B, 3, S, S), goal (B, 3, S, S) float in [0, 1], pose (B, 3), steps (B,); with `rng`,
     mirrored with chance 1/2 (y, yaw negated) and jittered."""
-    obs = torch.from_numpy(routes.frames[pairs.rz]).permute(0, 3, 1, 2).float() / 255.0
+    src = routes.frames[pairs.rz] if pairs.view is None or not pairs.view.any() else np.where(
+        pairs.view[:, None, None, None], routes.view_frames[np.where(pairs.view, pairs.rz, 0)], routes.frames[np.where(pairs.view, 0, pairs.rz)])
+    obs = torch.from_numpy(src).permute(0, 3, 1, 2).float() / 255.0
     goal = torch.from_numpy(routes.frames[pairs.rg]).permute(0, 3, 1, 2).float() / 255.0
     pose = torch.from_numpy(pairs.pose.copy())
     if rng is not None:
@@ -214,6 +313,8 @@ def eval_pairs(routes: Routes, count: int, max_offset: int, seed: int) -> dict[s
     out = {}
     for i, (band, (lo, hi)) in enumerate(BANDS.items()):
         out[band] = sample_pairs(routes, count, np.random.default_rng((seed, 11, i)), max_offset, offsets=(lo, hi or max_offset))
+    if routes.view_frames is not None and len(routes.view_frames):
+        out["views"] = sample_view_pairs(routes, count, np.random.default_rng((seed, 11, len(BANDS))), max_offset)
     return out
 
 
@@ -222,7 +323,8 @@ def reader_estimates(reader: GoalReader, routes: Routes, pairs: Pairs, batch: in
     outs = []
     for i in range(0, len(pairs.rz), batch):
         sl = slice(i, i + batch)
-        obs, goal, _, _ = batch_tensors(routes, Pairs(pairs.rz[sl], pairs.rg[sl], pairs.pose[sl], pairs.steps[sl]))
+        obs, goal, _, _ = batch_tensors(routes, Pairs(pairs.rz[sl], pairs.rg[sl], pairs.pose[sl], pairs.steps[sl],
+                                                      None if pairs.view is None else pairs.view[sl]))  # fmt: skip
         outs.append(reader.estimate(obs, goal).numpy())
     return np.concatenate(outs)
 
@@ -231,7 +333,7 @@ def evaluate_reader(reader: GoalReader, routes: Routes, pairs: dict[str, Pairs])
     reader.eval()
     res = {}
     for band, p in pairs.items():
-        sp = routes.spacing[np.searchsorted(routes.start, p.rz, side="right") - 1]
+        sp = routes.spacing[np.searchsorted(routes.start, p.rg, side="right") - 1]  # the goal's route sets the spacing
         res[band] = summarize_errors(pose_errors(reader_estimates(reader, routes, p), p.pose, sp))
     return res
 
@@ -244,7 +346,8 @@ def critic_estimates(checkpoint: str, routes: Routes, pairs: Pairs, batch: int =
     pr = Predictor.from_pretrained(checkpoint, precision="float32")
     outs = []
     for i in range(0, len(pairs.rz), batch):
-        z = pr.encode_images(routes.frames[pairs.rz[i : i + batch]])
+        src = routes.view_frames if pairs.view is not None and pairs.view[0] else routes.frames  # eval bands are all views or none
+        z = pr.encode_images(src[pairs.rz[i : i + batch]])
         g = pr.encode_images(routes.frames[pairs.rg[i : i + batch]])
         outs.append(pr.critic.goal_pose(torch.as_tensor(z, dtype=torch.float32), torch.as_tensor(g, dtype=torch.float32)).numpy())
     return np.concatenate(outs)
@@ -268,25 +371,34 @@ def _save_last(out: Path, reader: GoalReader, opt, step: int, rng: np.random.Gen
 
 
 def train(data: str, out: str | Path, cfg: ReaderTrainConfig, rcfg: GoalReaderConfig, precision: str = "float32",
-          stop_after: int | None = None) -> Path | None:  # fmt: skip
+          stop_after: int | None = None, init: str | None = None) -> Path | None:  # fmt: skip
     """Train on the carve of `data`'s training scenes (module docstring) -> out/final, or None when
     stopped by `stop_after` (rerun to resume)."""
     gnm = GNMRoot(data)
     carve = carve_validation(gnm, cfg.val_scenes, cfg.seed)
     train_routes = load_routes(gnm, carve.train, rcfg.image_size)
     val_routes = load_routes(gnm, carve.val, rcfg.image_size)
-    return train_reader(train_routes, val_routes, out, cfg, rcfg, precision, stop_after, {"data": str(data), "split": carve.describe()})
+    if cfg.view_share > 0:
+        train_routes = render_views(gnm, train_routes, cfg.views_per_traj, np.random.default_rng((cfg.seed, 21)), cfg.view_lateral_m)
+        val_routes = render_views(gnm, val_routes, cfg.views_per_traj, np.random.default_rng((cfg.seed, 22)), cfg.view_lateral_m)
+    return train_reader(train_routes, val_routes, out, cfg, rcfg, precision, stop_after, {"data": str(data), "split": carve.describe(), "init": init},
+                        init=init)  # fmt: skip
 
 
 def train_reader(train_routes: Routes, val_routes: Routes, out: str | Path, cfg: ReaderTrainConfig, rcfg: GoalReaderConfig,
-                 precision: str = "float32", stop_after: int | None = None, record: dict | None = None) -> Path | None:  # fmt: skip
-    """The training loop on routes in memory; `record` (data, split) goes into config.json and metrics.json."""
+                 precision: str = "float32", stop_after: int | None = None, record: dict | None = None, init: str | None = None) -> Path | None:  # fmt: skip
+    """The training loop on routes in memory; `record` (data, split) goes into config.json and metrics.json;
+    `init`: a goal-reader folder to start from (fine-tuning; its config replaces `rcfg`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     record = dict(record or {})
     vpairs = eval_pairs(val_routes, cfg.val_pairs, rcfg.max_offset, cfg.seed)
     torch.manual_seed(cfg.seed)
-    reader = GoalReader(rcfg)
+    if init is not None:
+        reader = GoalReader.from_pretrained(init)
+        rcfg = reader.config
+    else:
+        reader = GoalReader(rcfg)
     opt = torch.optim.AdamW(reader.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng((cfg.seed, 5))
     step, best = 0, float("inf")
@@ -314,7 +426,7 @@ def train_reader(train_routes: Routes, val_routes: Routes, out: str | Path, cfg:
     acc: dict[str, list[float]] = {}
     while step < cfg.steps:
         reader.train()
-        pairs = sample_pairs(train_routes, cfg.batch, rng, rcfg.max_offset, cfg.scene_share, cfg.max_range_m)
+        pairs = sample_pairs(train_routes, cfg.batch, rng, rcfg.max_offset, cfg.scene_share, cfg.max_range_m, view_share=cfg.view_share)
         obs, goal, pose, steps = batch_tensors(train_routes, pairs, rng, cfg.jitter)
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
@@ -332,12 +444,15 @@ def train_reader(train_routes: Routes, val_routes: Routes, out: str | Path, cfg:
         if step % cfg.val_every == 0 or step == cfg.steps:
             ev = evaluate_reader(reader, val_routes, vpairs)
             e = ev["episodes_20_60"]
+            # With rendered views, the views' bearing counts as much as the route band's (what the closed loop sees).
+            score = e["bearing_deg"] + (ev["views"]["bearing_deg"] if "views" in ev else 0.0)
             row = {"val_pos_m": e["pos_m"], "val_bearing_deg": e["bearing_deg"], "val_within_05": e["within_05"], "val_yaw_deg": e["yaw_deg"]}
             print(f"navwm-train-goal-reader: step {step} loss {np.mean(acc['loss']):.4f} val (20-60 steps) pos {e['pos_m']:.2f} m, "
                   f"bearing {e['bearing_deg']:.1f} deg, within 0.5 m {e['within_05']:.2f}; all offsets {ev['all']['pos_m']:.2f} m, "
-                  f"{ev['all']['bearing_deg']:.1f} deg ({(time.perf_counter() - t0) / seg:.2f} s/step)", flush=True)  # fmt: skip
-            if e["bearing_deg"] < best:
-                best = e["bearing_deg"]
+                  f"{ev['all']['bearing_deg']:.1f} deg" + (f"; off-route views {ev['views']['pos_m']:.2f} m, {ev['views']['bearing_deg']:.1f} deg"
+                  if "views" in ev else "") + f" ({(time.perf_counter() - t0) / seg:.2f} s/step)", flush=True)  # fmt: skip
+            if score < best:
+                best = score
                 reader.save_pretrained(out / "best", metrics={"step": step, "validation": ev})
         if row is not None or step % 50 == 0:
             with metrics_file.open("a", newline="") as f:
@@ -351,14 +466,14 @@ def train_reader(train_routes: Routes, val_routes: Routes, out: str | Path, cfg:
             return None
     best_reader = GoalReader.from_pretrained(out / "best")
     m = json.loads((out / "best" / "metrics.json").read_text())
-    m.update({"chosen_by": "validation bearing error, goals 20-60 steps ahead", "steps": cfg.steps, **record, "precision": precision,
+    m.update({"chosen_by": "validation bearing error, goals 20-60 steps ahead" + (" + off-route views" if cfg.view_share > 0 else ""), "steps": cfg.steps, **record, "precision": precision,
               "train_frames": int(len(train_routes.frames))})  # fmt: skip
     return best_reader.save_pretrained(out / "final", metrics=m)
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, help="GNM root (its splits and scene meta)")
+    p.add_argument("--data", help="GNM root (its splits and scene meta); needed but for --export")
     p.add_argument("--out", help="run folder (resumable; the reader is written to OUT/final)")
     p.add_argument("--evaluate", metavar="READER", help="only evaluate this goal-reader folder on --split")
     p.add_argument("--split", default="val", choices=("val", "test"), help="with --evaluate: the carved validation split or the seen test split")
@@ -367,21 +482,34 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch", type=int, default=ReaderTrainConfig.batch)
     p.add_argument("--lr", type=float, default=ReaderTrainConfig.lr)
     p.add_argument("--scene-share", type=float, default=ReaderTrainConfig.scene_share)
+    p.add_argument("--view-share", type=float, default=ReaderTrainConfig.view_share, help="share of pairs whose frame is a rendered off-route view")
+    p.add_argument("--views-per-traj", type=int, default=ReaderTrainConfig.views_per_traj)
+    p.add_argument("--init", default=None, help="a goal-reader folder to start from (fine-tuning)")
     p.add_argument("--val-every", type=int, default=ReaderTrainConfig.val_every)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stop-after", type=int, default=None, help="stop with a checkpoint after this many steps (resume later)")
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="default: bfloat16 where the CPU has bfloat16 units")
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
+    p.add_argument("--export", nargs=2, metavar=("READER", "DEST"), help="only copy READER to DEST with float16 weights (the shipped copy)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.export:
+        src = Path(a.export[0])
+        metrics = json.loads((src / "metrics.json").read_text()) if (src / "metrics.json").is_file() else {}
+        print(GoalReader.from_pretrained(src).save_pretrained(a.export[1], metrics={**metrics, "exported_from": str(src), "weights": "float16"},
+                                                               dtype=torch.float16))  # fmt: skip
+        return None
+    if not a.data:
+        p.error("--data is required (but for --export)")
     if a.evaluate:
         return _evaluate_main(a)
     if not a.out:
         p.error("--out is required to train")
     from navwm.inference import default_precision
 
-    cfg = ReaderTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, scene_share=a.scene_share, val_every=a.val_every, seed=a.seed)
-    final = train(a.data, a.out, cfg, GoalReaderConfig(), precision=a.precision or default_precision(), stop_after=a.stop_after)
+    cfg = ReaderTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, scene_share=a.scene_share, view_share=a.view_share, views_per_traj=a.views_per_traj,
+                            val_every=a.val_every, seed=a.seed)  # fmt: skip
+    final = train(a.data, a.out, cfg, GoalReaderConfig(), precision=a.precision or default_precision(), stop_after=a.stop_after, init=a.init)
     print(f"navwm-train-goal-reader: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
 
 
@@ -402,12 +530,13 @@ def _evaluate_main(a) -> None:
     res = {}
     for g, nm in groups.items():
         routes = load_routes(gnm, nm, reader.config.image_size, progress=False)
+        routes = render_views(gnm, routes, ReaderTrainConfig.views_per_traj, np.random.default_rng((a.seed, 23)), progress=False)
         pairs = eval_pairs(routes, 1024, reader.config.max_offset, a.seed)
         res[g] = {"reader": evaluate_reader(reader, routes, pairs)}
         if a.compare_critic:
             res[g]["critic"] = {}
             for band, pp in pairs.items():
-                sp = routes.spacing[np.searchsorted(routes.start, pp.rz, side="right") - 1]
+                sp = routes.spacing[np.searchsorted(routes.start, pp.rg, side="right") - 1]
                 res[g]["critic"][band] = summarize_errors(pose_errors(critic_estimates(a.compare_critic, routes, pp), pp.pose, sp))
         for who, bands in res[g].items():
             for band, s in bands.items():
