@@ -69,7 +69,7 @@ class Capabilities:
     world_model   the CDiT: imagined frames, foresight scorers other than "intent", CEM, imagined
                   rollouts and teleop
     reasoning     the depth / semantics head; `semantic_mode` "classes" or "features"
-    goal_head     a goal estimate (the goal head, or the critic's pose head; issue 14) the "goal" scorer steers by
+    goal_head     a goal estimate (the goal head, the goal reader or the critic's pose head; issue 14) the "goal" scorer steers by
     foresight     the critic and the foresight weights the shipped planner's "foresight" scorer needs (what
                   scripts/eval-report's rollouts use): the Plan tab's default scorer then
     """

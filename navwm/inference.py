@@ -52,7 +52,7 @@ class Prediction:
     prior_frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8
     prior_visible: np.ndarray | None = None  # (K, N, H, W) bool
     generated: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the decoded CDiT latents (= frames unless composited)
-    goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead); None without either
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's, goal reader's or critic pose head's (x, y spacing units, yaw rad, steps ahead); None without one
     goal_measurement: np.ndarray | None = None  # (4,) this frame's own estimate when a planner's memory replaced goal_estimate by the fused one
     timings_ms: dict[str, float] = field(default_factory=dict)
 

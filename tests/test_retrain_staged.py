@@ -23,10 +23,10 @@ def _stage(stage: Path, *names: str) -> None:
 
 
 def test_a_fresh_stage_trains_the_vae_then_what_fits(tmp_path):
-    out = _dry(tmp_path / "stage", minutes=170)
+    out = _dry(tmp_path / "stage", minutes=130)
     ran = [line for line in out.splitlines() if line.startswith("would run")]
     assert ran == ["would run: scripts/train-recipe data", "would run: scripts/train-recipe vae", "would run: scripts/train-recipe cache",
-                   "would run: scripts/train-recipe navwm1 navwm2 critic reader weights export"]  # fmt: skip
+                   "would run: scripts/train-recipe navwm1 navwm2 critic weights export"]  # fmt: skip
     assert "vint (~40 min) does not fit" in out
 
 

@@ -83,7 +83,7 @@ class ScoreInputs:
     current_depth: np.ndarray | None = None  # (r, r) metres, z-depth; inf = sky, <= 0 invalid
     current_semantic: np.ndarray | None = None  # (r, r) class ids
     waypoints: np.ndarray | None = None  # (K, N, 3) spacing units, current robot frame
-    goal_estimate: np.ndarray | None = None  # (4,) the goal head's or the critic pose head's (x, y spacing units, yaw rad, steps ahead)
+    goal_estimate: np.ndarray | None = None  # (4,) the goal head's, goal reader's or critic pose head's (x, y spacing units, yaw rad, steps ahead)
     goal_measure: str = "end"  # the goal term's distance: "end" (each candidate's last waypoint) or "path" (its closest approach)
     # Obstacles the robot remembers touching (navwm.eval.memory), robot frame: the safety term reads
     # them beside those of the current frame.
