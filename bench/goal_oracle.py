@@ -22,7 +22,6 @@ and --steer as in navwm-eval. One process; run one group per core.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 

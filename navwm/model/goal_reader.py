@@ -36,16 +36,12 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
-from navwm.io import atomic_directory
+from navwm.model.folder import load_folder, save_folder
 
 READER_TYPE = "navwm-goal-reader"
 READER_VERSION = 1
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-METRICS_NAME = "metrics.json"
 
 
 class GoalReaderError(RuntimeError):
@@ -137,44 +133,13 @@ class GoalReader(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:
-        """Write `path/` = config.json, model.safetensors (optionally `dtype`, e.g. float16: the shipped
-        copy), metrics.json, atomically. Loading casts the weights back to float32."""
-
-        def write(tmp: Path) -> None:
-            (tmp / CONFIG_NAME).write_text(self.config.to_json())
-            state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-            if dtype is not None:
-                state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
-            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "type": READER_TYPE})
-            if metrics is not None:
-                (tmp / METRICS_NAME).write_text(json.dumps(metrics, indent=1, sort_keys=True))
-
-        return atomic_directory(path, write)
+        """Write `path/` = config.json, model.safetensors (optionally `dtype`, e.g. float16: a shipped
+        copy), metrics.json, atomically (navwm.model.folder). Loading casts the weights back to float32."""
+        return save_folder(path, self, self.config.to_json(), READER_TYPE, metrics, dtype)
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "GoalReader":
-        path = Path(path)
-        cfg_file, w_file = path / CONFIG_NAME, path / WEIGHTS_NAME
-        if not path.is_dir():
-            raise GoalReaderError(f"goal-reader folder {path} does not exist")
-        for f in (cfg_file, w_file):
-            if not f.is_file():
-                raise GoalReaderError(f"goal reader {path} lacks {f.name}")
-        try:
-            cfg = GoalReaderConfig.from_dict(json.loads(cfg_file.read_text()), source=str(cfg_file))
-        except (ValueError, json.JSONDecodeError) as e:
-            raise GoalReaderError(f"{cfg_file}: {e}") from e
-        model = cls(cfg)
-        try:
-            state = load_file(str(w_file), device=map_location)
-        except Exception as e:  # safetensors raises its own error types for corrupt files
-            raise GoalReaderError(f"{w_file}: cannot read weights ({e})") from e
-        own = model.state_dict()
-        bad = sorted(set(own) ^ set(state)) + sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
-        if bad:
-            raise GoalReaderError(f"{w_file} does not match {cfg_file}: keys / shapes differ at {bad[:5]}")
-        model.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
-        return model.eval()
+        return load_folder(path, "goal reader", GoalReaderError, lambda d, src: GoalReaderConfig.from_dict(d, source=src), cls, map_location)
 
 
 def reader_loss(out: torch.Tensor, target: torch.Tensor, scale: float, steps: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
