@@ -239,10 +239,7 @@ class Predictor:
         in [0, 1], given the goal image `goal` (H, W, 3) uint8: x, y (spacing units), yaw (rad), steps."""
         if self.goal_reader is None:
             raise ValueError("no goal reader attached (a checkpoint folder's goal_reader/, navwm-train-goal-reader)")
-        g = self.to_tensor(goal)
-        if g.shape[-2:] != obs_image.shape[-2:]:
-            raise ValueError(f"goal image {tuple(g.shape[-2:])} and current frame {tuple(obs_image.shape[-2:])} differ in size")
-        return self.goal_reader.estimate(obs_image.float(), g.float())[0].cpu().numpy().astype(np.float64)
+        return self.goal_reader.estimate(obs_image.float(), self.to_tensor(goal))[0].cpu().numpy().astype(np.float64)  # to_tensor: the model's size
 
     @torch.no_grad()
     def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:

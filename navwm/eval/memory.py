@@ -282,15 +282,17 @@ class NavMemory:
         tr = self.tracks.setdefault(key, _Track())
         here = self.pose[:2] / self.spacing
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
+        # The track's goal before this reading: what the view gate and the innovation reset compare with.
+        prior = (fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
+                 if used and tr.ranges and (self.config.view_gate > 0 or self.config.goal_reset > 0) else None)  # fmt: skip
         gated = False
-        if used and self.config.view_gate > 0 and tr.ranges:  # the tracked goal out of view: the frame cannot show it
-            g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
-            d = g - here
+        if prior is not None and self.config.view_gate > 0:  # the tracked goal out of view: the frame cannot show it
+            d = prior - here
             gated = abs(math.degrees(wrap_angle(math.atan2(d[1], d[0]) - float(self.pose[2])))) > self.config.view_gate
             used = not gated
         reset = False
-        if used and self.config.goal_reset > 0 and tr.ranges:
-            z = self._innovation(tr, here, m[:2])
+        if used and prior is not None and self.config.goal_reset > 0:
+            z = self._innovation(tr, here, m[:2], prior)
             if z > self.config.goal_reset:  # the reading disagrees with the track: restart from it
                 tr.positions.clear(), tr.bearings.clear(), tr.ranges.clear()
                 reset = True
@@ -306,11 +308,12 @@ class NavMemory:
                          "reset": reset, "gated": gated})  # fmt: skip
         return out
 
-    def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray) -> float:
+    def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray, fused: np.ndarray | None = None) -> float:
         """How far the reading `xy` (2,) spacing units, robot frame, taken at `here` lies from the
-        track's fused goal, in units of the reading's own error scales (s_l across, s_r along)."""
+        track's fused goal (`fused`, computed when not given), in units of the reading's own error
+        scales (s_l across, s_r along)."""
         cfg = self.config
-        g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), cfg)
+        g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), cfg) if fused is None else fused
         r = float(np.hypot(xy[0], xy[1]))
         th = float(math.atan2(xy[1], xy[0]) + self.pose[2])
         u = np.array([math.cos(th), math.sin(th)])

@@ -75,6 +75,7 @@ class Encoded:
     obs_latent: torch.Tensor  # (B, C, h, w) current frame latent
     # With a geometric prior (world_model.prior != "none"): the current frame in [0, 1] and the depth
     # it is warped by (world reasoning's prediction, +inf at the sky), both computed once per encode.
+    # navwm.inference.Predictor.encode keeps the current frame without a prior too (the goal reader reads it).
     obs_image: torch.Tensor | None = None  # (B, 3, H, W)
     prior_depth: torch.Tensor | None = None  # (B, r, r) metres
     goal_latent: torch.Tensor | None = None  # (B, C, h, w) the goal frame's latent when a goal was encoded (scorers and the critic reuse it)

@@ -42,7 +42,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +50,7 @@ import torch
 
 from navwm.data.gnm import GNMRoot, read_frame
 from navwm.data.validation import carve_validation, scene_key
-from navwm.geometry import to_local
+from navwm.geometry import wrap_angle
 from navwm.io import atomic_directory
 from navwm.model.goal_reader import GoalReader, GoalReaderConfig, reader_loss
 
@@ -110,16 +110,18 @@ class Routes:
     view_traj: np.ndarray | None = None  # (V,)
     view_t: np.ndarray | None = None  # (V,)
 
-    def rows(self, j: np.ndarray, t: np.ndarray) -> np.ndarray:
-        return self.start[j] + t
-
     def relative_pose(self, rz: np.ndarray, rg: np.ndarray, spacing: np.ndarray) -> np.ndarray:
         """(B, 3) pose of rows rg in the robot frame of rows rz: x, y spacing units, yaw rad."""
-        out = np.empty((len(rz), 3), np.float32)
-        for i, (a, b) in enumerate(zip(rz, rg)):
-            xy, yaw = to_local(self.position[b : b + 1], self.yaw[b : b + 1], self.position[a], float(self.yaw[a]))
-            out[i] = (xy[0, 0] / spacing[i], xy[0, 1] / spacing[i], yaw[0])
-        return out
+        return local_pose(self.position[rg], self.yaw[rg], self.position[rz], self.yaw[rz], spacing)
+
+
+def local_pose(xy: np.ndarray, yaw: np.ndarray, origin_xy: np.ndarray, origin_yaw: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Poses (B, 2) metres / (B,) rad in the robot frames of origins (B, 2) / (B,), one origin a row ->
+    (B, 3) float32: x, y in spacing units (`spacing` (B,) metres), yaw wrapped (navwm.geometry.to_local per row)."""
+    d = np.asarray(xy, np.float64) - np.asarray(origin_xy, np.float64)  # (B, 2)
+    c, s = np.cos(origin_yaw), np.sin(origin_yaw)
+    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1) / np.asarray(spacing, np.float64)[:, None]
+    return np.concatenate([local, wrap_angle(np.asarray(yaw, np.float64) - origin_yaw)[:, None]], 1).astype(np.float32)
 
 
 def load_routes(data: str | GNMRoot, names: dict[str, list[str]], image_size: int, progress: bool = True) -> Routes:
@@ -161,9 +163,11 @@ def render_views(data: str | GNMRoot, routes: Routes, per_traj: int, rng: np.ran
     s = routes.frames.shape[1]
     frames, poses, trajs, ts = [], [], [], []
     t0 = time.perf_counter()
-    order = sorted(range(len(routes.ids)), key=lambda j: json.dumps((gnm.load_trajectory(*routes.ids[j]).meta or {}).get("scene", {}), sort_keys=True))
+    trajs_read = [gnm.load_trajectory(*rid) for rid in routes.ids]
+    # Scene by scene, so the renderer cache (scene_and_renderer) builds each scene once.
+    order = sorted(range(len(trajs_read)), key=lambda j: json.dumps((trajs_read[j].meta or {}).get("scene", {}), sort_keys=True))
     for j in order:
-        tr = gnm.load_trajectory(*routes.ids[j])
+        tr = trajs_read[j]
         meta = tr.meta or {}
         if "scene" not in meta or "camera" not in meta:
             continue  # upstream data: no scene to render from
@@ -193,9 +197,7 @@ def render_views(data: str | GNMRoot, routes: Routes, per_traj: int, rng: np.ran
         raise ValueError(f"{gnm.root}: no trajectory with a scene to render views from")
     if progress:
         print(f"navwm-train-goal-reader: {len(ts)} off-route views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
-    import dataclasses
-
-    return dataclasses.replace(routes, view_frames=np.concatenate(frames), view_pose=np.concatenate(poses),
+    return replace(routes, view_frames=np.concatenate(frames), view_pose=np.concatenate(poses),
                                view_traj=np.asarray(trajs, np.int64), view_t=np.asarray(ts, np.int64))  # fmt: skip
 
 
@@ -206,7 +208,14 @@ class Pairs:
     rg: np.ndarray  # (B,) goal rows
     pose: np.ndarray  # (B, 3) goal pose in the frame's robot frame (spacing units, rad)
     steps: np.ndarray  # (B,) route steps, -1 for scene and view pairs
-    view: np.ndarray | None = None  # (B,) bool: the frame is a rendered view; None: none is
+    view: np.ndarray | None = None  # (B,) bool: the frame is a rendered view (None given: none is)
+
+    def __post_init__(self):
+        if self.view is None:
+            self.view = np.zeros(len(self.rz), bool)
+
+    def __getitem__(self, sl) -> "Pairs":
+        return Pairs(self.rz[sl], self.rg[sl], self.pose[sl], self.steps[sl], self.view[sl])
 
 
 def sample_view_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: int) -> Pairs:
@@ -216,17 +225,12 @@ def sample_view_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offs
     v = rng.integers(len(routes.view_frames), size=n)
     j, t = routes.view_traj[v], routes.view_t[v]
     g = routes.start[j] + np.minimum(t + rng.integers(0, max_offset + 1, n), routes.lengths[j] - 1)  # (n,)
-    pose = np.empty((n, 3), np.float32)
-    for i in range(n):
-        xy, yaw = to_local(routes.position[g[i] : g[i] + 1], routes.yaw[g[i] : g[i] + 1], routes.view_pose[v[i], :2], float(routes.view_pose[v[i], 2]))
-        pose[i] = (xy[0, 0] / routes.spacing[j[i]], xy[0, 1] / routes.spacing[j[i]], yaw[0])
+    pose = local_pose(routes.position[g], routes.yaw[g], routes.view_pose[v, :2], routes.view_pose[v, 2], routes.spacing[j])
     return Pairs(v.astype(np.int64), g.astype(np.int64), pose, np.full(n, -1, np.int64), np.ones(n, bool))
 
 
 def _concat(a: Pairs, b: Pairs) -> Pairs:
-    va = a.view if a.view is not None else np.zeros(len(a.rz), bool)
-    vb = b.view if b.view is not None else np.zeros(len(b.rz), bool)
-    return Pairs(*(np.concatenate([x, y]) for x, y in ((a.rz, b.rz), (a.rg, b.rg), (a.pose, b.pose), (a.steps, b.steps), (va, vb))))
+    return Pairs(*(np.concatenate([x, y]) for x, y in ((a.rz, b.rz), (a.rg, b.rg), (a.pose, b.pose), (a.steps, b.steps), (a.view, b.view))))
 
 
 def sample_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: int, scene_share: float = 0.0,
@@ -272,8 +276,10 @@ def sample_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offset: i
 def batch_tensors(routes: Routes, pairs: Pairs, rng: np.random.Generator | None = None, jitter: float = 0.0):
     """-> obs (B, 3, S, S), goal (B, 3, S, S) float in [0, 1], pose (B, 3), steps (B,); with `rng`,
     mirrored with chance 1/2 (y, yaw negated) and jittered."""
-    src = routes.frames[pairs.rz] if pairs.view is None or not pairs.view.any() else np.where(
-        pairs.view[:, None, None, None], routes.view_frames[np.where(pairs.view, pairs.rz, 0)], routes.frames[np.where(pairs.view, 0, pairs.rz)])
+    src = np.empty((len(pairs.rz), *routes.frames.shape[1:]), np.uint8)
+    src[~pairs.view] = routes.frames[pairs.rz[~pairs.view]]
+    if pairs.view.any():
+        src[pairs.view] = routes.view_frames[pairs.rz[pairs.view]]
     obs = torch.from_numpy(src).permute(0, 3, 1, 2).float() / 255.0
     goal = torch.from_numpy(routes.frames[pairs.rg]).permute(0, 3, 1, 2).float() / 255.0
     pose = torch.from_numpy(pairs.pose.copy())
@@ -319,38 +325,36 @@ def eval_pairs(routes: Routes, count: int, max_offset: int, seed: int) -> dict[s
 
 
 @torch.no_grad()
-def reader_estimates(reader: GoalReader, routes: Routes, pairs: Pairs, batch: int = 256) -> np.ndarray:
+def estimates(read, routes: Routes, pairs: Pairs, batch: int = 256) -> np.ndarray:
+    """`read(obs, goal)` ((B, 3, S, S) float images in [0, 1] -> (B, >=3) x, y spacing units, yaw) over
+    `pairs` in batches -> (P, >=3)."""
     outs = []
     for i in range(0, len(pairs.rz), batch):
-        sl = slice(i, i + batch)
-        obs, goal, _, _ = batch_tensors(routes, Pairs(pairs.rz[sl], pairs.rg[sl], pairs.pose[sl], pairs.steps[sl],
-                                                      None if pairs.view is None else pairs.view[sl]))  # fmt: skip
-        outs.append(reader.estimate(obs, goal).numpy())
+        obs, goal, _, _ = batch_tensors(routes, pairs[i : i + batch])
+        outs.append(np.asarray(read(obs, goal)))
     return np.concatenate(outs)
+
+
+def evaluate_estimates(read, routes: Routes, pairs: dict[str, Pairs]) -> dict[str, dict]:
+    """`summarize_errors` per band of `pairs` for the estimates of `read` (see `estimates`)."""
+    res = {}
+    for band, p in pairs.items():
+        sp = routes.spacing[np.searchsorted(routes.start, p.rg, side="right") - 1]  # the goal's route sets the spacing
+        res[band] = summarize_errors(pose_errors(estimates(read, routes, p), p.pose, sp))
+    return res
 
 
 def evaluate_reader(reader: GoalReader, routes: Routes, pairs: dict[str, Pairs]) -> dict[str, dict]:
     reader.eval()
-    res = {}
-    for band, p in pairs.items():
-        sp = routes.spacing[np.searchsorted(routes.start, p.rg, side="right") - 1]  # the goal's route sets the spacing
-        res[band] = summarize_errors(pose_errors(reader_estimates(reader, routes, p), p.pose, sp))
-    return res
+    return evaluate_estimates(lambda obs, goal: reader.estimate(obs, goal).numpy(), routes, pairs)
 
 
-@torch.no_grad()
-def critic_estimates(checkpoint: str, routes: Routes, pairs: Pairs, batch: int = 128) -> np.ndarray:
-    """The shipped critic pose head's reading of the same pairs (its checkpoint's VAE encodes the frames)."""
+def critic_reader(checkpoint: str):
+    """The estimates of `checkpoint`'s critic pose head (its VAE encodes the frames), for `estimates`."""
     from navwm.inference import Predictor
 
     pr = Predictor.from_pretrained(checkpoint, precision="float32")
-    outs = []
-    for i in range(0, len(pairs.rz), batch):
-        src = routes.view_frames if pairs.view is not None and pairs.view[0] else routes.frames  # eval bands are all views or none
-        z = pr.encode_images(src[pairs.rz[i : i + batch]])
-        g = pr.encode_images(routes.frames[pairs.rg[i : i + batch]])
-        outs.append(pr.critic.goal_pose(torch.as_tensor(z, dtype=torch.float32), torch.as_tensor(g, dtype=torch.float32)).numpy())
-    return np.concatenate(outs)
+    return lambda obs, goal: pr.critic.goal_pose(pr.encode_images(obs), pr.encode_images(goal)).numpy()
 
 
 # --------------------------------------------------------------------------- training
@@ -514,30 +518,23 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _evaluate_main(a) -> None:
+    from navwm.eval.offline import group_datasets
+
     reader = GoalReader.from_pretrained(a.evaluate)
     gnm = GNMRoot(a.data)
     if a.split == "val":
-        names = carve_validation(gnm, ReaderTrainConfig.val_scenes, a.seed).val
+        groups = {"all": carve_validation(gnm, ReaderTrainConfig.val_scenes, a.seed).val}
     else:
-        from navwm.eval.offline import group_datasets
-
-        names = {ds: gnm.traj_names(ds, "test") for g in ("seen", "unseen") for ds in group_datasets(a.data, g)}
-    groups = {"all": names}
-    if a.split == "test":
-        from navwm.eval.offline import group_datasets
-
-        groups = {g: {ds: names[ds] for ds in group_datasets(a.data, g)} for g in ("seen", "unseen")}
+        groups = {g: {ds: gnm.traj_names(ds, "test") for ds in group_datasets(a.data, g)} for g in ("seen", "unseen")}
+    critic = critic_reader(a.compare_critic) if a.compare_critic else None
     res = {}
     for g, nm in groups.items():
         routes = load_routes(gnm, nm, reader.config.image_size, progress=False)
         routes = render_views(gnm, routes, ReaderTrainConfig.views_per_traj, np.random.default_rng((a.seed, 23)), progress=False)
         pairs = eval_pairs(routes, 1024, reader.config.max_offset, a.seed)
         res[g] = {"reader": evaluate_reader(reader, routes, pairs)}
-        if a.compare_critic:
-            res[g]["critic"] = {}
-            for band, pp in pairs.items():
-                sp = routes.spacing[np.searchsorted(routes.start, pp.rg, side="right") - 1]
-                res[g]["critic"][band] = summarize_errors(pose_errors(critic_estimates(a.compare_critic, routes, pp), pp.pose, sp))
+        if critic is not None:
+            res[g]["critic"] = evaluate_estimates(critic, routes, pairs)
         for who, bands in res[g].items():
             for band, s in bands.items():
                 print(f"{a.split} {g:6s} {who:7s} {band:15s} pos {s['pos_m']:.2f} m  within 0.5 m {s['within_05']:.2f}  "
