@@ -56,31 +56,40 @@ def main() -> None:
     from navwm.inference import Predictor, default_precision
 
     torch.set_num_threads(a.threads)
-    pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
-    gnm = GNMRoot(a.data)
-    eps = load_episodes(a.episodes or DEFAULT_EPISODES, groups=(a.group,), limit=a.max_episodes)  # evenly spaced, as navwm-eval
-    data = [load_episode_data(e, gnm, pr.cfg.frames.context, with_scene=True) for e in eps]
-    steer = tuple(float(x) for x in a.steer.split(",") if x)
-    steer = tuple(-d for d in reversed(steer)) + steer
-    planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer)
-    memory = MemoryConfig.from_parts(a.memory) if a.memory else None
-    rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
-    model_estimate = pr.estimate_goal
-    shipped_reader = pr.goal_reader
-    rows, out = [], {}
-    for reading in a.reading:
-        kind, _, noise = reading.partition(":")
-        if kind.startswith("reader="):
-            from navwm.model.goal_reader import GoalReader
+    from navwm.model.goal_reader import GoalReader
 
-            pr.attach_goal_reader(GoalReader.from_pretrained(kind.split("=", 1)[1]))
-            kind = "model"
-        else:
-            pr.attach_goal_reader(shipped_reader)
-        if kind not in ("model", "true"):
-            raise SystemExit(f"bench/goal_oracle.py: --reading {reading!r}: model, reader=DIR, true or true:S")
-        sigma = float(noise or 0.0)
-        errors = []  # (bearing error deg, range read / true) per decision
+    readers = {}  # reading -> (kind, noise, reader or None); checked before anything runs
+    try:
+        for reading in a.reading:
+            kind, _, noise = reading.partition(":")
+            if kind.startswith("reader="):
+                readers[reading] = ("model", 0.0, GoalReader.from_pretrained(kind.split("=", 1)[1]))
+            elif kind == "model" and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()):
+                readers[reading] = (kind, float(noise or 0.0), None)
+            else:
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true or true:S")
+        pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
+        shipped_reader = pr.goal_reader
+        for _, _, reader in readers.values():  # a reader for frames of another size is refused here
+            if reader is not None:
+                pr.attach_goal_reader(reader)
+        pr.attach_goal_reader(shipped_reader)
+        gnm = GNMRoot(a.data)
+        eps = load_episodes(a.episodes or DEFAULT_EPISODES, groups=(a.group,), limit=a.max_episodes)  # evenly spaced, as navwm-eval
+        data = [load_episode_data(e, gnm, pr.cfg.frames.context, with_scene=True) for e in eps]
+        steer = tuple(float(x) for x in a.steer.split(",") if x)
+        steer = tuple(-d for d in reversed(steer)) + steer
+        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer)
+        memory = MemoryConfig.from_parts(a.memory) if a.memory else None
+        rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
+    except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line
+        raise SystemExit(f"bench/goal_oracle.py: error: {e}") from None
+    model_estimate = pr.estimate_goal
+    out = {}
+    for reading in a.reading:
+        kind, sigma, reader = readers[reading]
+        pr.attach_goal_reader(reader if reader is not None else shipped_reader)
+        errors = []  # per decision: bearing error deg, range read / true, true range m, true bearing deg, step
         rng = np.random.default_rng(0)
         res = []
         t0 = time.perf_counter()
@@ -129,7 +138,6 @@ def main() -> None:
         inv = sum(1 for s, v in zip(ok, views) if s and v == "in_view"), views.count("in_view")
         other = sum(1 for s, v in zip(ok, views) if s and v != "in_view"), len(views) - views.count("in_view")
         contact = float(np.mean([r["collisions"] / r["steps"] if r["steps"] else 0.0 for r in res]))
-        rows.append((reading, sr, lo, hi, inv, other, contact, time.perf_counter() - t0))
         err = np.asarray(errors).reshape(-1, 5)  # bearing error deg, range ratio, true range m, true bearing deg, step
         out[reading] = {"episodes": [{"id": e.id, "success": bool(r["success"]), "goal_at_start": r.get("goal_at_start")} for e, r in zip(eps, res)],
                         "readings": err.tolist()}  # fmt: skip

@@ -143,6 +143,9 @@ def test_reader_round_trip_strict_load_and_bad_input(tmp_path):
         m(obs, torch.rand(1, 16, 16, 3))
     with pytest.raises(GoalReaderError, match="does not exist"):
         GoalReader.from_pretrained(tmp_path / "nope")
+    with pytest.raises(SystemExit) as e:  # the CLI says it in one line, naming the folder
+        T.main(["--export", str(tmp_path / "nope"), str(tmp_path / "out")])
+    assert e.value.code == 2 and not (tmp_path / "out").exists()
     cfg = json.loads((tmp_path / "r" / "config.json").read_text())
     (tmp_path / "r" / "config.json").write_text(json.dumps({**cfg, "type": "navwm-critic"}))
     with pytest.raises(GoalReaderError, match="type tag"):

@@ -52,7 +52,7 @@ from navwm.data.gnm import GNMRoot, read_frame
 from navwm.data.validation import carve_validation, scene_key
 from navwm.geometry import wrap_angle
 from navwm.io import atomic_directory
-from navwm.model.goal_reader import GoalReader, GoalReaderConfig, reader_loss
+from navwm.model.goal_reader import GoalReader, GoalReaderConfig, GoalReaderError, reader_loss
 
 METRIC_COLUMNS = ("step", "lr", "loss", "xy", "bearing", "yaw", "steps", "val_pos_m", "val_bearing_deg", "val_within_05", "val_yaw_deg", "seconds")
 BANDS = {"episodes_20_60": (20, 60), "all": (1, None)}
@@ -497,6 +497,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--export", nargs=2, metavar=("READER", "DEST"), help="only copy READER to DEST with float16 weights (the shipped copy)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    try:
+        return _run(p, a)
+    except (GoalReaderError, ValueError, OSError) as e:  # a bad folder, data root or setting: one line, naming it
+        p.exit(2, f"navwm-train-goal-reader: error: {e}\n")
+
+
+def _run(p: argparse.ArgumentParser, a) -> None:
     if a.export:
         src = Path(a.export[0])
         metrics = json.loads((src / "metrics.json").read_text()) if (src / "metrics.json").is_file() else {}
