@@ -27,6 +27,15 @@ each batch same-route and half "far":
                  step, offsets U{1..pose_max_offset} (`sample_pose_pairs`), labelled with the goal
                  frame's pose in the frame's robot frame (`LatentRoutes.relative_pose`, spacing units);
                  mirrored pairs get y and yaw negated. Early stopping then reads the pose error.
+    views        with --views N, N off-route views of every trajectory (navwm.train.views: a pose
+                 beside route frame t, any heading half of the time), rendered once from the scene and
+                 encoded by the cache's own VAE (--views-vae, checked against the cache manifest's
+                 sha256); a share `view_share` of the pose batch then pairs such a view with route
+                 frame t + U{0..pose_max_offset} of its trajectory, labelled with that frame's pose
+                 seen from the view. Route pairs alone only ever show goals ahead, and along the
+                 rollouts the pose head read a goal 15-45 degrees off the heading 22 degrees wrong
+                 (it answers "ahead"; docs/history.md, thirteenth stop). Early stopping then reads
+                 the mean of the route and the view pairs' pose errors (both of the validation carve).
 
 Training: AdamW, linear warm-up then cosine, batch 256, Gaussian noise (std `noise`) on the frame
 latent so imagined (blurrier) latents are not off-distribution, and each pair mirrored left-right
@@ -96,11 +105,14 @@ class CriticTrainConfig:
     stop_after: int | None = None  # stop (with a checkpoint, without the final export) once this many steps are done
     imagined_share: float = 0.5  # of each batch, pairs whose frame is imagined (only with an ImaginedBank)
     pose_batch: int = 128  # near same-route pairs per step for the pose head (only with CriticConfig.pose_head)
+    view_share: float = 0.5  # of the pose batch, off-route view pairs (only with views)
 
     def __post_init__(self):
         for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes", "pose_batch"):
             if getattr(self, n) < 1:
                 raise ValueError(f"CriticTrainConfig.{n} must be >= 1, got {getattr(self, n)}")
+        if not 0.0 <= self.view_share <= 1.0:
+            raise ValueError(f"CriticTrainConfig.view_share must lie in [0, 1], got {self.view_share}")
         if not 0.0 <= self.reverse_share <= 1.0 or self.noise < 0 or self.lr <= 0:
             raise ValueError(f"CriticTrainConfig: need reverse_share in [0, 1], noise >= 0, lr > 0; got {self.reverse_share}, {self.noise}, {self.lr}")
 
@@ -262,6 +274,7 @@ class LatentRoutes:
         if not self.latents:
             raise ValueError(f"{cache}: no trajectory selected")
         self.lengths = np.array([len(a) for a in self.latents])
+        self.gnm, self.cache = gnm, cache
 
     @property
     def latent_shape(self) -> tuple[int, ...]:
@@ -278,6 +291,72 @@ class LatentRoutes:
             xy, dyaw = to_local(pos[b : b + 1], yaw[b : b + 1], pos[a], float(yaw[a]))
             out[r] = xy[0, 0], xy[0, 1], dyaw[0]
         return torch.from_numpy(out.astype(np.float32))
+
+
+@dataclass
+class LatentViews:
+    """Off-route views (navwm.train.views) of the trajectories of one LatentRoutes, as latents: view v
+    is latents[v], seen from pose[v] (x, y spacing units of its trajectory, yaw rad), made beside
+    frame t[v] of trajectory traj[v]."""
+
+    latents: np.ndarray  # (V, C, h, h) float16, scaled like the cache
+    pose: np.ndarray  # (V, 3)
+    traj: np.ndarray  # (V,) int64
+    t: np.ndarray  # (V,) int64
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Generator, lateral_m: float = 0.6,
+                 batch: int = 256) -> LatentViews:  # fmt: skip
+    """Render `per_traj` off-route views of every trajectory of `routes` and encode them with the VAE
+    in `vae_dir`, which must be the one that made the latent cache (its sha256 against the manifest's):
+    the critic reads view latents beside cached ones."""
+    from navwm.train.latents import file_digest
+    from navwm.train.vae import check_calibrated, load_vae
+    from navwm.train.views import render_off_route
+
+    vae_dir = Path(vae_dir)
+    manifest = json.loads((routes.cache / MANIFEST).read_text())
+    weights = vae_dir / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"--views-vae {vae_dir}: no model.safetensors here (a VAE folder, e.g. navwm-train-vae's final/)")
+    if file_digest(weights) != manifest.get("vae_sha256"):
+        raise ValueError(f"--views-vae {vae_dir}: not the VAE that made the latent cache {routes.cache} (sha256 differs from its "
+                         f"{MANIFEST}); views must be encoded like the cached frames")  # fmt: skip
+    check_calibrated(vae_dir)
+    vae = load_vae(vae_dir)
+    trajs = [routes.gnm.load_trajectory(*rid.split("/", 1)) for rid in routes.ids]
+    v = render_off_route(trajs, per_traj, rng, int(manifest["image_size"]), lateral_m, "navwm-train-critic")
+    x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
+    with torch.no_grad():
+        lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
+    spacing = np.array([float(routes.gnm.spacing(rid.split("/", 1)[0])) for rid in routes.ids])[v.traj]
+    pose = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
+    return LatentViews(lat, pose.astype(np.float64), v.traj, v.t)
+
+
+def sample_view_pose_pairs(views: LatentViews, lengths: np.ndarray, n: int, rng: np.random.Generator,
+                           max_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """n (view, traj, g) index triples (B,): view v and route frame g = t_v + U{0..max_offset} of its
+    trajectory (clipped to the route's end)."""
+    if not len(views):
+        raise ValueError("sample_view_pose_pairs: no views")
+    v = rng.integers(len(views), size=n)
+    j = views.traj[v]
+    g = np.minimum(views.t[v] + rng.integers(0, max_offset + 1, n), np.asarray(lengths)[j] - 1)
+    return v.astype(np.int64), j.astype(np.int64), g.astype(np.int64)
+
+
+def view_relative_pose(routes: LatentRoutes, views: LatentViews, v: np.ndarray, g: np.ndarray) -> torch.Tensor:
+    """(B, 3) route frame g of view v's trajectory, in the robot frame of the view's pose (spacing units, rad)."""
+    out = np.empty((len(v), 3))
+    for r, (vi, b) in enumerate(zip(v, g)):
+        pos, yaw = routes.poses[views.traj[vi]]
+        xy, dyaw = to_local(pos[b : b + 1], yaw[b : b + 1], views.pose[vi, :2], float(views.pose[vi, 2]))
+        out[r] = xy[0, 0], xy[0, 1], dyaw[0]
+    return torch.from_numpy(out.astype(np.float32))
 
 
 def sample_pose_pairs(lengths: np.ndarray, n: int, rng: np.random.Generator, max_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -358,14 +437,31 @@ def evaluate_pose(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int =
     traj, t, g = sample_pose_pairs(routes.lengths, pairs, np.random.default_rng(seed), critic.config.pose_max_offset)
     pred = torch.cat([critic.goal_pose(routes.gather(traj[i : i + batch], t[i : i + batch]), routes.gather(traj[i : i + batch], g[i : i + batch]))
                       for i in range(0, len(traj), batch)]).numpy().astype(np.float64)  # fmt: skip
-    true = routes.relative_pose(traj, t, g).numpy().astype(np.float64)
+    return _pose_figures(pred, routes.relative_pose(traj, t, g).numpy().astype(np.float64), critic.config.pose_max_offset)
+
+
+@torch.no_grad()
+def evaluate_view_pose(critic: GoalDistanceCritic, routes: LatentRoutes, views: LatentViews, pairs: int = 4096, seed: int = 1236,
+                       batch: int = 512) -> dict:  # fmt: skip
+    """`evaluate_pose`'s figures on off-route view pairs (`sample_view_pose_pairs`, fixed seed): the
+    frame a rendered view off the route, the goal a route frame 0..pose_max_offset steps on."""
+    critic.eval()
+    v, j, g = sample_view_pose_pairs(views, routes.lengths, pairs, np.random.default_rng(seed), critic.config.pose_max_offset)
+    z = torch.from_numpy(views.latents.astype(np.float32))
+    pred = torch.cat([critic.goal_pose(z[v[i : i + batch]], routes.gather(j[i : i + batch], g[i : i + batch]))
+                      for i in range(0, len(v), batch)]).numpy().astype(np.float64)  # fmt: skip
+    return _pose_figures(pred, view_relative_pose(routes, views, v, g).numpy().astype(np.float64), critic.config.pose_max_offset)
+
+
+def _pose_figures(pred: np.ndarray, true: np.ndarray, max_offset: int) -> dict:
+    pairs = len(pred)
     d = pred - true
     d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
     r2 = 1.0 - (d**2).mean(0) / np.maximum(true.var(0), 1e-12)
     far = np.linalg.norm(true[:, :2], axis=1) >= 2.0
     bearing = np.arctan2(pred[:, 1], pred[:, 0]) - np.arctan2(true[:, 1], true[:, 0])
     bearing = np.degrees(np.abs(np.arctan2(np.sin(bearing), np.cos(bearing))))
-    return {"pairs": int(pairs), "max_offset": int(critic.config.pose_max_offset), "r2_x": float(r2[0]), "r2_y": float(r2[1]), "r2_yaw": float(r2[2]),
+    return {"pairs": int(pairs), "max_offset": int(max_offset), "r2_x": float(r2[0]), "r2_y": float(r2[1]), "r2_yaw": float(r2[2]),
             "xy_error": float(np.linalg.norm(d[:, :2], axis=1).mean()),
             "zero_xy_error": float(np.linalg.norm(true[:, :2] - true[:, :2].mean(0), axis=1).mean()),
             "bearing_error_deg": float(bearing[far].mean()) if far.any() else float("nan")}  # fmt: skip
@@ -404,10 +500,13 @@ def evaluate_imagined(critic: GoalDistanceCritic, routes: LatentRoutes, bank: Im
 
 def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path, cfg: CriticTrainConfig,
                  critic_cfg: CriticConfig, record: dict | None = None, bank: ImaginedBank | None = None,
-                 val_bank: ImaginedBank | None = None, horizon: int = 4) -> Path | None:  # fmt: skip
+                 val_bank: ImaginedBank | None = None, horizon: int = 4, views: LatentViews | None = None,
+                 val_views: LatentViews | None = None) -> Path | None:  # fmt: skip
     """Train (resuming from out/last) and export out/final; returns the final folder (None when
     `stop_after` stopped it first). With `bank`, a share of each batch pairs imagined frames; with
-    `val_bank` the early stopping reads the imagined validation frames' ranking (what planning uses)."""
+    `val_bank` the early stopping reads the imagined validation frames' ranking (what planning uses).
+    With `views` (and a pose head) a share of the pose batch pairs off-route views; `val_views` are
+    scored beside the validation route pairs."""
     out = Path(out)
     c, h = train.latent_shape[0], train.latent_shape[1]
     if (c, h) != (critic_cfg.latent_channels, critic_cfg.latent_size):
@@ -448,6 +547,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     if (out / "best" / "metrics.json").is_file():
         q = json.loads((out / "best" / "metrics.json").read_text())["validation_quick"]
         best_rank = _criterion(q, val_bank is not None, critic_cfg.pose_head)
+    n_view = int(round(cfg.pose_batch * cfg.view_share)) if views is not None and critic_cfg.pose_head else 0
     bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
     t0 = time.perf_counter()
     val_res: dict = {}
@@ -473,8 +573,13 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         critic.train()
         loss, logs = critic_loss(critic(z, g), torch.from_numpy(p.offset), torch.from_numpy(p.far))
         if critic_cfg.pose_head:
-            pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch, rng, critic_cfg.pose_max_offset)
+            pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch - n_view, rng, critic_cfg.pose_max_offset)
             pz, pgl, target = train.gather(pj, pt), train.gather(pj, pg), train.relative_pose(pj, pt, pg)
+            if n_view:
+                v, vj, vg = sample_view_pose_pairs(views, train.lengths, n_view, rng, critic_cfg.pose_max_offset)
+                pz = torch.cat([pz, torch.from_numpy(views.latents[v].astype(np.float32))])
+                pgl = torch.cat([pgl, train.gather(vj, vg)])
+                target = torch.cat([target, view_relative_pose(train, views, v, vg)])
             if cfg.noise > 0:
                 pz = pz + cfg.noise * torch.from_numpy(rng.standard_normal(pz.shape).astype(np.float32))
             if cfg.mirror:  # the mirrored pair's goal lies on the other side, turned the other way
@@ -496,6 +601,8 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
             val_res = evaluate_critic(critic, val, pairs=2048, triples=1024)
             if val_bank is not None:
                 val_res["imagined"] = evaluate_imagined(critic, val, val_bank, horizon, triples=1024)
+            if val_views is not None and critic_cfg.pose_head:
+                val_res["pose_views"] = evaluate_view_pose(critic, val, val_views, pairs=2048)
             crit = _criterion(val_res, val_bank is not None, critic_cfg.pose_head)
             row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"),
                        val_imagined_rank=val_res.get("imagined", {}).get("route_rank_accuracy"),
@@ -521,7 +628,10 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     final_val = evaluate_critic(critic, val) if val is not None else {}
     if val_bank is not None:
         final_val["imagined"] = evaluate_imagined(critic, val, val_bank, horizon)
-    chosen_by = "last step" if val is None else ("validation pose xy_error" if critic_cfg.pose_head else
+    if val_views is not None and critic_cfg.pose_head:
+        final_val["pose_views"] = evaluate_view_pose(critic, val, val_views)
+    chosen_by = "last step" if val is None else ("validation pose xy_error" + (" (route and view pairs)" if val_views is not None else "")
+                                                 if critic_cfg.pose_head else
                                                  "validation imagined route_rank_accuracy" if val_bank is not None else "validation rank_accuracy")
     metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": chosen_by,
                "train_seconds_this_segment": time.perf_counter() - t0, **(record or {})}  # fmt: skip
@@ -530,9 +640,11 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
 
 def _criterion(val_res: dict, imagined: bool, pose: bool) -> float:
     """Early stopping's figure, larger is better: with a pose head its validation position error
-    (what steering reads), else the (imagined) ranking accuracy (what goal progress reads)."""
+    (what steering reads; the mean of the route and the off-route view pairs' where views are scored),
+    else the (imagined) ranking accuracy (what goal progress reads)."""
     if pose:
-        return -float(val_res["pose"]["xy_error"])
+        errors = [float(val_res[k]["xy_error"]) for k in ("pose", "pose_views") if k in val_res]
+        return -float(np.mean(errors))
     return float(val_res["imagined"]["route_rank_accuracy"] if imagined else val_res.get("rank_accuracy", -1.0))
 
 
@@ -567,6 +679,25 @@ def _banks(a, carve, train: LatentRoutes, val: LatentRoutes) -> tuple[ImaginedBa
     return out["train"], out["val"], model.config.frames.horizon
 
 
+def _views(a, train: LatentRoutes, val: LatentRoutes) -> tuple[LatentViews, LatentViews]:
+    """The off-route views of the train and validation carves, cached in OUT/views_{train,val}.npz (a
+    resumed run reuses them; they are a function of the carve, --views and --seed)."""
+    out = {}
+    for part, routes, per_traj, salt in (("train", train, a.views, 31), ("val", val, max(4, a.views // 3), 32)):
+        f = Path(a.out) / f"views_{part}.npz"
+        if f.is_file():
+            with np.load(f, allow_pickle=False) as z:
+                out[part] = LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
+            continue
+        views = encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)))
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.stem}.tmp.npz")
+        np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t)
+        tmp.replace(f)
+        out[part] = views
+    return out["train"], out["val"]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="navwm-train-critic", description="Train (or evaluate) the goal-progress critic on the latent cache.")
     p.add_argument("--data", required=True, help="GNM root (its splits and scene meta)")
@@ -587,11 +718,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose-head", action="store_true", help="also train the goal-pose head (the goal scorer's estimate, navwm.model.critic)")
     p.add_argument("--pose-max-offset", type=int, default=CriticConfig.pose_max_offset)
     p.add_argument("--pose-batch", type=int, default=CriticTrainConfig.pose_batch)
+    p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
+    p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
+    p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
     if (a.out is None) == (a.evaluate is None):
         p.error("give --out to train or --evaluate CRITIC to evaluate")
+    if a.views < 0 or a.views and not (a.pose_head and a.views_vae):
+        p.error("--views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
     for what, path in (("--data", a.data), ("--cache", a.cache)):
         if not Path(path).is_dir():
             print(f"navwm-train-critic: {what} {path} is not a folder", file=sys.stderr)
@@ -610,13 +746,20 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
         return 0
     cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
-                            imagined_share=a.imagined_share, pose_batch=a.pose_batch)  # fmt: skip
+                            imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
     bank = val_bank = None
     horizon = 4
     if a.imagine:
         bank, val_bank, horizon = _banks(a, carve, train, val)
+    views = val_views = None
+    if a.views:
+        try:
+            views, val_views = _views(a, train, val)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"navwm-train-critic: {e}", file=sys.stderr)
+            return 2
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
                         pose_max_offset=a.pose_max_offset)  # fmt: skip
@@ -625,8 +768,9 @@ def main(argv: list[str] | None = None) -> int:
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
               "trajectories_shorter_than_max_offset": int((train.lengths <= a.max_offset).sum()),
               "train_trajectories": len(train.lengths), "imagined_by": a.imagine,
-              "imagined_frames": 0 if bank is None else int(len(bank.traj))}  # fmt: skip
-    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon)
+              "imagined_frames": 0 if bank is None else int(len(bank.traj)), "off_route_views": 0 if views is None else len(views),
+              "views_vae": a.views_vae if views is not None else None}  # fmt: skip
+    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views)
     print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
     return 0
 

@@ -152,53 +152,14 @@ def load_routes(data: str | GNMRoot, names: dict[str, list[str]], image_size: in
 
 def render_views(data: str | GNMRoot, routes: Routes, per_traj: int, rng: np.random.Generator, lateral_m: float = 0.6,
                  progress: bool = True) -> Routes:  # fmt: skip
-    """`routes` with `per_traj` rendered off-route views of each trajectory (module docstring, "view"),
-    from the trajectory's scene (meta.json family / seed, rebuilt by navwm.scenes) with its camera."""
-    import cv2
-
-    from navwm.eval.rollout import scene_and_renderer
-    from navwm.render import CameraIntrinsics
+    """`routes` with `per_traj` rendered off-route views of each trajectory (module docstring, "view";
+    navwm.train.views.render_off_route)."""
+    from navwm.train.views import render_off_route
 
     gnm = data if isinstance(data, GNMRoot) else GNMRoot(data)
-    s = routes.frames.shape[1]
-    frames, poses, trajs, ts = [], [], [], []
-    t0 = time.perf_counter()
-    trajs_read = [gnm.load_trajectory(*rid) for rid in routes.ids]
-    # Scene by scene, so the renderer cache (scene_and_renderer) builds each scene once.
-    order = sorted(range(len(trajs_read)), key=lambda j: json.dumps((trajs_read[j].meta or {}).get("scene", {}), sort_keys=True))
-    for j in order:
-        tr = trajs_read[j]
-        meta = tr.meta or {}
-        if "scene" not in meta or "camera" not in meta:
-            continue  # upstream data: no scene to render from
-        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
-        intr = CameraIntrinsics.from_dict(meta["camera"])
-        cam_h = float(meta.get("camera_height", scene.camera_height))
-        picked = []
-        for _ in range(per_traj * 4):
-            if len(picked) == per_traj:
-                break
-            t = int(rng.integers(len(tr)))
-            xy = tr.position[t] + rng.normal(0.0, lateral_m, 2)
-            if not bool(scene.occupancy.is_free(xy)):
-                continue
-            dyaw = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.normal(0.0, math.radians(30.0))
-            picked.append((t, np.array([xy[0], xy[1], float(np.arctan2(np.sin(tr.yaw[t] + dyaw), np.cos(tr.yaw[t] + dyaw)))])))
-        if not picked:
-            continue
-        pose = np.stack([p for _, p in picked])
-        rgb = renderer.render(pose, intr, cam_h).rgb  # (P, H, W, 3)
-        if rgb.shape[1:3] != (s, s):
-            rgb = np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in rgb])
-        frames.append(rgb), poses.append(pose)
-        trajs += [j] * len(picked)
-        ts += [t for t, _ in picked]
-    if not frames:
-        raise ValueError(f"{gnm.root}: no trajectory with a scene to render views from")
-    if progress:
-        print(f"navwm-train-goal-reader: {len(ts)} off-route views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
-    return replace(routes, view_frames=np.concatenate(frames), view_pose=np.concatenate(poses),
-                               view_traj=np.asarray(trajs, np.int64), view_t=np.asarray(ts, np.int64))  # fmt: skip
+    v = render_off_route([gnm.load_trajectory(*rid) for rid in routes.ids], per_traj, rng, routes.frames.shape[1], lateral_m,
+                         "navwm-train-goal-reader" if progress else None)  # fmt: skip
+    return replace(routes, view_frames=v.frames, view_pose=v.pose, view_traj=v.traj, view_t=v.t)
 
 
 # --------------------------------------------------------------------------- pairs

@@ -1,0 +1,93 @@
+"""Off-route views: frames rendered from poses beside the recorded routes (issue 14).
+
+The recorded trajectories only ever look along their route, so a goal reader trained on them learns
+"the goal is ahead". In the closed loop the robot strays and turns, and along the rollouts the goal
+readers were off by 5 degrees for goals ahead and by 20-130 degrees for goals beside or behind
+(docs/history.md, thirteenth stop). `render_off_route` renders what such states look like, from the
+trajectory's own scene (meta.json family / seed, rebuilt by navwm.scenes) with its own camera:
+
+    position  the route frame t's position plus N(0, lateral_m) per axis, kept only in free space
+              (the scene's occupancy; up to 4 draws a view)
+    heading   the route's heading at t plus, with chance 1/2, a uniform angle (any heading: goals
+              beside and behind), else N(0, 30 degrees) (goals a little off the heading)
+
+Each view remembers its trajectory and t, so a trainer pairs it with route frames t + o of the same
+trajectory and labels the pair with the goal frame's pose seen from the view's pose. Used by the RGB
+goal reader (navwm.train.goal_reader, on pixels) and the critic's pose head (navwm.train.critic, on
+the VAE latents of the views).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+HEADING_SIGMA = math.radians(30.0)  # the heading offset's spread when it is not uniform
+
+
+@dataclass
+class OffRouteViews:
+    """V rendered views: frames[v] seen from pose[v] (world x, y metres, yaw), made beside frame t[v]
+    of trajectory traj[v] (an index into the list of trajectories given to `render_off_route`)."""
+
+    frames: np.ndarray  # (V, S, S, 3) uint8
+    pose: np.ndarray  # (V, 3)
+    traj: np.ndarray  # (V,) int64
+    t: np.ndarray  # (V,) int64
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def render_off_route(trajectories: list, per_traj: int, rng: np.random.Generator, image_size: int, lateral_m: float = 0.6,
+                     progress: str | None = None) -> OffRouteViews:  # fmt: skip
+    """`per_traj` views of each loaded trajectory (navwm.data.gnm.Trajectory) that names its scene and
+    camera in meta.json (the others, upstream data, are skipped), resized to image_size with INTER_AREA
+    like the recorded frames. `progress`: a program name to print the count and time under."""
+    import cv2
+
+    from navwm.eval.rollout import scene_and_renderer
+    from navwm.render import CameraIntrinsics
+
+    if per_traj < 1 or image_size < 1 or lateral_m < 0:
+        raise ValueError(f"render_off_route: need per_traj >= 1, image_size >= 1, lateral_m >= 0; got {per_traj}, {image_size}, {lateral_m}")
+    frames, poses, trajs, ts = [], [], [], []
+    t0 = time.perf_counter()
+    # Scene by scene, so the renderer cache (scene_and_renderer) builds each scene once.
+    order = sorted(range(len(trajectories)), key=lambda j: json.dumps((trajectories[j].meta or {}).get("scene", {}), sort_keys=True))
+    for j in order:
+        tr = trajectories[j]
+        meta = tr.meta or {}
+        if "scene" not in meta or "camera" not in meta:
+            continue
+        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+        intr = CameraIntrinsics.from_dict(meta["camera"])
+        cam_h = float(meta.get("camera_height", scene.camera_height))
+        picked = []
+        for _ in range(per_traj * 4):
+            if len(picked) == per_traj:
+                break
+            t = int(rng.integers(len(tr)))
+            xy = tr.position[t] + rng.normal(0.0, lateral_m, 2)
+            if not bool(scene.occupancy.is_free(xy)):
+                continue
+            dyaw = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.normal(0.0, HEADING_SIGMA)
+            picked.append((t, np.array([xy[0], xy[1], float(np.arctan2(np.sin(tr.yaw[t] + dyaw), np.cos(tr.yaw[t] + dyaw)))])))
+        if not picked:
+            continue
+        pose = np.stack([p for _, p in picked])
+        rgb = renderer.render(pose, intr, cam_h).rgb  # (P, H, W, 3)
+        if rgb.shape[1:3] != (image_size, image_size):
+            rgb = np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in rgb])
+        frames.append(rgb), poses.append(pose)
+        trajs += [j] * len(picked)
+        ts += [t for t, _ in picked]
+    if not frames:
+        raise ValueError("render_off_route: no trajectory names a scene and camera in its meta.json to render views from")
+    if progress:
+        print(f"{progress}: {len(ts)} off-route views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
+    return OffRouteViews(np.concatenate(frames), np.concatenate(poses), np.asarray(trajs, np.int64), np.asarray(ts, np.int64))

@@ -1,0 +1,122 @@
+"""Off-route views (navwm.train.views) and the critic's pose head trained on them: the views lie in
+free space beside their route frame and are what the scene's renderer shows from their pose; the
+critic encodes them with the cache's own VAE only (another VAE is refused by name); view pairs are
+labelled with the goal frame's pose seen from the view; and a short training on view pairs learns them."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from navwm.data.gnm import GNMRoot
+from navwm.eval.rollout import scene_and_renderer
+from navwm.geometry import to_local
+from navwm.model.critic import GoalDistanceCritic
+from navwm.render import CameraIntrinsics
+from navwm.train import critic as T
+from navwm.train.views import render_off_route
+from navwm.train.vae import load_vae
+from test_critic import POSE, FakePoseRoutes
+from test_latents import pipeline  # noqa: F401  (the tiny benchmark, VAE and latent cache fixture)
+
+
+def _trajectories(data):
+    gnm = GNMRoot(data)
+    ds = gnm.datasets[0]
+    return gnm, ds, [gnm.load_trajectory(ds, n) for n in gnm.traj_names(ds, "train")]
+
+
+def test_views_lie_in_free_space_beside_their_route_and_show_the_scene(pipeline):  # noqa: F811
+    _, data, _ = pipeline
+    gnm, ds, trajs = _trajectories(data)
+    v = render_off_route(trajs, 6, np.random.default_rng(0), 32, lateral_m=0.4)
+    assert len(v) == 6 * len(trajs) and v.frames.shape == (len(v), 32, 32, 3) and v.frames.dtype == np.uint8
+    again = render_off_route(trajs, 6, np.random.default_rng(0), 32, lateral_m=0.4)
+    np.testing.assert_array_equal(v.frames, again.frames)  # deterministic for a seed
+    for i in range(len(v)):
+        tr = trajs[v.traj[i]]
+        meta = tr.meta
+        scene, renderer = scene_and_renderer(meta["scene"]["family"], int(meta["scene"]["seed"]))
+        assert scene.occupancy.is_free(v.pose[i, :2])
+        assert np.hypot(*(v.pose[i, :2] - tr.position[v.t[i]])) < 5 * 0.4  # beside route frame t (5 sigma)
+        if i < 3:  # the view is what the renderer shows from its pose, with the trajectory's camera
+            rgb = renderer.render(v.pose[i][None], CameraIntrinsics.from_dict(meta["camera"]),
+                                  float(meta.get("camera_height", scene.camera_height))).rgb[0]  # fmt: skip
+            np.testing.assert_array_equal(v.frames[i], rgb)
+    turned = np.abs(np.arctan2(np.sin(v.pose[:, 2] - [trajs[j].yaw[t] for j, t in zip(v.traj, v.t)]),
+                               np.cos(v.pose[:, 2] - [trajs[j].yaw[t] for j, t in zip(v.traj, v.t)])))  # fmt: skip
+    assert turned.max() > np.radians(60)  # some views look well away from the route
+    with pytest.raises(ValueError, match="per_traj"):
+        render_off_route(trajs, 0, np.random.default_rng(0), 32)
+
+
+def test_critic_views_are_encoded_by_the_caches_vae_only(pipeline, tmp_path):  # noqa: F811
+    base, data, cache = pipeline
+    gnm, ds, trajs = _trajectories(data)
+    routes = T.LatentRoutes(data, cache, {ds: gnm.traj_names(ds, "train")})
+    views = T.encode_views(routes, base / "vae" / "final", 3, np.random.default_rng(1))
+    assert views.latents.shape == (len(views), *routes.latent_shape) and views.latents.dtype == np.float16
+    frames = render_off_route(trajs, 3, np.random.default_rng(1), 32)
+    vae = load_vae(base / "vae" / "final")
+    with torch.no_grad():
+        want = vae.encode_scaled(torch.from_numpy(frames.frames).permute(0, 3, 1, 2).float() / 255.0).numpy()
+    np.testing.assert_allclose(views.latents.astype(np.float32), want, atol=2e-2, rtol=1e-2)  # float16 storage
+    np.testing.assert_allclose(views.pose[:, :2] * gnm.spacing(ds), frames.pose[:, :2], atol=1e-9)  # spacing units
+    other = tmp_path / "other_vae"
+    shutil.copytree(base / "vae" / "final", other)
+    w = load_vae(other).state_dict()
+    from safetensors.torch import save_file
+
+    save_file({k: (t + 0.01 if t.is_floating_point() else t).contiguous() for k, t in w.items()}, str(other / "model.safetensors"))
+    with pytest.raises(ValueError, match="other_vae.*not the VAE that made the latent cache"):
+        T.encode_views(routes, other, 3, np.random.default_rng(1))
+    with pytest.raises(FileNotFoundError, match="no model.safetensors"):
+        T.encode_views(routes, tmp_path, 3, np.random.default_rng(1))
+
+
+def _route_views(routes, per_traj=8, turn=0.0, seed=0):
+    """Views standing exactly on route frames (their latents), turned by `turn`: labels are checkable."""
+    rng = np.random.default_rng(seed)
+    traj = np.repeat(np.arange(len(routes.lengths)), per_traj)
+    t = np.array([rng.integers(routes.lengths[j]) for j in traj])
+    lat = np.stack([routes.latents[j][i] for j, i in zip(traj, t)])
+    pose = np.stack([np.r_[routes.poses[j][0][i], routes.poses[j][1][i] + turn] for j, i in zip(traj, t)])
+    return T.LatentViews(lat, pose, traj.astype(np.int64), t.astype(np.int64))
+
+
+def test_view_pairs_are_labelled_from_the_views_pose():
+    routes = FakePoseRoutes([20, 30], ["a/0", "b/0"])
+    views = _route_views(routes, 5, turn=np.pi / 2)  # on the route, turned left by 90 degrees
+    v, j, g = T.sample_view_pose_pairs(views, routes.lengths, 400, np.random.default_rng(0), 6)
+    assert (j == views.traj[v]).all() and (g >= views.t[v]).all() and (g - views.t[v] <= 6).all() and (g < routes.lengths[j]).all()
+    got = T.view_relative_pose(routes, views, v, g).numpy()
+    # The route runs along +x one unit a frame; seen from a pose turned to +y the goal lies to the right.
+    off = (g - views.t[v]).astype(np.float32)
+    np.testing.assert_allclose(got, np.stack([np.zeros_like(off), -off, np.full_like(off, -np.pi / 2)], 1), atol=1e-5)
+    for i in range(20):  # and to_local agrees
+        pos, yaw = routes.poses[j[i]]
+        xy, dy = to_local(pos[g[i]][None], yaw[g[i]][None], views.pose[v[i], :2], float(views.pose[v[i], 2]))
+        np.testing.assert_allclose(got[i], [xy[0, 0], xy[0, 1], dy[0]], atol=1e-5)
+    with pytest.raises(ValueError, match="no views"):
+        T.sample_view_pose_pairs(T.LatentViews(views.latents[:0], views.pose[:0], views.traj[:0], views.t[:0]), routes.lengths, 4,
+                                 np.random.default_rng(0), 6)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_short_training_on_view_pairs_learns_them(tmp_path):
+    routes = FakePoseRoutes([40, 40, 30, 30], ["a/0", "a/0", "b/0", "b/1"])
+    views, val_views = _route_views(routes, 16, seed=0), _route_views(routes, 8, seed=1)
+    cfg = T.CriticTrainConfig(steps=150, batch=32, lr=3e-3, warmup=10, val_every=75, ckpt_every=75, noise=0.0, pose_batch=64, view_share=0.5)
+    before = T.evaluate_view_pose(GoalDistanceCritic(POSE), routes, val_views, pairs=256)
+    T.train_critic(routes, routes, tmp_path / "run", cfg, POSE, views=views, val_views=val_views)
+    critic = GoalDistanceCritic.from_pretrained(tmp_path / "run" / "final")
+    after = T.evaluate_view_pose(critic, routes, val_views, pairs=256)
+    assert after["xy_error"] < 0.5 * before["xy_error"] and after["xy_error"] < 0.6 * after["zero_xy_error"]
+    m = json.loads((tmp_path / "run" / "final" / "metrics.json").read_text())
+    assert m["chosen_by"] == "validation pose xy_error (route and view pairs)" and "pose_views" in m["validation"]
+    with pytest.raises(ValueError, match="view_share"):
+        T.CriticTrainConfig(view_share=1.5)
