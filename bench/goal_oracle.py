@@ -11,6 +11,9 @@ in the closed loop on the committed test episodes, by
     true         the goal's true pose in the robot frame (privileged: what a perfect goal reader gives)
     true:S       the true pose with Gaussian bearing noise of S degrees and range noise of S % per
                  decision (a reader of that accuracy)
+    bearing      the checkpoint's bearing at the true range, and
+    range        the true bearing at the checkpoint's range: which of the two parts of the reading
+                 costs the episodes
 
 and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
@@ -64,10 +67,10 @@ def main() -> None:
             kind, _, noise = reading.partition(":")
             if kind.startswith("reader="):
                 readers[reading] = ("model", 0.0, GoalReader.from_pretrained(kind.split("=", 1)[1]))
-            elif kind == "model" and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()):
+            elif kind in ("model", "bearing", "range") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()):
                 readers[reading] = (kind, float(noise or 0.0), None)
             else:
-                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true or true:S")
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing or range")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
         for _, _, reader in readers.values():  # a reader for frames of another size is refused here
@@ -124,7 +127,15 @@ def main() -> None:
                 state["st"] = st
                 return d.goal_frame
 
-            pr.estimate_goal = logged if kind == "model" else true_estimate
+            def mixed(enc, goal, d=d, state=state, keep=kind):
+                est = logged(enc, goal)  # logged: the model's own reading's errors
+                xy, yaw = truth(d, state["st"])
+                r_true, b_true = float(np.hypot(*xy)) / d.spacing, float(np.arctan2(xy[1], xy[0]))
+                r_est, b_est = float(np.hypot(*est[:2])), float(np.arctan2(est[1], est[0]))
+                r, b = (r_true, b_est) if keep == "bearing" else (r_est, b_true)
+                return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
+
+            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range") else true_estimate
             st = start_rollout(d, pr, rc, goal_provider=provider)
             while not st.done:
                 step(st)

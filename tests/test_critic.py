@@ -214,3 +214,27 @@ def test_short_training_learns_the_goal_pose(tmp_path):
     assert after["r2_x"] > 0.7
     metrics = json.loads((tmp_path / "run" / "final" / "metrics.json").read_text())
     assert metrics["chosen_by"] == "validation pose xy_error" and "pose" in metrics["validation"]
+
+
+def test_correlation_branch_matches_shifted_content_and_round_trips(tmp_path):
+    cfg = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0, pose_head=True,
+                       correlation=6)  # fmt: skip
+    torch.manual_seed(0)
+    c = GoalDistanceCritic(cfg).eval()
+    z = torch.randn(3, 2, 8, 8)
+    out = c(z, z[:1])
+    assert out["pose"].shape == (3, 3) and torch.isfinite(out["pose"]).all()
+    # The volume: goal cell k against frame cell (i, j). A goal equal to the frame peaks on the diagonal.
+    m = torch.nn.functional.normalize(c.match(torch.cat([z[:1], z[:1]])), dim=1)
+    vol = torch.einsum("bfij,bfk->bkij", m[:1], m[1:].flatten(2))[0]  # (16, 4, 4)
+    assert vol.shape == (16, 4, 4)
+    assert torch.equal(vol.flatten(1).argmax(1), torch.arange(16))  # each goal cell matches itself best
+    c.save_pretrained(tmp_path / "c")
+    back = GoalDistanceCritic.from_pretrained(tmp_path / "c")
+    torch.testing.assert_close(back(z, z[:1])["pose"], out["pose"])
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["correlation"] == 6
+    assert CriticConfig.from_dict({k: v for k, v in json.loads(POSE.to_json()).items() if k != "correlation"}).correlation == 0  # older folders
+    with pytest.raises(ValueError, match="correlation"):
+        CriticConfig(latent_size=8, channels=(8, 8), correlation=-1)
+    with pytest.raises(ValueError, match="correlation"):
+        CriticConfig(latent_size=8, channels=(8,), correlation=4)

@@ -29,7 +29,17 @@ per family and 0.61 / 0.41 / 0.46 on 31 (issue 14's notes), which is why the ben
 training scenes per family.
 
 The network: [z ; g ; z - g] (3C, h, h) -> three 3x3 conv stages (stride 1, 2, 2, GroupNorm, SiLU)
--> flatten -> MLP (dropout before the last layer) -> 2 outputs (5 with the pose head). Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
+-> flatten -> MLP (dropout before the last layer) -> 2 outputs (5 with the pose head).
+
+With `correlation` = K > 0 a matching branch joins before the MLP: one siamese encoder (two 3x3 convs,
+the second stride 2) maps z and g to unit feature vectors on an (h/2, h/2) grid each; their dot
+products, every goal cell against every frame cell, form a volume (B, (h/2)^2, h/2, h/2) laid out
+on the FRAME's grid (channel = goal cell), which two convs (K channels, stride 1 then 2) read down to
+the trunk's grid. Why: the trunk fuses z and g cell by cell, so a goal whose content stands off the
+frame's centre is only found through the receptive field, and along rendered off-route views the pose
+head read goals 30-45 degrees off the heading as 5-8 degrees off (the forest: 0), i.e. "ahead"
+(docs/history.md, fourteenth stop). A match of the goal's content in the left of the frame is a goal
+to the left, in any scene: the volume says where, the convs read it. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
 (+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
 
 Letters: B batch, C latent channels, h latent size.
@@ -69,6 +79,7 @@ class CriticConfig:
     pose_head: bool = False  # also predict the goal's relative pose (module docstring); False keeps older critics loadable
     pose_max_offset: int = 24  # same-route offsets (steps) the pose head is trained on: 1..pose_max_offset
     pose_scale: float = 4.0  # spacing units per unit of the pose output (about a metre on the benchmark)
+    correlation: int = 0  # channels of the matching branch (module docstring); 0: none (older critics)
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -82,6 +93,9 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: dropout must lie in [0, 1), got {self.dropout}")
         if self.pose_max_offset < 1 or not self.pose_scale > 0:
             raise ValueError(f"CriticConfig: need pose_max_offset >= 1 and pose_scale > 0, got {self.pose_max_offset}, {self.pose_scale}")
+        if self.correlation < 0 or self.correlation and (self.latent_size % 2 or len(self.channels) < 2):
+            raise ValueError(f"CriticConfig: correlation must be >= 0 (0: off) and needs an even latent_size and >= 2 conv stages, "
+                             f"got {self.correlation}, {self.latent_size}, {self.channels}")  # fmt: skip
         if self.max_offset < 1 or self.far_distance < self.max_offset:
             raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
 
@@ -112,7 +126,16 @@ class GoalDistanceCritic(nn.Module):
             prev = ch
         self.convs = nn.Sequential(*layers)
         side = config.latent_size // 2 ** (len(config.channels) - 1)
-        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(prev * side * side, config.hidden), nn.SiLU(), nn.Dropout(config.dropout),
+        k = config.correlation
+        if k:
+            f = config.channels[min(1, len(config.channels) - 1)]
+            self.match = nn.Sequential(nn.Conv2d(c, f, 3, padding=1), nn.GroupNorm(min(8, f), f), nn.SiLU(), nn.Conv2d(f, f, 3, stride=2, padding=1))
+            cells = (config.latent_size // 2) ** 2
+            stages = [nn.Conv2d(cells, k, 3, padding=1), nn.GroupNorm(min(8, k), k), nn.SiLU()]
+            for _ in range(len(config.channels) - 2):  # down to the trunk's grid
+                stages += [nn.Conv2d(k, k, 3, stride=2, padding=1), nn.GroupNorm(min(8, k), k), nn.SiLU()]
+            self.match_read = nn.Sequential(*stages)
+        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear((prev + k) * side * side, config.hidden), nn.SiLU(), nn.Dropout(config.dropout),
                                  nn.Linear(config.hidden, 2 + 3 * config.pose_head))  # fmt: skip
         # Start at "an unrelated goal, half the offset range away": a neutral prior, not 0 steps; the
         # pose at the frame itself.
@@ -133,7 +156,14 @@ class GoalDistanceCritic(nn.Module):
         self._check(goal, "goal latents")
         goal = goal.expand_as(z)
         x = torch.cat([z, goal, z - goal], 1)  # (B, 3C, h, h)
-        out = self.mlp(self.convs(x))  # (B, 2) or (B, 5)
+        feats = self.convs(x)  # (B, F, s, s)
+        if self.config.correlation:
+            b = z.shape[0]
+            m = F.normalize(self.match(torch.cat([z, goal], 0)), dim=1)  # (2B, F', h/2, h/2) unit vectors
+            mz, mg = m[:b], m[b:]
+            vol = torch.einsum("bfij,bfk->bkij", mz, mg.flatten(2))  # (B, (h/2)^2, h/2, h/2): goal cell k against frame cell (i, j)
+            feats = torch.cat([feats, self.match_read(vol)], 1)
+        out = self.mlp(feats)  # (B, 2) or (B, 5)
         res = {"log_dist": out[:, 0], "far_logit": out[:, 1]}
         if self.config.pose_head:
             res["pose"] = torch.cat([out[:, 2:4] * self.config.pose_scale, out[:, 4:5]], 1)  # (B, 3)

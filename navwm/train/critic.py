@@ -718,6 +718,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose-head", action="store_true", help="also train the goal-pose head (the goal scorer's estimate, navwm.model.critic)")
     p.add_argument("--pose-max-offset", type=int, default=CriticConfig.pose_max_offset)
     p.add_argument("--pose-batch", type=int, default=CriticTrainConfig.pose_batch)
+    p.add_argument("--correlation", type=int, default=CriticConfig.correlation,
+                   help="channels of the matching branch (navwm.model.critic: goal-against-frame feature correlation); 0: none")
     p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
     p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
     p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
@@ -762,7 +764,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
-                        pose_max_offset=a.pose_max_offset)  # fmt: skip
+                        pose_max_offset=a.pose_max_offset, correlation=a.correlation)  # fmt: skip
     from navwm.train.trainer import git_commit
 
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
