@@ -18,8 +18,8 @@ in the closed loop on the committed test episodes, by
 and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
 the ceiling of the goal term and the accuracy a goal reader needs are measured before one is trained. Everything else is the
-report's closed loop (execute 2, slide contacts, 1.5 x budget, `imagine="scored"`). Options --memory
-and --steer as in navwm-eval. One process; run one group per core.
+report's closed loop (execute 2, slide contacts, 1.5 x budget, `imagine="scored"`). Options --memory,
+--steer and --primitives as in navwm-eval. One process; run one group per core.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ def main() -> None:
     p.add_argument("--reading", nargs="+", default=["model", "true"])
     p.add_argument("--memory", default=None, help="e.g. bumps,escape (navwm-eval --memory)")
     p.add_argument("--steer", default="", help="e.g. 4,8 (navwm-eval --steer)")
+    p.add_argument("--primitives", default="", help="e.g. 0:0.6,0:-0.6 (navwm-eval --primitives: forward step, turn rad per step)")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
@@ -82,7 +83,8 @@ def main() -> None:
         data = [load_episode_data(e, gnm, pr.cfg.frames.context, with_scene=True) for e in eps]
         steer = tuple(float(x) for x in a.steer.split(",") if x)
         steer = tuple(-d for d in reversed(steer)) + steer
-        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer)
+        prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
+        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims)
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
     except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line
