@@ -60,7 +60,7 @@ def main() -> None:
     except (ValueError, OSError, RuntimeError) as e:
         raise SystemExit(f"bench/goal_bearing.py: error: {e}") from None
     for name, pr in preds.items():
-        if not (pr.has_goal_estimate or pr.goal_reader is not None):
+        if not pr.has_goal_estimate:
             raise SystemExit(f"bench/goal_bearing.py: error: {name} has no goal estimate (no goal head, goal reader or critic pose head)")
     rng = np.random.default_rng(a.seed)
     for group in ("seen", "unseen"):

@@ -83,7 +83,10 @@ def main() -> None:
         data = [load_episode_data(e, gnm, pr.cfg.frames.context, with_scene=True) for e in eps]
         steer = tuple(float(x) for x in a.steer.split(",") if x)
         steer = tuple(-d for d in reversed(steer)) + steer
-        prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
+        try:
+            prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
+        except ValueError:
+            raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
         planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims)
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)

@@ -38,6 +38,15 @@ def to_local(positions: np.ndarray, yaws: np.ndarray, origin_xy: np.ndarray, ori
     return local, wrap_angle(np.asarray(yaws, dtype=np.float64) - origin_yaw)
 
 
+def to_local_rows(xy: np.ndarray, yaw: np.ndarray, origin_xy: np.ndarray, origin_yaw: np.ndarray, spacing=1.0) -> np.ndarray:
+    """`to_local` with one origin per row: poses (B, 2) / (B,) in the robot frames of origins (B, 2) /
+    (B,) -> (B, 3) float32 x, y (divided by `spacing`, a scalar or (B,)), yaw wrapped."""
+    d = np.asarray(xy, np.float64) - np.asarray(origin_xy, np.float64)  # (B, 2)
+    c, s = np.cos(origin_yaw), np.sin(origin_yaw)
+    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1) / np.reshape(np.asarray(spacing, np.float64), (-1, 1))
+    return np.concatenate([local, wrap_angle(np.asarray(yaw, np.float64) - origin_yaw)[:, None]], 1).astype(np.float32)
+
+
 def to_world(local_xy: np.ndarray, local_yaw: np.ndarray, origin_xy: np.ndarray, origin_yaw: float):
     """Inverse of `to_local`: (T, 2), (T,) in the origin's frame -> world (T, 2), (T,)."""
     local_xy = np.asarray(local_xy, dtype=np.float64)

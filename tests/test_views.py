@@ -120,3 +120,20 @@ def test_short_training_on_view_pairs_learns_them(tmp_path):
     assert m["chosen_by"] == "validation pose xy_error (route and view pairs)" and "pose_views" in m["validation"]
     with pytest.raises(ValueError, match="view_share"):
         T.CriticTrainConfig(view_share=1.5)
+
+
+def test_a_views_cache_of_other_settings_is_refused(tmp_path):
+    import argparse
+
+    routes = FakePoseRoutes([20, 30], ["a/0", "b/0"])
+    a = argparse.Namespace(out=str(tmp_path), views=6, seed=0, views_vae=None)
+    v = _route_views(routes, 2)
+    np.savez(tmp_path / "views_train.npz", latents=v.latents, pose=v.pose, traj=v.traj, t=v.t)  # no record of its settings
+    with pytest.raises(ValueError, match="views_train.npz: views made with other settings"):
+        T._views(a, routes, routes)
+    for part, per in (("train", 6), ("val", 4)):  # made with these settings: reused as it is
+        np.savez(tmp_path / f"views_{part}.npz", latents=v.latents, pose=v.pose, traj=v.traj, t=v.t, made_with=np.array([per, 0, 2]))
+    got, _ = T._views(a, routes, routes)
+    np.testing.assert_array_equal(got.latents, v.latents)
+    with pytest.raises(ValueError, match="other settings than --views 12"):
+        T._views(argparse.Namespace(out=str(tmp_path), views=12, seed=0, views_vae=None), routes, routes)

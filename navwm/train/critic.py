@@ -78,7 +78,7 @@ from tqdm import tqdm
 
 from navwm.data.validation import carve_validation, scene_key
 from navwm.io import atomic_directory
-from navwm.geometry import to_local
+from navwm.geometry import to_local, to_local_rows
 from navwm.model.critic import CriticConfig, GoalDistanceCritic, critic_loss, pose_loss
 
 MANIFEST = "manifest.json"  # of the latent cache (navwm.train.latents.MANIFEST; not imported: that pulls the data stack)
@@ -327,12 +327,13 @@ def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Ge
                          f"{MANIFEST}); views must be encoded like the cached frames")  # fmt: skip
     check_calibrated(vae_dir)
     vae = load_vae(vae_dir)
-    trajs = [routes.gnm.load_trajectory(*rid.split("/", 1)) for rid in routes.ids]
-    v = render_off_route(trajs, per_traj, rng, int(manifest["image_size"]), lateral_m, "navwm-train-critic")
+    ids = [rid.split("/", 1) for rid in routes.ids]  # (dataset, name)
+    v = render_off_route([routes.gnm.load_trajectory(ds, name) for ds, name in ids], per_traj, rng, int(manifest["image_size"]), lateral_m,
+                         "navwm-train-critic")  # fmt: skip
     x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
     with torch.no_grad():
         lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
-    spacing = np.array([float(routes.gnm.spacing(rid.split("/", 1)[0])) for rid in routes.ids])[v.traj]
+    spacing = np.array([float(routes.gnm.spacing(ds)) for ds, _ in ids])[v.traj]
     pose = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
     return LatentViews(lat, pose.astype(np.float64), v.traj, v.t)
 
@@ -351,12 +352,10 @@ def sample_view_pose_pairs(views: LatentViews, lengths: np.ndarray, n: int, rng:
 
 def view_relative_pose(routes: LatentRoutes, views: LatentViews, v: np.ndarray, g: np.ndarray) -> torch.Tensor:
     """(B, 3) route frame g of view v's trajectory, in the robot frame of the view's pose (spacing units, rad)."""
-    out = np.empty((len(v), 3))
-    for r, (vi, b) in enumerate(zip(v, g)):
-        pos, yaw = routes.poses[views.traj[vi]]
-        xy, dyaw = to_local(pos[b : b + 1], yaw[b : b + 1], views.pose[vi, :2], float(views.pose[vi, 2]))
-        out[r] = xy[0, 0], xy[0, 1], dyaw[0]
-    return torch.from_numpy(out.astype(np.float32))
+    j = views.traj[v]
+    xy = np.stack([routes.poses[a][0][b] for a, b in zip(j, g)]).reshape(-1, 2)
+    yaw = np.array([routes.poses[a][1][b] for a, b in zip(j, g)], np.float64)
+    return torch.from_numpy(to_local_rows(xy, yaw, views.pose[v, :2], views.pose[v, 2]))
 
 
 def sample_pose_pairs(lengths: np.ndarray, n: int, rng: np.random.Generator, max_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -681,18 +680,22 @@ def _banks(a, carve, train: LatentRoutes, val: LatentRoutes) -> tuple[ImaginedBa
 
 def _views(a, train: LatentRoutes, val: LatentRoutes) -> tuple[LatentViews, LatentViews]:
     """The off-route views of the train and validation carves, cached in OUT/views_{train,val}.npz (a
-    resumed run reuses them; they are a function of the carve, --views and --seed)."""
+    resumed run reuses them; they are a function of the carve, --views and --seed, which the file
+    records: a cache made with other settings is refused, not reused)."""
     out = {}
     for part, routes, per_traj, salt in (("train", train, a.views, 31), ("val", val, max(4, a.views // 3), 32)):
         f = Path(a.out) / f"views_{part}.npz"
+        made_with = np.array([per_traj, a.seed, len(routes.ids)], np.int64)
         if f.is_file():
             with np.load(f, allow_pickle=False) as z:
+                if "made_with" not in z or not np.array_equal(z["made_with"], made_with):
+                    raise ValueError(f"{f}: views made with other settings than --views {a.views} --seed {a.seed}; choose another --out")
                 out[part] = LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
             continue
         views = encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)))
         f.parent.mkdir(parents=True, exist_ok=True)
         tmp = f.with_name(f".{f.stem}.tmp.npz")
-        np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t)
+        np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, made_with=made_with)
         tmp.replace(f)
         out[part] = views
     return out["train"], out["val"]
@@ -728,6 +731,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(max(1, a.threads))
     if (a.out is None) == (a.evaluate is None):
         p.error("give --out to train or --evaluate CRITIC to evaluate")
+    if a.correlation < 0:
+        p.error(f"--correlation must be >= 0 (0: no matching branch), got {a.correlation}")
     if a.views < 0 or a.views and not (a.pose_head and a.views_vae):
         p.error("--views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
     for what, path in (("--data", a.data), ("--cache", a.cache)):

@@ -50,7 +50,7 @@ import torch
 
 from navwm.data.gnm import GNMRoot, read_frame
 from navwm.data.validation import carve_validation, scene_key
-from navwm.geometry import wrap_angle
+from navwm.geometry import to_local_rows
 from navwm.io import atomic_directory
 from navwm.model.goal_reader import GoalReader, GoalReaderConfig, GoalReaderError, reader_loss
 
@@ -112,16 +112,7 @@ class Routes:
 
     def relative_pose(self, rz: np.ndarray, rg: np.ndarray, spacing: np.ndarray) -> np.ndarray:
         """(B, 3) pose of rows rg in the robot frame of rows rz: x, y spacing units, yaw rad."""
-        return local_pose(self.position[rg], self.yaw[rg], self.position[rz], self.yaw[rz], spacing)
-
-
-def local_pose(xy: np.ndarray, yaw: np.ndarray, origin_xy: np.ndarray, origin_yaw: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """Poses (B, 2) metres / (B,) rad in the robot frames of origins (B, 2) / (B,), one origin a row ->
-    (B, 3) float32: x, y in spacing units (`spacing` (B,) metres), yaw wrapped (navwm.geometry.to_local per row)."""
-    d = np.asarray(xy, np.float64) - np.asarray(origin_xy, np.float64)  # (B, 2)
-    c, s = np.cos(origin_yaw), np.sin(origin_yaw)
-    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1) / np.asarray(spacing, np.float64)[:, None]
-    return np.concatenate([local, wrap_angle(np.asarray(yaw, np.float64) - origin_yaw)[:, None]], 1).astype(np.float32)
+        return to_local_rows(self.position[rg], self.yaw[rg], self.position[rz], self.yaw[rz], spacing)
 
 
 def load_routes(data: str | GNMRoot, names: dict[str, list[str]], image_size: int, progress: bool = True) -> Routes:
@@ -186,7 +177,7 @@ def sample_view_pairs(routes: Routes, n: int, rng: np.random.Generator, max_offs
     v = rng.integers(len(routes.view_frames), size=n)
     j, t = routes.view_traj[v], routes.view_t[v]
     g = routes.start[j] + np.minimum(t + rng.integers(0, max_offset + 1, n), routes.lengths[j] - 1)  # (n,)
-    pose = local_pose(routes.position[g], routes.yaw[g], routes.view_pose[v, :2], routes.view_pose[v, 2], routes.spacing[j])
+    pose = to_local_rows(routes.position[g], routes.yaw[g], routes.view_pose[v, :2], routes.view_pose[v, 2], routes.spacing[j])
     return Pairs(v.astype(np.int64), g.astype(np.int64), pose, np.full(n, -1, np.int64), np.ones(n, bool))
 
 
