@@ -238,3 +238,28 @@ def test_correlation_branch_matches_shifted_content_and_round_trips(tmp_path):
         CriticConfig(latent_size=8, channels=(8, 8), correlation=-1)
     with pytest.raises(ValueError, match="correlation"):
         CriticConfig(latent_size=8, channels=(8,), correlation=4)
+
+
+def test_match_scales_add_the_shrunk_goal_cells_and_round_trip(tmp_path):
+    cfg = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0, pose_head=True,
+                       correlation=6, match_scales=2)  # fmt: skip
+    torch.manual_seed(0)
+    c = GoalDistanceCritic(cfg).eval()
+    assert c.match_read[0].in_channels == 16 + 4  # the 4 x 4 grid of goal cells and the 2 x 2 grid of the goal shrunk 2x
+    z = torch.randn(3, 2, 8, 8)
+    out = c(z, z[:1])
+    assert out["pose"].shape == (3, 3) and torch.isfinite(out["pose"]).all()
+    c.save_pretrained(tmp_path / "c")
+    back = GoalDistanceCritic.from_pretrained(tmp_path / "c")
+    torch.testing.assert_close(back(z, z[:1])["pose"], out["pose"])
+    # The shrunk goal's channels are read: silencing them in the reader's first conv changes the pose.
+    with torch.no_grad():
+        c.match_read[0].weight[:, 16:] = 0.0
+    assert not torch.allclose(c(z, z[:1])["pose"], out["pose"])
+    assert CriticConfig.from_dict({k: v for k, v in json.loads(POSE.to_json()).items() if k != "match_scales"}).match_scales == 1  # older folders
+    with pytest.raises(ValueError, match="match_scales"):
+        CriticConfig(latent_size=8, channels=(8, 8), correlation=0, match_scales=2)  # no matching branch
+    with pytest.raises(ValueError, match="match_scales"):
+        CriticConfig(latent_size=8, channels=(8, 8), correlation=4, match_scales=3)  # 8 / 2^4: no grid left
+    with pytest.raises(ValueError, match="match_scales"):
+        CriticConfig(latent_size=8, channels=(8, 8), correlation=4, match_scales=0)

@@ -39,7 +39,10 @@ the trunk's grid. Why: the trunk fuses z and g cell by cell, so a goal whose con
 frame's centre is only found through the receptive field, and along rendered off-route views the pose
 head read goals 30-45 degrees off the heading as 5-8 degrees off (the forest: 0), i.e. "ahead"
 (docs/history.md, fourteenth stop). A match of the goal's content in the left of the frame is a goal
-to the left, in any scene: the volume says where, the convs read it. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
+to the left, in any scene: the volume says where, the convs read it. With `match_scales` S > 1 the
+goal latent is also average-pooled 2x, ..., 2^(S-1)x, encoded by the same siamese net and its cells
+added to the volume's channels: a goal further ahead shows its content smaller in the frame (a forest
+goal at 5 m is a quarter of the frame), where a same-scale match finds only look-alike trunks. Saved as `config.json` (type tag "navwm-critic") + `model.safetensors`
 (+ `metrics.json` of its training) in one folder; `from_pretrained` rebuilds and loads strictly.
 
 Letters: B batch, C latent channels, h latent size.
@@ -80,6 +83,9 @@ class CriticConfig:
     pose_max_offset: int = 24  # same-route offsets (steps) the pose head is trained on: 1..pose_max_offset
     pose_scale: float = 4.0  # spacing units per unit of the pose output (about a metre on the benchmark)
     correlation: int = 0  # channels of the matching branch (module docstring); 0: none (older critics)
+    # Goal scales the matching branch correlates (module docstring): 1 = the goal at the frame's scale
+    # only; 2 adds the goal shrunk 2x, 3 also 4x (a goal ahead shows its content smaller in the frame).
+    match_scales: int = 1
 
     def __post_init__(self):
         self.channels = tuple(int(c) for c in self.channels)
@@ -96,6 +102,9 @@ class CriticConfig:
         if self.correlation < 0 or self.correlation and (self.latent_size % 2 or len(self.channels) < 2):
             raise ValueError(f"CriticConfig: correlation must be >= 0 (0: off) and needs an even latent_size and >= 2 conv stages, "
                              f"got {self.correlation}, {self.latent_size}, {self.channels}")  # fmt: skip
+        if self.match_scales < 1 or self.match_scales > 1 and (not self.correlation or self.latent_size % 2 ** (self.match_scales + 1)):
+            raise ValueError(f"CriticConfig: match_scales must be >= 1, and above 1 needs correlation > 0 and latent_size divisible by "
+                             f"2^(match_scales + 1), got {self.match_scales}, {self.correlation}, {self.latent_size}")  # fmt: skip
         if self.max_offset < 1 or self.far_distance < self.max_offset:
             raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
 
@@ -130,7 +139,7 @@ class GoalDistanceCritic(nn.Module):
         if k:
             f = config.channels[min(1, len(config.channels) - 1)]
             self.match = nn.Sequential(nn.Conv2d(c, f, 3, padding=1), nn.GroupNorm(min(8, f), f), nn.SiLU(), nn.Conv2d(f, f, 3, stride=2, padding=1))
-            cells = (config.latent_size // 2) ** 2
+            cells = sum((config.latent_size // 2 ** (1 + i)) ** 2 for i in range(config.match_scales))
             stages = [nn.Conv2d(cells, k, 3, padding=1), nn.GroupNorm(min(8, k), k), nn.SiLU()]
             for _ in range(len(config.channels) - 2):  # down to the trunk's grid
                 stages += [nn.Conv2d(k, k, 3, stride=2, padding=1), nn.GroupNorm(min(8, k), k), nn.SiLU()]
@@ -161,7 +170,10 @@ class GoalDistanceCritic(nn.Module):
             b = z.shape[0]
             m = F.normalize(self.match(torch.cat([z, goal], 0)), dim=1)  # (2B, F', h/2, h/2) unit vectors
             mz, mg = m[:b], m[b:]
-            vol = torch.einsum("bfij,bfk->bkij", mz, mg.flatten(2))  # (B, (h/2)^2, h/2, h/2): goal cell k against frame cell (i, j)
+            goals = [mg.flatten(2)]  # (B, F', (h/2)^2) the goal's cells at the frame's scale
+            for i in range(1, self.config.match_scales):  # and shrunk 2^i x: (B, F', (h/2^(i+1))^2)
+                goals.append(F.normalize(self.match(F.avg_pool2d(goal, 2**i)), dim=1).flatten(2))
+            vol = torch.einsum("bfij,bfk->bkij", mz, torch.cat(goals, 2))  # (B, cells, h/2, h/2): goal cell k against frame cell (i, j)
             feats = torch.cat([feats, self.match_read(vol)], 1)
         out = self.mlp(feats)  # (B, 2) or (B, 5)
         res = {"log_dist": out[:, 0], "far_logit": out[:, 1]}

@@ -723,6 +723,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose-batch", type=int, default=CriticTrainConfig.pose_batch)
     p.add_argument("--correlation", type=int, default=CriticConfig.correlation,
                    help="channels of the matching branch (navwm.model.critic: goal-against-frame feature correlation); 0: none")
+    p.add_argument("--match-scales", type=int, default=CriticConfig.match_scales,
+                   help="with --correlation: goal scales the matching branch correlates (1: the frame's; 2 adds the goal shrunk 2x, 3 also 4x)")
     p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
     p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
     p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
@@ -733,6 +735,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("give --out to train or --evaluate CRITIC to evaluate")
     if a.correlation < 0:
         p.error(f"--correlation must be >= 0 (0: no matching branch), got {a.correlation}")
+    if a.match_scales < 1 or a.match_scales > 1 and not a.correlation:
+        p.error(f"--match-scales must be >= 1, and above 1 needs --correlation K > 0, got {a.match_scales} with --correlation {a.correlation}")
     if a.views < 0 or a.views and not (a.pose_head and a.views_vae):
         p.error("--views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
     for what, path in (("--data", a.data), ("--cache", a.cache)):
@@ -769,7 +773,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
-                        pose_max_offset=a.pose_max_offset, correlation=a.correlation)  # fmt: skip
+                        pose_max_offset=a.pose_max_offset, correlation=a.correlation, match_scales=a.match_scales)  # fmt: skip
     from navwm.train.trainer import git_commit
 
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
