@@ -42,6 +42,7 @@ def main() -> None:
     p.add_argument("--memory", default=None, help="e.g. bumps,escape (navwm-eval --memory)")
     p.add_argument("--steer", default="", help="e.g. 4,8 (navwm-eval --steer)")
     p.add_argument("--primitives", default="", help="e.g. 0:0.6,0:-0.6 (navwm-eval --primitives: forward step, turn rad per step)")
+    p.add_argument("--near-goal", type=float, default=0.0, help="metres (navwm-eval --near-goal: no intent term within this radius of the goal estimate)")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
@@ -87,7 +88,7 @@ def main() -> None:
             prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
         except ValueError:
             raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
-        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims)
+        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal)
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
     except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line

@@ -396,3 +396,41 @@ def test_steered_copies_of_the_most_probable_proposal_keep_its_probability_and_w
     for bad in ("0", "60", "x"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(base_args + ["--steer", bad])
+
+
+def test_near_goal_drops_the_intent_term_within_the_radius(tiny):
+    """PlannerConfig.near_goal: with the goal estimated nearer than the radius the foresight score is the
+    goal term alone (said in the explanation); farther, or off, the intent term counts as before."""
+    from navwm.eval.report import build_parser
+    from navwm.eval.scorers import ForesightWeights, ScoreInputs, score_goal, score_intent
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(6).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with torch.no_grad():  # "the goal is at (2, 1) spacing units"
+        critic.mlp[-1].weight.zero_()
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, 2.0, 1.0, 0.0]))
+    w = ForesightWeights(progress=0.0, safety=0.0, intent=1.0, goal=2.0, chosen_on={"split": "test"})
+    try:
+        tiny.attach_critic(critic)
+        sp = 0.25  # the goal 0.56 m away
+        near = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="foresight", weights=w, near_goal=1.0))
+        far = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="foresight", weights=w, near_goal=0.5))
+        off = P.plan(tiny, ctx, img, img, spacing=sp, config=P.PlannerConfig(scorer="foresight", weights=w))
+        inp = ScoreInputs(waypoints=near.candidates, goal_estimate=near.prediction.goal_estimate, probs=near.probs)
+        np.testing.assert_allclose(near.scores, 2.0 * score_goal(inp), atol=1e-9)
+        assert "intent term is dropped" in near.explanation
+        np.testing.assert_allclose(off.scores, 2.0 * score_goal(inp) + score_intent(inp), atol=1e-9)
+        np.testing.assert_allclose(far.scores, off.scores, atol=1e-12)
+        assert "intent term is dropped" not in far.explanation
+    finally:
+        tiny.critic = None
+    with pytest.raises(ValueError, match="near_goal"):
+        P.PlannerConfig(near_goal=-1.0)
+    base = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base + ["--near-goal", "2"]).near_goal == 2.0
+    for bad in ("-1", "x", "inf"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base + ["--near-goal", bad])

@@ -126,8 +126,17 @@ class PlannerConfig:
     # executed (PlanResult.stop_after = 1), so the robot replans at every step on its final approach
     # instead of every `execute` steps: a goal passed 0.65 m to the side at 0.25 m a step is a goal missed.
     approach_radius: float = 0.0
+    # Metres (0: off): while the goal estimate lies within this radius, the foresight scorer's intent term
+    # is dropped and the goal term picks the approach. Why: with the true goal pose, 8 of 18 seen failures
+    # drove past a goal 0.6-3.4 m beside the path, the most probable (straight) candidate kept by an
+    # intent log-probability gap (0.8 against 0.02) that the goal term's metre or two cannot outbid
+    # (docs/history.md, fourteenth stop). Near the goal the intent prior, trained on routes that pass
+    # through the goal frame rather than turn to it, has nothing left to say.
+    near_goal: float = 0.0
 
     def __post_init__(self):
+        if not (math.isfinite(self.near_goal) and self.near_goal >= 0):
+            raise ValueError(f"PlannerConfig.near_goal must be a finite number of metres >= 0 (0: off), got {self.near_goal!r}")
         if not (math.isfinite(self.approach_radius) and self.approach_radius >= 0):
             raise ValueError(f"PlannerConfig.approach_radius must be a finite number of metres >= 0 (0: off), got {self.approach_radius!r}")
         if self.goal_measure not in scoring.GOAL_MEASURES:
@@ -448,7 +457,10 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
-        inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, weights, cfg.intent_weight, memory)
+        near = cfg.near_goal > 0 and cfg.scorer == "foresight" and pred.goal_estimate is not None \
+            and float(np.hypot(*pred.goal_estimate[:2])) * sp < cfg.near_goal  # fmt: skip
+        used = dataclasses.replace(weights, intent=0.0) if near else weights
+        inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, used, cfg.intent_weight, memory)
         inputs.goal_measure = cfg.goal_measure
         if memory is not None and memory.config.map:
             if inputs.current_depth is not None:
@@ -461,6 +473,8 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         cost.frames_imagined = int(np.prod(pred.latents.shape[:2]))
     idx, scores = choose(raw, pred.probs, cfg.top_k)
     stop, why = None, explain("foresight", cfg.scorer, idx, scores, pred.waypoints, sp, pred.probs)
+    if near:
+        why = f"near the goal (estimated within {cfg.near_goal:g} m): the intent term is dropped; " + why
     override = None
     if memory is not None and memory.config.escape and memory.last_contact:
         geo = inputs.geometry  # score_inputs always sets it

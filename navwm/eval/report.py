@@ -161,7 +161,8 @@ def run_suite(args) -> Path:
     data = [load_episode_data(ep, gnm, ctx, with_scene=need_scene) for ep in episodes]
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
-                         steer=args.steer, goal_measure=args.goal_measure, approach_radius=args.approach_radius)  # fmt: skip
+                         steer=args.steer, goal_measure=args.goal_measure, approach_radius=args.approach_radius,
+                         near_goal=args.near_goal)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -638,6 +639,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label += ", goal term: closest approach"
             if r.get("approach_radius"):
                 label += f", one waypoint a decision within {r['approach_radius']:g} m of the goal estimate"
+            if r.get("near_goal"):
+                label += f", no intent term within {r['near_goal']:g} m of the goal estimate"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -924,6 +927,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--approach-radius", type=_approach_radius, default=0.0, metavar="M",
                    help="metres: within this distance of the goal estimate the foresight planner executes one waypoint per decision "
                         "(navwm.eval.planner.PlannerConfig.approach_radius); default 0 (off)")
+    p.add_argument("--near-goal", type=_near_goal, default=0.0, metavar="M",
+                   help="metres: within this distance of the goal estimate the foresight scorer drops its intent term and the goal "
+                        "term picks the approach (navwm.eval.planner.PlannerConfig.near_goal); default 0 (off)")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -982,15 +988,24 @@ def _planner_tag(planner: PlannerConfig, memory) -> str:
     tag += f"__prim{len(planner.primitives)}" if planner.primitives else ""
     tag += f"__steer{len(planner.steer)}" if planner.steer else ""
     tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" else ""
+    tag += f"__near{planner.near_goal:g}" if planner.near_goal > 0 else ""
     return tag + (f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 else "")
 
 
 def _planner_record(planner: PlannerConfig | None) -> dict:
     """A rollout file's record of the foresight planner's settings (None: not a foresight run)."""
     if planner is None:
-        return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None}
+        return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None, "near_goal": None}
     return {"primitives": [list(q) for q in planner.primitives], "steer": list(planner.steer), "goal_measure": planner.goal_measure,
-            "approach_radius": planner.approach_radius}
+            "approach_radius": planner.approach_radius, "near_goal": planner.near_goal}
+
+
+def _near_goal(text: str) -> float:
+    """--near-goal M -> metres, checked while the arguments are parsed."""
+    try:
+        return PlannerConfig(near_goal=float(text)).near_goal
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--near-goal {text!r}: {e}") from None
 
 
 def _approach_radius(text: str) -> float:
