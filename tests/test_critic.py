@@ -5,6 +5,7 @@ and the validation split is carved from training scenes only."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -263,3 +264,38 @@ def test_match_scales_add_the_shrunk_goal_cells_and_round_trip(tmp_path):
         CriticConfig(latent_size=8, channels=(8, 8), correlation=4, match_scales=3)  # 8 / 2^4: no grid left
     with pytest.raises(ValueError, match="match_scales"):
         CriticConfig(latent_size=8, channels=(8, 8), correlation=4, match_scales=0)
+
+
+def test_critic_ensemble_averages_its_members_and_round_trips(tmp_path):
+    from navwm.model.critic import CriticEnsemble
+
+    cfg = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0, pose_head=True)
+    torch.manual_seed(0)
+    a, b = GoalDistanceCritic(cfg).eval(), GoalDistanceCritic(cfg).eval()
+    with torch.no_grad():  # member poses (1, 2, yaw 3) and (3, 0, yaw -3): the yaws straddle +-pi
+        for m, bias in ((a, [1.0, 0.0, 1.0 / 4, 2.0 / 4, 3.0]), (b, [3.0, 2.0, 3.0 / 4, 0.0, -3.0])):
+            m.mlp[-1].weight.zero_()
+            m.mlp[-1].bias.copy_(torch.tensor(bias))
+    ens = CriticEnsemble([a, b]).eval()
+    z = torch.randn(3, 2, 8, 8)
+    out = ens(z, z[:1])
+    torch.testing.assert_close(out["log_dist"], torch.full((3,), 2.0))
+    torch.testing.assert_close(out["far_logit"], torch.full((3,), 1.0))
+    torch.testing.assert_close(out["pose"][:, :2], torch.tensor([[2.0, 1.0]] * 3))
+    assert torch.allclose(out["pose"][:, 2].abs(), torch.full((3,), math.pi), atol=1e-5)  # the circular mean, not 0
+    ens.save_pretrained(tmp_path / "ens")
+    back = GoalDistanceCritic.from_pretrained(tmp_path / "ens")  # either kind loads through the critic's loader
+    assert isinstance(back, CriticEnsemble) and len(back.members) == 2
+    torch.testing.assert_close(back(z, z[:1])["pose"], out["pose"])
+    torch.testing.assert_close(back.route_distance(z, z[:1]), torch.full((3,), math.expm1(2.0)))
+    other = GoalDistanceCritic(CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=24, far_distance=40.0))
+    with pytest.raises(CriticError, match="member 1"):
+        CriticEnsemble([a, other])
+    with pytest.raises(CriticError, match="at least 2"):
+        CriticEnsemble([a])
+    (tmp_path / "ens" / "ensemble.json").write_text('{"type": "navwm-critic-ensemble", "version": 1, "members": ["../x"]}')
+    with pytest.raises(CriticError, match="members"):
+        GoalDistanceCritic.from_pretrained(tmp_path / "ens")
+    (tmp_path / "ens" / "ensemble.json").write_text("{")
+    with pytest.raises(CriticError, match="ensemble.json"):
+        GoalDistanceCritic.from_pretrained(tmp_path / "ens")

@@ -210,7 +210,78 @@ class GoalDistanceCritic(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "GoalDistanceCritic":
+        """A critic folder, or an ensemble's (`ensemble.json` + member folders, `CriticEnsemble`)."""
+        if (Path(path) / ENSEMBLE_NAME).is_file():
+            return CriticEnsemble.from_pretrained(path, map_location)
         return load_folder(path, "critic", CriticError, lambda d, src: CriticConfig.from_dict(d, source=src), cls, map_location)
+
+
+ENSEMBLE_NAME = "ensemble.json"
+ENSEMBLE_TYPE = "navwm-critic-ensemble"
+
+
+class CriticEnsemble(GoalDistanceCritic):
+    """Several critics trained apart (other data, seeds or branches), read as one: the mean of their
+    log_dist and far_logit, the mean of their pose positions and the circular mean of their yaws. Why:
+    three critics with about the same validation error (the fifteenth stop's C, D, E) disagree most where
+    each is wrong, in the goal's bearing on scenes unlike their training ones; their mean has less
+    variance than any one of them. Members must read the same latents and share the head ranges
+    (max_offset, far_distance, pose_head), so `config` (the first member's) holds for all.
+
+    Saved as a folder: `ensemble.json` (type tag, version, member folder names) + one critic folder per
+    member; `GoalDistanceCritic.from_pretrained` loads either kind."""
+
+    def __init__(self, members: list[GoalDistanceCritic]):
+        nn.Module.__init__(self)
+        if len(members) < 2:
+            raise CriticError(f"CriticEnsemble needs at least 2 critics, got {len(members)}")
+        c0 = members[0].config
+        for i, m in enumerate(members[1:], 1):
+            c = m.config
+            if (c.latent_channels, c.latent_size, c.max_offset, c.far_distance, c.pose_head, c.pose_scale) != \
+                    (c0.latent_channels, c0.latent_size, c0.max_offset, c0.far_distance, c0.pose_head, c0.pose_scale):  # fmt: skip
+                raise CriticError(f"CriticEnsemble: member {i} reads other latents or has other head ranges than member 0 "
+                                  f"({c.latent_channels}x{c.latent_size}, max_offset {c.max_offset}, pose_head {c.pose_head} against "
+                                  f"{c0.latent_channels}x{c0.latent_size}, {c0.max_offset}, {c0.pose_head})")  # fmt: skip
+        self.config = c0
+        self.members = nn.ModuleList(members)
+
+    def forward(self, z: torch.Tensor, goal: torch.Tensor) -> dict[str, torch.Tensor]:
+        outs = [m(z, goal) for m in self.members]
+        res = {k: torch.stack([o[k] for o in outs]).mean(0) for k in ("log_dist", "far_logit")}
+        if self.config.pose_head:
+            poses = torch.stack([o["pose"] for o in outs])  # (M, B, 3)
+            yaw = torch.atan2(torch.sin(poses[..., 2]).mean(0), torch.cos(poses[..., 2]).mean(0))
+            res["pose"] = torch.cat([poses[..., :2].mean(0), yaw[:, None]], 1)
+        return res
+
+    def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:
+        from navwm.io import atomic_directory
+
+        def write(tmp: Path) -> None:
+            names = [str(i) for i in range(len(self.members))]
+            for n, m in zip(names, self.members):
+                GoalDistanceCritic.save_pretrained(m, tmp / n, dtype=dtype)
+            (tmp / ENSEMBLE_NAME).write_text(json.dumps({"type": ENSEMBLE_TYPE, "version": CRITIC_VERSION, "members": names,
+                                                         **({"metrics": metrics} if metrics else {})}, indent=1))  # fmt: skip
+
+        return atomic_directory(path, write)
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "CriticEnsemble":
+        path = Path(path)
+        f = path / ENSEMBLE_NAME
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CriticError(f"{f}: not a readable critic ensemble file ({e})") from e
+        if not isinstance(d, dict) or d.get("type") != ENSEMBLE_TYPE or d.get("version") != CRITIC_VERSION:
+            raise CriticError(f"{f}: not a critic ensemble (type tag {ENSEMBLE_TYPE!r}, version {CRITIC_VERSION})")
+        names = d.get("members")
+        if not isinstance(names, list) or not all(isinstance(n, str) and n and "/" not in n and n not in (".", "..") for n in names):
+            raise CriticError(f"{f}: 'members' must list the member folder names, got {names!r}")
+        return cls([load_folder(path / n, "critic", CriticError, lambda d, src: CriticConfig.from_dict(d, source=src), GoalDistanceCritic,
+                                map_location) for n in names]).eval()  # fmt: skip
 
 
 def pose_loss(pose: torch.Tensor, target: torch.Tensor, scale: float) -> torch.Tensor:
