@@ -460,6 +460,7 @@ def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | Non
     for r in fs:
         mem = next((e.get("memory") for e in r["episodes"] if e.get("memory")), None)
         tag = f"NavWM + foresight ({r['scorer']})" + (f", memory {mem}" if mem else "")
+        tag += f", no intent term within {r['near_goal']:g} m of the goal estimate" if r.get("near_goal") else ""
         st = {g: _group_stats(r["episodes"], g) for g in GROUPS}
         floor = {"seen": 0.6, "unseen": 0.4}
         both("14 closed loop", f"{tag}: SR >= 0.6 seen, >= 0.4 unseen (single goal)",
