@@ -213,7 +213,12 @@ class GoalDistanceCritic(nn.Module):
         """A critic folder, or an ensemble's (`ensemble.json` + member folders, `CriticEnsemble`)."""
         if (Path(path) / ENSEMBLE_NAME).is_file():
             return CriticEnsemble.from_pretrained(path, map_location)
-        return load_folder(path, "critic", CriticError, lambda d, src: CriticConfig.from_dict(d, source=src), cls, map_location)
+        return _load_critic(path, map_location)
+
+
+def _load_critic(path: str | os.PathLike, map_location: str) -> GoalDistanceCritic:
+    """One critic folder (config.json + model.safetensors), strictly."""
+    return load_folder(path, "critic", CriticError, lambda d, src: CriticConfig.from_dict(d, source=src), GoalDistanceCritic, map_location)
 
 
 ENSEMBLE_NAME = "ensemble.json"
@@ -280,8 +285,7 @@ class CriticEnsemble(GoalDistanceCritic):
         names = d.get("members")
         if not isinstance(names, list) or not all(isinstance(n, str) and n and "/" not in n and n not in (".", "..") for n in names):
             raise CriticError(f"{f}: 'members' must list the member folder names, got {names!r}")
-        return cls([load_folder(path / n, "critic", CriticError, lambda d, src: CriticConfig.from_dict(d, source=src), GoalDistanceCritic,
-                                map_location) for n in names]).eval()  # fmt: skip
+        return cls([_load_critic(path / n, map_location) for n in names]).eval()
 
 
 def pose_loss(pose: torch.Tensor, target: torch.Tensor, scale: float) -> torch.Tensor:
