@@ -19,7 +19,7 @@ and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
 the ceiling of the goal term and the accuracy a goal reader needs are measured before one is trained. Everything else is the
 report's closed loop (execute 2, slide contacts, 1.5 x budget, `imagine="scored"`). Options --memory,
---steer and --primitives as in navwm-eval. One process; run one group per core.
+--steer, --primitives, --near-goal, --approach-radius and --goal-measure as in navwm-eval. One process; run one group per core.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ def main() -> None:
     p.add_argument("--steer", default="", help="e.g. 4,8 (navwm-eval --steer)")
     p.add_argument("--primitives", default="", help="e.g. 0:0.6,0:-0.6 (navwm-eval --primitives: forward step, turn rad per step)")
     p.add_argument("--near-goal", type=float, default=0.0, help="metres (navwm-eval --near-goal: no intent term within this radius of the goal estimate)")
+    p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
+    p.add_argument("--goal-measure", default="end", choices=("end", "path"), help="navwm-eval --goal-measure")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
@@ -88,7 +90,8 @@ def main() -> None:
             prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
         except ValueError:
             raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
-        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal)
+        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal,
+                                approach_radius=a.approach_radius, goal_measure=a.goal_measure)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
     except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line
