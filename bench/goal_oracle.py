@@ -14,6 +14,8 @@ in the closed loop on the committed test episodes, by
     bearing      the checkpoint's bearing at the true range, and
     range        the true bearing at the checkpoint's range: which of the two parts of the reading
                  costs the episodes
+    gain:G       the checkpoint's reading with its bearing multiplied by G (clipped to +-180 degrees):
+                 the pose head shrinks off-axis bearings toward the heading, does a stretch help
 
 and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
@@ -71,10 +73,10 @@ def main() -> None:
             kind, _, noise = reading.partition(":")
             if kind.startswith("reader="):
                 readers[reading] = ("model", 0.0, GoalReader.from_pretrained(kind.split("=", 1)[1]))
-            elif kind in ("model", "bearing", "range") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()):
+            elif kind in ("model", "bearing", "range") and not noise or kind in ("true", "gain") and (not noise or noise.replace(".", "", 1).isdigit()):
                 readers[reading] = (kind, float(noise or 0.0), None)
             else:
-                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing or range")
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range or gain:G")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
         for _, _, reader in readers.values():  # a reader for frames of another size is refused here
@@ -144,7 +146,13 @@ def main() -> None:
                 r, b = (r_true, b_est) if keep == "bearing" else (r_est, b_true)
                 return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
 
-            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range") else true_estimate
+            def gained(enc, goal, gain=sigma or 1.0):
+                est = logged(enc, goal)
+                r, b = float(np.hypot(*est[:2])), float(np.arctan2(est[1], est[0]))
+                b = float(np.clip(gain * b, -np.pi, np.pi))
+                return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
+
+            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range") else gained if kind == "gain" else true_estimate
             st = start_rollout(d, pr, rc, goal_provider=provider)
             while not st.done:
                 step(st)

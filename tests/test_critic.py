@@ -299,3 +299,25 @@ def test_critic_ensemble_averages_its_members_and_round_trips(tmp_path):
     (tmp_path / "ens" / "ensemble.json").write_text("{")
     with pytest.raises(CriticError, match="ensemble.json"):
         GoalDistanceCritic.from_pretrained(tmp_path / "ens")
+
+
+def test_pose_loss_bearing_term_weighs_the_direction_at_every_range():
+    from navwm.model.critic import pose_loss
+
+    target = torch.tensor([[8.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    longer = target.clone()
+    longer[:, :2] *= 1.5  # the right direction, the wrong range: no bearing cost
+    turned = target.clone()
+    turned[:, 0], turned[:, 1] = target[:, 0] * c, target[:, 0] * s  # 30 degrees aside, the right range
+    for pred in (longer, turned):
+        assert pose_loss(pred, target, 4.0, 0.0) <= pose_loss(pred, target, 4.0, 2.0)
+    torch.testing.assert_close(pose_loss(longer, target, 4.0, 2.0), pose_loss(longer, target, 4.0, 0.0))
+    extra = pose_loss(turned, target, 4.0, 2.0) - pose_loss(turned, target, 4.0, 0.0)
+    ang = math.radians(30)
+    torch.testing.assert_close(extra, torch.tensor(2.0 * (ang - 0.05) * 2 / 3))  # Huber(beta 0.1) on 2 of 3 rows: the 0.5-unit goal is skipped
+    # the position term alone charges the near goal's 30 degrees a quarter of the far goal's: the bearing term both alike
+    per_row = [float(pose_loss(turned[i:i + 1], target[i:i + 1], 4.0, 0.0)) for i in range(2)]
+    assert per_row[1] < 0.3 * per_row[0]
+    with pytest.raises(ValueError, match="bearing_weight"):
+        T.CriticTrainConfig(bearing_weight=-1.0)

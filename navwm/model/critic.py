@@ -288,12 +288,26 @@ class CriticEnsemble(GoalDistanceCritic):
         return cls([_load_critic(path / n, map_location) for n in names]).eval()
 
 
-def pose_loss(pose: torch.Tensor, target: torch.Tensor, scale: float) -> torch.Tensor:
+BEARING_MIN_RANGE = 1.0  # spacing units: nearer goals have no bearing worth the name (the bearing term skips them)
+
+
+def pose_loss(pose: torch.Tensor, target: torch.Tensor, scale: float, bearing_weight: float = 0.0) -> torch.Tensor:
     """pose, target (B, 3) (x, y spacing units, yaw rad) -> Huber on the position in units of `scale`
-    plus Huber on the wrapped yaw difference, both summed over components and averaged over B."""
+    plus Huber on the wrapped yaw difference, both summed over components and averaged over B; with
+    `bearing_weight` w > 0, plus w x Huber on the angle (rad) between the predicted and the true goal
+    direction, over the goals at least BEARING_MIN_RANGE away. Why: the position's error grows with the
+    range, so a goal 1-4 m away read "ahead" when it stands 20-40 degrees aside costs the position term
+    little, and the closed loop passes it (docs/history.md, fifteenth stop); the angle weighs every
+    range alike."""
     l_xy = F.smooth_l1_loss(pose[:, :2] / scale, target[:, :2] / scale, reduction="none").sum(1)
     dyaw = torch.atan2(torch.sin(pose[:, 2] - target[:, 2]), torch.cos(pose[:, 2] - target[:, 2]))
-    return (l_xy + F.smooth_l1_loss(dyaw, torch.zeros_like(dyaw), reduction="none")).mean()
+    loss = l_xy + F.smooth_l1_loss(dyaw, torch.zeros_like(dyaw), reduction="none")
+    if bearing_weight > 0:
+        p, t = pose[:, :2], target[:, :2]
+        ang = torch.atan2(p[:, 0] * t[:, 1] - p[:, 1] * t[:, 0], (p * t).sum(1))  # signed angle from p to t, (-pi, pi]
+        far = (t.norm(dim=1) >= BEARING_MIN_RANGE).float()
+        loss = loss + bearing_weight * far * F.smooth_l1_loss(ang, torch.zeros_like(ang), reduction="none", beta=0.1)
+    return loss.mean()
 
 
 def critic_loss(out: dict[str, torch.Tensor], offset: torch.Tensor, far: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

@@ -106,11 +106,14 @@ class CriticTrainConfig:
     imagined_share: float = 0.5  # of each batch, pairs whose frame is imagined (only with an ImaginedBank)
     pose_batch: int = 128  # near same-route pairs per step for the pose head (only with CriticConfig.pose_head)
     view_share: float = 0.5  # of the pose batch, off-route view pairs (only with views)
+    bearing_weight: float = 0.0  # the pose loss's bearing term (navwm.model.critic.pose_loss); 0: off
 
     def __post_init__(self):
         for n in ("steps", "batch", "val_every", "ckpt_every", "reverse_min", "val_scenes", "pose_batch"):
             if getattr(self, n) < 1:
                 raise ValueError(f"CriticTrainConfig.{n} must be >= 1, got {getattr(self, n)}")
+        if not (math.isfinite(self.bearing_weight) and self.bearing_weight >= 0):
+            raise ValueError(f"CriticTrainConfig.bearing_weight must be a finite number >= 0, got {self.bearing_weight}")
         if not 0.0 <= self.view_share <= 1.0:
             raise ValueError(f"CriticTrainConfig.view_share must lie in [0, 1], got {self.view_share}")
         if not 0.0 <= self.reverse_share <= 1.0 or self.noise < 0 or self.lr <= 0:
@@ -586,7 +589,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
                 f4 = flip[:, None, None, None]
                 pz, pgl = torch.where(f4, pz.flip(-1), pz), torch.where(f4, pgl.flip(-1), pgl)
                 target = target * torch.where(flip[:, None], torch.tensor([1.0, -1.0, -1.0]), torch.ones(3))
-            l_pose = pose_loss(critic(pz, pgl)["pose"], target, critic_cfg.pose_scale)
+            l_pose = pose_loss(critic(pz, pgl)["pose"], target, critic_cfg.pose_scale, cfg.bearing_weight)
             loss = loss + l_pose
             logs["pose"] = float(l_pose.detach())
         opt.zero_grad(set_to_none=True)
@@ -728,6 +731,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
     p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
     p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
+    p.add_argument("--bearing-weight", type=float, default=CriticTrainConfig.bearing_weight,
+                   help="with --pose-head: weight of the pose loss's bearing term (navwm.model.critic.pose_loss); 0: off")
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
@@ -757,7 +762,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
         return 0
     cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
-                            imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share)  # fmt: skip
+                            imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share,
+                            bearing_weight=a.bearing_weight)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
     bank = val_bank = None
