@@ -73,10 +73,11 @@ def main() -> None:
             kind, _, noise = reading.partition(":")
             if kind.startswith("reader="):
                 readers[reading] = ("model", 0.0, GoalReader.from_pretrained(kind.split("=", 1)[1]))
-            elif kind in ("model", "bearing", "range") and not noise or kind in ("true", "gain") and (not noise or noise.replace(".", "", 1).isdigit()):
+            elif kind in ("model", "bearing", "range") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()) \
+                    or kind == "gain" and noise.replace(".", "", 1).isdigit() and float(noise) > 0:  # fmt: skip
                 readers[reading] = (kind, float(noise or 0.0), None)
             else:
-                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range or gain:G")
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range or gain:G (G > 0)")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
         for _, _, reader in readers.values():  # a reader for frames of another size is refused here
@@ -143,16 +144,13 @@ def main() -> None:
                 xy, yaw = truth(d, state["st"])
                 r_true, b_true = float(np.hypot(*xy)) / d.spacing, float(np.arctan2(xy[1], xy[0]))
                 r_est, b_est = float(np.hypot(*est[:2])), float(np.arctan2(est[1], est[0]))
-                r, b = (r_true, b_est) if keep == "bearing" else (r_est, b_true)
-                return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
+                if keep == "bearing":
+                    return _polar(est, r_true, b_est)
+                if keep == "range":
+                    return _polar(est, r_est, b_true)
+                return _polar(est, r_est, float(np.clip(sigma * b_est, -np.pi, np.pi)))  # gain:G
 
-            def gained(enc, goal, gain=sigma or 1.0):
-                est = logged(enc, goal)
-                r, b = float(np.hypot(*est[:2])), float(np.arctan2(est[1], est[0]))
-                b = float(np.clip(gain * b, -np.pi, np.pi))
-                return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
-
-            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range") else gained if kind == "gain" else true_estimate
+            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range", "gain") else true_estimate
             st = start_rollout(d, pr, rc, goal_provider=provider)
             while not st.done:
                 step(st)
@@ -175,6 +173,11 @@ def main() -> None:
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"ckpt": a.ckpt, "group": a.group, "memory": a.memory, "steer": a.steer, "runs": out}, f, indent=1)
+
+
+def _polar(est: np.ndarray, r: float, b: float) -> np.ndarray:
+    """The goal estimate `est` (x, y, yaw, steps) with its position replaced by range r (spacing units) at bearing b (rad)."""
+    return np.array([r * np.cos(b), r * np.sin(b), est[2], est[3]])
 
 
 if __name__ == "__main__":

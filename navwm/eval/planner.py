@@ -457,8 +457,8 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
-        near = cfg.near_goal > 0 and cfg.scorer == "foresight" and pred.goal_estimate is not None \
-            and float(np.hypot(*pred.goal_estimate[:2])) * sp < cfg.near_goal  # fmt: skip
+        goal_m = float(np.hypot(*pred.goal_estimate[:2])) * sp if pred.goal_estimate is not None else None  # metres
+        near = cfg.near_goal > 0 and cfg.scorer == "foresight" and goal_m is not None and goal_m < cfg.near_goal
         used = dataclasses.replace(weights, intent=0.0) if near else weights
         inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, used, cfg.intent_weight, memory)
         inputs.goal_measure = cfg.goal_measure
@@ -483,11 +483,9 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if float(clear.max()) < geo.radius:
             goal_xy = pred.goal_estimate[:2] if pred.goal_estimate is not None else None
             override, why = memory.escape_waypoints(lambda probes: scoring.path_clearance(pts, probes, geo), pred.waypoints.shape[1], goal_xy)
-    if cfg.approach_radius > 0 and pred.goal_estimate is not None and override is None:
-        rng = float(np.hypot(*pred.goal_estimate[:2])) * sp
-        if rng < cfg.approach_radius:
-            stop = 1
-            why = f"final approach: the goal is estimated {rng:.2f} m away, one waypoint before replanning; " + why
+    if cfg.approach_radius > 0 and goal_m is not None and override is None and goal_m < cfg.approach_radius:
+        stop = 1
+        why = f"final approach: the goal is estimated {goal_m:.2f} m away, one waypoint before replanning; " + why
     if cfg.arrival is not None and pred.frames is not None:
         hit = apply_arrival(cfg.arrival, pred.frames, goal_frame, _as_model_frame(obs, size), scores)
         if hit is not None:

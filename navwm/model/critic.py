@@ -163,17 +163,16 @@ class GoalDistanceCritic(nn.Module):
         the pose head, pose (B, 3): x, y spacing units, yaw radians."""
         self._check(z, "frame latents")
         self._check(goal, "goal latents")
+        one_goal = goal  # (1 or B, C, h, h): the matching features of a shared goal are computed once
         goal = goal.expand_as(z)
         x = torch.cat([z, goal, z - goal], 1)  # (B, 3C, h, h)
         feats = self.convs(x)  # (B, F, s, s)
         if self.config.correlation:
-            b = z.shape[0]
-            m = F.normalize(self.match(torch.cat([z, goal], 0)), dim=1)  # (2B, F', h/2, h/2) unit vectors
-            mz, mg = m[:b], m[b:]
-            goals = [mg.flatten(2)]  # (B, F', (h/2)^2) the goal's cells at the frame's scale
-            for i in range(1, self.config.match_scales):  # and shrunk 2^i x: (B, F', (h/2^(i+1))^2)
-                goals.append(F.normalize(self.match(F.avg_pool2d(goal, 2**i)), dim=1).flatten(2))
-            vol = torch.einsum("bfij,bfk->bkij", mz, torch.cat(goals, 2))  # (B, cells, h/2, h/2): goal cell k against frame cell (i, j)
+            mz = F.normalize(self.match(z), dim=1)  # (B, F', h/2, h/2) unit vectors
+            goals = [F.normalize(self.match(F.avg_pool2d(one_goal, 2**i) if i else one_goal), dim=1).flatten(2)
+                     for i in range(self.config.match_scales)]  # (1 or B, F', (h/2^(i+1))^2): the goal's cells, shrunk 2^i x  # fmt: skip
+            gcells = torch.cat(goals, 2).expand(z.shape[0], -1, -1)  # (B, F', cells)
+            vol = torch.einsum("bfij,bfk->bkij", mz, gcells)  # (B, cells, h/2, h/2): goal cell k against frame cell (i, j)
             feats = torch.cat([feats, self.match_read(vol)], 1)
         out = self.mlp(feats)  # (B, 2) or (B, 5)
         res = {"log_dist": out[:, 0], "far_logit": out[:, 1]}
