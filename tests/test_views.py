@@ -1,7 +1,8 @@
 """Off-route views (navwm.train.views) and the critic's pose head trained on them: the views lie in
 free space beside their route frame and are what the scene's renderer shows from their pose; the
 critic encodes them with the cache's own VAE only (another VAE is refused by name); view pairs are
-labelled with the goal frame's pose seen from the view; and a short training on view pairs learns them."""
+labelled with the goal frame's pose seen from the view; and a short training on view pairs learns them.
+Approach views stand 0.3-3 m before their goal frame with the goal at the bearing they were drawn with."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from navwm.geometry import to_local
 from navwm.model.critic import GoalDistanceCritic
 from navwm.render import CameraIntrinsics
 from navwm.train import critic as T
-from navwm.train.views import render_off_route
+from navwm.train.views import render_approach, render_off_route
 from navwm.train.vae import load_vae
 from test_critic import POSE, FakePoseRoutes
 from test_latents import pipeline  # noqa: F401  (the tiny benchmark, VAE and latent cache fixture)
@@ -52,6 +53,29 @@ def test_views_lie_in_free_space_beside_their_route_and_show_the_scene(pipeline)
     assert turned.max() > np.radians(60)  # some views look well away from the route
     with pytest.raises(ValueError, match="per_traj"):
         render_off_route(trajs, 0, np.random.default_rng(0), 32)
+
+
+def test_approach_views_stand_before_their_goal_with_it_in_the_drawn_bearing(pipeline):  # noqa: F811
+    _, data, _ = pipeline
+    gnm, ds, trajs = _trajectories(data)
+    v = render_approach(trajs, 6, np.random.default_rng(0), 32, min_range_m=0.5, max_range_m=2.0, bearing_deg=50.0)
+    assert len(v) > 0 and v.frames.shape == (len(v), 32, 32, 3)
+    np.testing.assert_array_equal(v.frames, render_approach(trajs, 6, np.random.default_rng(0), 32, min_range_m=0.5, max_range_m=2.0,
+                                                            bearing_deg=50.0).frames)  # fmt: skip
+    bearings = []
+    for i in range(len(v)):
+        tr = trajs[v.traj[i]]
+        scene, _ = scene_and_renderer(tr.meta["scene"]["family"], int(tr.meta["scene"]["seed"]))
+        assert scene.occupancy.is_free(v.pose[i, :2])
+        goal = tr.position[v.t[i]]
+        xy, _ = to_local(goal[None], np.array([tr.yaw[v.t[i]]]), v.pose[i, :2], float(v.pose[i, 2]))
+        r = float(np.hypot(*xy[0]))
+        assert 0.5 - 1e-9 <= r <= 2.0 + 1e-9  # the drawn range, in metres
+        bearings.append(np.degrees(np.arctan2(xy[0, 1], xy[0, 0])))
+    bearings = np.array(bearings)
+    assert np.abs(bearings).max() <= 50.0 + 1e-6 and (bearings > 10).any() and (bearings < -10).any()  # on both sides, never beyond
+    with pytest.raises(ValueError, match="min_range_m"):
+        render_approach(trajs, 2, np.random.default_rng(0), 32, min_range_m=2.0, max_range_m=1.0)
 
 
 def test_critic_views_are_encoded_by_the_caches_vae_only(pipeline, tmp_path):  # noqa: F811
@@ -120,6 +144,32 @@ def test_short_training_on_view_pairs_learns_them(tmp_path):
     assert m["chosen_by"] == "validation pose xy_error (route and view pairs)" and "pose_views" in m["validation"]
     with pytest.raises(ValueError, match="view_share"):
         T.CriticTrainConfig(view_share=1.5)
+    with pytest.raises(ValueError, match="approach_share"):
+        T.CriticTrainConfig(view_share=0.6, approach_share=0.5)
+
+
+@pytest.mark.slow
+def test_short_training_on_approach_pairs_learns_them(tmp_path):
+    """Approach views are paired with their own frame t (offset 0): views turned by 60 degrees on the
+    route read the goal frame beside them, which only the approach pairs teach."""
+    routes = FakePoseRoutes([40, 40, 30, 30], ["a/0", "a/0", "b/0", "b/1"])
+    appr, val_appr = _route_views(routes, 16, turn=np.pi / 3, seed=0), _route_views(routes, 8, turn=np.pi / 3, seed=1)
+    v, j, g = T.sample_view_pose_pairs(appr, routes.lengths, 50, np.random.default_rng(0), 0)
+    assert (g == appr.t[v]).all()
+    cfg = T.CriticTrainConfig(steps=150, batch=32, lr=3e-3, warmup=10, val_every=75, ckpt_every=75, noise=0.0, pose_batch=64, view_share=0.0,
+                              approach_share=0.5)  # fmt: skip
+
+    def yaw_error(critic) -> float:  # mean |yaw^ - (-60 degrees)| on the validation views, degrees
+        with torch.no_grad():
+            y = critic.goal_pose(torch.from_numpy(val_appr.latents), routes.gather(val_appr.traj, val_appr.t))[:, 2].numpy()
+        return float(np.degrees(np.abs(y + np.pi / 3)).mean())
+
+    before = yaw_error(GoalDistanceCritic(POSE))
+    T.train_critic(routes, routes, tmp_path / "run", cfg, POSE, approach=appr, val_approach=val_appr)
+    m = json.loads((tmp_path / "run" / "final" / "metrics.json").read_text())
+    assert m["chosen_by"] == "validation pose xy_error (with approach pairs)" and "pose_approach" in m["validation"]
+    after = yaw_error(GoalDistanceCritic.from_pretrained(tmp_path / "run" / "final"))
+    assert after < 15.0 < 0.5 * before  # the goal frame's -60 degree turn, learnt
 
 
 def test_a_views_cache_of_other_settings_is_refused(tmp_path):

@@ -106,6 +106,7 @@ class CriticTrainConfig:
     imagined_share: float = 0.5  # of each batch, pairs whose frame is imagined (only with an ImaginedBank)
     pose_batch: int = 128  # near same-route pairs per step for the pose head (only with CriticConfig.pose_head)
     view_share: float = 0.5  # of the pose batch, off-route view pairs (only with views)
+    approach_share: float = 0.0  # of the pose batch, approach view pairs (only with approach views; taken before view_share's)
     bearing_weight: float = 0.0  # the pose loss's bearing term (navwm.model.critic.pose_loss); 0: off
 
     def __post_init__(self):
@@ -116,6 +117,9 @@ class CriticTrainConfig:
             raise ValueError(f"CriticTrainConfig.bearing_weight must be a finite number >= 0, got {self.bearing_weight}")
         if not 0.0 <= self.view_share <= 1.0:
             raise ValueError(f"CriticTrainConfig.view_share must lie in [0, 1], got {self.view_share}")
+        if not 0.0 <= self.approach_share <= 1.0 or self.view_share + self.approach_share > 1.0:
+            raise ValueError(f"CriticTrainConfig: need approach_share in [0, 1] and view_share + approach_share <= 1, "
+                             f"got {self.approach_share} + {self.view_share}")  # fmt: skip
         if not 0.0 <= self.reverse_share <= 1.0 or self.noise < 0 or self.lr <= 0:
             raise ValueError(f"CriticTrainConfig: need reverse_share in [0, 1], noise >= 0, lr > 0; got {self.reverse_share}, {self.noise}, {self.lr}")
 
@@ -312,13 +316,17 @@ class LatentViews:
 
 
 def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Generator, lateral_m: float = 0.6,
-                 batch: int = 256) -> LatentViews:  # fmt: skip
-    """Render `per_traj` off-route views of every trajectory of `routes` and encode them with the VAE
-    in `vae_dir`, which must be the one that made the latent cache (its sha256 against the manifest's):
-    the critic reads view latents beside cached ones."""
+                 batch: int = 256, kind: str = "off_route") -> LatentViews:  # fmt: skip
+    """Render `per_traj` off-route views (kind "off_route", navwm.train.views.render_off_route) or
+    approach views ("approach", render_approach: pair them with offset 0) of every trajectory of
+    `routes` and encode them with the VAE in `vae_dir`, which must be the one that made the latent
+    cache (its sha256 against the manifest's): the critic reads view latents beside cached ones."""
     from navwm.train.latents import file_digest
     from navwm.train.vae import check_calibrated, load_vae
-    from navwm.train.views import render_off_route
+    from navwm.train.views import render_approach, render_off_route
+
+    if kind not in ("off_route", "approach"):
+        raise ValueError(f"encode_views: kind must be 'off_route' or 'approach', got {kind!r}")
 
     vae_dir = Path(vae_dir)
     manifest = json.loads((routes.cache / MANIFEST).read_text())
@@ -331,8 +339,11 @@ def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Ge
     check_calibrated(vae_dir)
     vae = load_vae(vae_dir)
     ids = [rid.split("/", 1) for rid in routes.ids]  # (dataset, name)
-    v = render_off_route([routes.gnm.load_trajectory(ds, name) for ds, name in ids], per_traj, rng, int(manifest["image_size"]), lateral_m,
-                         "navwm-train-critic")  # fmt: skip
+    trajs = [routes.gnm.load_trajectory(ds, name) for ds, name in ids]
+    if kind == "approach":
+        v = render_approach(trajs, per_traj, rng, int(manifest["image_size"]), progress="navwm-train-critic")
+    else:
+        v = render_off_route(trajs, per_traj, rng, int(manifest["image_size"]), lateral_m, "navwm-train-critic")
     x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
     with torch.no_grad():
         lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
@@ -444,11 +455,13 @@ def evaluate_pose(critic: GoalDistanceCritic, routes: LatentRoutes, pairs: int =
 
 @torch.no_grad()
 def evaluate_view_pose(critic: GoalDistanceCritic, routes: LatentRoutes, views: LatentViews, pairs: int = 4096, seed: int = 1236,
-                       batch: int = 512) -> dict:  # fmt: skip
+                       batch: int = 512, max_offset: int | None = None) -> dict:  # fmt: skip
     """`evaluate_pose`'s figures on off-route view pairs (`sample_view_pose_pairs`, fixed seed): the
-    frame a rendered view off the route, the goal a route frame 0..pose_max_offset steps on."""
+    frame a rendered view off the route, the goal a route frame 0..max_offset (default pose_max_offset)
+    steps on; approach views are scored with max_offset 0 (their own goal frame)."""
     critic.eval()
-    v, j, g = sample_view_pose_pairs(views, routes.lengths, pairs, np.random.default_rng(seed), critic.config.pose_max_offset)
+    mo = critic.config.pose_max_offset if max_offset is None else max_offset
+    v, j, g = sample_view_pose_pairs(views, routes.lengths, pairs, np.random.default_rng(seed), mo)
     z = torch.from_numpy(views.latents.astype(np.float32))
     pred = torch.cat([critic.goal_pose(z[v[i : i + batch]], routes.gather(j[i : i + batch], g[i : i + batch]))
                       for i in range(0, len(v), batch)]).numpy().astype(np.float64)  # fmt: skip
@@ -503,12 +516,14 @@ def evaluate_imagined(critic: GoalDistanceCritic, routes: LatentRoutes, bank: Im
 def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path, cfg: CriticTrainConfig,
                  critic_cfg: CriticConfig, record: dict | None = None, bank: ImaginedBank | None = None,
                  val_bank: ImaginedBank | None = None, horizon: int = 4, views: LatentViews | None = None,
-                 val_views: LatentViews | None = None) -> Path | None:  # fmt: skip
+                 val_views: LatentViews | None = None, approach: LatentViews | None = None,
+                 val_approach: LatentViews | None = None) -> Path | None:  # fmt: skip
     """Train (resuming from out/last) and export out/final; returns the final folder (None when
     `stop_after` stopped it first). With `bank`, a share of each batch pairs imagined frames; with
     `val_bank` the early stopping reads the imagined validation frames' ranking (what planning uses).
     With `views` (and a pose head) a share of the pose batch pairs off-route views; `val_views` are
-    scored beside the validation route pairs."""
+    scored beside the validation route pairs. `approach` / `val_approach` likewise, with approach views
+    (`approach_share` of the pose batch, each paired with its own goal frame)."""
     out = Path(out)
     c, h = train.latent_shape[0], train.latent_shape[1]
     if (c, h) != (critic_cfg.latent_channels, critic_cfg.latent_size):
@@ -550,6 +565,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         q = json.loads((out / "best" / "metrics.json").read_text())["validation_quick"]
         best_rank = _criterion(q, val_bank is not None, critic_cfg.pose_head)
     n_view = int(round(cfg.pose_batch * cfg.view_share)) if views is not None and critic_cfg.pose_head else 0
+    n_appr = int(round(cfg.pose_batch * cfg.approach_share)) if approach is not None and critic_cfg.pose_head else 0
     bar = tqdm(total=cfg.steps, initial=step, desc="critic", dynamic_ncols=True)
     t0 = time.perf_counter()
     val_res: dict = {}
@@ -575,13 +591,18 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         critic.train()
         loss, logs = critic_loss(critic(z, g), torch.from_numpy(p.offset), torch.from_numpy(p.far))
         if critic_cfg.pose_head:
-            pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch - n_view, rng, critic_cfg.pose_max_offset)
+            pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch - n_view - n_appr, rng, critic_cfg.pose_max_offset)
             pz, pgl, target = train.gather(pj, pt), train.gather(pj, pg), train.relative_pose(pj, pt, pg)
             if n_view:
                 v, vj, vg = sample_view_pose_pairs(views, train.lengths, n_view, rng, critic_cfg.pose_max_offset)
                 pz = torch.cat([pz, torch.from_numpy(views.latents[v].astype(np.float32))])
                 pgl = torch.cat([pgl, train.gather(vj, vg)])
                 target = torch.cat([target, view_relative_pose(train, views, v, vg)])
+            if n_appr:
+                v, vj, vg = sample_view_pose_pairs(approach, train.lengths, n_appr, rng, 0)
+                pz = torch.cat([pz, torch.from_numpy(approach.latents[v].astype(np.float32))])
+                pgl = torch.cat([pgl, train.gather(vj, vg)])
+                target = torch.cat([target, view_relative_pose(train, approach, v, vg)])
             if cfg.noise > 0:
                 pz = pz + cfg.noise * torch.from_numpy(rng.standard_normal(pz.shape).astype(np.float32))
             if cfg.mirror:  # the mirrored pair's goal lies on the other side, turned the other way
@@ -605,6 +626,8 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
                 val_res["imagined"] = evaluate_imagined(critic, val, val_bank, horizon, triples=1024)
             if val_views is not None and critic_cfg.pose_head:
                 val_res["pose_views"] = evaluate_view_pose(critic, val, val_views, pairs=2048)
+            if val_approach is not None and critic_cfg.pose_head:
+                val_res["pose_approach"] = evaluate_view_pose(critic, val, val_approach, pairs=2048, max_offset=0)
             crit = _criterion(val_res, val_bank is not None, critic_cfg.pose_head)
             row.update(val_mae_steps=val_res["mae_steps"], val_far_accuracy=val_res["far_accuracy"], val_rank_accuracy=val_res.get("rank_accuracy"),
                        val_imagined_rank=val_res.get("imagined", {}).get("route_rank_accuracy"),
@@ -632,7 +655,10 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         final_val["imagined"] = evaluate_imagined(critic, val, val_bank, horizon)
     if val_views is not None and critic_cfg.pose_head:
         final_val["pose_views"] = evaluate_view_pose(critic, val, val_views)
+    if val_approach is not None and critic_cfg.pose_head:
+        final_val["pose_approach"] = evaluate_view_pose(critic, val, val_approach, max_offset=0)
     chosen_by = "last step" if val is None else ("validation pose xy_error" + (" (route and view pairs)" if val_views is not None else "")
+                                                 + (" (with approach pairs)" if val_approach is not None else "")
                                                  if critic_cfg.pose_head else
                                                  "validation imagined route_rank_accuracy" if val_bank is not None else "validation rank_accuracy")
     metrics = {"validation": final_val, "steps": step, "chosen_step": chosen_step, "chosen_by": chosen_by,
@@ -642,10 +668,11 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
 
 def _criterion(val_res: dict, imagined: bool, pose: bool) -> float:
     """Early stopping's figure, larger is better: with a pose head its validation position error
-    (what steering reads; the mean of the route and the off-route view pairs' where views are scored),
+    (what steering reads; the mean of the route, the off-route view and the approach view pairs' where
+    those are scored),
     else the (imagined) ranking accuracy (what goal progress reads)."""
     if pose:
-        errors = [float(val_res[k]["xy_error"]) for k in ("pose", "pose_views") if k in val_res]
+        errors = [float(val_res[k]["xy_error"]) for k in ("pose", "pose_views", "pose_approach") if k in val_res]
         return -float(np.mean(errors))
     return float(val_res["imagined"]["route_rank_accuracy"] if imagined else val_res.get("rank_accuracy", -1.0))
 
@@ -681,21 +708,23 @@ def _banks(a, carve, train: LatentRoutes, val: LatentRoutes) -> tuple[ImaginedBa
     return out["train"], out["val"], model.config.frames.horizon
 
 
-def _views(a, train: LatentRoutes, val: LatentRoutes) -> tuple[LatentViews, LatentViews]:
-    """The off-route views of the train and validation carves, cached in OUT/views_{train,val}.npz (a
-    resumed run reuses them; they are a function of the carve, --views and --seed, which the file
-    records: a cache made with other settings is refused, not reused)."""
+def _views(a, train: LatentRoutes, val: LatentRoutes, kind: str = "off_route") -> tuple[LatentViews, LatentViews]:
+    """The off-route (or approach) views of the train and validation carves, cached in
+    OUT/views_{train,val}.npz (OUT/approach_{train,val}.npz); a resumed run reuses them. They are a
+    function of the carve, --views (--approach-views) and --seed, which the file records: a cache made
+    with other settings is refused, not reused."""
     out = {}
-    for part, routes, per_traj, salt in (("train", train, a.views, 31), ("val", val, max(4, a.views // 3), 32)):
-        f = Path(a.out) / f"views_{part}.npz"
+    n, stem, flag, salts = (a.views, "views", "--views", (31, 32)) if kind == "off_route" else (a.approach_views, "approach", "--approach-views", (33, 34))
+    for part, routes, per_traj, salt in (("train", train, n, salts[0]), ("val", val, max(4, n // 3), salts[1])):
+        f = Path(a.out) / f"{stem}_{part}.npz"
         made_with = np.array([per_traj, a.seed, len(routes.ids)], np.int64)
         if f.is_file():
             with np.load(f, allow_pickle=False) as z:
                 if "made_with" not in z or not np.array_equal(z["made_with"], made_with):
-                    raise ValueError(f"{f}: views made with other settings than --views {a.views} --seed {a.seed}; choose another --out")
+                    raise ValueError(f"{f}: views made with other settings than {flag} {n} --seed {a.seed}; choose another --out")
                 out[part] = LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
             continue
-        views = encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)))
+        views = encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)), kind=kind)
         f.parent.mkdir(parents=True, exist_ok=True)
         tmp = f.with_name(f".{f.stem}.tmp.npz")
         np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, made_with=made_with)
@@ -730,6 +759,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --correlation: goal scales the matching branch correlates (1: the frame's; 2 adds the goal shrunk 2x, 3 also 4x)")
     p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
     p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
+    p.add_argument("--approach-views", type=int, default=0,
+                   help="with --pose-head: approach views (navwm.train.views.render_approach) rendered per training trajectory (0: none)")
+    p.add_argument("--approach-share", type=float, default=0.25, help="with --approach-views: share of the pose batch that pairs one")
     p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
     p.add_argument("--bearing-weight", type=float, default=CriticTrainConfig.bearing_weight,
                    help="with --pose-head: weight of the pose loss's bearing term (navwm.model.critic.pose_loss); 0: off")
@@ -744,6 +776,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--match-scales must be >= 1, and above 1 needs --correlation K > 0, got {a.match_scales} with --correlation {a.correlation}")
     if a.views < 0 or a.views and not (a.pose_head and a.views_vae):
         p.error("--views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
+    if a.approach_views < 0 or a.approach_views and not (a.pose_head and a.views_vae):
+        p.error("--approach-views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
     for what, path in (("--data", a.data), ("--cache", a.cache)):
         if not Path(path).is_dir():
             print(f"navwm-train-critic: {what} {path} is not a folder", file=sys.stderr)
@@ -763,20 +797,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
                             imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share,
-                            bearing_weight=a.bearing_weight)  # fmt: skip
+                            bearing_weight=a.bearing_weight, approach_share=a.approach_share if a.approach_views else 0.0)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
     bank = val_bank = None
     horizon = 4
     if a.imagine:
         bank, val_bank, horizon = _banks(a, carve, train, val)
-    views = val_views = None
-    if a.views:
-        try:
+    views = val_views = approach = val_approach = None
+    try:
+        if a.views:
             views, val_views = _views(a, train, val)
-        except (ValueError, FileNotFoundError) as e:
-            print(f"navwm-train-critic: {e}", file=sys.stderr)
-            return 2
+        if a.approach_views:
+            approach, val_approach = _views(a, train, val, "approach")
+    except (ValueError, FileNotFoundError) as e:
+        print(f"navwm-train-critic: {e}", file=sys.stderr)
+        return 2
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
                         pose_max_offset=a.pose_max_offset, correlation=a.correlation, match_scales=a.match_scales)  # fmt: skip
@@ -786,8 +822,9 @@ def main(argv: list[str] | None = None) -> int:
               "trajectories_shorter_than_max_offset": int((train.lengths <= a.max_offset).sum()),
               "train_trajectories": len(train.lengths), "imagined_by": a.imagine,
               "imagined_frames": 0 if bank is None else int(len(bank.traj)), "off_route_views": 0 if views is None else len(views),
+              "approach_views": 0 if approach is None else len(approach),
               "views_vae": a.views_vae if views is not None else None}  # fmt: skip
-    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views)
+    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views, approach, val_approach)
     print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
     return 0
 

@@ -15,6 +15,19 @@ Each view remembers its trajectory and t, so a trainer pairs it with route frame
 trajectory and labels the pair with the goal frame's pose seen from the view's pose. Used by the RGB
 goal reader (navwm.train.goal_reader, on pixels) and the critic's pose head (navwm.train.critic, on
 the VAE latents of the views).
+
+`render_approach` renders the states a closed loop ends in: the last metres before a goal, with the
+goal off to one side. Along the validation rollouts the critic read goals 15-45 degrees aside as 15-22
+degrees nearer "ahead" than they were, and the in-view failures were goals passed at 1-2 m as they slid
+aside (docs/history.md, fifteenth stop); an off-route view stands next to a route frame t and is paired
+with goals t + o ahead of it, so few of its pairs are such states. An approach view is drawn around
+its goal frame t instead:
+
+    position  0.3-3 m from frame t's position (uniform), on the side the route comes from: the
+              direction back along the route's heading at t, spread by N(0, 45 degrees)
+    heading   turned so that the goal lies at a bearing uniform in +-60 degrees
+
+and it is paired with frame t itself.
 """
 
 from __future__ import annotations
@@ -27,6 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 
 HEADING_SIGMA = math.radians(30.0)  # the heading offset's spread when it is not uniform
+APPROACH_RANGE_M = (0.3, 3.0)  # approach views: the view's distance to the goal frame
+APPROACH_BEARING_DEG = 60.0  # approach views: the goal's bearing from the view, uniform in +-this
+APPROACH_SPREAD = math.radians(45.0)  # approach views: the spread of the side the view stands on
 
 
 @dataclass
@@ -48,13 +64,56 @@ def render_off_route(trajectories: list, per_traj: int, rng: np.random.Generator
     """`per_traj` views of each loaded trajectory (navwm.data.gnm.Trajectory) that names its scene and
     camera in meta.json (the others, upstream data, are skipped), resized to image_size with INTER_AREA
     like the recorded frames. `progress`: a program name to print the count and time under."""
+    if per_traj < 1 or image_size < 1 or lateral_m < 0:
+        raise ValueError(f"render_off_route: need per_traj >= 1, image_size >= 1, lateral_m >= 0; got {per_traj}, {image_size}, {lateral_m}")
+
+    def pick(tr, free) -> tuple[int, np.ndarray] | None:
+        t = int(rng.integers(len(tr)))
+        xy = tr.position[t] + rng.normal(0.0, lateral_m, 2)
+        if not free(xy):
+            return None
+        dyaw = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.normal(0.0, HEADING_SIGMA)
+        return t, np.array([xy[0], xy[1], _wrap(tr.yaw[t] + dyaw)])
+
+    return _render(trajectories, per_traj, image_size, pick, "render_off_route", progress, "off-route")
+
+
+def render_approach(trajectories: list, per_traj: int, rng: np.random.Generator, image_size: int, min_range_m: float = APPROACH_RANGE_M[0],
+                    max_range_m: float = APPROACH_RANGE_M[1], bearing_deg: float = APPROACH_BEARING_DEG,
+                    progress: str | None = None) -> OffRouteViews:  # fmt: skip
+    """`per_traj` approach views of each trajectory (the goal frame's neighbourhood, module docstring):
+    view v stands `min_range_m`..`max_range_m` from route frame t[v]'s position, on the side the route
+    comes from (its direction back from the goal spread by APPROACH_SPREAD), turned so that the goal lies
+    at a bearing uniform in +-`bearing_deg`. A trainer pairs it with route frame t[v] itself (offset 0)."""
+    if per_traj < 1 or image_size < 1 or not 0 < min_range_m <= max_range_m or not 0 <= bearing_deg <= 180:
+        raise ValueError(f"render_approach: need per_traj >= 1, image_size >= 1, 0 < min_range_m <= max_range_m, 0 <= bearing_deg <= 180; "
+                         f"got {per_traj}, {image_size}, {min_range_m}, {max_range_m}, {bearing_deg}")  # fmt: skip
+
+    def pick(tr, free) -> tuple[int, np.ndarray] | None:
+        t = int(rng.integers(len(tr)))
+        r = rng.uniform(min_range_m, max_range_m)
+        back = tr.yaw[t] + math.pi + rng.normal(0.0, APPROACH_SPREAD)  # from the goal towards the view
+        xy = tr.position[t] + r * np.array([math.cos(back), math.sin(back)])
+        if not free(xy):
+            return None
+        beta = math.radians(rng.uniform(-bearing_deg, bearing_deg))  # the goal's bearing seen from the view
+        return t, np.array([xy[0], xy[1], _wrap(back + math.pi - beta)])
+
+    return _render(trajectories, per_traj, image_size, pick, "render_approach", progress, "approach")
+
+
+def _wrap(a: float) -> float:
+    return float(np.arctan2(np.sin(a), np.cos(a)))
+
+
+def _render(trajectories: list, per_traj: int, image_size: int, pick, who: str, progress: str | None, kind: str) -> OffRouteViews:
+    """Draw up to `per_traj` poses per trajectory with pick(trajectory, is_free) -> (t, pose) or None
+    (4 draws a view at most) and render them, scene by scene."""
     import cv2
 
     from navwm.eval.rollout import scene_and_renderer
     from navwm.render import CameraIntrinsics
 
-    if per_traj < 1 or image_size < 1 or lateral_m < 0:
-        raise ValueError(f"render_off_route: need per_traj >= 1, image_size >= 1, lateral_m >= 0; got {per_traj}, {image_size}, {lateral_m}")
     frames, poses, trajs, ts = [], [], [], []
     t0 = time.perf_counter()
     # Scene by scene, so the renderer cache (scene_and_renderer) builds each scene once.
@@ -71,12 +130,9 @@ def render_off_route(trajectories: list, per_traj: int, rng: np.random.Generator
         for _ in range(per_traj * 4):
             if len(picked) == per_traj:
                 break
-            t = int(rng.integers(len(tr)))
-            xy = tr.position[t] + rng.normal(0.0, lateral_m, 2)
-            if not bool(scene.occupancy.is_free(xy)):
-                continue
-            dyaw = rng.uniform(-math.pi, math.pi) if rng.random() < 0.5 else rng.normal(0.0, HEADING_SIGMA)
-            picked.append((t, np.array([xy[0], xy[1], float(np.arctan2(np.sin(tr.yaw[t] + dyaw), np.cos(tr.yaw[t] + dyaw)))])))
+            got = pick(tr, lambda xy: bool(scene.occupancy.is_free(xy)))
+            if got is not None:
+                picked.append(got)
         if not picked:
             continue
         pose = np.stack([p for _, p in picked])
@@ -87,7 +143,7 @@ def render_off_route(trajectories: list, per_traj: int, rng: np.random.Generator
         trajs += [j] * len(picked)
         ts += [t for t, _ in picked]
     if not frames:
-        raise ValueError("render_off_route: no trajectory names a scene and camera in its meta.json to render views from")
+        raise ValueError(f"{who}: no trajectory names a scene and camera in its meta.json to render views from")
     if progress:
-        print(f"{progress}: {len(ts)} off-route views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
+        print(f"{progress}: {len(ts)} {kind} views rendered in {time.perf_counter() - t0:.0f} s", flush=True)
     return OffRouteViews(np.concatenate(frames), np.concatenate(poses), np.asarray(trajs, np.int64), np.asarray(ts, np.int64))
