@@ -51,6 +51,10 @@ def main() -> None:
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the per-episode outcomes here")
+    p.add_argument("--record-states", default=None, metavar="NPZ",
+                   help="save every decision's state (episode's dataset / trajectory / goal frame, the robot's world pose) of the first "
+                        "--reading here: training states for the critic (navwm-train-critic --loop-states), from episodes of the "
+                        "training scenes (navwm-episodes --carve-train), never of test")
     a = p.parse_args()
 
     import torch
@@ -101,14 +105,16 @@ def main() -> None:
         raise SystemExit(f"bench/goal_oracle.py: error: {e}") from None
     model_estimate = pr.estimate_goal
     out = {}
+    states: list[tuple] = []
     for reading in a.reading:
+        record = states if a.record_states and reading == a.reading[0] else None
         kind, sigma, reader = readers[reading]
         pr.attach_goal_reader(reader if reader is not None else shipped_reader)
         errors = []  # per decision: bearing error deg, range read / true, true range m, true bearing deg, step
         rng = np.random.default_rng(0)
         res = []
         t0 = time.perf_counter()
-        for d in data:
+        for ep, d in zip(eps, data):
             state = {}
 
             def truth(d, st):
@@ -116,7 +122,9 @@ def main() -> None:
                 xy, yaw = to_local(d.goal_pose[None, :2], np.array([d.goal_pose[2]]), pose[:2], float(pose[2]))
                 return xy[0], float(wrap_angle(yaw[0]))
 
-            def logged(enc, goal, d=d, state=state):
+            def logged(enc, goal, d=d, state=state, ep=ep):
+                if record is not None:
+                    record.append((ep.dataset, ep.traj, ep.goal, *map(float, state["st"].pose)))
                 est = model_estimate(enc, goal)
                 xy, _ = truth(d, state["st"])
                 r = float(np.hypot(*xy))
@@ -170,9 +178,24 @@ def main() -> None:
         off = f"  reading off by {np.median(err[:, 0]):.1f} deg, range x{np.median(err[:, 1]):.2f} ({len(err)} decisions)" if len(err) else ""
         print(f"{reading:10s} SR {sr:.2f} [{lo:.2f}, {hi:.2f}]  in view {inv[0]}/{inv[1]}  other {other[0]}/{other[1]}  "
               f"contact steps {100 * contact:.1f} %{off}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if a.record_states:
+        _save_states(a.record_states, states)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"ckpt": a.ckpt, "group": a.group, "memory": a.memory, "steer": a.steer, "runs": out}, f, indent=1)
+
+
+def _save_states(path: str, states: list[tuple]) -> None:
+    """The recorded decisions as an npz (written, then renamed): dataset, traj (str), goal (frame index),
+    pose (world x, y metres, yaw)."""
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez(tmp, dataset=np.array([s[0] for s in states]), traj=np.array([s[1] for s in states]),
+             goal=np.array([s[2] for s in states], np.int64), pose=np.array([s[3:6] for s in states], np.float64).reshape(-1, 3))  # fmt: skip
+    tmp.replace(path)
+    print(f"bench/goal_oracle.py: {len(states)} decision states -> {path}", flush=True)
 
 
 def _polar(est: np.ndarray, r: float, b: float) -> np.ndarray:

@@ -217,6 +217,26 @@ def test_short_training_learns_the_goal_pose(tmp_path):
     assert metrics["chosen_by"] == "validation pose xy_error" and "pose" in metrics["validation"]
 
 
+def test_fine_tuning_starts_from_the_given_critic_and_refuses_another_config(tmp_path):
+    """train_critic(init=...): the run starts from that critic's weights (at a learning rate of ~0 it
+    ends there), and a critic of another config is refused by name."""
+    import dataclasses
+
+    routes = FakePoseRoutes([20, 20], ["a/0", "b/0"])
+    torch.manual_seed(5)
+    start = GoalDistanceCritic(POSE)
+    start.save_pretrained(tmp_path / "start")
+    cfg = T.CriticTrainConfig(steps=3, batch=8, lr=1e-12, warmup=1, val_every=100, ckpt_every=100, pose_batch=8, seed=3)
+    T.train_critic(routes, None, tmp_path / "run", cfg, POSE, init=tmp_path / "start")
+    got = GoalDistanceCritic.from_pretrained(tmp_path / "run" / "final").state_dict()
+    for k, v in start.state_dict().items():
+        torch.testing.assert_close(got[k], v, atol=1e-6, rtol=0)
+    other = dataclasses.replace(POSE, hidden=8)
+    GoalDistanceCritic(other).save_pretrained(tmp_path / "other")
+    with pytest.raises(ValueError, match="--init .*other.*another config"):
+        T.train_critic(routes, None, tmp_path / "run2", cfg, POSE, init=tmp_path / "other")
+
+
 def test_correlation_branch_matches_shifted_content_and_round_trips(tmp_path):
     cfg = CriticConfig(latent_channels=2, latent_size=8, channels=(8, 8), hidden=16, max_offset=12, far_distance=20.0, pose_head=True,
                        correlation=6)  # fmt: skip

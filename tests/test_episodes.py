@@ -117,3 +117,31 @@ def test_route_detour_straight_and_round_a_wall():
     walled[28:32, 40:50] = False
     cut = E.route_detour((-1.5, 0.0, 0.0), (1.5, 0.0), OccupancyGrid(occupied=walled, origin=np.array([-3.0, -3.0]), resolution=0.1))
     assert cut["detour"] is None and cut["lead_off_deg"] is None
+
+
+def test_cli_validation_and_carve_train_are_the_two_halves_of_the_carve(tmp_path, capsys):
+    """--validation cuts from the carve's held-out training scenes, --carve-train from the rest of the
+    training scenes (where training states may be collected); the two never share a trajectory, and
+    together they cover the training split. Both at once are refused."""
+    import json
+
+    root = tmp_path / "root"
+    rng = np.random.default_rng(1)
+    names = [f"t{i}" for i in range(10)]
+    for i, n in enumerate(names):
+        yaw = np.cumsum(rng.uniform(-0.1, 0.1, 70))
+        pos = np.cumsum(0.25 * np.stack([np.cos(yaw), np.sin(yaw)], 1), axis=0)
+        write_trajectory(root, "navwm_office", n, np.zeros((70, 4, 4, 3), np.uint8), pos, yaw)
+        (root / "navwm_office" / n / "meta.json").write_text(json.dumps({"scene": {"family": "office", "seed": i % 5}}))
+    write_splits(root, "navwm_office", names, [])
+    write_data_config(root, {"navwm_office": {"metric_waypoint_spacing": 0.25}})
+    lists = {}
+    for flag in ("--validation", "--carve-train"):
+        out = tmp_path / f"{flag[2:]}.json"
+        assert E.main(["--data", str(root), "--out", str(out), flag, "--min-per-group", "0"]) == 0
+        lists[flag] = {e.traj for e in E.load_episodes(out)}
+    assert lists["--validation"] and lists["--carve-train"] and not lists["--validation"] & lists["--carve-train"]
+    assert lists["--validation"] | lists["--carve-train"] == set(names)
+    with pytest.raises(SystemExit):
+        E.main(["--data", str(root), "--out", str(tmp_path / "x.json"), "--validation", "--carve-train"])
+    assert "two halves" in capsys.readouterr().err

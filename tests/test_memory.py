@@ -343,3 +343,29 @@ def test_view_gate_keeps_a_goal_out_of_view_on_odometry_and_reads_it_again_in_vi
     assert MemoryConfig.from_parts("goal,view_gate=40").describe() == "goal+view_gate=40"
     with pytest.raises(ValueError, match="view_gate"):
         MemoryConfig(view_gate=200.0)
+
+
+def test_range_gate_fuses_only_near_readings_and_passes_far_ones_through_until_then():
+    """range_gate: a reading farther than the gate (metres) is not fused; while the track is empty the
+    decision uses that reading as it is. Once a near reading is fused, a later far (short-placed) one
+    does not move the fused goal."""
+    goal = np.array([6.0, 0.0])
+    mem = NavMemory(SPACING, MemoryConfig(range_gate=4.0))
+    mem.move(np.zeros(3))
+    far = np.array([5.0 / SPACING, 0.0, 0.0, 9.0])  # 6 m away, read at 5 m: beyond the 4 m gate
+    est = mem.goal_estimate("g", far)
+    np.testing.assert_allclose(est, far)  # passed through
+    assert mem.log[-1]["far"] and not mem.log[-1]["used"] and "g" in mem.tracks and not mem.tracks["g"].ranges
+    pose = np.array([3.0, 0.0, 0.0])
+    mem.move(pose)
+    near = np.r_[_local(goal, pose), 0.0, 5.0]  # 3 m: fused
+    np.testing.assert_allclose(mem.goal_estimate("g", near)[:2], near[:2], atol=1e-6)
+    assert mem.log[-1]["used"] and len(mem.tracks["g"].ranges) == 1
+    pose = np.array([2.0, 0.0, 0.0])  # backed off; the reader says 4.5 m (far, wrong): left out
+    mem.move(pose)
+    np.testing.assert_allclose(mem.goal_estimate("g", np.array([4.5 / SPACING, 1.0, 0.0, 9.0]))[:2], _local(goal, pose), atol=1e-6)
+    assert mem.log[-1]["far"] and len(mem.tracks["g"].ranges) == 1
+    assert MemoryConfig.from_parts("goal,range_gate=4").describe() == "goal+range_gate=4"
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="range_gate"):
+            MemoryConfig(range_gate=bad)

@@ -187,3 +187,37 @@ def test_a_views_cache_of_other_settings_is_refused(tmp_path):
     np.testing.assert_array_equal(got.latents, v.latents)
     with pytest.raises(ValueError, match="other settings than --views 12"):
         T._views(argparse.Namespace(out=str(tmp_path), views=12, seed=0, views_vae=None), routes, routes)
+
+
+def test_loop_states_are_rendered_from_their_poses_and_paired_with_their_goal(pipeline, tmp_path):  # noqa: F811
+    """encode_loop_states: recorded closed-loop states (dataset, traj, goal frame, world pose) become
+    views of their trajectory's scene from that pose, paired with the goal frame; a state of a
+    trajectory outside the training routes is refused by name; render_at refuses bad poses."""
+    from navwm.train.views import render_at
+
+    base, data, cache = pipeline
+    gnm, ds, trajs = _trajectories(data)
+    names = gnm.traj_names(ds, "train")
+    outside = [(d, n) for d in gnm.datasets for n in gnm.traj_names(d, "test")][0]  # cached, but not a training route
+    routes = T.LatentRoutes(data, cache, {ds: names[:1]})
+    tr = gnm.load_trajectory(ds, names[0])
+    pose = np.array([[*tr.position[2], tr.yaw[2] + 0.4], [*tr.position[0], tr.yaw[0]]])
+    f = tmp_path / "states.npz"
+    np.savez(f, dataset=np.array([ds, ds]), traj=np.array([names[0], names[0]]), goal=np.array([5, 3]), pose=pose)
+    views = T.encode_loop_states(routes, base / "vae" / "final", [f])
+    assert len(views) == 2 and views.traj.tolist() == [0, 0] and views.t.tolist() == [5, 3]
+    np.testing.assert_allclose(views.pose[:, :2] * gnm.spacing(ds), pose[:, :2], atol=1e-9)
+    rgb = render_at([tr], np.zeros(2, np.int64), np.array([5, 3]), pose, 32).frames
+    vae = load_vae(base / "vae" / "final")
+    with torch.no_grad():
+        want = vae.encode_scaled(torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255.0).numpy()
+    np.testing.assert_allclose(views.latents.astype(np.float32), want, atol=2e-2, rtol=1e-2)
+    v, j, g = T.sample_view_pose_pairs(views, routes.lengths, 8, np.random.default_rng(0), 0)
+    assert (g == views.t[v]).all()  # paired with the episode's goal frame itself
+    np.savez(tmp_path / "other.npz", dataset=np.array([outside[0]]), traj=np.array([outside[1]]), goal=np.array([3]), pose=pose[:1])
+    with pytest.raises(ValueError, match=f"other.npz: a state of trajectory {outside[0]}/{outside[1]}, which is not among the training routes"):
+        T.encode_loop_states(routes, base / "vae" / "final", [tmp_path / "other.npz"])
+    with pytest.raises(ValueError, match="finite"):
+        render_at([tr], np.zeros(1, np.int64), np.array([3]), np.array([[np.nan, 0.0, 0.0]]), 32)
+    with pytest.raises(ValueError, match="beyond trajectory"):
+        render_at([tr], np.zeros(1, np.int64), np.array([len(tr)]), pose[:1], 32)

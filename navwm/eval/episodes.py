@@ -348,7 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--recovery", action="store_true", help="also cut episodes from recovery recordings (they start in contact)")
     p.add_argument("--validation", action="store_true",
                    help="cut from the validation carve of the TRAINING scenes (navwm.data.validation; for choosing planner settings), not from test")
-    p.add_argument("--val-scenes", type=int, default=2, help="with --validation: held-out training scenes per dataset")
+    p.add_argument("--carve-train", action="store_true",
+                   help="cut from the TRAINING scenes outside the validation carve (for collecting training states, e.g. the critic's "
+                        "closed-loop states: bench/goal_oracle.py --record-states), not from test")
+    p.add_argument("--val-scenes", type=int, default=2, help="with --validation / --carve-train: held-out training scenes per dataset")
     p.add_argument("--max-per-group", type=int, default=None)
     p.add_argument("--min-per-group", type=int, default=MIN_PER_GROUP,
                    help="raise --per-trajectory until every group has this many episodes (0: take --per-trajectory as given)")
@@ -357,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="write nothing: print where the goals of an episode list stand from their starts (in view / beside / "
                         "hidden behind an obstacle), per group and family; --max-per-group takes the evaluation's evenly spaced subset")
     a = p.parse_args(argv)
+    if a.validation and a.carve_train:
+        p.error("--validation and --carve-train are two halves of one carve: give one")
     if a.describe is not None:
         try:
             _print_described(describe_goals(load_episodes(a.describe, limit=a.max_per_group), a.data))
@@ -373,10 +378,11 @@ def main(argv: list[str] | None = None) -> int:
     unseen = tuple(s for s in a.unseen.split(",") if s)
     try:
         split, only = "test", None
-        if a.validation:
+        if a.validation or a.carve_train:
             from navwm.data.validation import carve_validation
 
-            split, only = "train", carve_validation(a.data, a.val_scenes, a.seed).val
+            carve = carve_validation(a.data, a.val_scenes, a.seed)
+            split, only = "train", carve.val if a.validation else carve.train
         if a.min_per_group > 0:
             eps, spec = recut_episodes(a.data, spec, a.min_per_group, unseen, split=split, only=only)
             if a.max_per_group is not None:

@@ -87,7 +87,7 @@ from scipy.sparse.csgraph import dijkstra
 from navwm.geometry import to_local, to_world, wrap_angle
 
 PARTS = ("goal", "bumps", "escape", "explore", "map")
-SETTINGS = ("goal_reset", "view_gate", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
+SETTINGS = ("goal_reset", "view_gate", "range_gate", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
 
 
 @dataclass
@@ -116,6 +116,12 @@ class MemoryConfig:
     # the reader answers "ahead" for a goal it cannot see. Gated, the track carries such a goal by
     # odometry until it is back in view.
     view_gate: float = 0.0
+    # Range gate (off at 0), metres: a reading is fused only when its own range is at most this. Along
+    # the validation rollouts the critic's range holds within 1-4 m of a goal ahead (read / true 0.84-1.0,
+    # quartiles within +-30 %) and falls to 0.56 at 6-9 m and 0.24 beyond (docs/history.md, sixteenth
+    # stop): far readings place the goal short. Until a reading within the gate comes, the decision
+    # uses its own reading as it is (the track stays empty).
+    range_gate: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
     bump_points: int = 5
@@ -141,6 +147,8 @@ class MemoryConfig:
             raise ValueError(f"MemoryConfig: goal_reset must be >= 0 (0: off), got {self.goal_reset}")
         if not 0 <= self.view_gate <= 180:
             raise ValueError(f"MemoryConfig: view_gate must lie in [0, 180] degrees (0: off), got {self.view_gate}")
+        if not (math.isfinite(self.range_gate) and self.range_gate >= 0):
+            raise ValueError(f"MemoryConfig: range_gate must be a finite number of metres >= 0 (0: off), got {self.range_gate}")
         if self.max_measurements < 1 or self.max_bumps < 0 or self.bump_points < 1 or self.body_radius <= 0 or self.bump_width < 0:
             raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
         if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
@@ -282,6 +290,9 @@ class NavMemory:
         tr = self.tracks.setdefault(key, _Track())
         here = self.pose[:2] / self.spacing
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
+        far = self.config.range_gate > 0 and float(np.hypot(m[0], m[1])) * self.spacing > self.config.range_gate
+        if far:  # beyond the range gate: the reading places the goal short (MemoryConfig.range_gate)
+            used = False
         # The track's goal before this reading: what the view gate and the innovation reset compare with.
         prior = (fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
                  if used and tr.ranges and (self.config.view_gate > 0 or self.config.goal_reset > 0) else None)  # fmt: skip
@@ -301,11 +312,14 @@ class NavMemory:
             tr.bearings.append(float(math.atan2(m[1], m[0]) + self.pose[2]))
             tr.ranges.append(float(np.hypot(m[0], m[1])))
             del tr.positions[: -self.config.max_measurements], tr.bearings[: -self.config.max_measurements], tr.ranges[: -self.config.max_measurements]
-        g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
-        local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
-        out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
+        if tr.ranges:
+            g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
+            local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
+            out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
+        else:  # nothing fused yet (every reading so far beyond the range gate): this reading as it is
+            out = m.copy()
         self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used,
-                         "reset": reset, "gated": gated})  # fmt: skip
+                         "reset": reset, "gated": gated, "far": far})  # fmt: skip
         return out
 
     def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray, fused: np.ndarray | None = None) -> float:

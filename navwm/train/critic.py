@@ -352,6 +352,47 @@ def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Ge
     return LatentViews(lat, pose.astype(np.float64), v.traj, v.t)
 
 
+def encode_loop_states(routes: LatentRoutes, vae_dir, files: list, batch: int = 256) -> LatentViews:
+    """The closed-loop states recorded by `bench/goal_oracle.py --record-states` (npz files: dataset,
+    traj, goal frame, world pose per decision) of the trajectories of `routes`, rendered from their
+    poses and encoded with the cache's VAE (checked as in `encode_views`): views paired with their
+    episode's goal frame (offset 0, like approach views). A state of a trajectory outside `routes` (e.g.
+    of the validation carve) is refused by name: training on validation states would choose on them."""
+    from navwm.train.latents import file_digest
+    from navwm.train.vae import check_calibrated, load_vae
+    from navwm.train.views import render_at
+
+    vae_dir = Path(vae_dir)
+    manifest = json.loads((routes.cache / MANIFEST).read_text())
+    weights = vae_dir / "model.safetensors"
+    if not weights.is_file() or file_digest(weights) != manifest.get("vae_sha256"):
+        raise ValueError(f"--views-vae {vae_dir}: not the VAE that made the latent cache {routes.cache}; states must be encoded like the cached frames")
+    index = {rid: i for i, rid in enumerate(routes.ids)}
+    traj, goal, pose = [], [], []
+    for f in files:
+        with np.load(f, allow_pickle=False) as z:
+            for ds, name, g, p in zip(z["dataset"], z["traj"], z["goal"], z["pose"]):
+                rid = f"{ds}/{name}"
+                if rid not in index:
+                    raise ValueError(f"{f}: a state of trajectory {rid}, which is not among the training routes (a validation or test "
+                                     f"trajectory?); record states on navwm-episodes --carve-train episodes")  # fmt: skip
+                traj.append(index[rid]), goal.append(int(g)), pose.append(p)
+    if not traj:
+        raise ValueError(f"{', '.join(map(str, files))}: no recorded states")
+    check_calibrated(vae_dir)
+    vae = load_vae(vae_dir)
+    ids = [rid.split("/", 1) for rid in routes.ids]
+    used = sorted(set(traj))
+    trajs = [routes.gnm.load_trajectory(*ids[j]) if j in used else None for j in range(len(ids))]
+    v = render_at(trajs, np.array(traj), np.array(goal), np.array(pose), int(manifest["image_size"]), "navwm-train-critic")
+    x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
+    with torch.no_grad():
+        lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
+    spacing = np.array([float(routes.gnm.spacing(ds)) for ds, _ in ids])[v.traj]
+    p = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
+    return LatentViews(lat, p.astype(np.float64), v.traj, v.t)
+
+
 def sample_view_pose_pairs(views: LatentViews, lengths: np.ndarray, n: int, rng: np.random.Generator,
                            max_offset: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """n (view, traj, g) index triples (B,): view v and route frame g = t_v + U{0..max_offset} of its
@@ -517,13 +558,14 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
                  critic_cfg: CriticConfig, record: dict | None = None, bank: ImaginedBank | None = None,
                  val_bank: ImaginedBank | None = None, horizon: int = 4, views: LatentViews | None = None,
                  val_views: LatentViews | None = None, approach: LatentViews | None = None,
-                 val_approach: LatentViews | None = None) -> Path | None:  # fmt: skip
+                 val_approach: LatentViews | None = None, init: str | Path | None = None) -> Path | None:  # fmt: skip
     """Train (resuming from out/last) and export out/final; returns the final folder (None when
     `stop_after` stopped it first). With `bank`, a share of each batch pairs imagined frames; with
     `val_bank` the early stopping reads the imagined validation frames' ranking (what planning uses).
     With `views` (and a pose head) a share of the pose batch pairs off-route views; `val_views` are
     scored beside the validation route pairs. `approach` / `val_approach` likewise, with approach views
-    (`approach_share` of the pose batch, each paired with its own goal frame)."""
+    (`approach_share` of the pose batch, each paired with its own goal frame). `init`: a critic folder
+    (of this config) whose weights a fresh run starts from (fine-tuning; a resumed run reads out/last)."""
     out = Path(out)
     c, h = train.latent_shape[0], train.latent_shape[1]
     if (c, h) != (critic_cfg.latent_channels, critic_cfg.latent_size):
@@ -531,6 +573,11 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
                          f"{critic_cfg.latent_channels}x{critic_cfg.latent_size}x{critic_cfg.latent_size}")  # fmt: skip
     torch.manual_seed(cfg.seed)
     critic = GoalDistanceCritic(critic_cfg)
+    if init is not None:
+        start = GoalDistanceCritic.from_pretrained(init)
+        if start.config != critic_cfg:
+            raise ValueError(f"--init {init}: a critic of another config ({start.config}); fine-tuning needs the run's own ({critic_cfg})")
+        critic.load_state_dict(start.state_dict(), strict=True)
     opt = torch.optim.AdamW(critic.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
     last = out / "last"
@@ -733,6 +780,24 @@ def _views(a, train: LatentRoutes, val: LatentRoutes, kind: str = "off_route") -
     return out["train"], out["val"]
 
 
+def _loop_states(a, train: LatentRoutes) -> LatentViews:
+    """--loop-states, encoded once into OUT/loop_states.npz (reused by a resumed run when made from the
+    same files: their names and sizes are recorded)."""
+    f = Path(a.out) / "loop_states.npz"
+    made_from = np.array([f"{Path(x).resolve()}:{Path(x).stat().st_size}" for x in a.loop_states])
+    if f.is_file():
+        with np.load(f, allow_pickle=False) as z:
+            if "made_from" not in z or list(z["made_from"]) != list(made_from):
+                raise ValueError(f"{f}: made from other --loop-states files; choose another --out")
+            return LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
+    views = encode_loop_states(train, a.views_vae, a.loop_states)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    tmp = f.with_name(f".{f.stem}.tmp.npz")
+    np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, made_from=made_from)
+    tmp.replace(f)
+    return views
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="navwm-train-critic", description="Train (or evaluate) the goal-progress critic on the latent cache.")
     p.add_argument("--data", required=True, help="GNM root (its splits and scene meta)")
@@ -761,10 +826,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--view-share", type=float, default=CriticTrainConfig.view_share, help="share of the pose batch that pairs a view")
     p.add_argument("--approach-views", type=int, default=0,
                    help="with --pose-head: approach views (navwm.train.views.render_approach) rendered per training trajectory (0: none)")
-    p.add_argument("--approach-share", type=float, default=0.25, help="with --approach-views: share of the pose batch that pairs one")
+    p.add_argument("--approach-share", type=float, default=0.25,
+                   help="with --approach-views / --loop-states: share of the pose batch that pairs one")
+    p.add_argument("--loop-states", nargs="+", default=None, metavar="NPZ",
+                   help="with --pose-head: closed-loop states of training-scene episodes (bench/goal_oracle.py --record-states), rendered, "
+                        "encoded and paired with their goal frame beside (or instead of) the approach views")
     p.add_argument("--views-vae", metavar="VAE", help="with --views: the VAE folder that made the latent cache (encodes the views)")
     p.add_argument("--bearing-weight", type=float, default=CriticTrainConfig.bearing_weight,
                    help="with --pose-head: weight of the pose loss's bearing term (navwm.model.critic.pose_loss); 0: off")
+    p.add_argument("--init", metavar="CRITIC", default=None, help="start from this critic folder's weights (fine-tuning; same config)")
+    p.add_argument("--warmup", type=int, default=CriticTrainConfig.warmup)
     p.add_argument("--threads", type=int, default=1, help="torch threads (one per process on a shared CPU)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
@@ -778,6 +849,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
     if a.approach_views < 0 or a.approach_views and not (a.pose_head and a.views_vae):
         p.error("--approach-views N needs N >= 0, --pose-head and --views-vae VAE (the VAE that made the cache)")
+    if a.loop_states and not (a.pose_head and a.views_vae):
+        p.error("--loop-states needs --pose-head and --views-vae VAE (the VAE that made the cache)")
     for what, path in (("--data", a.data), ("--cache", a.cache)):
         if not Path(path).is_dir():
             print(f"navwm-train-critic: {what} {path} is not a folder", file=sys.stderr)
@@ -797,7 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
                             imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share,
-                            bearing_weight=a.bearing_weight, approach_share=a.approach_share if a.approach_views else 0.0)  # fmt: skip
+                            bearing_weight=a.bearing_weight, approach_share=a.approach_share if a.approach_views or a.loop_states else 0.0,
+                            warmup=a.warmup)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
     bank = val_bank = None
@@ -810,6 +884,10 @@ def main(argv: list[str] | None = None) -> int:
             views, val_views = _views(a, train, val)
         if a.approach_views:
             approach, val_approach = _views(a, train, val, "approach")
+        if a.loop_states:
+            loop = _loop_states(a, train)
+            approach = loop if approach is None else LatentViews(*(np.concatenate([getattr(approach, f), getattr(loop, f)])
+                                                                   for f in ("latents", "pose", "traj", "t")))  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         print(f"navwm-train-critic: {e}", file=sys.stderr)
         return 2
@@ -822,9 +900,13 @@ def main(argv: list[str] | None = None) -> int:
               "trajectories_shorter_than_max_offset": int((train.lengths <= a.max_offset).sum()),
               "train_trajectories": len(train.lengths), "imagined_by": a.imagine,
               "imagined_frames": 0 if bank is None else int(len(bank.traj)), "off_route_views": 0 if views is None else len(views),
-              "approach_views": 0 if approach is None else len(approach),
-              "views_vae": a.views_vae if views is not None else None}  # fmt: skip
-    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views, approach, val_approach)
+              "approach_views": 0 if approach is None else len(approach), "loop_states": a.loop_states,
+              "views_vae": a.views_vae if views is not None or approach is not None else None, "init": a.init}  # fmt: skip
+    try:
+        final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views, approach, val_approach, a.init)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"navwm-train-critic: {e}", file=sys.stderr)
+        return 2
     print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
     return 0
 

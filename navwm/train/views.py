@@ -102,6 +102,43 @@ def render_approach(trajectories: list, per_traj: int, rng: np.random.Generator,
     return _render(trajectories, per_traj, image_size, pick, "render_approach", progress, "approach")
 
 
+def render_at(trajectories: list, traj: np.ndarray, t: np.ndarray, pose: np.ndarray, image_size: int,
+              progress: str | None = None) -> OffRouteViews:  # fmt: skip
+    """Views from given poses: view v is trajectory traj[v]'s scene seen from pose[v] (world x, y metres,
+    yaw) with its camera, remembered beside frame t[v] (e.g. the states a closed loop visited, with
+    their episode's goal frame: bench/goal_oracle.py --record-states)."""
+    import cv2
+
+    from navwm.eval.rollout import scene_and_renderer
+    from navwm.render import CameraIntrinsics
+
+    traj, t = np.asarray(traj, np.int64).reshape(-1), np.asarray(t, np.int64).reshape(-1)
+    pose = np.asarray(pose, np.float64).reshape(-1, 3)
+    if not len(traj) == len(t) == len(pose) or not len(traj) or image_size < 1:
+        raise ValueError(f"render_at: need V >= 1 trajectories, frames and poses of one length and image_size >= 1, got "
+                         f"{len(traj)}, {len(t)}, {len(pose)}, {image_size}")  # fmt: skip
+    if not np.isfinite(pose).all() or traj.min() < 0 or traj.max() >= len(trajectories):
+        raise ValueError(f"render_at: poses must be finite and trajectory indices within 0..{len(trajectories) - 1}")
+    frames = np.zeros((len(traj), image_size, image_size, 3), np.uint8)
+    t0 = time.perf_counter()
+    for j in np.unique(traj):
+        tr = trajectories[j]
+        meta = tr.meta or {}
+        if "scene" not in meta or "camera" not in meta:
+            raise ValueError(f"render_at: trajectory {getattr(tr, 'directory', j)} names no scene / camera in its meta.json")
+        if t[traj == j].max() >= len(tr):
+            raise ValueError(f"render_at: frame {int(t[traj == j].max())} beyond trajectory {getattr(tr, 'directory', j)} ({len(tr)} frames)")
+        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+        rows = np.flatnonzero(traj == j)
+        rgb = renderer.render(pose[rows], CameraIntrinsics.from_dict(meta["camera"]), float(meta.get("camera_height", scene.camera_height))).rgb
+        if rgb.shape[1:3] != (image_size, image_size):
+            rgb = np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in rgb])
+        frames[rows] = rgb
+    if progress:
+        print(f"{progress}: {len(traj)} views rendered at given poses in {time.perf_counter() - t0:.0f} s", flush=True)
+    return OffRouteViews(frames, pose.copy(), traj, t)
+
+
 def _wrap(a: float) -> float:
     return float(np.arctan2(np.sin(a), np.cos(a)))
 
