@@ -321,35 +321,17 @@ def encode_views(routes: LatentRoutes, vae_dir, per_traj: int, rng: np.random.Ge
     approach views ("approach", render_approach: pair them with offset 0) of every trajectory of
     `routes` and encode them with the VAE in `vae_dir`, which must be the one that made the latent
     cache (its sha256 against the manifest's): the critic reads view latents beside cached ones."""
-    from navwm.train.latents import file_digest
-    from navwm.train.vae import check_calibrated, load_vae
     from navwm.train.views import render_approach, render_off_route
 
     if kind not in ("off_route", "approach"):
         raise ValueError(f"encode_views: kind must be 'off_route' or 'approach', got {kind!r}")
-
-    vae_dir = Path(vae_dir)
-    manifest = json.loads((routes.cache / MANIFEST).read_text())
-    weights = vae_dir / "model.safetensors"
-    if not weights.is_file():
-        raise FileNotFoundError(f"--views-vae {vae_dir}: no model.safetensors here (a VAE folder, e.g. navwm-train-vae's final/)")
-    if file_digest(weights) != manifest.get("vae_sha256"):
-        raise ValueError(f"--views-vae {vae_dir}: not the VAE that made the latent cache {routes.cache} (sha256 differs from its "
-                         f"{MANIFEST}); views must be encoded like the cached frames")  # fmt: skip
-    check_calibrated(vae_dir)
-    vae = load_vae(vae_dir)
-    ids = [rid.split("/", 1) for rid in routes.ids]  # (dataset, name)
-    trajs = [routes.gnm.load_trajectory(ds, name) for ds, name in ids]
+    vae, size = _cache_vae(routes, vae_dir)
+    trajs = [routes.gnm.load_trajectory(*rid.split("/", 1)) for rid in routes.ids]
     if kind == "approach":
-        v = render_approach(trajs, per_traj, rng, int(manifest["image_size"]), progress="navwm-train-critic")
+        v = render_approach(trajs, per_traj, rng, size, progress="navwm-train-critic")
     else:
-        v = render_off_route(trajs, per_traj, rng, int(manifest["image_size"]), lateral_m, "navwm-train-critic")
-    x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
-    with torch.no_grad():
-        lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
-    spacing = np.array([float(routes.gnm.spacing(ds)) for ds, _ in ids])[v.traj]
-    pose = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
-    return LatentViews(lat, pose.astype(np.float64), v.traj, v.t)
+        v = render_off_route(trajs, per_traj, rng, size, lateral_m, "navwm-train-critic")
+    return _encode(routes, vae, v, batch)
 
 
 def encode_loop_states(routes: LatentRoutes, vae_dir, files: list, batch: int = 256) -> LatentViews:
@@ -358,15 +340,8 @@ def encode_loop_states(routes: LatentRoutes, vae_dir, files: list, batch: int = 
     poses and encoded with the cache's VAE (checked as in `encode_views`): views paired with their
     episode's goal frame (offset 0, like approach views). A state of a trajectory outside `routes` (e.g.
     of the validation carve) is refused by name: training on validation states would choose on them."""
-    from navwm.train.latents import file_digest
-    from navwm.train.vae import check_calibrated, load_vae
     from navwm.train.views import render_at
 
-    vae_dir = Path(vae_dir)
-    manifest = json.loads((routes.cache / MANIFEST).read_text())
-    weights = vae_dir / "model.safetensors"
-    if not weights.is_file() or file_digest(weights) != manifest.get("vae_sha256"):
-        raise ValueError(f"--views-vae {vae_dir}: not the VAE that made the latent cache {routes.cache}; states must be encoded like the cached frames")
     index = {rid: i for i, rid in enumerate(routes.ids)}
     traj, goal, pose = [], [], []
     for f in files:
@@ -379,18 +354,37 @@ def encode_loop_states(routes: LatentRoutes, vae_dir, files: list, batch: int = 
                 traj.append(index[rid]), goal.append(int(g)), pose.append(p)
     if not traj:
         raise ValueError(f"{', '.join(map(str, files))}: no recorded states")
+    vae, size = _cache_vae(routes, vae_dir)
+    used = set(traj)
+    trajs = [routes.gnm.load_trajectory(*rid.split("/", 1)) if j in used else None for j, rid in enumerate(routes.ids)]
+    return _encode(routes, vae, render_at(trajs, np.array(traj), np.array(goal), np.array(pose), size, "navwm-train-critic"), batch)
+
+
+def _cache_vae(routes: LatentRoutes, vae_dir):
+    """(the VAE in `vae_dir`, the cache's image size), refused unless it is the VAE that made the cache."""
+    from navwm.train.latents import file_digest
+    from navwm.train.vae import check_calibrated, load_vae
+
+    vae_dir = Path(vae_dir)
+    manifest = json.loads((routes.cache / MANIFEST).read_text())
+    weights = vae_dir / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"--views-vae {vae_dir}: no model.safetensors here (a VAE folder, e.g. navwm-train-vae's final/)")
+    if file_digest(weights) != manifest.get("vae_sha256"):
+        raise ValueError(f"--views-vae {vae_dir}: not the VAE that made the latent cache {routes.cache} (sha256 differs from its "
+                         f"{MANIFEST}); views must be encoded like the cached frames")  # fmt: skip
     check_calibrated(vae_dir)
-    vae = load_vae(vae_dir)
-    ids = [rid.split("/", 1) for rid in routes.ids]
-    used = sorted(set(traj))
-    trajs = [routes.gnm.load_trajectory(*ids[j]) if j in used else None for j in range(len(ids))]
-    v = render_at(trajs, np.array(traj), np.array(goal), np.array(pose), int(manifest["image_size"]), "navwm-train-critic")
+    return load_vae(vae_dir), int(manifest["image_size"])
+
+
+def _encode(routes: LatentRoutes, vae, v, batch: int) -> LatentViews:
+    """Rendered views (navwm.train.views.OffRouteViews) -> their latents, poses in spacing units."""
     x = torch.from_numpy(v.frames).permute(0, 3, 1, 2).float() / 255.0
     with torch.no_grad():
         lat = torch.cat([vae.encode_scaled(x[i : i + batch]) for i in range(0, len(x), batch)]).numpy().astype(np.float16)
-    spacing = np.array([float(routes.gnm.spacing(ds)) for ds, _ in ids])[v.traj]
-    p = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
-    return LatentViews(lat, p.astype(np.float64), v.traj, v.t)
+    spacing = np.array([float(routes.gnm.spacing(rid.split("/", 1)[0])) for rid in routes.ids])[v.traj]
+    pose = np.concatenate([v.pose[:, :2] / spacing[:, None], v.pose[:, 2:]], 1)
+    return LatentViews(lat, pose.astype(np.float64), v.traj, v.t)
 
 
 def sample_view_pose_pairs(views: LatentViews, lengths: np.ndarray, n: int, rng: np.random.Generator,
