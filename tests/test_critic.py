@@ -341,3 +341,9 @@ def test_pose_loss_bearing_term_weighs_the_direction_at_every_range():
     assert per_row[1] < 0.3 * per_row[0]
     with pytest.raises(ValueError, match="bearing_weight"):
         T.CriticTrainConfig(bearing_weight=-1.0)
+
+
+def test_cli_refuses_a_malformed_channels_list(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        T.main(["--data", str(tmp_path), "--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--channels", "64,wide"])
+    assert "--channels must be comma-separated integers" in capsys.readouterr().err

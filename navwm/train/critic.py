@@ -814,6 +814,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose-batch", type=int, default=CriticTrainConfig.pose_batch)
     p.add_argument("--correlation", type=int, default=CriticConfig.correlation,
                    help="channels of the matching branch (navwm.model.critic: goal-against-frame feature correlation); 0: none")
+    p.add_argument("--channels", default=",".join(map(str, CriticConfig.channels)),
+                   help="conv stages of the critic's trunk, comma-separated (strides 1, 2, 2, ...)")
+    p.add_argument("--hidden", type=int, default=CriticConfig.hidden, help="the critic's MLP width")
     p.add_argument("--match-scales", type=int, default=CriticConfig.match_scales,
                    help="with --correlation: goal scales the matching branch correlates (1: the frame's; 2 adds the goal shrunk 2x, 3 also 4x)")
     p.add_argument("--views", type=int, default=0, help="with --pose-head: off-route views rendered per training trajectory (0: none)")
@@ -849,6 +852,10 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).is_dir():
             print(f"navwm-train-critic: {what} {path} is not a folder", file=sys.stderr)
             return 2
+    try:
+        channels = tuple(int(c) for c in a.channels.split(","))
+    except ValueError:
+        p.error(f"--channels must be comma-separated integers, e.g. 32,64,64; got {a.channels!r}")
     carve = carve_validation(a.data, a.val_scenes, a.seed)
     if a.evaluate:
         critic = GoalDistanceCritic.from_pretrained(a.evaluate)
@@ -886,6 +893,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navwm-train-critic: {e}", file=sys.stderr)
         return 2
     ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
+                        channels=channels, hidden=a.hidden,
                         far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
                         pose_max_offset=a.pose_max_offset, correlation=a.correlation, match_scales=a.match_scales)  # fmt: skip
     from navwm.train.trainer import git_commit
