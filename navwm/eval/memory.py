@@ -120,7 +120,8 @@ class MemoryConfig:
     # the validation rollouts the critic's range holds within 1-4 m of a goal ahead (read / true 0.84-1.0,
     # quartiles within +-30 %) and falls to 0.56 at 6-9 m and 0.24 beyond (docs/history.md, sixteenth
     # stop): far readings place the goal short. Until a reading within the gate comes, the decision
-    # uses its own reading as it is (the track stays empty).
+    # uses its own reading as it is (the track stays empty). Measured with the shipped critic and
+    # --near-goal 2: 18/50 validation episodes against 23/50 without the track, so off by default.
     range_gate: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction

@@ -27,7 +27,9 @@ its goal frame t instead:
               direction back along the route's heading at t, spread by N(0, 45 degrees)
     heading   turned so that the goal lies at a bearing uniform in +-60 degrees
 
-and it is paired with frame t itself.
+and it is paired with frame t itself. Measured (sixteenth stop): with half the pose batch such pairs,
+the critic halves its error on validation approach views 1-2 m away, 15-45 degrees aside (16.5 -> 7.7
+degrees), but the closed loop on test does not follow; not in the shipped recipe.
 """
 
 from __future__ import annotations
