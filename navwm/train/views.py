@@ -41,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navwm.geometry import wrap_angle
+
 HEADING_SIGMA = math.radians(30.0)  # the heading offset's spread when it is not uniform
 APPROACH_RANGE_M = (0.3, 3.0)  # approach views: the view's distance to the goal frame
 APPROACH_BEARING_DEG = 60.0  # approach views: the goal's bearing from the view, uniform in +-this
@@ -109,11 +111,6 @@ def render_at(trajectories: list, traj: np.ndarray, t: np.ndarray, pose: np.ndar
     """Views from given poses: view v is trajectory traj[v]'s scene seen from pose[v] (world x, y metres,
     yaw) with its camera, remembered beside frame t[v] (e.g. the states a closed loop visited, with
     their episode's goal frame: bench/goal_oracle.py --record-states)."""
-    import cv2
-
-    from navwm.eval.rollout import scene_and_renderer
-    from navwm.render import CameraIntrinsics
-
     traj, t = np.asarray(traj, np.int64).reshape(-1), np.asarray(t, np.int64).reshape(-1)
     pose = np.asarray(pose, np.float64).reshape(-1, 3)
     if not len(traj) == len(t) == len(pose) or not len(traj) or image_size < 1:
@@ -125,46 +122,59 @@ def render_at(trajectories: list, traj: np.ndarray, t: np.ndarray, pose: np.ndar
     t0 = time.perf_counter()
     for j in np.unique(traj):
         tr = trajectories[j]
-        meta = tr.meta or {}
-        if "scene" not in meta or "camera" not in meta:
+        cam = _camera(tr)
+        if cam is None:
             raise ValueError(f"render_at: trajectory {getattr(tr, 'directory', j)} names no scene / camera in its meta.json")
         if t[traj == j].max() >= len(tr):
             raise ValueError(f"render_at: frame {int(t[traj == j].max())} beyond trajectory {getattr(tr, 'directory', j)} ({len(tr)} frames)")
-        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
         rows = np.flatnonzero(traj == j)
-        rgb = renderer.render(pose[rows], CameraIntrinsics.from_dict(meta["camera"]), float(meta.get("camera_height", scene.camera_height))).rgb
-        if rgb.shape[1:3] != (image_size, image_size):
-            rgb = np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in rgb])
-        frames[rows] = rgb
+        frames[rows] = _shoot(cam, pose[rows], image_size)
     if progress:
         print(f"{progress}: {len(traj)} views rendered at given poses in {time.perf_counter() - t0:.0f} s", flush=True)
     return OffRouteViews(frames, pose.copy(), traj, t)
 
 
 def _wrap(a: float) -> float:
-    return float(np.arctan2(np.sin(a), np.cos(a)))
+    return float(wrap_angle(a))
+
+
+def _camera(tr):
+    """(scene, renderer, intrinsics, camera height) of a trajectory whose meta.json names its scene and
+    camera; None for the others (upstream data)."""
+    from navwm.eval.rollout import scene_and_renderer
+    from navwm.render import CameraIntrinsics
+
+    meta = tr.meta or {}
+    if "scene" not in meta or "camera" not in meta:
+        return None
+    scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
+    return scene, renderer, CameraIntrinsics.from_dict(meta["camera"]), float(meta.get("camera_height", scene.camera_height))
+
+
+def _shoot(cam, pose: np.ndarray, image_size: int) -> np.ndarray:
+    """(P, S, S, 3) uint8 frames of `cam` (`_camera`) from poses (P, 3), resized with INTER_AREA like the recorded frames."""
+    import cv2
+
+    _, renderer, intr, cam_h = cam
+    rgb = renderer.render(pose, intr, cam_h).rgb  # (P, H, W, 3)
+    if rgb.shape[1:3] != (image_size, image_size):
+        rgb = np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in rgb])
+    return rgb
 
 
 def _render(trajectories: list, per_traj: int, image_size: int, pick, who: str, progress: str | None, kind: str) -> OffRouteViews:
     """Draw up to `per_traj` poses per trajectory with pick(trajectory, is_free) -> (t, pose) or None
     (4 draws a view at most) and render them, scene by scene."""
-    import cv2
-
-    from navwm.eval.rollout import scene_and_renderer
-    from navwm.render import CameraIntrinsics
-
     frames, poses, trajs, ts = [], [], [], []
     t0 = time.perf_counter()
     # Scene by scene, so the renderer cache (scene_and_renderer) builds each scene once.
     order = sorted(range(len(trajectories)), key=lambda j: json.dumps((trajectories[j].meta or {}).get("scene", {}), sort_keys=True))
     for j in order:
         tr = trajectories[j]
-        meta = tr.meta or {}
-        if "scene" not in meta or "camera" not in meta:
+        cam = _camera(tr)
+        if cam is None:
             continue
-        scene, renderer = scene_and_renderer(str(meta["scene"]["family"]), int(meta["scene"]["seed"]))
-        intr = CameraIntrinsics.from_dict(meta["camera"])
-        cam_h = float(meta.get("camera_height", scene.camera_height))
+        scene = cam[0]
         picked = []
         for _ in range(per_traj * 4):
             if len(picked) == per_traj:
@@ -175,10 +185,7 @@ def _render(trajectories: list, per_traj: int, image_size: int, pick, who: str, 
         if not picked:
             continue
         pose = np.stack([p for _, p in picked])
-        rgb = renderer.render(pose, intr, cam_h).rgb  # (P, H, W, 3)
-        if rgb.shape[1:3] != (image_size, image_size):
-            rgb = np.stack([cv2.resize(im, (image_size, image_size), interpolation=cv2.INTER_AREA) for im in rgb])
-        frames.append(rgb), poses.append(pose)
+        frames.append(_shoot(cam, pose, image_size)), poses.append(pose)
         trajs += [j] * len(picked)
         ts += [t for t, _ in picked]
     if not frames:
