@@ -235,6 +235,8 @@ def test_fine_tuning_starts_from_the_given_critic_and_refuses_another_config(tmp
     GoalDistanceCritic(other).save_pretrained(tmp_path / "other")
     with pytest.raises(ValueError, match="--init .*other.*another config"):
         T.train_critic(routes, None, tmp_path / "run2", cfg, POSE, init=tmp_path / "other")
+    with pytest.raises(ValueError, match="--init .*missing: not a critic folder"):
+        T.load_init(tmp_path / "missing", POSE)
 
 
 def test_correlation_branch_matches_shifted_content_and_round_trips(tmp_path):

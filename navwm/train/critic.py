@@ -568,10 +568,7 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     torch.manual_seed(cfg.seed)
     critic = GoalDistanceCritic(critic_cfg)
     if init is not None:
-        start = GoalDistanceCritic.from_pretrained(init)
-        if start.config != critic_cfg:
-            raise ValueError(f"--init {init}: a critic of another config ({start.config}); fine-tuning needs the run's own ({critic_cfg})")
-        critic.load_state_dict(start.state_dict(), strict=True)
+        critic.load_state_dict(load_init(init, critic_cfg).state_dict(), strict=True)
     opt = torch.optim.AdamW(critic.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = 0
     last = out / "last"
@@ -634,16 +631,12 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
         if critic_cfg.pose_head:
             pj, pt, pg = sample_pose_pairs(train.lengths, cfg.pose_batch - n_view - n_appr, rng, critic_cfg.pose_max_offset)
             pz, pgl, target = train.gather(pj, pt), train.gather(pj, pg), train.relative_pose(pj, pt, pg)
-            if n_view:
-                v, vj, vg = sample_view_pose_pairs(views, train.lengths, n_view, rng, critic_cfg.pose_max_offset)
-                pz = torch.cat([pz, torch.from_numpy(views.latents[v].astype(np.float32))])
-                pgl = torch.cat([pgl, train.gather(vj, vg)])
-                target = torch.cat([target, view_relative_pose(train, views, v, vg)])
-            if n_appr:
-                v, vj, vg = sample_view_pose_pairs(approach, train.lengths, n_appr, rng, 0)
-                pz = torch.cat([pz, torch.from_numpy(approach.latents[v].astype(np.float32))])
-                pgl = torch.cat([pgl, train.gather(vj, vg)])
-                target = torch.cat([target, view_relative_pose(train, approach, v, vg)])
+            for vs, n, mo in ((views, n_view, critic_cfg.pose_max_offset), (approach, n_appr, 0)):  # approach views: their own goal frame
+                if n:
+                    v, vj, vg = sample_view_pose_pairs(vs, train.lengths, n, rng, mo)
+                    pz = torch.cat([pz, torch.from_numpy(vs.latents[v].astype(np.float32))])
+                    pgl = torch.cat([pgl, train.gather(vj, vg)])
+                    target = torch.cat([target, view_relative_pose(train, vs, v, vg)])
             if cfg.noise > 0:
                 pz = pz + cfg.noise * torch.from_numpy(rng.standard_normal(pz.shape).astype(np.float32))
             if cfg.mirror:  # the mirrored pair's goal lies on the other side, turned the other way
@@ -707,6 +700,22 @@ def train_critic(train: LatentRoutes, val: LatentRoutes | None, out: str | Path,
     return critic.save_pretrained(out / "final", metrics=metrics)
 
 
+def load_init(init: str | Path, critic_cfg: CriticConfig) -> GoalDistanceCritic:
+    """The critic folder a fine-tuning starts from; ValueError (naming it) unless it is one critic of
+    `critic_cfg` (an ensemble has no weights of its own to start from)."""
+    from navwm.model.critic import CriticEnsemble, CriticError
+
+    try:
+        start = GoalDistanceCritic.from_pretrained(init)
+    except (CriticError, OSError) as e:
+        raise ValueError(f"--init {init}: not a critic folder ({e})") from e
+    if isinstance(start, CriticEnsemble):
+        raise ValueError(f"--init {init}: a critic ensemble; fine-tune from one of its members")
+    if start.config != critic_cfg:
+        raise ValueError(f"--init {init}: a critic of another config ({start.config}); fine-tuning needs the run's own ({critic_cfg})")
+    return start
+
+
 def _criterion(val_res: dict, imagined: bool, pose: bool) -> float:
     """Early stopping's figure, larger is better: with a pose head its validation position error
     (what steering reads; the mean of the route, the off-route view and the approach view pairs' where
@@ -765,12 +774,8 @@ def _views(a, train: LatentRoutes, val: LatentRoutes, kind: str = "off_route") -
                     raise ValueError(f"{f}: views made with other settings than {flag} {n} --seed {a.seed}; choose another --out")
                 out[part] = LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
             continue
-        views = encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)), kind=kind)
-        f.parent.mkdir(parents=True, exist_ok=True)
-        tmp = f.with_name(f".{f.stem}.tmp.npz")
-        np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, made_with=made_with)
-        tmp.replace(f)
-        out[part] = views
+        out[part] = _save_views(f, encode_views(routes, a.views_vae, per_traj, np.random.default_rng((a.seed, salt)), kind=kind),
+                                made_with=made_with)  # fmt: skip
     return out["train"], out["val"]
 
 
@@ -784,10 +789,14 @@ def _loop_states(a, train: LatentRoutes) -> LatentViews:
             if "made_from" not in z or list(z["made_from"]) != list(made_from):
                 raise ValueError(f"{f}: made from other --loop-states files; choose another --out")
             return LatentViews(z["latents"], z["pose"], z["traj"], z["t"])
-    views = encode_loop_states(train, a.views_vae, a.loop_states)
+    return _save_views(f, encode_loop_states(train, a.views_vae, a.loop_states), made_from=made_from)
+
+
+def _save_views(f: Path, views: LatentViews, **record) -> LatentViews:
+    """Write `views` (and what made them) to the npz `f`, whole, then rename; returns them."""
     f.parent.mkdir(parents=True, exist_ok=True)
     tmp = f.with_name(f".{f.stem}.tmp.npz")
-    np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, made_from=made_from)
+    np.savez(tmp, latents=views.latents, pose=views.pose, traj=views.traj, t=views.t, **record)
     tmp.replace(f)
     return views
 
@@ -869,12 +878,22 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate_critic(critic, LatentRoutes(a.data, a.cache, names))
         print(json.dumps({"critic": a.evaluate, "split": a.split, **res}, indent=1))
         return 0
-    cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
-                            imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share,
-                            bearing_weight=a.bearing_weight, approach_share=a.approach_share if a.approach_views or a.loop_states else 0.0,
-                            warmup=a.warmup)  # fmt: skip
     train = LatentRoutes(a.data, a.cache, carve.train)
     val = LatentRoutes(a.data, a.cache, carve.val)
+    try:  # checked before the banks and views, which take minutes
+        cfg = CriticTrainConfig(steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, val_scenes=a.val_scenes, stop_after=a.stop_after,
+                                imagined_share=a.imagined_share, pose_batch=a.pose_batch, view_share=a.view_share,
+                                bearing_weight=a.bearing_weight, approach_share=a.approach_share if a.approach_views or a.loop_states else 0.0,
+                                warmup=a.warmup)  # fmt: skip
+        ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
+                            channels=channels, hidden=a.hidden,
+                            far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
+                            pose_max_offset=a.pose_max_offset, correlation=a.correlation, match_scales=a.match_scales)  # fmt: skip
+        if a.init:
+            load_init(a.init, ccfg)
+    except ValueError as e:
+        print(f"navwm-train-critic: {e}", file=sys.stderr)
+        return 2
     bank = val_bank = None
     horizon = 4
     if a.imagine:
@@ -892,10 +911,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"navwm-train-critic: {e}", file=sys.stderr)
         return 2
-    ccfg = CriticConfig(latent_channels=train.latent_shape[0], latent_size=train.latent_shape[1], max_offset=a.max_offset,
-                        channels=channels, hidden=a.hidden,
-                        far_distance=max(CriticConfig.far_distance, 1.5 * a.max_offset), pose_head=a.pose_head,
-                        pose_max_offset=a.pose_max_offset, correlation=a.correlation, match_scales=a.match_scales)  # fmt: skip
     from navwm.train.trainer import git_commit
 
     record = {"split": carve.describe(), "data": str(a.data), "cache": str(a.cache), "git_commit": git_commit(),
@@ -904,11 +919,7 @@ def main(argv: list[str] | None = None) -> int:
               "imagined_frames": 0 if bank is None else int(len(bank.traj)), "off_route_views": 0 if views is None else len(views),
               "approach_views": 0 if approach is None else len(approach), "loop_states": a.loop_states,
               "views_vae": a.views_vae if views is not None or approach is not None else None, "init": a.init}  # fmt: skip
-    try:
-        final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views, approach, val_approach, a.init)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"navwm-train-critic: {e}", file=sys.stderr)
-        return 2
+    final = train_critic(train, val, a.out, cfg, ccfg, record, bank, val_bank, horizon, views, val_views, approach, val_approach, a.init)
     print(f"navwm-train-critic: {final or f'stopped after {a.stop_after} steps; rerun to resume'}")
     return 0
 
