@@ -16,6 +16,12 @@ in the closed loop on the committed test episodes, by
                  costs the episodes
     gain:G       the checkpoint's reading with its bearing multiplied by G (clipped to +-180 degrees):
                  the pose head shrinks off-axis bearings toward the heading, does a stretch help
+    floor:M      the checkpoint's reading with its range raised to at least M metres (bearing kept):
+                 does a short range reading (the unseen forest's goals read at a third of their
+                 range) cost the episodes
+    near=DIR:M   the checkpoint's reading, replaced by the pose head of the critic in DIR (e.g. one
+                 trained on approach views) whenever the checkpoint's own range reads below M metres:
+                 a near-goal reader beside the far one
 
 and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
@@ -77,15 +83,19 @@ def main() -> None:
             kind, _, noise = reading.partition(":")
             if kind.startswith("reader="):
                 readers[reading] = ("model", 0.0, GoalReader.from_pretrained(kind.split("=", 1)[1]))
+            elif kind.startswith("near=") and noise.replace(".", "", 1).isdigit() and float(noise) > 0:
+                from navwm.model.critic import GoalDistanceCritic
+
+                readers[reading] = ("near", float(noise), GoalDistanceCritic.from_pretrained(kind.split("=", 1)[1]).eval())
             elif kind in ("model", "bearing", "range") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()) \
-                    or kind == "gain" and noise.replace(".", "", 1).isdigit() and float(noise) > 0:  # fmt: skip
+                    or kind in ("gain", "floor") and noise.replace(".", "", 1).isdigit() and float(noise) > 0:  # fmt: skip
                 readers[reading] = (kind, float(noise or 0.0), None)
             else:
-                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range or gain:G (G > 0)")
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range, gain:G (G > 0), floor:M (M > 0) or near=DIR:M (M > 0)")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
-        for _, _, reader in readers.values():  # a reader for frames of another size is refused here
-            if reader is not None:
+        for kind, _, reader in readers.values():  # a reader for frames of another size is refused here
+            if reader is not None and kind != "near":
                 pr.attach_goal_reader(reader)
         pr.attach_goal_reader(shipped_reader)
         gnm = GNMRoot(a.data)
@@ -109,7 +119,7 @@ def main() -> None:
     for reading in a.reading:
         record = states if a.record_states and reading == a.reading[0] else None
         kind, sigma, reader = readers[reading]
-        pr.attach_goal_reader(reader if reader is not None else shipped_reader)
+        pr.attach_goal_reader(reader if reader is not None and kind != "near" else shipped_reader)
         errors = []  # per decision: bearing error deg, range read / true, true range m, true bearing deg, step
         rng = np.random.default_rng(0)
         res = []
@@ -125,7 +135,7 @@ def main() -> None:
             def logged(enc, goal, d=d, state=state, ep=ep):
                 if record is not None:
                     record.append((ep.dataset, ep.traj, ep.goal, *map(float, state["st"].pose)))
-                est = model_estimate(enc, goal)
+                est = state["read"](enc, goal)  # the checkpoint's reading (with a near reader, near=DIR:M)
                 xy, _ = truth(d, state["st"])
                 r = float(np.hypot(*xy))
                 if r >= 1.0:
@@ -156,9 +166,22 @@ def main() -> None:
                     return _polar(est, r_true, b_est)
                 if keep == "range":
                     return _polar(est, r_est, b_true)
+                if keep == "floor":
+                    return _polar(est, max(r_est, sigma / d.spacing), b_est)
                 return _polar(est, r_est, float(np.clip(sigma * b_est, -np.pi, np.pi)))  # gain:G
 
-            pr.estimate_goal = logged if kind == "model" else mixed if kind in ("bearing", "range", "gain") else true_estimate
+            def near(enc, goal, d=d, reader=reader, radius=sigma, base=model_estimate):
+                est = base(enc, goal)
+                if float(np.hypot(*est[:2])) * d.spacing < radius:
+                    z = torch.as_tensor(enc.obs_latent).float()
+                    g = torch.as_tensor(enc.goal_latent if enc.goal_latent is not None else pr.encode_images(goal)).float()
+                    with torch.no_grad():
+                        out = reader(z, g)
+                    est = np.array([*map(float, out["pose"][0][:3]), est[3]])
+                return est
+
+            state["read"] = near if kind == "near" else model_estimate
+            pr.estimate_goal = logged if kind in ("model", "near") else mixed if kind in ("bearing", "range", "gain", "floor") else true_estimate
             st = start_rollout(d, pr, rc, goal_provider=provider)
             while not st.done:
                 step(st)

@@ -256,6 +256,18 @@ class Predictor:
         return np.array([float(pose[0]), float(pose[1]), float(pose[2]), float(steps)])
 
     @torch.no_grad()
+    def critic_far_probability(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> float:
+        """The critic's p_far for the goal `goal_latent` (1, C, h, w) seen from the frame of `obs_latent`
+        (1, C, h, w): the probability that the goal is not on the route ahead of this frame
+        (navwm.model.critic). Along closed-loop rollouts it tells a goal the frame shows from one out of
+        view (navwm.eval.memory.MemoryConfig.far_gate)."""
+        if self.critic is None:
+            raise ValueError("no critic attached (navwm-train-critic)")
+        z = torch.as_tensor(obs_latent, dtype=torch.float32, device=self.device)
+        g = torch.as_tensor(goal_latent, dtype=torch.float32, device=self.device)
+        return float(torch.sigmoid(self.critic(z, g)["far_logit"][0]))
+
+    @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
                 steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | Callable | None = None) -> Prediction:
         """One decision's proposals, imagined frames and reasoning maps (see `Prediction`).

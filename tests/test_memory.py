@@ -369,3 +369,62 @@ def test_range_gate_fuses_only_near_readings_and_passes_far_ones_through_until_t
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="range_gate"):
             MemoryConfig(range_gate=bad)
+
+
+def test_far_gate_fuses_only_recognised_readings_and_carries_the_goal_by_odometry():
+    """far_gate: a reading whose p_far (the critic: "not on the route ahead of this frame") exceeds the
+    gate is not fused; while the track is empty it is used as it is. Once a recognised reading is
+    fused, an unrecognised one (the pose head's "ahead" for a goal behind the robot) does not move the
+    goal, which follows the robot's odometry."""
+    goal = np.array([3.0, 1.0])
+    mem = NavMemory(SPACING, MemoryConfig(far_gate=0.2))
+    mem.move(np.zeros(3))
+    guess = np.array([2.0 / SPACING, 0.0, 0.0, 9.0])
+    np.testing.assert_allclose(mem.goal_estimate("g", guess, p_far=0.6), guess)  # passed through, not fused
+    assert mem.log[-1]["unrecognised"] and not mem.log[-1]["used"] and not mem.tracks["g"].ranges
+    seen = np.r_[_local(goal, np.zeros(3)), 0.0, 5.0]
+    np.testing.assert_allclose(mem.goal_estimate("g", seen, p_far=0.05)[:2], seen[:2], atol=1e-6)
+    assert mem.log[-1]["used"] and not mem.log[-1]["unrecognised"]
+    pose = np.array([3.5, 0.0, 0.0])  # drove past it: the goal is behind and to the left
+    mem.move(pose)
+    ahead = np.array([1.5 / SPACING, 0.0, 0.0, 9.0])  # the pose head's answer for a goal it cannot see
+    est = mem.goal_estimate("g", ahead, p_far=0.9)
+    np.testing.assert_allclose(est[:2], _local(goal, pose), atol=1e-6)
+    assert est[0] < 0  # behind the robot: the planner turns back
+    assert len(mem.tracks["g"].ranges) == 1
+    with pytest.raises(ValueError, match="p_far"):
+        mem.goal_estimate("g", ahead)  # the gate needs the reading's p_far
+    with pytest.raises(ValueError, match="p_far"):
+        mem.goal_estimate("g", ahead, p_far=1.5)
+    off = NavMemory(SPACING, MemoryConfig())
+    off.move(np.zeros(3))
+    np.testing.assert_allclose(off.goal_estimate("g", ahead), ahead)  # gate off: no p_far needed
+    assert MemoryConfig.from_parts("goal,far_gate=0.1").describe() == "goal+far_gate=0.1"
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="far_gate"):
+            MemoryConfig(far_gate=bad)
+
+
+def test_near_gate_keeps_the_farther_readings_goal_for_the_last_metres():
+    """near_gate: a reading nearer than the gate (metres) is not fused; the goal fused from the
+    farther readings is carried by odometry instead, so a wrong near reading (the pose head's worst)
+    does not turn the robot away in the last metre. With an empty track it is used as it is."""
+    goal = np.array([4.0, -0.3])
+    mem = NavMemory(SPACING, MemoryConfig(near_gate=1.5))
+    mem.move(np.array([3.0, 0.0, 0.0]))
+    close = np.array([1.0 / SPACING, 0.5, 0.0, 2.0])
+    np.testing.assert_allclose(mem.goal_estimate("g", close), close)  # nothing fused yet: as it is
+    assert mem.log[-1]["near"] and not mem.log[-1]["used"]
+    mem = NavMemory(SPACING, MemoryConfig(near_gate=1.5))
+    mem.move(np.zeros(3))
+    mem.goal_estimate("g", np.r_[_local(goal, np.zeros(3)), 0.0, 9.0])  # 4 m away: fused
+    pose = np.array([3.2, 0.0, 0.0])
+    mem.move(pose)
+    wrong = np.array([0.2 / SPACING, 1.0 / SPACING, 0.0, 1.0])  # read at ~1 m, to the left: the goal is to the right
+    est = mem.goal_estimate("g", wrong)
+    np.testing.assert_allclose(est[:2], _local(goal, pose), atol=1e-6)
+    assert mem.log[-1]["near"] and len(mem.tracks["g"].ranges) == 1
+    assert MemoryConfig.from_parts("goal,near_gate=1.5").describe() == "goal+near_gate=1.5"
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="near_gate"):
+            MemoryConfig(near_gate=bad)

@@ -434,3 +434,32 @@ def test_near_goal_drops_the_intent_term_within_the_radius(tiny):
     for bad in ("-1", "x", "inf"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(base + ["--near-goal", bad])
+
+
+def test_critic_far_probability_is_the_sigmoid_of_the_far_logit_and_feeds_the_far_gate(tiny):
+    """Predictor.critic_far_probability reads the critic's far_logit for the frame and goal; the planner
+    hands it to the memory's far_gate, which leaves out the reading of a goal the critic does not
+    recognise (navwm.eval.memory)."""
+    from navwm.eval.memory import MemoryConfig, NavMemory
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(7).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with pytest.raises(ValueError, match="no critic"):
+        tiny.critic_far_probability(tiny.encode_images(img), tiny.encode_images(img))
+    try:
+        tiny.attach_critic(critic)
+        for logit, gated in ((2.0, True), (-3.0, False)):  # p_far 0.88: not recognised; 0.05: recognised
+            with torch.no_grad():
+                critic.mlp[-1].weight.zero_()
+                critic.mlp[-1].bias.copy_(torch.tensor([1.0, logit, 1.5, -1.0, 0.0]))
+            z = tiny.encode_images(img)
+            assert tiny.critic_far_probability(z, z) == pytest.approx(1.0 / (1.0 + np.exp(-logit)), abs=1e-6)
+            mem = NavMemory(1.0, MemoryConfig(far_gate=0.2))
+            mem.move(np.zeros(3))
+            P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=mem)
+            assert mem.log[-1]["unrecognised"] is gated and mem.log[-1]["used"] is not gated
+    finally:
+        tiny.critic = None

@@ -342,3 +342,48 @@ def test_steered_copies_of_the_top_proposal_turn_the_robot_to_a_goal_beside_its_
         R.step(st)
     res = R.summarize(st)
     assert res["steer_picks"] >= 1 and res["primitive_picks"] == 0
+
+
+class FarGateStub(GoalAheadStub):
+    """GoalAheadStub with a critic whose p_far is scripted per decision (navwm.eval.memory far_gate)."""
+
+    def __init__(self, p_far):
+        super().__init__()
+        self.critic = object()
+        self.p_far = list(p_far)
+        self.asked = 0
+
+    def encode(self, context, obs, goal=None):
+        super().encode(context, obs, goal)
+        return SimpleNamespace(obs_latent=torch.zeros(1, 4, 4, 4), goal_latent=torch.zeros(1, 4, 4, 4))
+
+    def encode_images(self, images):
+        return torch.zeros(1, 4, 4, 4)
+
+    def critic_far_probability(self, obs_latent, goal_latent):
+        assert tuple(obs_latent.shape) == tuple(goal_latent.shape) == (1, 4, 4, 4)
+        self.asked += 1
+        return self.p_far[min(self.asked - 1, len(self.p_far) - 1)]
+
+
+def test_far_gate_asks_the_critic_each_decision_and_carries_the_goal_between_recognised_readings(scene):
+    """With memory far_gate the planner passes each reading's p_far from the critic: the first reading
+    (recognised) is fused, the later ones (p_far 0.9) are not, so the goal stays where the first one
+    put it in the world while the robot drives towards it. Without a critic the gate is refused."""
+    from navwm.eval.memory import MemoryConfig
+    from navwm.eval.planner import PlannerConfig, PlannerError
+
+    data = episode(scene, (0.0, 0.0, 0.0), (3.0, 0.0, 0.0))
+    cfg = R.RolloutConfig(mode="closed_loop", policy="foresight", planner=PlannerConfig(scorer="goal"), memory=MemoryConfig(far_gate=0.2))
+    stub = FarGateStub([0.05, 0.9])
+    st = R.start_rollout(data, stub, cfg)
+    for _ in range(3):
+        R.step(st)
+    log = st.memory.log
+    assert stub.asked == len(log) >= 3
+    assert [e["unrecognised"] for e in log[:3]] == [False, True, True]
+    assert [e["n"] for e in log[:3]] == [1, 1, 1]
+    # the fused goal, 12 units ahead of the start, comes nearer as the robot drives along x
+    assert log[2]["fused"][0] < log[0]["fused"][0] - 0.5
+    with pytest.raises(PlannerError, match="far_gate"):
+        R.run_rollout(data, GoalAheadStub(), cfg)

@@ -87,7 +87,7 @@ from scipy.sparse.csgraph import dijkstra
 from navwm.geometry import to_local, to_world, wrap_angle
 
 PARTS = ("goal", "bumps", "escape", "explore", "map")
-SETTINGS = ("goal_reset", "view_gate", "range_gate", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
+SETTINGS = ("goal_reset", "view_gate", "range_gate", "near_gate", "far_gate", "explore_weight", "explore_radius", "escape_turn", "map_inflate")  # settable as NAME=VALUE (from_parts)
 
 
 @dataclass
@@ -123,6 +123,23 @@ class MemoryConfig:
     # uses its own reading as it is (the track stays empty). Measured with the shipped critic and
     # --near-goal 2: 18/50 validation episodes against 23/50 without the track, so off by default.
     range_gate: float = 0.0
+    # Recognition gate (off at 0), a probability: a reading is fused only when the critic's own
+    # p_far (sigmoid of its far_logit: "this goal is not on the route ahead of this frame") is at most
+    # this; the others are carried by odometry from the readings fused before. The pose head answers
+    # "ahead" for a goal it cannot see, and what it cannot see it says: along the closed loop on the
+    # validation carve (runs of the shipped critic C, docs/history.md, seventeenth stop) p_far tells a
+    # goal in the field of view with a free line of sight from one that is not at AUC 0.82, and the
+    # readings with p_far < 0.1 (40 % of the decisions) are off by a median 6.9 degrees against 14.2
+    # for all. Until one reading passes, the decision uses its own reading as it is (the track stays
+    # empty). Needs the p_far of each reading (`goal_estimate(..., p_far=)`): the planner passes the
+    # critic's where the checkpoint has one.
+    far_gate: float = 0.0
+    # Near gate (off at 0), metres: a reading whose own range is below this is not fused; the goal is
+    # carried by odometry from the farther readings. Along the validation rollouts of the shipped
+    # critic (seventeenth stop) the readings of goals in view at 2-6 m are off by 5-8 degrees, those
+    # read within 1 m by 36 (their true range 1.45x the read one): the robot that drove at a goal
+    # passing it 0.3 m aside turned away in the last metre on the near readings.
+    near_gate: float = 0.0
     body_radius: float = 0.3  # metres: the bumped surface lies this far beyond the reached position
     bump_width: float = 0.6  # metres: the remembered surface segment across the commanded direction
     bump_points: int = 5
@@ -150,6 +167,10 @@ class MemoryConfig:
             raise ValueError(f"MemoryConfig: view_gate must lie in [0, 180] degrees (0: off), got {self.view_gate}")
         if not (math.isfinite(self.range_gate) and self.range_gate >= 0):
             raise ValueError(f"MemoryConfig: range_gate must be a finite number of metres >= 0 (0: off), got {self.range_gate}")
+        if not (math.isfinite(self.near_gate) and self.near_gate >= 0):
+            raise ValueError(f"MemoryConfig: near_gate must be a finite number of metres >= 0 (0: off), got {self.near_gate}")
+        if not 0 <= self.far_gate < 1:
+            raise ValueError(f"MemoryConfig: far_gate must be a probability in [0, 1) (0: off), got {self.far_gate}")
         if self.max_measurements < 1 or self.max_bumps < 0 or self.bump_points < 1 or self.body_radius <= 0 or self.bump_width < 0:
             raise ValueError(f"MemoryConfig: invalid contact-memory settings {self}")
         if not 0 < self.escape_turn <= math.pi or self.probe_length <= 0 or not 0 < self.probe_angle < math.pi:
@@ -279,13 +300,16 @@ class NavMemory:
         return -self.config.explore_weight * np.exp(-d2 / (2.0 * self.config.explore_radius**2))
 
     # ----------------------------------------------------------------- goal
-    def goal_estimate(self, key: str, measurement) -> np.ndarray:
+    def goal_estimate(self, key: str, measurement, p_far: float | None = None) -> np.ndarray:
         """Add the pose head's `measurement` (4,) = (x, y spacing units robot frame, yaw, steps) of goal
         `key` seen from the current pose -> the fused estimate (4,) in the robot frame (the
-        measurement itself with `goal` off)."""
+        measurement itself with `goal` off). `p_far`: the critic's probability that the goal is not
+        on the route ahead of this frame, which `far_gate` reads (required when it is on)."""
         m = np.asarray(measurement, np.float64).reshape(-1)
         if m.shape != (4,) or not np.isfinite(m[:2]).all():
             raise ValueError(f"NavMemory.goal_estimate: measurement must be 4 finite values (x, y, yaw, steps), got {m}")
+        if self.config.far_gate > 0 and (p_far is None or not 0.0 <= float(p_far) <= 1.0):
+            raise ValueError(f"NavMemory.goal_estimate: far_gate={self.config.far_gate:g} needs the reading's p_far in [0, 1], got {p_far!r}")
         if not self.config.goal:
             return m
         tr = self.tracks.setdefault(key, _Track())
@@ -293,6 +317,12 @@ class NavMemory:
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
         far = self.config.range_gate > 0 and float(np.hypot(m[0], m[1])) * self.spacing > self.config.range_gate
         if far:  # beyond the range gate: the reading places the goal short (MemoryConfig.range_gate)
+            used = False
+        near = self.config.near_gate > 0 and float(np.hypot(m[0], m[1])) * self.spacing < self.config.near_gate
+        if near:  # read nearer than the near gate: the pose head's worst readings (MemoryConfig.near_gate)
+            used = False
+        unrecognised = self.config.far_gate > 0 and float(p_far) > self.config.far_gate
+        if unrecognised:  # the critic does not see this goal from here (MemoryConfig.far_gate)
             used = False
         # The track's goal before this reading: what the view gate and the innovation reset compare with.
         prior = (fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
@@ -317,10 +347,11 @@ class NavMemory:
             g = fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)
             local, _ = to_local(g[None], np.zeros(1), here, float(self.pose[2]))
             out = np.array([local[0, 0], local[0, 1], m[2], m[3]])
-        else:  # nothing fused yet (every reading so far beyond the range gate): this reading as it is
+        else:  # nothing fused yet (every reading so far beyond the range gate or unrecognised): this reading as it is
             out = m.copy()
         self.log.append({"key": key, "measured": m[:2].round(2).tolist(), "fused": out[:2].round(2).tolist(), "n": len(tr.ranges), "used": used,
-                         "reset": reset, "gated": gated, "far": far})  # fmt: skip
+                         "reset": reset, "gated": gated, "far": far,
+                         "near": near, "unrecognised": unrecognised})  # fmt: skip
         return out
 
     def _innovation(self, tr: _Track, here: np.ndarray, xy: np.ndarray, fused: np.ndarray | None = None) -> float:

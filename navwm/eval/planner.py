@@ -456,7 +456,12 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         goal_frame = _as_model_frame(goal, size)
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate
-            pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate)
+            p_far = None
+            if memory.config.far_gate > 0:  # the recognition gate reads the critic's p_far of this reading
+                if predictor.critic is None:
+                    raise PlannerError("memory far_gate needs a checkpoint with a critic (its p_far gates the goal readings)")
+                p_far = predictor.critic_far_probability(enc.obs_latent, goal_latent[None] if goal_latent is not None else predictor.encode_images(goal))
+            pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate, p_far=p_far)
         goal_m = float(np.hypot(*pred.goal_estimate[:2])) * sp if pred.goal_estimate is not None else None  # metres
         near = cfg.near_goal > 0 and cfg.scorer == "foresight" and goal_m is not None and goal_m < cfg.near_goal
         used = dataclasses.replace(weights, intent=0.0) if near else weights
