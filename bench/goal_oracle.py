@@ -51,6 +51,7 @@ def main() -> None:
     p.add_argument("--steer", default="", help="e.g. 4,8 (navwm-eval --steer)")
     p.add_argument("--primitives", default="", help="e.g. 0:0.6,0:-0.6 (navwm-eval --primitives: forward step, turn rad per step)")
     p.add_argument("--near-goal", type=float, default=0.0, help="metres (navwm-eval --near-goal: no intent term within this radius of the goal estimate)")
+    p.add_argument("--near-progress", type=float, default=None, help="with --near-goal: the progress weight within it (PlannerConfig.near_progress)")
     p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
     p.add_argument("--goal-measure", default="end", choices=("end", "path"), help="navwm-eval --goal-measure")
     p.add_argument("--execute", type=int, default=2)
@@ -107,7 +108,7 @@ def main() -> None:
             prims = tuple(tuple(float(v) for v in item.split(":")) for item in a.primitives.split(",") if item)
         except ValueError:
             raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
-        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal,
+        planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal, near_progress=a.near_progress,
                                 approach_radius=a.approach_radius, goal_measure=a.goal_measure)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)

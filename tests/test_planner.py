@@ -3,6 +3,8 @@ converges on a toy score; network evaluations are counted exactly."""
 
 from __future__ import annotations
 
+import dataclasses
+
 from types import SimpleNamespace
 
 import numpy as np
@@ -429,8 +431,16 @@ def test_near_goal_drops_the_intent_term_within_the_radius(tiny):
         tiny.critic = None
     with pytest.raises(ValueError, match="near_goal"):
         P.PlannerConfig(near_goal=-1.0)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="near_progress"):
+            P.PlannerConfig(near_goal=1.0, near_progress=bad)
     base = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
     assert build_parser().parse_args(base + ["--near-goal", "2"]).near_goal == 2.0
+    assert build_parser().parse_args(base + ["--near-goal", "2"]).near_progress is None
+    assert build_parser().parse_args(base + ["--near-goal", "2", "--near-progress", "2"]).near_progress == 2.0
+    for bad in ("-1", "x", "nan"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base + ["--near-progress", bad])
     for bad in ("-1", "x", "inf"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(base + ["--near-goal", bad])
@@ -461,5 +471,39 @@ def test_critic_far_probability_is_the_sigmoid_of_the_far_logit_and_feeds_the_fa
             mem.move(np.zeros(3))
             P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal"), memory=mem)
             assert mem.log[-1]["unrecognised"] is gated and mem.log[-1]["used"] is not gated
+    finally:
+        tiny.critic = None
+
+
+def test_near_progress_sets_the_progress_weight_within_the_near_goal_radius(tiny):
+    """PlannerConfig.near_progress: within near_goal the foresight score's progress weight becomes it
+    (the intent term dropped as before), and the frames it reads are imagined; farther, the checkpoint's
+    weights stand."""
+    from navwm.eval.scorers import ForesightWeights, ScoreInputs, current_distance, critic_distances, score_goal
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(8).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    with torch.no_grad():  # "the goal is at (2, 1) spacing units"; the steps read from the frame itself
+        critic.mlp[-1].weight.mul_(0.0)
+        critic.mlp[-1].weight[0].normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, 2.0, 1.0, 0.0]))
+    w = ForesightWeights(progress=0.0, safety=0.0, intent=1.0, goal=2.0, chosen_on={"split": "test"})
+    try:
+        tiny.attach_critic(critic)
+        sp = 0.25  # the goal 0.56 m away
+        cfg = P.PlannerConfig(scorer="foresight", weights=w, near_goal=1.0, near_progress=3.0, imagine="scored")
+        near = P.plan(tiny, ctx, img, img, spacing=sp, config=cfg)
+        assert near.prediction.latents is not None  # the progress term reads the imagined frames
+        inp = ScoreInputs(waypoints=near.candidates, goal_estimate=near.prediction.goal_estimate, probs=near.probs)
+        z = tiny.encode_images(img)[0]
+        d, _ = critic_distances(critic, near.prediction.latents, z)
+        progress = current_distance(critic, z, z) - d.mean(1)
+        np.testing.assert_allclose(near.scores, 2.0 * score_goal(inp) + 3.0 * progress, atol=1e-5)
+        far = P.plan(tiny, ctx, img, img, spacing=sp, config=dataclasses.replace(cfg, near_goal=0.5))
+        assert far.prediction.latents is None  # progress weight 0 beyond the radius: nothing imagined
+        assert "intent term is dropped" not in far.explanation
     finally:
         tiny.critic = None

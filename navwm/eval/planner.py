@@ -133,8 +133,15 @@ class PlannerConfig:
     # (docs/history.md, fourteenth stop). Near the goal the intent prior, trained on routes that pass
     # through the goal frame rather than turn to it, has nothing left to say.
     near_goal: float = 0.0
+    # With near_goal: the foresight scorer's progress weight within that radius (None: unchanged), so
+    # the critic's steps to the goal along each candidate's imagined frames, not the goal estimate,
+    # pick the last metres (the pose head's readings within 1 m are off by a median 36 degrees along
+    # the validation rollouts, docs/history.md, seventeenth stop).
+    near_progress: float | None = None
 
     def __post_init__(self):
+        if self.near_progress is not None and not (math.isfinite(self.near_progress) and self.near_progress >= 0):
+            raise ValueError(f"PlannerConfig.near_progress must be a finite weight >= 0 (None: unchanged), got {self.near_progress!r}")
         if not (math.isfinite(self.near_goal) and self.near_goal >= 0):
             raise ValueError(f"PlannerConfig.near_goal must be a finite number of metres >= 0 (0: off), got {self.near_goal!r}")
         if not (math.isfinite(self.approach_radius) and self.approach_radius >= 0):
@@ -451,8 +458,6 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
         if sc.needs_world_model:  # (C, h, w), encoded once per decision
             g = getattr(enc, "goal_latent", None)
             goal_latent = g[0] if g is not None else predictor.encode_images(goal)[0]
-            if scored:
-                _imagine_scored(predictor, enc, pred, goal_latent, cfg, weights, sp)
         goal_frame = _as_model_frame(goal, size)
         if memory is not None and pred.goal_estimate is not None:
             pred.goal_measurement = pred.goal_estimate
@@ -464,7 +469,11 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
             pred.goal_estimate = memory.goal_estimate(goal_key(goal), pred.goal_estimate, p_far=p_far)
         goal_m = float(np.hypot(*pred.goal_estimate[:2])) * sp if pred.goal_estimate is not None else None  # metres
         near = cfg.near_goal > 0 and cfg.scorer == "foresight" and goal_m is not None and goal_m < cfg.near_goal
-        used = dataclasses.replace(weights, intent=0.0) if near else weights
+        used = weights
+        if near:
+            used = dataclasses.replace(weights, intent=0.0, **({"progress": cfg.near_progress} if cfg.near_progress is not None else {}))
+        if sc.needs_world_model and scored:  # after the goal estimate: near the goal the weights (so the frames read) differ
+            _imagine_scored(predictor, enc, pred, goal_latent, cfg, used, sp)
         inputs = score_inputs(predictor, pred, goal_latent, goal_frame, enc, used, cfg.intent_weight, memory)
         inputs.goal_measure = cfg.goal_measure
         if memory is not None and memory.config.map:
