@@ -52,6 +52,8 @@ def main() -> None:
     p.add_argument("--primitives", default="", help="e.g. 0:0.6,0:-0.6 (navwm-eval --primitives: forward step, turn rad per step)")
     p.add_argument("--near-goal", type=float, default=0.0, help="metres (navwm-eval --near-goal: no intent term within this radius of the goal estimate)")
     p.add_argument("--near-progress", type=float, default=None, help="with --near-goal: the progress weight within it (PlannerConfig.near_progress)")
+    p.add_argument("--goal-weight", type=float, default=None, help="the foresight weights' goal weight (default: the checkpoint's)")
+    p.add_argument("--goal-trust", type=float, default=None, help="ForesightWeights.goal_trust_steps: the goal term only while the critic's steps are at most this")
     p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
     p.add_argument("--goal-measure", default="end", choices=("end", "path"), help="navwm-eval --goal-measure")
     p.add_argument("--execute", type=int, default=2)
@@ -111,6 +113,12 @@ def main() -> None:
         planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal, near_progress=a.near_progress,
                                 approach_radius=a.approach_radius, goal_measure=a.goal_measure)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
+        if a.goal_weight is not None or a.goal_trust is not None:
+            import dataclasses
+
+            w = pr.foresight_weights
+            planner = dataclasses.replace(planner, weights=dataclasses.replace(
+                w, goal=w.goal if a.goal_weight is None else a.goal_weight, goal_trust_steps=w.goal_trust_steps if a.goal_trust is None else a.goal_trust))
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
     except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line
         raise SystemExit(f"bench/goal_oracle.py: error: {e}") from None

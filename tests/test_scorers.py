@@ -5,6 +5,7 @@ foresight score combines them with the intent prior; bad inputs fail naming the 
 from __future__ import annotations
 
 import json
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -421,3 +422,26 @@ def test_closed_loop_goal_sweep_choice_and_refusals():
         CW.check_validation_episodes([ep("v0", "navwm_office", "office_a"), ep("t0", "navwm_office", "office_test")], carve)
     with pytest.raises(ValueError, match="e.g. u0"):
         CW.check_validation_episodes([ep("u0", "navwm_forest", "office_a")], carve)
+
+
+def test_goal_trust_steps_gates_the_goal_term_by_the_critics_distance(tmp_path):
+    """ForesightWeights.goal_trust_steps: the goal term counts only while the critic's D(z_obs, g) is at
+    most that many steps; the file keeps it (and a file without it loads as inf, as before)."""
+    g, o = torch.randn(C, H, H, generator=torch.Generator().manual_seed(1)), torch.zeros(C, H, H)
+    probs = np.array([0.6, 0.25, 0.15])
+    wp = np.array([[[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], [[1.0, 0.5, 0.0], [1.8, 1.0, 0.0]], [[1.0, -0.5, 0.0], [1.8, -1.0, 0.0]]])
+    d0 = float(DistanceCritic().route_distance(o[None], g[None])[0])
+    base = dict(goal_latent=g, obs_latent=o, critic=DistanceCritic(), probs=probs, waypoints=wp, goal_estimate=np.array([2.0, 1.0, 0.0, 5.0]))
+    goal_part = 2.0 * S.score_goal(S.ScoreInputs(**base))
+    for trust, counts in ((2.0 * d0, True), (0.5 * d0, False), (math.inf, True)):
+        w = S.ForesightWeights(progress=0.0, safety=0.0, intent=1.0, goal=2.0, goal_trust_steps=trust, chosen_on={"split": "x"})
+        s = S.score("foresight", S.ScoreInputs(**base, weights=w))
+        np.testing.assert_allclose(s, np.log(probs) + (goal_part if counts else 0.0), rtol=1e-12)
+    w = S.ForesightWeights(goal=1.0, goal_trust_steps=40.0, chosen_on={"split": "val"})
+    assert S.ForesightWeights.load(w.save(tmp_path / "w.json")) == w
+    plain = S.ForesightWeights(goal=1.0, chosen_on={"split": "val"})
+    assert "goal_trust_steps" not in json.loads(plain.save(tmp_path / "p.json").read_text())
+    assert math.isinf(S.ForesightWeights.load(tmp_path / "p.json").goal_trust_steps)
+    for bad in (0.0, -3.0, True):
+        with pytest.raises(S.ScorerError, match="goal_trust_steps"):
+            S.ForesightWeights(goal=1.0, goal_trust_steps=bad, chosen_on={"split": "x"})

@@ -204,6 +204,10 @@ class ForesightWeights:
     # Goal progress counts only while the critic puts the goal within this many steps of the current
     # frame: it ranks frames well near the goal and barely above chance 30+ steps away.
     trust_steps: float = math.inf
+    # The goal term counts only while the critic puts the goal within this many steps (inf: always):
+    # a goal far along the route is read in its straight-line direction, which the next steps of the
+    # route need not take (docs/history.md, seventeenth stop: measured offline and in the loop).
+    goal_trust_steps: float = math.inf
     scorer: str = "foresight"
     chosen_on: dict = field(default_factory=dict)  # the split record (navwm.data.validation.Carve.describe) and the objective
 
@@ -212,8 +216,10 @@ class ForesightWeights:
             v = getattr(self, t)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ScorerError(f"ForesightWeights.{t} must be a finite number >= 0, got {v!r}")
-        if not (isinstance(self.trust_steps, (int, float)) and self.trust_steps > 0):
-            raise ScorerError(f"ForesightWeights.trust_steps must be a positive number of steps (inf: always), got {self.trust_steps!r}")
+        for name in ("trust_steps", "goal_trust_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+                raise ScorerError(f"ForesightWeights.{name} must be a positive number of steps (inf: always), got {v!r}")
         if self.scorer != "foresight":
             raise ScorerError(f"ForesightWeights are the 'foresight' scorer's, got scorer {self.scorer!r}")
 
@@ -222,6 +228,8 @@ class ForesightWeights:
 
         d = {"type": WEIGHTS_TYPE, "scorer": self.scorer, "weights": {t: float(getattr(self, t)) for t in WEIGHT_TERMS},
              "trust_steps": None if math.isinf(self.trust_steps) else float(self.trust_steps), "chosen_on": self.chosen_on}  # fmt: skip
+        if not math.isinf(self.goal_trust_steps):  # written only when set: files of the default stay as they were
+            d["goal_trust_steps"] = float(self.goal_trust_steps)
         atomic_write_text(Path(path), json.dumps(d, indent=1, sort_keys=True))
         return Path(path)
 
@@ -243,7 +251,9 @@ class ForesightWeights:
         if not (d.get("chosen_on") or {}).get("split"):
             raise ScorerError(f"{path}: the file does not say which split chose the weights ('chosen_on.split')")
         trust = d.get("trust_steps")
-        return cls(**{t: w[t] for t in WEIGHT_TERMS}, trust_steps=math.inf if trust is None else trust, chosen_on=d["chosen_on"])
+        goal_trust = d.get("goal_trust_steps")
+        return cls(**{t: w[t] for t in WEIGHT_TERMS}, trust_steps=math.inf if trust is None else trust,
+                   goal_trust_steps=math.inf if goal_trust is None else goal_trust, chosen_on=d["chosen_on"])  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the scorers
@@ -369,16 +379,17 @@ def current_distance(critic, obs_latent, goal_latent) -> float:
 def score_foresight(inp: ScoreInputs) -> np.ndarray:
     (w,) = _need(inp, "foresight", "weights")
     total = w.intent * score_intent(inp)
-    if w.progress > 0:
+    d0 = None
+    if w.progress > 0 or (w.goal > 0 and not math.isinf(w.goal_trust_steps)):
         goal, critic = _need(inp, "foresight", "goal_latent", "critic")
         d0 = current_distance(critic, inp.obs_latent, goal) if inp.obs_latent is not None else None
-        if progress_counts(w, d0):  # only then are the imagined frames read (frames_read)
-            (lat,) = _need(inp, "foresight", "latents")
-            d, _ = critic_distances(critic, lat, goal)
-            total = total + w.progress * ((d0 if d0 is not None else 0.0) - d.mean(1))
+    if w.progress > 0 and progress_counts(w, d0):  # only then are the imagined frames read (frames_read)
+        (lat,) = _need(inp, "foresight", "latents")
+        d, _ = critic_distances(critic, lat, goal)
+        total = total + w.progress * ((d0 if d0 is not None else 0.0) - d.mean(1))
     if w.safety > 0:
         total = total + w.safety * score_safety(inp)
-    if w.goal > 0:
+    if w.goal > 0 and (math.isinf(w.goal_trust_steps) or (d0 is not None and d0 <= w.goal_trust_steps)):
         total = total + w.goal * score_goal(inp)
     return total
 
