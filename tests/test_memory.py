@@ -428,3 +428,31 @@ def test_near_gate_keeps_the_farther_readings_goal_for_the_last_metres():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="near_gate"):
             MemoryConfig(near_gate=bad)
+
+
+def test_goal_recognition_probe_figures_on_crafted_readings():
+    """bench/goal_recognition.py (the far gate's measurement): AUC with ties, and the per-class /
+    per-gate figures from readings whose answers are known."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("goal_recognition", Path(__file__).resolve().parents[1] / "bench" / "goal_recognition.py")
+    gr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gr)
+    assert gr.auc(np.array([3.0, 2.0, 1.0, 0.0]), np.array([True, True, False, False])) == 1.0
+    assert gr.auc(np.array([0.0, 1.0]), np.array([True, False])) == 0.0
+    assert gr.auc(np.ones(4), np.array([True, False, True, False])) == 0.5  # all tied: chance
+    assert math.isnan(gr.auc(np.ones(3), np.ones(3, bool)))
+    # two goals in view read well with p_far 0.05, two hidden ones read 90 degrees off with p_far 0.6,
+    # one 0.5 m away (left out: under 1 m)
+    r = {"visibility": np.array(["in_view", "in_view", "hidden", "hidden", "in_view"]), "true_range": np.array([3.0, 4.0, 5.0, 6.0, 0.5]),
+         "read_range": np.array([2.5, 3.5, 2.0, 2.0, 0.5]), "p_far": np.array([0.05, 0.05, 0.6, 0.6, 0.0]),
+         "bearing_error": np.array([2.0, 4.0, 90.0, 90.0, 1.0])}
+    s = gr.summarize(r)
+    assert s["decisions"] == 4 and s["auc_in_view"] == 1.0 and s["median_error"] == 47.0
+    assert s["classes"]["in_view"] == {"n": 2, "error": 3.0, "p_far": 0.05, "true_over_read": pytest.approx((3 / 2.5 + 4 / 3.5) / 2)}
+    assert s["classes"]["hidden"]["error"] == 90.0 and "beside" not in s["classes"]
+    g01 = s["gates"][0]
+    assert g01["p_far_below"] == 0.1 and g01["kept"] == 0.5 and g01["in_view"] == 1.0 and g01["error"] == 3.0 and g01["off_45"] == 0.0
+    assert s["gates"][-1]["p_far_below"] == 0.5 and s["gates"][-1]["kept"] == 0.5
+    assert [b["read_m"] for b in s["recognised_by_range"]] == [[2, 3], [3, 4]]

@@ -129,7 +129,7 @@ class MemoryConfig:
     # "ahead" for a goal it cannot see, and what it cannot see it says: along the closed loop on the
     # validation carve (runs of the shipped critic C, docs/history.md, seventeenth stop) p_far tells a
     # goal in the field of view with a free line of sight from one that is not at AUC 0.82, and the
-    # readings with p_far < 0.1 (40 % of the decisions) are off by a median 6.9 degrees against 17.2
+    # readings with p_far < 0.1 (40 % of the decisions) are off by a median 7.0 degrees against 17.2
     # for all. Until one reading passes, the decision uses its own reading as it is (the track stays
     # empty). Needs the p_far of each reading (`goal_estimate(..., p_far=)`): the planner passes the
     # critic's where the checkpoint has one. Measured with --near-goal 2: 25/50 validation episodes at 0.1
@@ -137,8 +137,8 @@ class MemoryConfig:
     far_gate: float = 0.0
     # Near gate (off at 0), metres: a reading whose own range is below this is not fused; the goal is
     # carried by odometry from the farther readings. Along the validation rollouts of the shipped
-    # critic (seventeenth stop) the readings of goals in view at 2-6 m are off by 5-8 degrees, those
-    # read within 1 m by 36 (their true range 1.45x the read one): the robot that drove at a goal
+    # critic (seventeenth stop) its recognised readings (p_far < 0.1) read at 2-6 m are off by 5-8 degrees, those
+    # read within 1 m by 67 (their true range 2.2x the read one): the robot that drove at a goal
     # passing it 0.3 m aside turned away in the last metre on the near readings. Measured at 1.5 m:
     # 21/50 validation episodes against 23/50 without the track, so off by default.
     near_gate: float = 0.0

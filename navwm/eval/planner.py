@@ -135,7 +135,7 @@ class PlannerConfig:
     near_goal: float = 0.0
     # With near_goal: the foresight scorer's progress weight within that radius (None: unchanged), so
     # the critic's steps to the goal along each candidate's imagined frames, not the goal estimate,
-    # pick the last metres (the pose head's readings within 1 m are off by a median 36 degrees along
+    # pick the last metres (the pose head's readings within 1 m are off by a median 67 degrees along
     # the validation rollouts, docs/history.md, seventeenth stop). Measured at 2 with near_goal 2: 26/50
     # validation episodes against 23/50, and in the report's loop 0.45 / 0.12 against 0.42 / 0.23 (the
     # forest loses: its critic distances are as unsure as its range), so unset by default.
