@@ -48,3 +48,33 @@ def test_summary_per_goal_class_and_bad_input(tmp_path):
         load_rollout_files([tmp_path / "broken.json"])
     with pytest.raises(FileNotFoundError, match="nowhere"):
         load_rollout_files([tmp_path / "nowhere"])
+
+
+def test_paired_probe_reads_both_file_kinds_and_its_sign_test_is_exact(tmp_path):
+    """bench/paired.py: a navwm-eval rollout file and a goal_oracle file of the same episodes, paired per
+    group; the exact sign test (e.g. +3 / -0 gives p = 0.25, +5 / -5 gives 1)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("paired", Path(__file__).resolve().parents[1] / "bench" / "paired.py")
+    pm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pm)
+    assert pm.sign_test(3, 0) == 0.25 and pm.sign_test(0, 0) == 1.0 and pm.sign_test(5, 5) == 1.0
+    assert pm.sign_test(10, 0) == pytest.approx(2 / 1024)
+    ids = [f"ds/t{i}/0" for i in range(6)]
+    base = tmp_path / "rollouts.json"
+    base.write_text(json.dumps({"episodes": [{"id": i, "group": "seen" if n < 4 else "unseen", "success": n in (0, 4)} for n, i in enumerate(ids)]}))
+    oracle = tmp_path / "oracle.json"
+    oracle.write_text(json.dumps({"group": "seen", "runs": {"model": {"episodes": [{"id": i, "success": n in (1, 2, 3)} for n, i in enumerate(ids[:4])]},
+                                                         "true": {"episodes": []}}}))  # fmt: skip
+    with pytest.raises(ValueError, match="name one"):
+        pm.load_run(str(oracle))
+    with pytest.raises(ValueError, match="no reading 'x'"):
+        pm.load_run(f"{oracle}:x")
+    out = pm.compare(pm.load_run(str(base)), pm.load_run(f"{oracle}:model"))
+    assert out == {"seen": {"episodes": 4, "base": 1, "new": 3, "wins": 3, "losses": 1, "p": 0.625}}
+    (tmp_path / "other.json").write_text(json.dumps([1, 2]))
+    with pytest.raises(ValueError, match="neither"):
+        pm.load_run(str(tmp_path / "other.json"))
+    with pytest.raises(ValueError, match="share no episode"):
+        pm.compare(pm.load_run(str(base)), {"x/y/0": ("seen", True)})
