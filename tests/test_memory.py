@@ -365,10 +365,7 @@ def test_range_gate_fuses_only_near_readings_and_passes_far_ones_through_until_t
     mem.move(pose)
     np.testing.assert_allclose(mem.goal_estimate("g", np.array([4.5 / SPACING, 1.0, 0.0, 9.0]))[:2], _local(goal, pose), atol=1e-6)
     assert mem.log[-1]["far"] and len(mem.tracks["g"].ranges) == 1
-    assert MemoryConfig.from_parts("goal,range_gate=4").describe() == "goal+range_gate=4"
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="range_gate"):
-            MemoryConfig(range_gate=bad)
+    _setting_round_trip_and_refusals("range_gate", 4, (-1.0, float("nan"), float("inf")))
 
 
 def test_far_gate_fuses_only_recognised_readings_and_carries_the_goal_by_odometry():
@@ -399,10 +396,7 @@ def test_far_gate_fuses_only_recognised_readings_and_carries_the_goal_by_odometr
     off = NavMemory(SPACING, MemoryConfig())
     off.move(np.zeros(3))
     np.testing.assert_allclose(off.goal_estimate("g", ahead), ahead)  # gate off: no p_far needed
-    assert MemoryConfig.from_parts("goal,far_gate=0.1").describe() == "goal+far_gate=0.1"
-    for bad in (-0.1, 1.0, float("nan")):
-        with pytest.raises(ValueError, match="far_gate"):
-            MemoryConfig(far_gate=bad)
+    _setting_round_trip_and_refusals("far_gate", 0.1, (-0.1, 1.0, float("nan")))
 
 
 def test_near_gate_keeps_the_farther_readings_goal_for_the_last_metres():
@@ -424,10 +418,7 @@ def test_near_gate_keeps_the_farther_readings_goal_for_the_last_metres():
     est = mem.goal_estimate("g", wrong)
     np.testing.assert_allclose(est[:2], _local(goal, pose), atol=1e-6)
     assert mem.log[-1]["near"] and len(mem.tracks["g"].ranges) == 1
-    assert MemoryConfig.from_parts("goal,near_gate=1.5").describe() == "goal+near_gate=1.5"
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="near_gate"):
-            MemoryConfig(near_gate=bad)
+    _setting_round_trip_and_refusals("near_gate", 1.5, (-1.0, float("nan"), float("inf")))
 
 
 def test_goal_recognition_probe_figures_on_crafted_readings():
@@ -456,3 +447,11 @@ def test_goal_recognition_probe_figures_on_crafted_readings():
     assert g01["p_far_below"] == 0.1 and g01["kept"] == 0.5 and g01["in_view"] == 1.0 and g01["error"] == 3.0 and g01["off_45"] == 0.0
     assert s["gates"][-1]["p_far_below"] == 0.5 and s["gates"][-1]["kept"] == 0.5
     assert [b["read_m"] for b in s["recognised_by_range"]] == [[2, 3], [3, 4]]
+
+
+def _setting_round_trip_and_refusals(name: str, good: float, bad: tuple) -> None:
+    """A MemoryConfig setting given as NAME=VALUE shows in describe(); each bad value is refused by name."""
+    assert MemoryConfig.from_parts(f"goal,{name}={good:g}").describe() == f"goal+{name}={good:g}"
+    for value in bad:
+        with pytest.raises(ValueError, match=name):
+            MemoryConfig(**{name: value})
