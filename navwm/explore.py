@@ -288,6 +288,11 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
     d.chosen, d.scores = planning.choose(raw, d.probs, settings.top_k)
     d.planner, d.scorer = "foresight", settings.scorer
     d.explanation = planning.explain("foresight", settings.scorer, d.chosen, d.scores, d.candidates, spacing, d.probs)
+    steers_by_goal = settings.scorer == "goal" or (settings.scorer == "foresight" and weights.goal > 0)
+    if pred.goal_estimate is not None and steers_by_goal:  # what the goal term steered by, and how far to trust it
+        p_far = (predictor.critic_far_probability(enc.obs_latent, goal_latent[None])
+                 if not predictor.has_goal_head and predictor.critic is not None else None)  # fmt: skip
+        d.explanation += "; " + planning.goal_reading_note(pred.goal_estimate, spacing, p_far)
     clock.lap("score")
     _finish(d, imagined, on_chosen, clock, (predictor, enc) if late else None)
     return d

@@ -204,3 +204,28 @@ def test_imagine_refuses_noise_of_the_wrong_shape(predictor):
     wp = torch.zeros(1, 1, 3, 3)
     with pytest.raises(ValueError, match=r"noise must be \(3, "):
         predictor.imagine_latents(enc, wp, 0.25, noise=predictor.imagine_noise(2))
+
+
+def test_the_explanation_says_where_the_goal_is_read_and_whether_the_critic_recognises_it(monkeypatch):
+    """With a scorer that steers by the goal estimate (the shipped foresight weights' goal term), the
+    explanation ends with the reading (range, bearing) and the critic's p_far, recognised or not; a
+    scorer that does not read the estimate says nothing of it."""
+    from pathlib import Path
+
+    p = Predictor.from_pretrained(Path(__file__).resolve().parents[1] / "checkpoints" / "navwm")
+    assert p.foresight_weights.goal > 0 and p.critic is not None
+    ctx, obs, goal = images(p, 4)
+    d = decide(p, ctx, obs, goal, Settings(policy="foresight", scorer="foresight", steps=1, seed=0))
+    enc = p.encode(ctx, obs, goal)
+    p_far = p.critic_far_probability(enc.obs_latent, enc.goal_latent)
+    assert f"goal read {np.hypot(*d_estimate(p, enc)[:2]) * p.cfg.frames.spacing:.2f} m away" in d.explanation
+    assert f"(p_far {p_far:.2f})" in d.explanation
+    assert ("recognises the goal" in d.explanation) == (p_far <= planning.RECOGNISED_P_FAR)
+    plain = decide(p, ctx, obs, goal, Settings(policy="foresight", scorer="latent", steps=1, seed=0))
+    assert "goal read" not in plain.explanation
+    assert planning.goal_reading_note(np.array([3.0, 0.0, 0.0, 5.0]), 0.5, 0.6).endswith("out of view, and the reading a guess")
+    assert planning.goal_reading_note(np.array([0.0, 2.0, 0.0, 5.0]), 0.5, None) == "goal read 1.00 m away at bearing +90 deg"
+
+
+def d_estimate(p: Predictor, enc) -> np.ndarray:
+    return p.critic_goal_estimate(enc.obs_latent, enc.goal_latent)

@@ -350,6 +350,23 @@ def explain(planner: str, scorer: str, index: int, scores: np.ndarray, candidate
     return "; ".join(parts)
 
 
+def goal_reading_note(estimate: np.ndarray, spacing: float, p_far: float | None) -> str:
+    """Where the goal is read (the critic's pose head: range, bearing) and whether the critic recognises
+    it in this frame (its p_far, `Predictor.critic_far_probability`, at most RECOGNISED_P_FAR): what a
+    user needs to judge the goal term. Along the closed loop a reading the critic does not recognise is
+    mostly of a goal out of view (docs/history.md, seventeenth stop: bench/goal_recognition.py)."""
+    e = np.asarray(estimate, np.float64)
+    text = f"goal read {float(np.hypot(e[0], e[1])) * spacing:.2f} m away at bearing {float(np.degrees(np.arctan2(e[1], e[0]))):+.0f} deg"
+    if p_far is None:
+        return text
+    if p_far <= RECOGNISED_P_FAR:
+        return text + f", and the critic recognises the goal in this frame (p_far {p_far:.2f})"
+    return text + f", but the critic does not recognise the goal in this frame (p_far {p_far:.2f}): it may be out of view, and the reading a guess"
+
+
+RECOGNISED_P_FAR = 0.1  # goal_reading_note: the far gate's measured threshold (navwm.eval.memory.MemoryConfig.far_gate)
+
+
 # ---------------------------------------------------------------------------------------------
 # Proposal-based planners
 
