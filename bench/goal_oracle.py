@@ -117,6 +117,8 @@ def main() -> None:
             import dataclasses
 
             w = pr.foresight_weights
+            if w is None:
+                raise ValueError(f"--goal-weight / --goal-trust: {a.ckpt} has no foresight_weights.json to change")
             planner = dataclasses.replace(planner, weights=dataclasses.replace(
                 w, goal=w.goal if a.goal_weight is None else a.goal_weight, goal_trust_steps=w.goal_trust_steps if a.goal_trust is None else a.goal_trust))
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)

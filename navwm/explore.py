@@ -276,9 +276,12 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
         imagined.ensure(torch.cat([imagined.last_rows(), imagined.rows_of([int(np.argmax(d.probs))])]))
     pred = Prediction(waypoints=d.candidates, probs=d.probs, targets=d.candidates[:, -1, :2], anchors=d.anchors, spacing=spacing,
                       latents=imagined.latents(reads) if imagined is not None else None, depth=d.depth, semantic=d.semantic)  # fmt: skip
+    p_far = None  # the critic's p_far of its own goal reading (goal_reading_note)
     if predictor.has_goal_estimate:  # the goal term of the foresight weights (and the goal scorer) steer by it
-        pred.goal_estimate = (predictor.goal_estimate(enc) if predictor.has_goal_head
-                              else predictor.critic_goal_estimate(enc.obs_latent, goal_latent[None]))  # fmt: skip
+        if predictor.has_goal_head:
+            pred.goal_estimate = predictor.goal_estimate(enc)
+        else:
+            pred.goal_estimate, p_far = predictor.critic_goal_reading(enc.obs_latent, goal_latent[None])
     if sc.needs_world_model:
         if settings.scorer in ("ssim", "psnr"):  # pixel scorers: the last frame of each candidate is all they read
             pred.frames = imagined.last_frames()
@@ -290,8 +293,6 @@ def foresight_plan(predictor: Predictor, enc: Encoded, goal_latent, goal, obs, s
     d.explanation = planning.explain("foresight", settings.scorer, d.chosen, d.scores, d.candidates, spacing, d.probs)
     steers_by_goal = settings.scorer == "goal" or (settings.scorer == "foresight" and weights.goal > 0)
     if pred.goal_estimate is not None and steers_by_goal:  # what the goal term steered by, and how far to trust it
-        p_far = (predictor.critic_far_probability(enc.obs_latent, goal_latent[None])
-                 if not predictor.has_goal_head and predictor.critic is not None else None)  # fmt: skip
         d.explanation += "; " + planning.goal_reading_note(pred.goal_estimate, spacing, p_far)
     clock.lap("score")
     _finish(d, imagined, on_chosen, clock, (predictor, enc) if late else None)

@@ -241,21 +241,12 @@ class Predictor:
             raise ValueError("no goal reader attached (a checkpoint folder's goal_reader/, navwm-train-goal-reader)")
         return self.goal_reader.estimate(obs_image.float(), self.to_tensor(goal))[0].cpu().numpy().astype(np.float64)  # to_tensor: the model's size
 
-    @torch.no_grad()
     def critic_goal_estimate(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> np.ndarray:
         """(4,) where the critic's pose head puts the goal, seen from the frame of `obs_latent` (1, C, h, w)
         given `goal_latent` (1, C, h, w): x, y (spacing units, robot frame), yaw (rad), and its
         same-route steps ahead; the same layout as `goal_estimate`."""
-        if self.critic is None or not self.critic.config.pose_head:
-            raise ValueError("no critic with a pose head attached (navwm-train-critic --pose-head)")
-        z = torch.as_tensor(obs_latent, dtype=torch.float32, device=self.device)
-        g = torch.as_tensor(goal_latent, dtype=torch.float32, device=self.device)
-        out = self.critic(z, g)
-        pose = out["pose"][0]
-        steps = torch.expm1(out["log_dist"][0]).clamp(0.0, float(self.critic.config.max_offset))
-        return np.array([float(pose[0]), float(pose[1]), float(pose[2]), float(steps)])
+        return self.critic_goal_reading(obs_latent, goal_latent)[0]
 
-    @torch.no_grad()
     def critic_far_probability(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> float:
         """The critic's p_far for the goal `goal_latent` (1, C, h, w) seen from the frame of `obs_latent`
         (1, C, h, w): the probability that the goal is not on the route ahead of this frame
@@ -263,9 +254,22 @@ class Predictor:
         view (navwm.eval.memory.MemoryConfig.far_gate)."""
         if self.critic is None:
             raise ValueError("no critic attached (navwm-train-critic)")
+        return float(torch.sigmoid(self._critic(obs_latent, goal_latent)["far_logit"][0]))
+
+    def critic_goal_reading(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> tuple[np.ndarray, float]:
+        """`critic_goal_estimate` and `critic_far_probability` of one critic pass: (estimate (4,), p_far)."""
+        if self.critic is None or not self.critic.config.pose_head:
+            raise ValueError("no critic with a pose head attached (navwm-train-critic --pose-head)")
+        out = self._critic(obs_latent, goal_latent)
+        pose = out["pose"][0]
+        steps = torch.expm1(out["log_dist"][0]).clamp(0.0, float(self.critic.config.max_offset))
+        return np.array([float(pose[0]), float(pose[1]), float(pose[2]), float(steps)]), float(torch.sigmoid(out["far_logit"][0]))
+
+    @torch.no_grad()
+    def _critic(self, obs_latent: torch.Tensor, goal_latent: torch.Tensor) -> dict[str, torch.Tensor]:
         z = torch.as_tensor(obs_latent, dtype=torch.float32, device=self.device)
         g = torch.as_tensor(goal_latent, dtype=torch.float32, device=self.device)
-        return float(torch.sigmoid(self.critic(z, g)["far_logit"][0]))
+        return self.critic(z, g)
 
     @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,

@@ -317,14 +317,11 @@ class NavMemory:
         tr = self.tracks.setdefault(key, _Track())
         here = self.pose[:2] / self.spacing
         used = not self.last_contact or not tr.ranges  # after a contact the view is a wall (module docstring)
-        far = self.config.range_gate > 0 and float(np.hypot(m[0], m[1])) * self.spacing > self.config.range_gate
-        if far:  # beyond the range gate: the reading places the goal short (MemoryConfig.range_gate)
-            used = False
-        near = self.config.near_gate > 0 and float(np.hypot(m[0], m[1])) * self.spacing < self.config.near_gate
-        if near:  # read nearer than the near gate: the pose head's worst readings (MemoryConfig.near_gate)
-            used = False
-        unrecognised = self.config.far_gate > 0 and float(p_far) > self.config.far_gate
-        if unrecognised:  # the critic does not see this goal from here (MemoryConfig.far_gate)
+        read_m = float(np.hypot(m[0], m[1])) * self.spacing
+        far = self.config.range_gate > 0 and read_m > self.config.range_gate  # the reading places the goal short (range_gate)
+        near = self.config.near_gate > 0 and read_m < self.config.near_gate  # the pose head's worst readings (near_gate)
+        unrecognised = self.config.far_gate > 0 and float(p_far) > self.config.far_gate  # the critic does not see the goal (far_gate)
+        if far or near or unrecognised:
             used = False
         # The track's goal before this reading: what the view gate and the innovation reset compare with.
         prior = (fuse_goal(np.stack(tr.positions), np.array(tr.bearings), np.array(tr.ranges), self.config)

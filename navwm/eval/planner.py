@@ -350,6 +350,9 @@ def explain(planner: str, scorer: str, index: int, scores: np.ndarray, candidate
     return "; ".join(parts)
 
 
+RECOGNISED_P_FAR = 0.1  # goal_reading_note: the far gate's measured threshold (navwm.eval.memory.MemoryConfig.far_gate)
+
+
 def goal_reading_note(estimate: np.ndarray, spacing: float, p_far: float | None) -> str:
     """Where the goal is read (the critic's pose head: range, bearing) and whether the critic recognises
     it in this frame (its p_far, `Predictor.critic_far_probability`, at most RECOGNISED_P_FAR): what a
@@ -362,9 +365,6 @@ def goal_reading_note(estimate: np.ndarray, spacing: float, p_far: float | None)
     if p_far <= RECOGNISED_P_FAR:
         return text + f", and the critic recognises the goal in this frame (p_far {p_far:.2f})"
     return text + f", but the critic does not recognise the goal in this frame (p_far {p_far:.2f}): it may be out of view, and the reading a guess"
-
-
-RECOGNISED_P_FAR = 0.1  # goal_reading_note: the far gate's measured threshold (navwm.eval.memory.MemoryConfig.far_gate)
 
 
 # ---------------------------------------------------------------------------------------------
