@@ -12,6 +12,8 @@ gradient energy of the predictions / of the real frames, navwm.eval.metrics.shar
                       recorded future pose, holes pull-push filled: the geometry's ceiling
     warp_pred:<name>  the same warp by the depth <name>'s world reasoning predicts for the current
                       frame (its reasoning map, up-sampled), no learning
+    warp_refined:<name>  with a depth refiner in <name>'s folder (depth_refiner/): the warp by its
+                      depth (world reasoning's map refined at the frame's resolution), the prior's
     <name>            the world model of <name> conditioned on the recorded path: the frames a user
                       sees (composited with the warp where the checkpoint's world_model.composite)
     <name>:decoded    the decoded CDiT latents alone (equal to <name> without compositing)
@@ -93,6 +95,9 @@ def main() -> None:
                             with pr.autocast():
                                 d = model.predicted_prior_depth(enc.world).float()
                         rows.setdefault(f"warp_pred:{name}", []).append(_u8(warp_image(obs_t, d.expand(n, -1, -1), rel, model.intrinsics).warped))
+                        if enc.warp_depth is not None:  # a depth refiner is attached: the depth the prior warps by
+                            rows.setdefault(f"warp_refined:{name}", []).append(
+                                _u8(warp_image(obs_t, enc.warp_depth.float().expand(n, -1, -1), rel, model.intrinsics).warped))
                     if model.world_model is None:
                         continue
                     wp = item["waypoints"][None, None]  # (1, 1, N, 3)

@@ -397,8 +397,9 @@ class Predictor:
 
     def attach_planning(self, folder) -> "Predictor":
         """Load the planning extras a checkpoint folder may hold beside the model: the goal-progress
-        critic (`critic/`), the goal reader (`goal_reader/`) and the foresight scorer's weights
-        (`foresight_weights.json`). Absent files leave them None; present but broken ones raise,
+        critic (`critic/`), the goal reader (`goal_reader/`), the foresight scorer's weights
+        (`foresight_weights.json`) and the depth refiner (`depth_refiner/`, navwm.model.depth_refiner:
+        the prior then warps by its depth). Absent files leave them None; present but broken ones raise,
         naming the file."""
         from pathlib import Path
 
@@ -413,6 +414,10 @@ class Predictor:
             self.attach_goal_reader(GoalReader.from_pretrained(folder / "goal_reader", map_location=str(self.device)))
         if (folder / WEIGHTS_NAME).is_file():
             self.foresight_weights = ForesightWeights.load(folder / WEIGHTS_NAME)
+        if (folder / "depth_refiner").is_dir():
+            from navwm.model.depth_refiner import DepthRefiner
+
+            self.model.attach_depth_refiner(DepthRefiner.from_pretrained(folder / "depth_refiner", map_location=str(self.device)))
         return self
 
     def attach_critic(self, critic) -> "Predictor":

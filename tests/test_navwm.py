@@ -249,3 +249,28 @@ def test_models_without_reasoning_get_the_world_model_without_prior():
     assert torch.isfinite(loss) and not model.has_prior
     with pytest.raises(ValueError, match="current_frame"):
         NavWMConfig.from_dict({**preset("tiny").to_dict(), "reasoning": {**preset("tiny").to_dict()["reasoning"], "current_frame": False}})
+
+
+def test_the_prior_resamples_as_its_config_says(tiny, monkeypatch):
+    """world_model.resample / resample_tolerance / guided_depth reach the prior's warp (an inference-time
+    choice: the same weights, another resampling of the current frame)."""
+    import navwm.model.navwm as nm
+
+    seen = []
+    real = nm.warp_image
+
+    def spy(*a, **k):
+        seen.append((k.get("mode"), k.get("depth_tolerance"), k.get("guided")))
+        return real(*a, **k)
+
+    monkeypatch.setattr(nm, "warp_image", spy)
+    batch = _batch(tiny.config)
+    with torch.no_grad():
+        enc = tiny.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"], obs_image=batch["obs_image"])
+        wp = torch.tensor([[[[0.5, 0.1, 0.2]] * tiny.config.frames.horizon]])
+        _, base = tiny.imagine(enc.select(torch.tensor([0])), wp, 0.25, return_prior=True)
+        tiny.config.world_model.resample, tiny.config.world_model.guided_depth = "bicubic_depth", True
+        _, aware = tiny.imagine(enc.select(torch.tensor([0])), wp, 0.25, return_prior=True)
+    assert seen[0] == ("bicubic", 0.1, False) and seen[-1] == ("bicubic_depth", 0.1, True)
+    assert bool(torch.isfinite(aware.warped).all())
+    assert base.warped.shape == aware.warped.shape

@@ -196,3 +196,106 @@ def test_lanczos_resampling_is_exact_at_integer_shifts_and_keeps_more_texture_th
     energy = lambda x: (x.diff(dim=-1) ** 2).sum()  # noqa: E731
     assert energy(half) > 1.3 * energy(lin)
     assert torch.isfinite(half).all()
+
+
+def test_cubic_kernel_sample_is_torchs_bicubic():
+    from navwm.model.warp import kernel_sample
+
+    g = torch.Generator().manual_seed(1)
+    src = torch.rand(2, 3, 16, 16, generator=g)
+    us, vs = torch.rand(2, 16, 16, generator=g) * 16, torch.rand(2, 16, 16, generator=g) * 16
+    grid = torch.stack([us / 16 * 2 - 1, vs / 16 * 2 - 1], -1)
+    ref = torch.nn.functional.grid_sample(src, grid, mode="bicubic", padding_mode="border", align_corners=False)
+    torch.testing.assert_close(kernel_sample(src, us, vs, "cubic"), ref, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="kernel must be"):
+        kernel_sample(src, us, vs, "sinc")
+
+
+@pytest.mark.parametrize("kernel", ["cubic", "lanczos"])
+def test_depth_aware_taps_follow_planes_and_stop_at_silhouettes(kernel):
+    """On one plane (inverse depth affine in the image: a floor or a wall at a grazing angle, where depth
+    changes by 10-30 % a row) the depth-aware taps are the plain ones; across a silhouette a point on
+    the foreground takes the foreground's colour alone, where the plain kernel blends in the background."""
+    from navwm.model.warp import kernel_sample
+
+    g = torch.Generator().manual_seed(2)
+    src = torch.rand(1, 3, 32, 32, generator=g)
+    v, u = torch.meshgrid(torch.arange(32.0) + 0.5, torch.arange(32.0) + 0.5, indexing="ij")
+    q = 0.05 + 0.02 * v + 0.003 * u  # 1 / depth of a tilted plane: 1.5 .. 20 m
+    us, vs = torch.rand(1, 32, 32, generator=g) * 24 + 4, torch.rand(1, 32, 32, generator=g) * 24 + 4
+    plain = kernel_sample(src, us, vs, kernel)
+    aware = kernel_sample(src, us, vs, kernel, tap_depth=(1 / q)[None], point_depth=1 / (0.05 + 0.02 * vs + 0.003 * us), tolerance=0.05)
+    torch.testing.assert_close(aware, plain, atol=1e-5, rtol=0)
+    # A fronto-parallel edge: black foreground at 1 m (columns < 16), white background at 5 m.
+    depth = torch.where(u < 16, 1.0, 5.0)[None]
+    img = torch.where(u < 16, 0.0, 1.0)[None, None].expand(1, 3, 32, 32).contiguous()
+    pu, pv = torch.full((1, 1, 1), 15.8), torch.full((1, 1, 1), 10.0)
+    assert float(kernel_sample(img, pu, pv, kernel)[0, 0]) > 0.1  # blended across the silhouette
+    fg = kernel_sample(img, pu, pv, kernel, tap_depth=depth, point_depth=torch.ones(1, 1, 1))
+    bg = kernel_sample(img, pu + 0.5, pv, kernel, tap_depth=depth, point_depth=torch.full((1, 1, 1), 5.0))
+    assert abs(float(fg[0, 0])) < 1e-6 and abs(float(bg[0, 0]) - 1.0) < 1e-6
+    sky = kernel_sample(img, pu + 0.5, pv, kernel, tap_depth=torch.where(u < 16, 1.0, math.inf)[None], point_depth=torch.full((1, 1, 1), math.inf))
+    assert abs(float(sky[0, 0]) - 1.0) < 1e-6  # a sky point samples the sky only
+    with pytest.raises(ValueError, match="depth-aware sampling needs"):
+        kernel_sample(img, pu, pv, kernel, tap_depth=depth)
+
+
+def test_guided_upsampling_puts_the_silhouette_on_the_colour_edge():
+    from navwm.model.warp import guided_upsample_depth
+
+    img = torch.zeros(1, 3, 64, 64)
+    img[..., 33:] = 1.0  # the frame's edge runs between pixels 32 and 33 (inside coarse cell 16)
+    coarse = torch.full((1, 32, 32), 1.0)
+    coarse[..., 17:] = 5.0  # the coarse depth's edge at pixel 34
+    coarse[:, :4] = math.inf  # sky rows
+    coarse[:, 20, 2] = math.nan  # an invalid cell, far from the edge
+    up = guided_upsample_depth(coarse, img)
+    assert up.shape == (1, 64, 64)
+    row = up[0, 20]
+    torch.testing.assert_close(row[:33], torch.ones(33), atol=1e-4, rtol=0)
+    torch.testing.assert_close(row[33:], torch.full((31,), 5.0), atol=1e-4, rtol=0)
+    assert bool(torch.isposinf(up[0, :8]).all()) and bool(torch.isfinite(up[0, 10:30]).all())  # the invalid cell's neighbours cover it
+    allbad = guided_upsample_depth(torch.full((1, 32, 32), math.nan), img)
+    assert bool(torch.isnan(allbad).all())  # no valid cell near: invalid, which the warp masks
+    with pytest.raises(ValueError, match="whole multiple"):
+        guided_upsample_depth(coarse, torch.zeros(1, 3, 48, 64))
+
+
+@pytest.mark.parametrize("mode", ["bicubic_depth", "lanczos_depth"])
+def test_depth_aware_warp_matches_a_render_and_never_gives_nan(static_scene, mode):
+    """The depth-aware modes on the render test of the plain warp, with a coarse (32 x 32) depth as
+    world reasoning gives it, up-sampled by the frame's guide; invalid depth still only makes holes."""
+    k = CameraIntrinsics.from_fov(64, 64, 90.0)
+    pose = (0.5, 0.0, 0.0)
+    a = static_scene.render(np.array([0.0, 0.0, 0.0]), k)
+    b = static_scene.render(np.array(pose), k)
+    img = torch.from_numpy(a.rgb[0]).permute(2, 0, 1)[None].float() / 255
+    depth = depth_with_sky(torch.from_numpy(a.depth), no_hit_is_sky=True)
+    coarse = -torch.nn.functional.max_pool2d(-torch.where(torch.isinf(depth), 1e8, depth)[:, None], 2)[:, 0]  # nearest surface of each 2x2
+    coarse = torch.where(coarse >= 1e8, math.inf, coarse)
+    real = torch.from_numpy(b.rgb[0]).permute(2, 0, 1).float() / 255
+    errs = {}
+    for m, guided in (("bicubic", False), (mode, True)):
+        wp = warp_image(img, coarse, torch.tensor([pose]), k, fill=False, mode=m, guided=guided)
+        vis = wp.visible[0, 0] > 0
+        assert float(vis.float().mean()) > 0.6
+        errs[m] = float((wp.warped[0] - real).abs().mean(0)[vis].median())
+    assert errs[mode] < 0.05 and errs[mode] < errs["bicubic"] + 0.01, errs
+    bad = coarse.clone()
+    bad[:, 4:8, 4:8] = math.nan
+    bad[:, 10:12, 10:12] = -1.0
+    wp = warp_image(img, bad, torch.tensor([pose]), k, mode=mode, guided=True)
+    for t in (wp.warped, wp.flow, wp.visible):
+        assert bool(torch.isfinite(t).all())
+
+
+def test_world_model_config_names_a_bad_resampling():
+    from navwm.model.config import WorldModelConfig
+
+    cfg = WorldModelConfig(prior="pixel", resample="bicubic_depth", guided_depth=True)
+    assert (cfg.resample, cfg.resample_tolerance, cfg.guided_depth) == ("bicubic_depth", 0.1, True)
+    assert WorldModelConfig().resample == "bicubic" and not WorldModelConfig().guided_depth  # older checkpoints load as they were
+    with pytest.raises(ValueError, match="world_model.resample must be one of"):
+        WorldModelConfig(prior="pixel", resample="nearest")
+    with pytest.raises(ValueError, match="resample_tolerance"):
+        WorldModelConfig(prior="pixel", resample="bicubic_depth", resample_tolerance=0.0)

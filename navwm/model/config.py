@@ -199,6 +199,7 @@ class TrajectoryConfig:
 
 
 WORLD_MODEL_PRIORS = ("none", "pixel")
+WARP_RESAMPLE = ("bicubic", "lanczos", "bicubic_depth", "lanczos_depth")  # navwm.model.warp.backward_sample modes
 
 
 def prior_cond_channels(prior: str, latent_channels: int) -> int:
@@ -223,6 +224,16 @@ class WorldModelConfig:
     composite  the imagined RGB frame keeps the warped current frame where it is visible and the
                decoded CDiT latent in the holes (feathered): the VAE decoder of this CPU model
                blurs what the warp keeps sharp. Only with prior "pixel".
+    resample   how the prior's warp samples the current frame's colours (navwm.model.warp
+               `backward_sample` modes): "bicubic" (the first issue-13 models), "lanczos", or the
+               depth-aware "bicubic_depth" / "lanczos_depth", whose taps count only where their depth
+               agrees with the sampled point's within `resample_tolerance` (relative), so a silhouette
+               is not blended with what lies behind it. An inference-time choice: the CDiT sees the
+               re-encoded warp, and the frames a user sees keep the warp where it is visible.
+    guided_depth  up-sample world reasoning's coarse depth to the frame by joint bilateral filtering
+               guided by the frame's colours (navwm.model.warp.guided_upsample_depth), so its
+               silhouettes sit on the frame's edges, instead of nearest up-sampling. Chosen with
+               resample "bicubic_depth" on the validation carve (docs/results.md, "depth-aware resampling").
     Fields after `sample_steps` were added with issue 13; their defaults load older checkpoints.
     """
 
@@ -231,6 +242,9 @@ class WorldModelConfig:
     sample_steps: int = 4  # Euler steps at inference
     prior: str = "none"
     composite: bool = False
+    resample: str = "bicubic"
+    resample_tolerance: float = 0.1
+    guided_depth: bool = False
 
     def __post_init__(self):
         if isinstance(self.cdit, dict):
@@ -239,6 +253,10 @@ class WorldModelConfig:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
         if self.prior not in WORLD_MODEL_PRIORS:
             raise ValueError(f"world_model.prior must be one of {WORLD_MODEL_PRIORS}, got {self.prior!r}")
+        if self.resample not in WARP_RESAMPLE:
+            raise ValueError(f"world_model.resample must be one of {WARP_RESAMPLE}, got {self.resample!r}")
+        if not (0.0 < float(self.resample_tolerance) < 1.0):
+            raise ValueError(f"world_model.resample_tolerance must lie in (0, 1), got {self.resample_tolerance!r}")
         if self.composite and self.prior == "none":
             raise ValueError("world_model.composite needs a geometric prior (prior 'pixel') to composite with")
 

@@ -78,6 +78,9 @@ class Encoded:
     # navwm.inference.Predictor.encode keeps the current frame without a prior too (the goal reader reads it).
     obs_image: torch.Tensor | None = None  # (B, 3, H, W)
     prior_depth: torch.Tensor | None = None  # (B, r, r) metres
+    # The depth the prior warps by at the frame's resolution when a depth refiner is attached
+    # (navwm.model.depth_refiner: world reasoning's map refined by the frame's pixels); None: prior_depth.
+    warp_depth: torch.Tensor | None = None  # (B, H, W) metres
     goal_latent: torch.Tensor | None = None  # (B, C, h, w) the goal frame's latent when a goal was encoded (scorers and the critic reuse it)
 
     def float(self) -> "Encoded":
@@ -88,7 +91,8 @@ class Encoded:
     def select(self, idx: torch.Tensor) -> "Encoded":
         """Rows `idx` (B',) of every field, e.g. to repeat an observation per candidate."""
         pick = lambda t: None if t is None else t[idx]  # noqa: E731
-        return Encoded(self.world[idx], self.pooled[idx], self.context[idx], self.obs_latent[idx], pick(self.obs_image), pick(self.prior_depth))
+        return Encoded(self.world[idx], self.pooled[idx], self.context[idx], self.obs_latent[idx], pick(self.obs_image), pick(self.prior_depth),
+                       warp_depth=pick(self.warp_depth))
 
 
 class FrameTokenizer(nn.Module):
@@ -214,7 +218,28 @@ class NavWM(nn.Module):
             with torch.no_grad():
                 enc.obs_image = obs_image if obs_image is not None else self.vae.decode_scaled(obs).clamp(0.0, 1.0)
                 enc.prior_depth = self.predicted_prior_depth(enc.world.detach())
+                if self.depth_refiner is not None:
+                    enc.warp_depth = self.depth_refiner.refine(enc.obs_image.float(), enc.prior_depth.float())
         return enc
+
+    @property
+    def depth_refiner(self):
+        """The attached navwm.model.depth_refiner.DepthRefiner, or None (`attach_depth_refiner`)."""
+        return self.__dict__.get("_depth_refiner")
+
+    def attach_depth_refiner(self, refiner) -> None:
+        """Warp the prior by `refiner`'s depth (world reasoning's map refined at the frame's resolution);
+        None detaches. Kept outside the module tree on purpose: the refiner is a checkpoint's
+        `depth_refiner/` folder of its own, not part of model.safetensors, so saving, loading and
+        training the NavWM never see it. Training (stage 2 warps by `prior_depth`) does not use it."""
+        if refiner is not None:
+            c = refiner.config
+            if (c.image_size, c.coarse_size) != (self.config.frames.image_size, self.config.reasoning_size):
+                raise ValueError(f"the depth refiner maps {c.coarse_size}^2 depth to {c.image_size}^2 frames, this model has "
+                                 f"{self.config.reasoning_size}^2 maps and {self.config.frames.image_size}^2 frames")  # fmt: skip
+            if not self.has_prior:
+                raise ValueError("a depth refiner needs a world model with a geometric prior (world_model.prior 'pixel')")
+        self.__dict__["_depth_refiner"] = refiner
 
     # ------------------------------------------------------------------ heads
     def reason(self, enc: Encoded, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,7 +274,9 @@ class NavWM(nn.Module):
         # Geometry stays float32 under a bfloat16 autocast: an 8-bit mantissa would move pixels by up to
         # ~0.4 % of their coordinates. Only the VAE re-encoding below may run in low precision.
         with torch.autocast(device_type=obs_image.device.type, enabled=False):
-            wp = warp_image(obs_image.float(), depth.float(), rel_pose_m.float(), self.intrinsics)
+            wmc = self.config.world_model
+            wp = warp_image(obs_image.float(), depth.float(), rel_pose_m.float(), self.intrinsics, mode=wmc.resample,
+                            depth_tolerance=wmc.resample_tolerance, guided=wmc.guided_depth)
         h = self.config.latent_size
         f = obs_image.shape[-1] // h
         with torch.no_grad():
@@ -327,7 +354,8 @@ class NavWM(nn.Module):
         if self.has_prior:
             if enc.obs_image is None or enc.prior_depth is None:
                 raise ValueError("imagine: this world model has a geometric prior; encode the observation with NavWM.encode first")
-            prior, wp = self.prior(enc.obs_image[idx], enc.prior_depth[idx], rel)
+            depth = enc.warp_depth if enc.warp_depth is not None else enc.prior_depth
+            prior, wp = self.prior(enc.obs_image[idx], depth[idx], rel)
         rays = self.ray_field(rel)
         z1 = euler_sample(lambda z, tau: self.velocity(z, tau, rel, ctx, obs, prior, rays), z0, steps)
         lat = z1.view(b, k, n, c, h, h)

@@ -233,35 +233,154 @@ def close_depth_cracks(depth: torch.Tensor, radius: int = 2) -> torch.Tensor:
 LANCZOS_A = 3  # lobes of the Lanczos kernel (6 x 6 taps)
 
 
-def lanczos_sample(src: torch.Tensor, us: torch.Tensor, vs: torch.Tensor, a: int = LANCZOS_A) -> torch.Tensor:
-    """Separable Lanczos-`a` resampling of `src` (B, C, H, W) at pixel positions (us, vs) (B, h, w)
-    (pixel centres at i + 0.5, as `backward_sample` computes them), border-clamped, weights
-    normalised per axis. Keeps more of a frame's fine texture than bicubic at fractional shifts
-    (issue 13's sharpness); overshoots like it (callers clamp)."""
+def _lanczos_weights(d: torch.Tensor, a: int) -> torch.Tensor:
+    return torch.where(d < a, torch.sinc(d) * torch.sinc(d / a), torch.zeros_like(d))
+
+
+CUBIC_A = -0.75  # Keys' cubic convolution parameter, the one torch's bicubic grid_sample uses
+
+
+def _cubic_weights(d: torch.Tensor) -> torch.Tensor:
+    a = CUBIC_A
+    near = ((a + 2) * d - (a + 3)) * d * d + 1
+    far = ((a * d - 5 * a) * d + 8 * a) * d - 4 * a
+    return torch.where(d <= 1, near, torch.where(d < 2, far, torch.zeros_like(d)))
+
+
+def kernel_sample(src: torch.Tensor, us: torch.Tensor, vs: torch.Tensor, kernel: str = "lanczos", a: int = LANCZOS_A,
+                  tap_depth: torch.Tensor | None = None, point_depth: torch.Tensor | None = None,
+                  tolerance: float = 0.1, min_weight: float = 0.3) -> torch.Tensor:
+    """Separable resampling of `src` (B, C, H, W) at pixel positions (us, vs) (B, h, w) (pixel centres
+    at i + 0.5, as `backward_sample` computes them), border-clamped: `kernel` "lanczos" (Lanczos-`a`,
+    2a x 2a taps, weights normalised per axis) or "cubic" (Keys, A = -0.75, 4 x 4 taps: torch's bicubic).
+
+    Depth-aware taps (`tap_depth` (B, H, W) metres of `src`'s pixels, inf = sky, and `point_depth`
+    (B, h, w) the sampled point's own depth in `src`'s camera, inf = sky): a tap counts only where its
+    depth agrees with the point's within `tolerance` (relative; sky with sky), and the weights are
+    renormalised over the taps that do. So a point on a tree trunk is not blended with the wall behind
+    it across the silhouette (a joint-bilateral resampling). Where the agreeing taps carry less than
+    `min_weight` of the kernel, the plain weights are kept."""
     b, c, hs, ws = src.shape
     x, y = us - 0.5, vs - 0.5  # continuous index coordinates
     x0, y0 = torch.floor(x), torch.floor(y)
-    offs = torch.arange(-a + 1, a + 1, device=src.device, dtype=src.dtype)  # (2a,)
+    if kernel == "lanczos":
+        offs = torch.arange(-a + 1, a + 1, device=src.device, dtype=src.dtype)  # (2a,)
+        fn = lambda d: _lanczos_weights(d, a)  # noqa: E731
+    elif kernel == "cubic":
+        offs = torch.arange(-1, 3, device=src.device, dtype=src.dtype)  # (4,)
+        fn = _cubic_weights
+    else:
+        raise ValueError(f"warp: kernel must be 'lanczos' or 'cubic', got {kernel!r}")
 
     def taps(p, p0, size):
-        idx = p0[..., None] + offs  # (B, h, w, 2a)
-        d = (p[..., None] - idx).abs()
-        wgt = torch.where(d < a, torch.sinc(d) * torch.sinc(d / a), torch.zeros_like(d))
+        idx = p0[..., None] + offs  # (B, h, w, n)
+        wgt = fn((p[..., None] - idx).abs())
         wgt = wgt / wgt.sum(-1, keepdim=True).clamp_min(1e-8)
         return idx.clamp(0, size - 1).long(), wgt
 
     ix, wx = taps(x, x0, ws)
     iy, wy = taps(y, y0, hs)
-    n = 2 * a
+    n = len(offs)
     flat = src.reshape(b, c, hs * ws)
     lin = (iy[..., :, None] * ws + ix[..., None, :]).reshape(b, -1)  # (B, h*w*n*n)
     vals = torch.gather(flat, 2, lin[:, None, :].expand(b, c, -1)).reshape(b, c, *us.shape[1:], n, n)
-    wgt = (wy[..., :, None] * wx[..., None, :])[:, None]  # (B, 1, h, w, n, n)
-    return (vals * wgt).sum((-1, -2))
+    wgt = wy[..., :, None] * wx[..., None, :]  # (B, h, w, n, n)
+    if tap_depth is not None:
+        if point_depth is None or tap_depth.shape != (b, hs, ws) or point_depth.shape != us.shape:
+            raise ValueError(f"warp: depth-aware sampling needs tap_depth {(b, hs, ws)} and point_depth {tuple(us.shape)}")
+        q, gx, gy = inverse_depth_planes(tap_depth)  # (B, H, W) each
+        qt, gxt, gyt = (torch.gather(m.reshape(b, hs * ws), 1, lin).reshape(wgt.shape) for m in (q, gx, gy))
+        bad = torch.gather((~(torch.isfinite(tap_depth) | torch.isposinf(tap_depth)) | (tap_depth <= 0)).reshape(b, hs * ws), 1, lin).reshape(wgt.shape)
+        # The tap's surface, continued to the sampled point along its own inverse-depth plane.
+        dx = x[..., None, None] - ix[..., None, :].to(x.dtype)  # (B, h, w, 1, n)
+        dy = y[..., None, None] - iy[..., :, None].to(y.dtype)  # (B, h, w, n, 1)
+        q_at = qt + gxt * dx + gyt * dy
+        pd = point_depth.float()[..., None, None]
+        q_p = torch.where(torch.isfinite(pd) & (pd > 0), 1.0 / pd.clamp_min(1e-6), torch.zeros_like(pd))  # sky: 0
+        agree = ~bad & ((q_at - q_p).abs() <= tolerance * torch.maximum(q_p, qt))
+        agree = agree | (~bad & (q_p == 0) & (qt == 0))  # sky with sky
+        masked = wgt * agree
+        tot = masked.sum((-1, -2), keepdim=True)
+        use = tot >= min_weight
+        wgt = torch.where(use, masked / torch.where(use, tot, torch.ones_like(tot)), wgt)
+    return (vals * wgt[:, None]).sum((-1, -2))
+
+
+GUIDE_SIGMA = 0.1  # colour range (frame in [0, 1]) of the guided depth up-sampling
+
+
+def guided_upsample_depth(depth: torch.Tensor, image: torch.Tensor, sigma_color: float = GUIDE_SIGMA,
+                          sigma_space: float = 0.6) -> torch.Tensor:
+    """Joint bilateral up-sampling of a coarse depth map (B, r, r) metres (+inf = sky; NaN / <= 0 =
+    invalid) to the frame's (H, W), guided by the frame (B, 3, H, W) in [0, 1]: each pixel averages the
+    inverse depth of the 3 x 3 coarse cells around it, weighted by distance (Gaussian, `sigma_space`
+    coarse cells) and by how close each cell's mean colour is to the pixel's own (Gaussian,
+    `sigma_color`). So a silhouette in the depth moves onto the colour edge the frame shows, where
+    nearest or bilinear up-sampling puts it anywhere within a coarse cell. A pixel is sky where sky
+    cells carry most of its weight, invalid (NaN) where no valid cell is near. World reasoning's
+    depth is 32 x 32 for a 64 x 64 frame."""
+    b, r, rw = depth.shape
+    h, w = image.shape[-2:]
+    if h % r or w % rw or h // r != w // rw:
+        raise ValueError(f"warp: guided up-sampling needs a frame {w}x{h} that is a whole multiple of the depth {rw}x{r}")
+    f = h // r
+    z = depth.float()
+    finite = torch.isfinite(z) & (z > 0)
+    sky = torch.isposinf(z)
+    q = torch.where(finite, 1.0 / z.clamp_min(1e-6), torch.zeros_like(z))
+    guide = F.avg_pool2d(image.float(), f)  # (B, 3, r, r) each cell's mean colour
+
+    def nb(x: torch.Tensor) -> torch.Tensor:  # (B, C, r, r) -> (B, C, 9, H, W): the 3 x 3 cells around each pixel's cell
+        c = x.shape[1]
+        u = F.unfold(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3).reshape(b, c, 9, r, rw)
+        return u.repeat_interleave(f, 3).repeat_interleave(f, 4)
+
+    qn, fn, sn = nb(q[:, None])[:, 0], nb(finite.float()[:, None])[:, 0], nb(sky.float()[:, None])[:, 0]  # (B, 9, H, W)
+    gn = nb(guide)  # (B, 3, 9, H, W)
+    # distance (coarse cells) from each pixel's centre to the 9 cell centres
+    pos = (torch.arange(h, device=z.device, dtype=torch.float32) + 0.5) / f  # (H,) coarse coordinates
+    cell = torch.floor(pos)
+    off = torch.tensor([-1.0, 0.0, 1.0], device=z.device)
+    dy = (cell[None, :] + off[:, None] + 0.5) - pos[None, :]  # (3, H)
+    posx = (torch.arange(w, device=z.device, dtype=torch.float32) + 0.5) / f
+    dx = (torch.floor(posx)[None, :] + off[:, None] + 0.5) - posx[None, :]  # (3, W)
+    d2 = dy[:, None, :, None] ** 2 + dx[None, :, None, :] ** 2  # (3, 3, H, W)
+    ws = torch.exp(-d2.reshape(9, h, w) / (2 * sigma_space**2))[None]  # (1, 9, H, W)
+    wc = torch.exp(-((gn - image.float()[:, :, None]) ** 2).sum(1) / (2 * sigma_color**2))  # (B, 9, H, W)
+    wt = ws * wc
+    w_fin, w_sky = (wt * fn).sum(1), (wt * sn).sum(1)
+    q_up = (wt * fn * qn).sum(1) / w_fin.clamp_min(1e-12)
+    out = torch.where(w_fin > 0, 1.0 / q_up.clamp_min(1e-12), torch.full_like(q_up, math.nan))
+    out = torch.where(w_sky > w_fin, torch.full_like(out, math.inf), out)
+    return out
+
+
+def inverse_depth_planes(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inverse depth q = 1 / z of a (B, H, W) depth map (sky / +inf -> 0, invalid -> 0) and its
+    slope-limited gradients per pixel (minmod of the forward and backward differences, so a
+    silhouette's jump never enters the slope of the surfaces on either side). A plane's inverse
+    depth is affine in the image coordinates, so q + g . d continues a tap's surface exactly on
+    floors and walls seen at grazing angles, where depth itself changes by 10-30 % a row."""
+    z = depth.float()
+    q = torch.where(torch.isfinite(z) & (z > 0), 1.0 / z.clamp_min(1e-6), torch.zeros_like(z))
+
+    def minmod(a: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return torch.where(a * c > 0, torch.where(a.abs() < c.abs(), a, c), torch.zeros_like(a))
+
+    qp = F.pad(q[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
+    gx = minmod(qp[:, 1:-1, 2:] - q, q - qp[:, 1:-1, :-2])
+    gy = minmod(qp[:, 2:, 1:-1] - q, q - qp[:, :-2, 1:-1])
+    return q, gx, gy
+
+
+def lanczos_sample(src: torch.Tensor, us: torch.Tensor, vs: torch.Tensor, a: int = LANCZOS_A) -> torch.Tensor:
+    """Separable Lanczos-`a` resampling (`kernel_sample` with kernel "lanczos"). Keeps more of a frame's
+    fine texture than bicubic at fractional shifts (issue 13's sharpness); overshoots like it (callers clamp)."""
+    return kernel_sample(src, us, vs, "lanczos", a)
 
 
 def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch.Tensor, rel_pose: torch.Tensor, intrinsics: Any,
-                    occlusion_tolerance: float = 0.1, mode: str = "bilinear") -> Warp:
+                    occlusion_tolerance: float = 0.1, mode: str = "bilinear", depth_tolerance: float = 0.1) -> Warp:
     """Backward warp: each target pixel with a depth (tgt_depth (B, 1, H, W): 0 = unknown, inf = sky) is
     back-projected in the target camera, moved into the current camera and bilinearly sampled from
     `src` (B, C, H, W). Visible where it lands inside the current view, in front of it, and (finite
@@ -289,6 +408,18 @@ def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch
     grid = torch.where(torch.isfinite(grid), grid, torch.zeros_like(grid))
     if mode == "lanczos":
         out = lanczos_sample(src.float(), us.reshape(b, h, w), vs.reshape(b, h, w))
+    elif mode in ("bicubic_depth", "lanczos_depth"):
+        hs_, ws_ = src.shape[-2:]
+        sd_full = src_depth.float()
+        if sd_full.shape[-2:] != (hs_, ws_):  # a coarser depth map (world reasoning's): bilinear in inverse depth
+            ok_d = torch.isposinf(sd_full) | (torch.isfinite(sd_full) & (sd_full > 0))
+            q_n = torch.where(torch.isfinite(sd_full) & (sd_full > 0), 1.0 / sd_full.clamp_min(1e-6), torch.zeros_like(sd_full))
+            q_up = F.interpolate(q_n[:, None], size=(hs_, ws_), mode="bilinear", align_corners=False)[:, 0]
+            bad_up = F.interpolate((~ok_d).float()[:, None], size=(hs_, ws_), mode="nearest")[:, 0] > 0
+            sd_full = torch.where(bad_up, torch.full_like(q_up, math.nan), torch.where(q_up > 0, 1.0 / q_up.clamp_min(1e-12), torch.full_like(q_up, math.inf)))
+        pdepth = torch.where(finite, zcur, torch.where(sky, torch.full_like(zcur, math.inf), torch.zeros_like(zcur)))
+        out = kernel_sample(src.float(), us.reshape(b, h, w), vs.reshape(b, h, w), "cubic" if mode == "bicubic_depth" else "lanczos",
+                            tap_depth=sd_full, point_depth=pdepth.reshape(b, h, w), tolerance=depth_tolerance)
     else:
         out = F.grid_sample(src.float(), grid, mode=mode, padding_mode="border", align_corners=False)  # (B, C, H, W)
     ok = (finite | sky) & front & inside
@@ -310,7 +441,8 @@ def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch
 
 
 def warp_image(image: torch.Tensor, depth: torch.Tensor, rel_pose: torch.Tensor, intrinsics: Any, fill: bool = True,
-               crack_radius: int = 2, mode: str = "bicubic", **kwargs) -> Warp:
+               crack_radius: int = 2, mode: str = "bicubic", depth_tolerance: float = 0.1, guided: bool = False,
+               **kwargs) -> Warp:
     """The current frame (B, 3, H, W) in [0, 1] seen from `rel_pose`, as the world model's prior uses it:
     the depth is forward-splatted to the target pose (z-buffered, `forward_warp`), its magnification
     cracks are closed (`close_depth_cracks`), and the colours are then sampled backwards from the
@@ -323,10 +455,12 @@ def warp_image(image: torch.Tensor, depth: torch.Tensor, rel_pose: torch.Tensor,
     energy after filling (docs/results.md, "geometric prior")."""
     b, c, h, w = image.shape
     check_depth(depth, b, *depth.shape[1:])
+    if guided and depth.shape[-2:] != (h, w):
+        depth = guided_upsample_depth(depth, image)
     splat = forward_warp(depth.new_zeros(b, 1, h, w), depth, rel_pose, intrinsics, values=False, **kwargs)
     tgt = close_depth_cracks(splat.depth, crack_radius) if crack_radius > 0 else splat.depth
-    wp = backward_sample(image, depth, tgt, rel_pose, intrinsics, mode=mode)
-    if mode in ("bicubic", "lanczos"):
+    wp = backward_sample(image, depth, tgt, rel_pose, intrinsics, mode=mode, depth_tolerance=depth_tolerance)
+    if mode in ("bicubic", "lanczos", "bicubic_depth", "lanczos_depth"):
         wp.warped = wp.warped.clamp(0.0, 1.0)  # overshoot of the cubic / Lanczos kernels
     if fill:
         wp.warped = fill_holes(wp.warped, wp.visible).clamp(0.0, 1.0)
