@@ -50,7 +50,6 @@ Letters: B batch, C latent channels, h latent size.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -60,7 +59,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navwm.model.folder import load_folder, save_folder
+from navwm.model.folder import load_folder, save_folder, tagged_config_from_dict, tagged_config_json
 
 CRITIC_TYPE = "navwm-critic"
 CRITIC_VERSION = 1
@@ -109,19 +108,11 @@ class CriticConfig:
             raise ValueError(f"CriticConfig: need max_offset >= 1 and far_distance >= max_offset, got {self.max_offset}, {self.far_distance}")
 
     def to_json(self) -> str:
-        return json.dumps({"type": CRITIC_TYPE, "version": CRITIC_VERSION, **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+        return tagged_config_json(self, CRITIC_TYPE, CRITIC_VERSION)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "critic config") -> "CriticConfig":
-        d = dict(d)
-        if d.pop("type", None) != CRITIC_TYPE:
-            raise ValueError(f"{source}: not a critic config (type tag must be {CRITIC_TYPE!r})")
-        if d.pop("version", None) != CRITIC_VERSION:
-            raise ValueError(f"{source}: critic config version is not {CRITIC_VERSION}")
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise ValueError(f"{source}: {e}") from e
+        return tagged_config_from_dict(cls, d, CRITIC_TYPE, CRITIC_VERSION, "critic", source)
 
 
 class GoalDistanceCritic(nn.Module):

@@ -28,8 +28,6 @@ Letters: B batch, H x W frame, r coarse side, C channels.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navwm.model.folder import load_folder, save_folder
+from navwm.model.folder import load_folder, save_folder, tagged_config_from_dict, tagged_config_json
 
 REFINER_TYPE = "navwm-depth-refiner"
 REFINER_VERSION = 1
@@ -62,19 +60,11 @@ class DepthRefinerConfig:
             raise ValueError(f"DepthRefinerConfig: image_size {self.image_size} must be a whole multiple of coarse_size {self.coarse_size}")
 
     def to_json(self) -> str:
-        return json.dumps({"type": REFINER_TYPE, "version": REFINER_VERSION, **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+        return tagged_config_json(self, REFINER_TYPE, REFINER_VERSION)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "depth refiner config") -> "DepthRefinerConfig":
-        d = dict(d)
-        if d.pop("type", None) != REFINER_TYPE:
-            raise ValueError(f"{source}: not a depth-refiner config (type tag must be {REFINER_TYPE!r})")
-        if d.pop("version", None) != REFINER_VERSION:
-            raise ValueError(f"{source}: depth-refiner config version is not {REFINER_VERSION}")
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise ValueError(f"{source}: {e}") from e
+        return tagged_config_from_dict(cls, d, REFINER_TYPE, REFINER_VERSION, "depth-refiner", source)
 
 
 DILATIONS = (1, 2, 4, 1)

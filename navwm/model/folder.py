@@ -7,6 +7,7 @@ Used by the planning extras that live in a NavWM checkpoint's subfolders: the go
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -23,6 +24,26 @@ WEIGHTS_NAME = "model.safetensors"
 METRICS_NAME = "metrics.json"
 
 M = TypeVar("M", bound=nn.Module)
+C = TypeVar("C")
+
+
+def tagged_config_json(config, type_tag: str, version: int) -> str:
+    """A dataclass config as the folder's config.json: its fields under a type tag and a version."""
+    return json.dumps({"type": type_tag, "version": version, **dataclasses.asdict(config)}, indent=2, sort_keys=True)
+
+
+def tagged_config_from_dict(cls: type[C], d: dict, type_tag: str, version: int, kind: str, source: str) -> C:
+    """The inverse of `tagged_config_json`: ValueError naming `source` for another type tag, another
+    version or unknown fields (`kind`, e.g. "critic", in the message)."""
+    d = dict(d)
+    if d.pop("type", None) != type_tag:
+        raise ValueError(f"{source}: not a {kind} config (type tag must be {type_tag!r})")
+    if d.pop("version", None) != version:
+        raise ValueError(f"{source}: {kind} config version is not {version}")
+    try:
+        return cls(**d)
+    except TypeError as e:
+        raise ValueError(f"{source}: {e}") from e
 
 
 def save_folder(path: str | os.PathLike, module: nn.Module, config_json: str, type_tag: str, metrics: dict | None = None,

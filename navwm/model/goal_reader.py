@@ -28,8 +28,6 @@ Letters: B batch, F encoder features, S image side.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from navwm.model.folder import load_folder, save_folder
+from navwm.model.folder import load_folder, save_folder, tagged_config_from_dict, tagged_config_json
 
 READER_TYPE = "navwm-goal-reader"
 READER_VERSION = 1
@@ -68,19 +66,11 @@ class GoalReaderConfig:
             raise ValueError(f"GoalReaderConfig: need dropout in [0, 1), pose_scale > 0, max_offset >= 1; got {self.dropout}, {self.pose_scale}, {self.max_offset}")
 
     def to_json(self) -> str:
-        return json.dumps({"type": READER_TYPE, "version": READER_VERSION, **dataclasses.asdict(self)}, indent=2, sort_keys=True)
+        return tagged_config_json(self, READER_TYPE, READER_VERSION)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "goal reader config") -> "GoalReaderConfig":
-        d = dict(d)
-        if d.pop("type", None) != READER_TYPE:
-            raise ValueError(f"{source}: not a goal-reader config (type tag must be {READER_TYPE!r})")
-        if d.pop("version", None) != READER_VERSION:
-            raise ValueError(f"{source}: goal-reader config version is not {READER_VERSION}")
-        try:
-            return cls(**d)
-        except TypeError as e:
-            raise ValueError(f"{source}: {e}") from e
+        return tagged_config_from_dict(cls, d, READER_TYPE, READER_VERSION, "goal-reader", source)
 
 
 def _block(cin: int, cout: int, stride: int) -> list[nn.Module]:
