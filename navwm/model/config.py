@@ -232,8 +232,10 @@ class WorldModelConfig:
                re-encoded warp, and the frames a user sees keep the warp where it is visible.
     guided_depth  up-sample world reasoning's coarse depth to the frame by joint bilateral filtering
                guided by the frame's colours (navwm.model.warp.guided_upsample_depth), so its
-               silhouettes sit on the frame's edges, instead of nearest up-sampling. Chosen with
-               resample "bicubic_depth" on the validation carve (docs/results.md, "depth-aware resampling").
+               silhouettes sit on the frame's edges, instead of nearest up-sampling.
+               The shipped checkpoints keep "bicubic" and no guide: measured in docs/history.md, eighteenth
+               stop (with the coarse depth the depth-aware taps sharpen like an unsharp mask; with the depth
+               refiner's depth they sharpen the right edges but cost ~4 ms a frame, over issue 15's plan budget).
     Fields after `sample_steps` were added with issue 13; their defaults load older checkpoints.
     """
 
