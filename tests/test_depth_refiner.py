@@ -124,3 +124,23 @@ def test_navwm_warps_by_the_attached_refiners_depth():
     assert seen and seen[0][-2:] == (s, s)
     model.attach_depth_refiner(None)
     assert model.depth_refiner is None
+
+
+def test_trainer_cache_is_reused_only_for_its_own_settings_and_bad_folders_are_one_line(tmp_path, capsys):
+    from navwm.train.depth_refiner import _cache, main
+
+    made = []
+
+    def make():
+        made.append(1)
+        return {"rgb": np.zeros((1, 3, 4, 4), np.uint8), "coarse": np.ones((1, 2, 2), np.float32), "rec": np.ones((1, 4, 4), np.float32)}
+
+    meta = {"ckpt": "a", "data": "d", "split": "train", "count": 1, "seed": 0}
+    first = _cache(tmp_path / "c.npz", meta, make)
+    again = _cache(tmp_path / "c.npz", dict(meta), make)
+    assert len(made) == 1 and sorted(again) == sorted(first) == ["coarse", "rec", "rgb"]
+    with pytest.raises(ValueError, match="c.npz was made for"):
+        _cache(tmp_path / "c.npz", {**meta, "count": 2}, make)
+    with pytest.raises(SystemExit) as e:
+        main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run")])
+    assert e.value.code == 2 and "nowhere" in capsys.readouterr().err

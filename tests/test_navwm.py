@@ -269,7 +269,8 @@ def test_the_prior_resamples_as_its_config_says(tiny, monkeypatch):
         enc = tiny.encode(batch["context"], batch["obs"], batch["goal"], batch["goal_mask"], obs_image=batch["obs_image"])
         wp = torch.tensor([[[[0.5, 0.1, 0.2]] * tiny.config.frames.horizon]])
         _, base = tiny.imagine(enc.select(torch.tensor([0])), wp, 0.25, return_prior=True)
-        tiny.config.world_model.resample, tiny.config.world_model.guided_depth = "bicubic_depth", True
+        monkeypatch.setattr(tiny.config.world_model, "resample", "bicubic_depth")  # the fixture is shared: undone after the test
+        monkeypatch.setattr(tiny.config.world_model, "guided_depth", True)
         _, aware = tiny.imagine(enc.select(torch.tensor([0])), wp, 0.25, return_prior=True)
     assert seen[0] == ("bicubic", 0.1, False) and seen[-1] == ("bicubic_depth", 0.1, True)
     assert bool(torch.isfinite(aware.warped).all())

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navwm.model.folder import load_folder, save_folder, tagged_config_from_dict, tagged_config_json
+from navwm.model.warp import inverse_depth
 
 REFINER_TYPE = "navwm-depth-refiner"
 REFINER_VERSION = 1
@@ -70,10 +71,12 @@ class DepthRefinerConfig:
 DILATIONS = (1, 2, 4, 1)
 
 
-def inverse_depth(depth: torch.Tensor) -> torch.Tensor:
-    """1 / depth where finite and > 0, else 0 (the sky, +inf, and invalid values alike)."""
-    d = depth.float()
-    return torch.where(torch.isfinite(d) & (d > 0), 1.0 / d.clamp_min(1e-6), torch.zeros_like(d))
+def upsample_coarse(coarse_q: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A coarse inverse-depth map (B, r, r), 0 = sky, at `size`: (bilinear inverse depth (B, 1, H, W),
+    nearest sky mask (B, 1, H, W) float): the refiner's input, and the baseline it is scored against."""
+    q_up = F.interpolate(coarse_q[:, None].float(), size=size, mode="bilinear", align_corners=False)
+    sky = F.interpolate((coarse_q == 0).float()[:, None], size=size, mode="nearest")
+    return q_up, sky
 
 
 class DepthRefiner(nn.Module):
@@ -99,8 +102,7 @@ class DepthRefiner(nn.Module):
         size = image.shape[-2:]
         if size[0] % coarse_q.shape[-2] or size[1] % coarse_q.shape[-1]:
             raise ValueError(f"DepthRefiner: frame {tuple(size)} is not a whole multiple of the coarse map {tuple(coarse_q.shape[-2:])}")
-        q_up = F.interpolate(coarse_q[:, None].float(), size=size, mode="bilinear", align_corners=False)
-        sky_c = F.interpolate((coarse_q == 0).float()[:, None], size=size, mode="nearest")
+        q_up, sky_c = upsample_coarse(coarse_q, size)
         x = self.inp(torch.cat([image.to(q_up.dtype) * 2.0 - 1.0, q_up, sky_c], 1))
         for b in self.blocks:
             x = x + b(x)

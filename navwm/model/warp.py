@@ -327,7 +327,7 @@ def guided_upsample_depth(depth: torch.Tensor, image: torch.Tensor, sigma_color:
     z = depth.float()
     finite = torch.isfinite(z) & (z > 0)
     sky = torch.isposinf(z)
-    q = torch.where(finite, 1.0 / z.clamp_min(1e-6), torch.zeros_like(z))
+    q = inverse_depth(z)
     guide = F.avg_pool2d(image.float(), f)  # (B, 3, r, r) each cell's mean colour
 
     def nb(x: torch.Tensor) -> torch.Tensor:  # (B, C, r, r) -> (B, C, 9, H, W): the 3 x 3 cells around each pixel's cell
@@ -355,14 +355,19 @@ def guided_upsample_depth(depth: torch.Tensor, image: torch.Tensor, sigma_color:
     return out
 
 
+def inverse_depth(depth: torch.Tensor) -> torch.Tensor:
+    """1 / depth where finite and > 0, else 0 (the sky, +inf, and invalid values alike), float32."""
+    d = depth.float()
+    return torch.where(torch.isfinite(d) & (d > 0), 1.0 / d.clamp_min(1e-6), torch.zeros_like(d))
+
+
 def inverse_depth_planes(depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Inverse depth q = 1 / z of a (B, H, W) depth map (sky / +inf -> 0, invalid -> 0) and its
     slope-limited gradients per pixel (minmod of the forward and backward differences, so a
     silhouette's jump never enters the slope of the surfaces on either side). A plane's inverse
     depth is affine in the image coordinates, so q + g . d continues a tap's surface exactly on
     floors and walls seen at grazing angles, where depth itself changes by 10-30 % a row."""
-    z = depth.float()
-    q = torch.where(torch.isfinite(z) & (z > 0), 1.0 / z.clamp_min(1e-6), torch.zeros_like(z))
+    q = inverse_depth(depth)
 
     def minmod(a: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return torch.where(a * c > 0, torch.where(a.abs() < c.abs(), a, c), torch.zeros_like(a))
@@ -413,8 +418,7 @@ def backward_sample(src: torch.Tensor, src_depth: torch.Tensor, tgt_depth: torch
         sd_full = src_depth.float()
         if sd_full.shape[-2:] != (hs_, ws_):  # a coarser depth map (world reasoning's): bilinear in inverse depth
             ok_d = torch.isposinf(sd_full) | (torch.isfinite(sd_full) & (sd_full > 0))
-            q_n = torch.where(torch.isfinite(sd_full) & (sd_full > 0), 1.0 / sd_full.clamp_min(1e-6), torch.zeros_like(sd_full))
-            q_up = F.interpolate(q_n[:, None], size=(hs_, ws_), mode="bilinear", align_corners=False)[:, 0]
+            q_up = F.interpolate(inverse_depth(sd_full)[:, None], size=(hs_, ws_), mode="bilinear", align_corners=False)[:, 0]
             bad_up = F.interpolate((~ok_d).float()[:, None], size=(hs_, ws_), mode="nearest")[:, 0] > 0
             sd_full = torch.where(bad_up, torch.full_like(q_up, math.nan), torch.where(q_up > 0, 1.0 / q_up.clamp_min(1e-12), torch.full_like(q_up, math.inf)))
         pdepth = torch.where(finite, zcur, torch.where(sky, torch.full_like(zcur, math.inf), torch.zeros_like(zcur)))

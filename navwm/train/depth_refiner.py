@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from navwm.model.depth_refiner import DepthRefiner, DepthRefinerConfig, DepthRefinerError, inverse_depth, refiner_loss
+from navwm.model.depth_refiner import DepthRefiner, DepthRefinerConfig, DepthRefinerError, inverse_depth, refiner_loss, upsample_coarse
+from navwm.model.navwm import CheckpointError
 
 METRIC_COLUMNS = ("step", "lr", "loss", "inv_l1", "grad_l1", "sky_bce", "val_absrel", "val_inv_l1", "val_sky_acc", "seconds")
 
@@ -103,8 +103,8 @@ def evaluate_refiner(refiner: DepthRefiner | None, cache: dict, batch: int = 64)
     for s in range(0, len(rgb), batch):
         x, c, t = rgb[s : s + batch], qc[s : s + batch], qt[s : s + batch]
         if refiner is None:
-            q = F.interpolate(c[:, None], size=t.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
-            sky = F.interpolate((c == 0).float()[:, None], size=t.shape[-2:], mode="nearest")[:, 0] > 0
+            q, sky = upsample_coarse(c, tuple(t.shape[-2:]))
+            q, sky = q[:, 0], sky[:, 0] > 0
         else:
             q, logit = refiner(x, c)
             q, sky = q.float(), logit.float() > 0
@@ -166,13 +166,19 @@ def train_refiner(train: dict, val: dict, cfg: RefinerTrainConfig, refiner_cfg: 
     return net, {"val": final, "val_coarse": base, "train": asdict(cfg), "precision": precision, "seconds": time.perf_counter() - t0}
 
 
-def _cache(path: Path, make) -> dict:
+def _cache(path: Path, meta: dict, make) -> dict:
+    """The triples of `path` if it was made for `meta` (checkpoint, data, split, count, seed), else made
+    by `make()` and written whole, then renamed. A cache made for other settings is refused by name."""
     if path.is_file():
         with np.load(path) as z:
-            return {k: z[k] for k in z.files}
+            data = {k: z[k] for k in z.files}
+        made_for = json.loads(str(data.pop("meta"))) if "meta" in data else None
+        if made_for is not None and made_for != meta:
+            raise ValueError(f"{path} was made for {made_for}, not {meta}: remove it or choose another --out")
+        return data
     data = make()
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **data)
+    np.savez(tmp, **data, meta=np.array(json.dumps(meta, sort_keys=True)))
     tmp.replace(path)
     return data
 
@@ -196,7 +202,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(a.threads)
     try:
         _run(p, a)
-    except (DepthRefinerError, ValueError, OSError) as e:
+    except (CheckpointError, DepthRefinerError, ValueError, OSError) as e:
         p.exit(2, f"navwm-train-depth-refiner: error: {e}\n")
 
 
@@ -220,8 +226,9 @@ def _run(p: argparse.ArgumentParser, a) -> None:
     fc = pred.cfg.frames
     rcfg = DepthRefinerConfig(image_size=fc.image_size, coarse_size=pred.cfg.reasoning_size, channels=a.channels, blocks=a.blocks)
     t0 = time.perf_counter()
-    train = _cache(out / "cache_train.npz", lambda: build_cache(pred, a.data, "train", cfg.samples, cfg.seed))
-    val = _cache(out / "cache_val.npz", lambda: build_cache(pred, a.data, "val", cfg.val_samples, cfg.seed))
+    meta = lambda split, count: {"ckpt": str(a.ckpt), "data": str(a.data), "split": split, "count": count, "seed": cfg.seed}  # noqa: E731
+    train = _cache(out / "cache_train.npz", meta("train", cfg.samples), lambda: build_cache(pred, a.data, "train", cfg.samples, cfg.seed))
+    val = _cache(out / "cache_val.npz", meta("val", cfg.val_samples), lambda: build_cache(pred, a.data, "val", cfg.val_samples, cfg.seed))
     print(f"navwm-train-depth-refiner: {len(train['rgb'])} training / {len(val['rgb'])} validation frames ({time.perf_counter() - t0:.0f} s)")
     precision = a.precision or default_precision()
     net, metrics = train_refiner(train, val, cfg, rcfg, precision, metrics_file=out / "metrics.csv")
