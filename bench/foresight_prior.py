@@ -17,6 +17,7 @@ gradient energy of the predictions / of the real frames, navwm.eval.metrics.shar
     <name>            the world model of <name> conditioned on the recorded path: the frames a user
                       sees (composited with the warp where the checkpoint's world_model.composite)
     <name>:decoded    the decoded CDiT latents alone (equal to <name> without compositing)
+    <name>:unrefined  with a frame refiner in <name>'s folder (frame_refiner/): the composite before it
 
 `--euler` sweeps the sampler's Euler steps of every checkpoint (rows <name>@<steps>).
 """
@@ -107,6 +108,13 @@ def main() -> None:
                         lat, prior = pr.imagine_latents(enc, wp, sp, steps=steps, generator=gen)
                         shown, decoded, _ = pr.render_imagined(lat[0, 0], prior)
                         rows.setdefault(tag, []).append(shown)
+                        if pr.frame_refiner is not None:  # the composite before the frame refiner
+                            ref = pr.frame_refiner
+                            try:
+                                pr.attach_frame_refiner(None)
+                                rows.setdefault(f"{tag}:unrefined", []).append(pr.render_imagined(lat[0, 0], prior)[0])
+                            finally:
+                                pr.attach_frame_refiner(ref)
                         if model.config.world_model.composite:
                             rows.setdefault(f"{tag}:decoded", []).append(decoded)
         real_a = np.stack(real)  # (S, N, H, W, 3)

@@ -182,8 +182,13 @@ class Predictor:
         gen = to_u8(x)
         if prior is None:
             return gen, gen, None
-        shown = to_u8(composite(x, prior.warped, prior.visible)) if self.cfg.world_model.composite else gen
-        return shown, gen, to_u8(prior.warped)
+        if not self.cfg.world_model.composite:
+            return gen, gen, to_u8(prior.warped)
+        shown = composite(x, prior.warped.float(), prior.visible.float())
+        if self.frame_refiner is not None:  # navwm.model.frame_refiner: the detail the warp and the decoder lose
+            with self.autocast():
+                shown = self.frame_refiner.refine(shown, prior.visible.float(), prior.depth.float())
+        return to_u8(shown), gen, to_u8(prior.warped)
 
     # ------------------------------------------------------------------ model calls at the set precision
     @torch.no_grad()
@@ -362,6 +367,7 @@ class Predictor:
     critic = None  # navwm.model.critic.GoalDistanceCritic, from <checkpoint>/critic/ (attach_planning)
     goal_reader = None  # navwm.model.goal_reader.GoalReader, from <checkpoint>/goal_reader/ (attach_planning)
     foresight_weights = None  # navwm.eval.scorers.ForesightWeights, from <checkpoint>/foresight_weights.json
+    frame_refiner = None  # navwm.model.frame_refiner.FrameRefiner, from <checkpoint>/frame_refiner/ (attach_planning)
 
     @property
     def has_trajectory(self) -> bool:
@@ -398,8 +404,9 @@ class Predictor:
     def attach_planning(self, folder) -> "Predictor":
         """Load the planning extras a checkpoint folder may hold beside the model: the goal-progress
         critic (`critic/`), the goal reader (`goal_reader/`), the foresight scorer's weights
-        (`foresight_weights.json`) and the depth refiner (`depth_refiner/`, navwm.model.depth_refiner:
-        the prior then warps by its depth). Absent files leave them None; present but broken ones raise,
+        (`foresight_weights.json`), the depth refiner (`depth_refiner/`, navwm.model.depth_refiner:
+        the prior then warps by its depth) and the frame refiner (`frame_refiner/`,
+        navwm.model.frame_refiner: the shown frames' detail). Absent files leave them None; present but broken ones raise,
         naming the file."""
         from pathlib import Path
 
@@ -418,6 +425,24 @@ class Predictor:
             from navwm.model.depth_refiner import DepthRefiner
 
             self.model.attach_depth_refiner(DepthRefiner.from_pretrained(folder / "depth_refiner", map_location=str(self.device)))
+        if (folder / "frame_refiner").is_dir():
+            from navwm.model.frame_refiner import FrameRefiner
+
+            self.attach_frame_refiner(FrameRefiner.from_pretrained(folder / "frame_refiner", map_location=str(self.device)))
+        return self
+
+    def attach_frame_refiner(self, refiner) -> "Predictor":
+        """Refine every composited frame the user sees with `refiner` (navwm.model.frame_refiner), or
+        None to show the composite itself. Only pixels change: latents, the prior and scores by latents
+        are as without it."""
+        if refiner is not None:
+            s = self.cfg.frames.image_size
+            if refiner.config.image_size != s:
+                raise ValueError(f"the frame refiner is for {refiner.config.image_size} x {refiner.config.image_size} frames, this model shows {s} x {s}")
+            if not self.cfg.world_model.composite:
+                raise ValueError("a frame refiner refines composited frames; this model's world_model.composite is off")
+            refiner = refiner.to(self.device).eval()
+        self.frame_refiner = refiner
         return self
 
     def attach_critic(self, critic) -> "Predictor":

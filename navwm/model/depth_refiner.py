@@ -71,6 +71,16 @@ class DepthRefinerConfig:
 DILATIONS = (1, 2, 4, 1)
 
 
+def dilated_blocks(channels: int, count: int) -> nn.ModuleList:
+    """`count` residual blocks (GELU, 3 x 3 conv dilated by DILATIONS in turn, GELU, 3 x 3 conv) at
+    full resolution, applied as x = x + block(x): the trunk of the depth and frame refiners."""
+    c = channels
+    return nn.ModuleList(
+        nn.Sequential(nn.GELU(), nn.Conv2d(c, c, 3, padding=d, dilation=d), nn.GELU(), nn.Conv2d(c, c, 3, padding=1))
+        for d in (DILATIONS[i % len(DILATIONS)] for i in range(count))
+    )
+
+
 def upsample_coarse(coarse_q: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """A coarse inverse-depth map (B, r, r), 0 = sky, at `size`: (bilinear inverse depth (B, 1, H, W),
     nearest sky mask (B, 1, H, W) float): the refiner's input, and the baseline it is scored against."""
@@ -85,10 +95,7 @@ class DepthRefiner(nn.Module):
         self.config = config
         c = config.channels
         self.inp = nn.Conv2d(5, c, 3, padding=1)
-        self.blocks = nn.ModuleList()
-        for i in range(config.blocks):
-            d = DILATIONS[i % len(DILATIONS)]
-            self.blocks.append(nn.Sequential(nn.GELU(), nn.Conv2d(c, c, 3, padding=d, dilation=d), nn.GELU(), nn.Conv2d(c, c, 3, padding=1)))
+        self.blocks = dilated_blocks(c, config.blocks)
         self.out = nn.Conv2d(c, 2, 3, padding=1)
         nn.init.zeros_(self.out.weight)  # untrained: the up-sampled coarse map itself
         nn.init.zeros_(self.out.bias)

@@ -48,16 +48,14 @@ class RefinerTrainConfig:
     seed: int = 0
 
 
-def build_cache(predictor, data: str, split: str, count: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """(frame uint8 (S, 3, H, W), coarse depth float32 (S, r, r), recorded depth float32 (S, H, W)) of
-    `count` evenly spaced samples with recorded depth: split "train" (outside the carve), "val" (the
-    carve) or a test group ("seen" / "unseen")."""
+def refiner_samples(data: str, split: str, fc, seed: int = 0):
+    """(dataset, indices) of the samples of `split` for the refiners' trainers: "train" (the seen
+    families' train split outside the validation carve of whole scenes, navwm.data.validation), "val"
+    (the carve) or a test group ("seen" / "unseen"); `fc` the checkpoint's FramesConfig."""
     from navwm.data.dataset import NavSampleDataset
     from navwm.data.validation import carve_validation
     from navwm.eval.offline import OfflineConfig, group_datasets
-    from navwm.model.warp import depth_with_sky
 
-    fc = predictor.cfg.frames
     kw = dict(context=fc.context, horizon=fc.horizon, goal_offset=OfflineConfig().goal_offset, goal_mask_prob=0.0, image_size=fc.image_size, seed=seed)
     if split in ("train", "val"):
         carve = carve_validation(data, 2, 0)
@@ -68,9 +66,19 @@ def build_cache(predictor, data: str, split: str, count: int, seed: int = 0) -> 
         ds = NavSampleDataset(data, "test", datasets=group_datasets(data, split), **kw)
         pool = np.arange(len(ds))
     else:
-        raise ValueError(f"depth refiner: split must be train, val, seen or unseen, got {split!r}")
+        raise ValueError(f"refiner data: split must be train, val, seen or unseen, got {split!r}")
     if len(pool) == 0:
-        raise ValueError(f"{data}: no {split} sample to build the depth refiner's data from")
+        raise ValueError(f"{data}: no {split} sample to build a refiner's data from")
+    return ds, pool
+
+
+def build_cache(predictor, data: str, split: str, count: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """(frame uint8 (S, 3, H, W), coarse depth float32 (S, r, r), recorded depth float32 (S, H, W)) of
+    `count` evenly spaced samples with recorded depth: split "train" (outside the carve), "val" (the
+    carve) or a test group ("seen" / "unseen")."""
+    from navwm.model.warp import depth_with_sky
+
+    ds, pool = refiner_samples(data, split, predictor.cfg.frames, seed)
     idx = pool[np.unique(np.linspace(0, len(pool) - 1, min(count, len(pool))).round().astype(int))]
     rgb, coarse, rec = [], [], []
     for i in idx:
