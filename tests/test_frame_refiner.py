@@ -12,6 +12,17 @@ import torch
 from navwm.model.frame_refiner import FrameRefiner, FrameRefinerConfig, FrameRefinerError, frame_refiner_loss, refiner_inputs
 
 
+def _tiny_predictor():
+    from navwm.inference import Predictor
+    from navwm.model.config import preset
+    from navwm.model.navwm import NavWM
+
+    torch.manual_seed(0)
+    model = NavWM(preset("tiny")).eval()
+    model.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
+    return Predictor(model)
+
+
 def _inputs(p=3, s=16, seed=0):
     g = torch.Generator().manual_seed(seed)
     shown = torch.rand(p, 3, s, s, generator=g)
@@ -141,14 +152,7 @@ def test_added_energy_split_tells_an_unsharp_mask_from_the_truth():
 
 
 def test_predictor_refines_only_the_shown_frames(tmp_path):
-    from navwm.inference import Predictor
-    from navwm.model.config import preset
-    from navwm.model.navwm import NavWM
-
-    torch.manual_seed(0)
-    model = NavWM(preset("tiny")).eval()
-    model.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
-    pr = Predictor(model)
+    pr = _tiny_predictor()
     s = pr.cfg.frames.image_size
     rng = np.random.default_rng(0)
     ctx = rng.integers(0, 256, (pr.cfg.frames.context, s, s, 3), dtype=np.uint8)
@@ -208,15 +212,9 @@ def test_trainer_end_to_end_on_a_tiny_root(tmp_path):
     NavWM: the shown frames it caches are what the predictor shows; a short training run writes a
     refiner whose validation figures are the evaluator's on its own refined frames."""
     from navwm.data.gnm import write_data_config, write_splits, write_trajectory
-    from navwm.inference import Predictor
-    from navwm.model.config import preset
-    from navwm.model.navwm import NavWM
     from navwm.train.frame_refiner import FrameRefinerTrainConfig, build_cache, evaluate_frames, refine_frames, train_frame_refiner
 
-    torch.manual_seed(0)
-    model = NavWM(preset("tiny")).eval()
-    model.set_anchors(np.array([[2.0, 0.0], [1.5, 1.0], [1.5, -1.0], [1.0, 0.0]], np.float32))
-    pr = Predictor(model)
+    pr = _tiny_predictor()
     s = pr.cfg.frames.image_size
     rng = np.random.default_rng(0)
     names = [f"t{i}" for i in range(5)]

@@ -67,3 +67,10 @@ def test_shipped_navwm_imagines_through_its_geometric_prior():
     k, n = cfg.trajectory.num_anchors, cfg.frames.horizon
     assert pred.prior_frames.shape == (k, n, s, s, 3) and pred.prior_visible.shape == (k, n, s, s)
     assert pred.prior_visible.dtype == bool and pred.generated.shape == pred.frames.shape
+    # The shown frames pass the frame refiner (nineteenth stop): the latents are as without it.
+    assert p.frame_refiner is not None and p.frame_refiner.config.mode == "residual_smooth"
+    ref = p.frame_refiner
+    p.attach_frame_refiner(None)
+    plain = p.predict(frames[:m], frames[m], frames[m + 1])
+    p.attach_frame_refiner(ref)
+    assert np.array_equal(plain.latents.numpy(), pred.latents.numpy()) and not np.array_equal(plain.frames, pred.frames)

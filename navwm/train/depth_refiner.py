@@ -191,27 +191,40 @@ def _cache(path: Path, meta: dict, make) -> dict:
     return data
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", required=True, help="the NavWM checkpoint folder whose world-reasoning depth is refined")
-    p.add_argument("--data", required=True, help="GNM root with recorded depth")
+def refiner_parser(doc: str, what: str, kind: str, train_cfg, ints: tuple[str, ...], net_cfg) -> argparse.ArgumentParser:
+    """The arguments the refiners' trainers share: the checkpoint, data, run folder, `--evaluate` on a
+    split, the integer fields `ints` and the learning rate of `train_cfg` (a dataclass of defaults), the
+    network's width and depth (`net_cfg`'s class defaults), the training precision and threads."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("--ckpt", required=True, help=f"the NavWM checkpoint folder whose {what} is refined")
+    p.add_argument("--data", required=True, help="GNM root")
     p.add_argument("--out", help="run folder: caches, metrics.csv, final/")
-    p.add_argument("--evaluate", metavar="REFINER", help="only score this depth-refiner folder on --split")
+    p.add_argument("--evaluate", metavar="REFINER", help=f"only score this {kind} folder on --split")
     p.add_argument("--split", default="val", choices=("val", "seen", "unseen"))
-    d = RefinerTrainConfig()
-    for name in ("samples", "val_samples", "steps", "batch", "crop", "val_every", "seed"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--channels", type=int, default=DepthRefinerConfig.channels)
-    p.add_argument("--blocks", type=int, default=DepthRefinerConfig.blocks)
-    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="default: bfloat16 where the CPU has bfloat16 units")
+    for name in ints:
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(train_cfg, name))
+    p.add_argument("--lr", type=float, default=train_cfg.lr)
+    p.add_argument("--channels", type=int, default=net_cfg.channels)
+    p.add_argument("--blocks", type=int, default=net_cfg.blocks)
+    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="training; default: bfloat16 where the CPU has bfloat16 units")
     p.add_argument("--threads", type=int, default=1)
+    return p
+
+
+def run_refiner_cli(p: argparse.ArgumentParser, argv, run, errors: tuple[type[BaseException], ...]) -> None:
+    """Parse `argv`, set the threads, `run(p, args)`; the errors named (and bad values / files) exit 2 in one line."""
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     try:
-        _run(p, a)
-    except (CheckpointError, DepthRefinerError, ValueError, OSError) as e:
-        p.exit(2, f"navwm-train-depth-refiner: error: {e}\n")
+        run(p, a)
+    except (CheckpointError, ValueError, OSError, *errors) as e:
+        p.exit(2, f"{p.prog}: error: {e}\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = refiner_parser(__doc__, "world-reasoning depth", "depth-refiner", RefinerTrainConfig(),
+                       ("samples", "val_samples", "steps", "batch", "crop", "val_every", "seed"), DepthRefinerConfig)  # fmt: skip
+    run_refiner_cli(p, argv, _run, (DepthRefinerError,))
 
 
 def _run(p: argparse.ArgumentParser, a) -> None:

@@ -34,8 +34,7 @@ import torch
 
 from navwm.model.depth_refiner import DepthRefinerError
 from navwm.model.frame_refiner import MODES, FrameRefiner, FrameRefinerConfig, FrameRefinerError, frame_refiner_loss, refiner_inputs
-from navwm.model.navwm import CheckpointError
-from navwm.train.depth_refiner import _cache, refiner_samples
+from navwm.train.depth_refiner import _cache, refiner_parser, refiner_samples, run_refiner_cli
 
 METRIC_COLUMNS = ("step", "lr", "loss", "l1", "grad_l1", "energy_l1", "val_psnr", "val_ssim", "val_sharpness", "val_on_edges", "val_off_edges", "seconds")
 EDGE_QUANTILE = 0.8  # a real frame's edge pixels: its top 20 % of gradient magnitude (as bench/warp_resample.py)
@@ -43,16 +42,16 @@ EDGE_QUANTILE = 0.8  # a real frame's edge pixels: its top 20 % of gradient magn
 
 @dataclass
 class FrameRefinerTrainConfig:
-    samples: int = 1500
+    samples: int = 2400  # the shipped refiner's (the design runs of the nineteenth stop: 1200)
     val_samples: int = 128
-    steps: int = 1000
+    steps: int = 4000
     batch: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
     grad_weight: float = 0.0
     energy_weight: float = 1.0
     energy_window: int = 5
-    val_every: int = 250
+    val_every: int = 1000
     seed: int = 0
 
 
@@ -185,32 +184,16 @@ def train_frame_refiner(train: dict, val: dict, cfg: FrameRefinerTrainConfig, re
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", required=True, help="the NavWM checkpoint folder whose shown frames are refined")
-    p.add_argument("--data", required=True, help="GNM root")
-    p.add_argument("--out", help="run folder: caches, metrics.csv, final/")
-    p.add_argument("--evaluate", metavar="REFINER", help="only score this frame-refiner folder on --split")
-    p.add_argument("--split", default="val", choices=("val", "seen", "unseen"))
     d = FrameRefinerTrainConfig()
-    for name in ("samples", "val_samples", "steps", "batch", "energy_window", "val_every", "seed"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
-    p.add_argument("--lr", type=float, default=d.lr)
+    p = refiner_parser(__doc__, "shown frames' detail", "frame-refiner", d,
+                       ("samples", "val_samples", "steps", "batch", "energy_window", "val_every", "seed"), FrameRefinerConfig)  # fmt: skip
     p.add_argument("--grad-weight", type=float, default=d.grad_weight)
     p.add_argument("--energy-weight", type=float, default=d.energy_weight)
-    p.add_argument("--channels", type=int, default=FrameRefinerConfig.channels)
-    p.add_argument("--blocks", type=int, default=FrameRefinerConfig.blocks)
     p.add_argument("--mode", default=FrameRefinerConfig.mode, choices=MODES)
     p.add_argument("--depth-refiner", metavar="DIR", help="warp by this depth refiner (default: the one in --ckpt's depth_refiner/, if any)")
     p.add_argument("--cache-precision", default="float32", choices=("float32", "bfloat16"),
                    help="the precision the checkpoint imagines the cached frames at (the report's is float32)")
-    p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="training; default: bfloat16 where the CPU has bfloat16 units")
-    p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    try:
-        _run(p, a)
-    except (CheckpointError, FrameRefinerError, DepthRefinerError, ValueError, OSError) as e:
-        p.exit(2, f"navwm-train-frame-refiner: error: {e}\n")
+    run_refiner_cli(p, argv, _run, (FrameRefinerError, DepthRefinerError))
 
 
 def _run(p: argparse.ArgumentParser, a) -> None:
