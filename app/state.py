@@ -68,6 +68,7 @@ class PlanView:
     sim_frames: np.ndarray | None = None  # (C, N, H, W, 3) what the scene shows at each candidate pose
     prior_frames: np.ndarray | None = None  # (C, N, H, W, 3) the current frame warped by predicted depth
     prior_visible: np.ndarray | None = None  # (C, N, H, W) bool
+    unrefined_frames: np.ndarray | None = None  # (C, N, H, W, 3) the imagined frames before the frame refiner
     checkpoint: str = ""
     timings: dict = field(default_factory=dict)
 
@@ -79,7 +80,7 @@ class PlanView:
         return cls(obs=obs, goal=goal, planner=d.planner, candidates=d.candidates, probs=d.probs, anchors=d.anchors,
                    world_xy=xy.reshape(c, n, 2), world_yaw=yaw.reshape(c, n), frames=d.frames, ready=d.ready, depth=d.depth,
                    semantic=d.semantic, chosen=d.chosen, scores=d.scores, scorer=d.scorer, explanation=d.explanation,
-                   prior_frames=d.prior_frames, prior_visible=d.prior_visible, checkpoint=checkpoint,
+                   prior_frames=d.prior_frames, prior_visible=d.prior_visible, unrefined_frames=d.unrefined_frames, checkpoint=checkpoint,
                    timings=dict(d.timings_ms))  # fmt: skip
 
     @property

@@ -110,6 +110,7 @@ class Decision:
     semantic: np.ndarray | None = None  # (C, N, r, r) class ids or (C, N, S', r, r) features
     prior_frames: np.ndarray | None = None  # (C, N, S, S, 3) the current frame warped to each pose
     prior_visible: np.ndarray | None = None  # (C, N, S, S) bool
+    unrefined_frames: np.ndarray | None = None  # (C, N, S, S, 3) the frames before the frame refiner (None without one)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -176,6 +177,8 @@ class _Imagined:
         if predictor.model.has_prior:
             d.prior_frames = np.zeros((k, n, s, s, 3), np.uint8)
             d.prior_visible = np.zeros((k, n, s, s), bool)
+            if predictor.frame_refiner is not None:
+                d.unrefined_frames = np.zeros((k, n, s, s, 3), np.uint8)
 
     def rows_of(self, cands) -> torch.Tensor:
         n = self.wp.shape[1]
@@ -227,8 +230,10 @@ class _Imagined:
         self.ensure(rows, lap)
         sub = planning.warp_rows(self.prior, rows)
         c = torch.as_tensor(cands)
-        shown, _, warped = self.p.render_imagined(self.lat[c].flatten(0, 1), sub)
+        shown, _, warped, unrefined = self.p.render_imagined_parts(self.lat[c].flatten(0, 1), sub)
         self.d.frames[cands] = shown.reshape(len(cands), n, *shown.shape[1:])
+        if unrefined is not None and self.d.unrefined_frames is not None:
+            self.d.unrefined_frames[cands] = unrefined.reshape(len(cands), n, *unrefined.shape[1:])
         if sub is not None:
             self.d.prior_frames[cands] = warped.reshape(len(cands), n, *warped.shape[1:])
             self.d.prior_visible[cands] = sub.visible[:, 0].bool().cpu().numpy().reshape(len(cands), n, *warped.shape[1:3])

@@ -52,6 +52,7 @@ class Prediction:
     prior_frames: np.ndarray | None = None  # (K, N, H, W, 3) uint8
     prior_visible: np.ndarray | None = None  # (K, N, H, W) bool
     generated: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the decoded CDiT latents (= frames unless composited)
+    unrefined: np.ndarray | None = None  # (K, N, H, W, 3) uint8 the frames before the frame refiner (None without one)
     goal_estimate: np.ndarray | None = None  # (4,) the goal head's, goal reader's or critic pose head's (x, y spacing units, yaw rad, steps ahead); None without one
     goal_measurement: np.ndarray | None = None  # (4,) this frame's own estimate when a planner's memory replaced goal_estimate by the fused one
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -174,21 +175,28 @@ class Predictor:
     @torch.no_grad()
     def render_imagined(self, latents: torch.Tensor, prior: Warp | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Imagined latents (P, C, h, w) (+ their prior, fields (P, ...)) -> (frames (P, S, S, 3) uint8
-        as shown: composited with the warp where world_model.composite; the decoded latents alone;
-        the prior's frames) ."""
+        as shown: composited with the warp where world_model.composite, then frame-refined where a frame
+        refiner is attached; the decoded latents alone; the prior's frames)."""
+        return self.render_imagined_parts(latents, prior)[:3]
+
+    @torch.no_grad()
+    def render_imagined_parts(self, latents: torch.Tensor, prior: Warp | None):
+        """`render_imagined`'s three, and the shown frames before the frame refiner (P, S, S, 3) uint8,
+        or None without one: what the refiner added is the difference."""
         with self.autocast():
             x = _f32(self.model.vae.decode_scaled(latents)).clamp(0, 1)  # (P, 3, S, S)
         to_u8 = lambda t: (t.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()  # noqa: E731
         gen = to_u8(x)
         if prior is None:
-            return gen, gen, None
+            return gen, gen, None, None
         if not self.cfg.world_model.composite:
-            return gen, gen, to_u8(prior.warped)
+            return gen, gen, to_u8(prior.warped), None
         shown = composite(x, prior.warped.float(), prior.visible.float())
-        if self.frame_refiner is not None:  # navwm.model.frame_refiner: the detail the warp and the decoder lose
-            with self.autocast():
-                shown = self.frame_refiner.refine(shown, prior.visible.float(), prior.depth.float())
-        return to_u8(shown), gen, to_u8(prior.warped)
+        if self.frame_refiner is None:
+            return to_u8(shown), gen, to_u8(prior.warped), None
+        with self.autocast():  # navwm.model.frame_refiner: the detail the warp and the decoder lose
+            refined = self.frame_refiner.refine(shown, prior.visible.float(), prior.depth.float())
+        return to_u8(refined), gen, to_u8(prior.warped), to_u8(shown)
 
     # ------------------------------------------------------------------ model calls at the set precision
     @torch.no_grad()
@@ -324,8 +332,10 @@ class Predictor:
             pred.latents = lat
             t3 = time.perf_counter()
             k, n = lat.shape[:2]
-            shown, generated, warped = self.render_imagined(lat.flatten(0, 1), prior)
+            shown, generated, warped, unrefined = self.render_imagined_parts(lat.flatten(0, 1), prior)
             pred.frames = shown.reshape(k, n, *shown.shape[1:])
+            if unrefined is not None:
+                pred.unrefined = unrefined.reshape(k, n, *unrefined.shape[1:])
             pred.generated = generated.reshape(k, n, *generated.shape[1:])
             if prior is not None:
                 pred.prior_frames = warped.reshape(k, n, *warped.shape[1:])

@@ -82,7 +82,7 @@ def test_settings_are_validated():
 def _same(a, b) -> None:
     """Two decisions are the same, bit for bit (choice, scores, candidates, frames, reasoning, prior)."""
     assert (a.planner, a.chosen, a.explanation) == (b.planner, b.chosen, b.explanation)
-    for name in ("candidates", "probs", "scores", "frames", "ready", "depth", "semantic", "prior_frames", "prior_visible"):
+    for name in ("candidates", "probs", "scores", "frames", "ready", "depth", "semantic", "prior_frames", "prior_visible", "unrefined_frames"):
         x, y = getattr(a, name), getattr(b, name)
         assert (x is None) == (y is None), name
         if x is not None:

@@ -245,3 +245,31 @@ def test_trainer_end_to_end_on_a_tiny_root(tmp_path):
     pr.attach_frame_refiner(net)
     with pytest.raises(ValueError, match="detached"):
         build_cache(pr, str(tmp_path), "val", 4)
+
+
+def test_the_explorer_keeps_the_frames_before_the_refiner(tmp_path):
+    """Predictor.predict and the explorer's decisions carry the shown frames before the frame refiner
+    beside the refined ones (the Plan tab's "before the frame refiner" row), and only when one is attached."""
+    from app.state import PlanView
+    from navwm.explore import Settings, decide
+
+    pr = _tiny_predictor()
+    s, m = pr.cfg.frames.image_size, pr.cfg.frames.context
+    frames = np.random.default_rng(3).integers(0, 255, (m + 2, s, s, 3), dtype=np.uint8)
+    d0 = decide(pr, frames[:m], frames[m], frames[m + 1], Settings(steps=1))
+    assert d0.unrefined_frames is None and pr.predict(frames[:m], frames[m], frames[m + 1]).unrefined is None
+    net = FrameRefiner(FrameRefinerConfig(image_size=s, channels=8, blocks=1, mode="residual"))
+    torch.nn.init.constant_(net.out.bias, 0.2)
+    pr.attach_frame_refiner(net)
+    d = decide(pr, frames[:m], frames[m], frames[m + 1], Settings(steps=1))
+    assert d.ready.all() and d.unrefined_frames.shape == d.frames.shape
+    np.testing.assert_array_equal(d.unrefined_frames, d0.frames)  # the same latents and prior: the frames of before
+    assert (d.frames.astype(int) - d.unrefined_frames.astype(int)).mean() > 30
+    pred = pr.predict(frames[:m], frames[m], frames[m + 1])
+    assert pred.unrefined.shape == pred.frames.shape and not np.array_equal(pred.unrefined, pred.frames)
+
+    class Obs:  # what PlanView.of reads of an observation
+        spacing, pose = 0.25, np.zeros(3)
+
+    view = PlanView.of(d, Obs(), None)
+    assert view.unrefined_frames is d.unrefined_frames

@@ -489,6 +489,11 @@ class PlanPanel:
         if view.frames is not None:
             rows.append(list(view.frames[k]))
             labels.append(f"imagined c{k}")
+        if view.unrefined_frames is not None and k < len(view.unrefined_frames):
+            # The same frames before the frame refiner (navwm.model.frame_refiner): what it sharpened, and
+            # where it drew texture of its own.
+            rows.append(list(view.unrefined_frames[k]))
+            labels.append("before the frame refiner")
         if view.prior_frames is not None and k < len(view.prior_frames):
             # What the geometry alone gives (the current frame moved by the predicted depth), its holes
             # in magenta: the difference to the row above is what the world model added.
