@@ -438,7 +438,10 @@ class Predictor:
         if (folder / "frame_refiner").is_dir():
             from navwm.model.frame_refiner import FrameRefiner
 
-            self.attach_frame_refiner(FrameRefiner.from_pretrained(folder / "frame_refiner", map_location=str(self.device)))
+            try:
+                self.attach_frame_refiner(FrameRefiner.from_pretrained(folder / "frame_refiner", map_location=str(self.device)))
+            except ValueError as e:
+                raise ValueError(f"{folder / 'frame_refiner'}: {e}") from e
         return self
 
     def attach_frame_refiner(self, refiner) -> "Predictor":

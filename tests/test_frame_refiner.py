@@ -174,6 +174,9 @@ def test_predictor_refines_only_the_shown_frames(tmp_path):
     assert (d >= 0).all() and d.mean() > 30  # brighter by ~51 / 255 where not clipped
     pr.attach_frame_refiner(None)
     assert np.array_equal(pr.render_imagined(lat[0, 0], prior)[0], shown0)
+    FrameRefiner(FrameRefinerConfig(image_size=2 * s)).save_pretrained(tmp_path / "other" / "frame_refiner")
+    with pytest.raises(ValueError, match=r"other.frame_refiner: the frame refiner is for"):
+        pr.attach_planning(tmp_path / "other")
 
 
 def test_trainer_refuses_bad_folders_in_one_line(tmp_path, capsys):
