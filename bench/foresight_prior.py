@@ -106,15 +106,10 @@ def main() -> None:
                         tag = name if not a.euler else f"{name}@{steps}"
                         gen = torch.Generator().manual_seed(a.seed + int(i))  # navwm-eval's seeds
                         lat, prior = pr.imagine_latents(enc, wp, sp, steps=steps, generator=gen)
-                        shown, decoded, _ = pr.render_imagined(lat[0, 0], prior)
+                        shown, decoded, _, unrefined = pr.render_imagined_parts(lat[0, 0], prior)
                         rows.setdefault(tag, []).append(shown)
-                        if pr.frame_refiner is not None:  # the composite before the frame refiner
-                            ref = pr.frame_refiner
-                            try:
-                                pr.attach_frame_refiner(None)
-                                rows.setdefault(f"{tag}:unrefined", []).append(pr.render_imagined(lat[0, 0], prior)[0])
-                            finally:
-                                pr.attach_frame_refiner(ref)
+                        if unrefined is not None:  # the composite before the frame refiner
+                            rows.setdefault(f"{tag}:unrefined", []).append(unrefined)
                         if model.config.world_model.composite:
                             rows.setdefault(f"{tag}:decoded", []).append(decoded)
         real_a = np.stack(real)  # (S, N, H, W, 3)

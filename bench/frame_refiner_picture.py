@@ -34,8 +34,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     pr = Predictor.from_pretrained(a.ckpt, precision="float32")
-    ref = pr.frame_refiner
-    if ref is None:
+    if pr.frame_refiner is None:
         raise SystemExit(f"bench/frame_refiner_picture.py: {a.ckpt} has no frame_refiner/ folder")
     rows = []
     for group, count in (("seen", a.seen), ("unseen", a.unseen)):
@@ -46,10 +45,7 @@ def main() -> None:
             enc = pr.encode(item["context"], item["obs"], item["goal"])
             gen = torch.Generator().manual_seed(int(i))  # navwm-eval's seeds (seed 0 + sample index)
             lat, prior = pr.imagine_latents(enc, item["waypoints"][None, None], float(item["spacing"]), generator=gen)
-            with_ref = pr.render_imagined(lat[0, 0], prior)[0]
-            pr.attach_frame_refiner(None)
-            without = pr.render_imagined(lat[0, 0], prior)[0]
-            pr.attach_frame_refiner(ref)
+            with_ref, _, _, without = pr.render_imagined_parts(lat[0, 0], prior)
             real = _u8(item["future"])
             tiles = [_u8(item["obs"]), real[0], without[0], with_ref[0], real[-1], without[-1], with_ref[-1]]
             rows.append(np.concatenate([np.pad(t, ((2, 2), (2, 2), (0, 0)), constant_values=255) for t in tiles], 1))

@@ -186,6 +186,13 @@ def test_trainer_refuses_bad_folders_in_one_line(tmp_path, capsys):
         main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "nowhere" in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("navwm-train-frame-refiner: error:")
+    for flag, value, says in (("--energy-window", "4", "energy_window must be an odd"), ("--steps", "0", "steps must be >= 1"),
+                              ("--energy-weight", "-1", "loss weights >= 0")):
+        with pytest.raises(SystemExit) as e:
+            main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run"), flag, value])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and says in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_sharpen_mode_cannot_draw_detail_the_frame_does_not_have():

@@ -218,15 +218,21 @@ def ssim(pred, target, window: int = 11, sigma: float = 1.5, k1: float = 0.01, k
     return s.mean(dim=(1, 2, 3)).numpy().reshape(lead)
 
 
-def gradient_energy(frames) -> np.ndarray:
-    """Image-gradient energy per frame: mean over pixels and channels of (I[y, x+1] - I[y, x])² +
+def gradient_energy_map(frames) -> np.ndarray:
+    """Per-pixel image-gradient energy: the mean over channels of (I[y, x+1] - I[y, x])² +
     (I[y+1, x] - I[y, x])² (forward differences, the last row / column dropped), frames in [0, 1].
-    (..., H, W, C) -> (...,). A blurred prediction has a fraction of its target's energy.
-    """
+    (..., H, W, C) -> (..., H-1, W-1)."""
     p = as_unit_frames(frames)
     dx = np.diff(p, axis=-2)[..., :-1, :, :]  # (..., H-1, W-1, C)
     dy = np.diff(p, axis=-3)[..., :, :-1, :]
-    return (dx**2 + dy**2).mean(axis=(-3, -2, -1))
+    return (dx**2 + dy**2).mean(axis=-1)
+
+
+def gradient_energy(frames) -> np.ndarray:
+    """Image-gradient energy per frame: the mean of `gradient_energy_map` over pixels.
+    (..., H, W, C) -> (...,). A blurred prediction has a fraction of its target's energy.
+    """
+    return gradient_energy_map(frames).mean(axis=(-2, -1))
 
 
 def sharpness_ratio(pred, target) -> float:

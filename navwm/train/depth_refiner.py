@@ -191,11 +191,11 @@ def _cache(path: Path, meta: dict, make) -> dict:
     return data
 
 
-def refiner_parser(doc: str, what: str, kind: str, train_cfg, ints: tuple[str, ...], net_cfg) -> argparse.ArgumentParser:
+def refiner_parser(prog: str, doc: str, what: str, kind: str, train_cfg, ints: tuple[str, ...], net_cfg) -> argparse.ArgumentParser:
     """The arguments the refiners' trainers share: the checkpoint, data, run folder, `--evaluate` on a
     split, the integer fields `ints` and the learning rate of `train_cfg` (a dataclass of defaults), the
     network's width and depth (`net_cfg`'s class defaults), the training precision and threads."""
-    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
     p.add_argument("--ckpt", required=True, help=f"the NavWM checkpoint folder whose {what} is refined")
     p.add_argument("--data", required=True, help="GNM root")
     p.add_argument("--out", help="run folder: caches, metrics.csv, final/")
@@ -222,7 +222,7 @@ def run_refiner_cli(p: argparse.ArgumentParser, argv, run, errors: tuple[type[Ba
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = refiner_parser(__doc__, "world-reasoning depth", "depth-refiner", RefinerTrainConfig(),
+    p = refiner_parser("navwm-train-depth-refiner", __doc__, "world-reasoning depth", "depth-refiner", RefinerTrainConfig(),
                        ("samples", "val_samples", "steps", "batch", "crop", "val_every", "seed"), DepthRefinerConfig)  # fmt: skip
     run_refiner_cli(p, argv, _run, (DepthRefinerError,))
 

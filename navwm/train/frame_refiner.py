@@ -54,6 +54,16 @@ class FrameRefinerTrainConfig:
     val_every: int = 1000
     seed: int = 0
 
+    def __post_init__(self):
+        for name in ("samples", "val_samples", "steps", "batch", "val_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"frame refiner: {name} must be >= 1, got {getattr(self, name)}")
+        if self.energy_window < 1 or self.energy_window % 2 == 0:
+            raise ValueError(f"frame refiner: energy_window must be an odd number of pixels >= 1, got {self.energy_window}")
+        if min(self.lr, self.grad_weight, self.energy_weight) < 0 or self.lr == 0:
+            raise ValueError(f"frame refiner: lr must be > 0 and the loss weights >= 0, got lr {self.lr}, "
+                             f"grad_weight {self.grad_weight}, energy_weight {self.energy_weight}")
+
 
 def build_cache(predictor, data: str, split: str, count: int, seed: int = 0) -> dict[str, np.ndarray]:
     """`count` evenly spaced samples of `split` -> shown frames uint8 (S, N, 3, H, W) as the user sees
@@ -103,13 +113,6 @@ def refine_frames(refiner: FrameRefiner | None, cache: dict, batch: int = 64, pr
     return np.concatenate(out).reshape(s, n, *out[0].shape[1:])
 
 
-def _grad2(frames: np.ndarray) -> np.ndarray:
-    """Per-pixel gradient energy (..., H-1, W-1) of uint8 (..., H, W, 3) frames (forward differences)."""
-    f = frames.astype(np.float32) / 255.0
-    dx, dy = np.diff(f, axis=-2)[..., :-1, :, :], np.diff(f, axis=-3)[..., :, :-1, :]
-    return (dx**2 + dy**2).mean(-1)
-
-
 def evaluate_frames(frames: np.ndarray, real: np.ndarray, base: np.ndarray | None = None) -> dict:
     """frames, real (and the frames before refining, base) uint8 (S, N, H, W, 3) -> PSNR, SSIM and the
     sharpness ratio at each step ahead, and at the last step the gradient energy added over `base` on
@@ -124,7 +127,7 @@ def evaluate_frames(frames: np.ndarray, real: np.ndarray, base: np.ndarray | Non
         "sharpness": [metrics.sharpness_ratio(frames[:, k], real[:, k]) for k in range(n)],
     }
     if base is not None:
-        e_real, e, e0 = _grad2(real[:, -1]), _grad2(frames[:, -1]), _grad2(base[:, -1])
+        e_real, e, e0 = (metrics.gradient_energy_map(f[:, -1]) for f in (real, frames, base))
         edge = e_real > np.quantile(e_real, EDGE_QUANTILE, axis=(1, 2), keepdims=True)
         out["added_on_edges"] = float(((e - e0) * edge).sum() / e_real.sum())
         out["added_off_edges"] = float(((e - e0) * ~edge).sum() / e_real.sum())
@@ -185,7 +188,7 @@ def train_frame_refiner(train: dict, val: dict, cfg: FrameRefinerTrainConfig, re
 
 def main(argv: list[str] | None = None) -> None:
     d = FrameRefinerTrainConfig()
-    p = refiner_parser(__doc__, "shown frames' detail", "frame-refiner", d,
+    p = refiner_parser("navwm-train-frame-refiner", __doc__, "shown frames' detail", "frame-refiner", d,
                        ("samples", "val_samples", "steps", "batch", "energy_window", "val_every", "seed"), FrameRefinerConfig)  # fmt: skip
     p.add_argument("--grad-weight", type=float, default=d.grad_weight)
     p.add_argument("--energy-weight", type=float, default=d.energy_weight)
@@ -199,6 +202,8 @@ def main(argv: list[str] | None = None) -> None:
 def _run(p: argparse.ArgumentParser, a) -> None:
     from navwm.inference import Predictor, default_precision
 
+    cfg = FrameRefinerTrainConfig(samples=a.samples, val_samples=a.val_samples, steps=a.steps, batch=a.batch, lr=a.lr, grad_weight=a.grad_weight,
+                                  energy_weight=a.energy_weight, energy_window=a.energy_window, val_every=a.val_every, seed=a.seed)  # fmt: skip
     pred = Predictor.from_pretrained(a.ckpt, precision=a.cache_precision)
     pred.attach_frame_refiner(None)  # the composite itself is what is refined, whatever the folder holds
     if a.depth_refiner:
@@ -222,9 +227,6 @@ def _run(p: argparse.ArgumentParser, a) -> None:
         p.error("--out is required to train")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = FrameRefinerTrainConfig(samples=a.samples, val_samples=a.val_samples, steps=a.steps, batch=a.batch, lr=a.lr, grad_weight=a.grad_weight, energy_weight=a.energy_weight,
-                                  energy_window=a.energy_window,
-                                  val_every=a.val_every, seed=a.seed)  # fmt: skip
     rcfg = FrameRefinerConfig(image_size=pred.cfg.frames.image_size, channels=a.channels, blocks=a.blocks, mode=a.mode)
     t0 = time.perf_counter()
     train = _cache(out / "cache_train.npz", meta("train", cfg.samples), lambda: build_cache(pred, a.data, "train", cfg.samples, cfg.seed))
