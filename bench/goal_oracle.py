@@ -22,6 +22,11 @@ in the closed loop on the committed test episodes, by
     near=DIR:M   the checkpoint's reading, replaced by the pose head of the critic in DIR (e.g. one
                  trained on approach views) whenever the checkpoint's own range reads below M metres:
                  a near-goal reader beside the far one
+    inview       the true pose while the goal is in view (inside the field of view, the straight line
+                 free: navwm.eval.episodes.goal_visibility from the decision's pose), the checkpoint's
+                 reading otherwise: what a reader perfect on what one frame shows would win
+    outview      the reverse: the checkpoint's reading while the goal is in view, the true pose
+                 otherwise (what a memory or a search that always knew an unseen goal would win)
 
 and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how far the reading was
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
@@ -56,6 +61,7 @@ def main() -> None:
     p.add_argument("--goal-trust", type=float, default=None, help="ForesightWeights.goal_trust_steps: the goal term only while the critic's steps are at most this")
     p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
     p.add_argument("--goal-measure", default="end", choices=("end", "path"), help="navwm-eval --goal-measure")
+    p.add_argument("--goal-verifier", action="store_true", help="navwm-eval --goal-verifier: near goals read with the checkpoint's goal_verifier/ too")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
@@ -70,7 +76,7 @@ def main() -> None:
 
     from navwm.data.gnm import GNMRoot
     from navwm.eval import metrics
-    from navwm.eval.episodes import DEFAULT_EPISODES, load_episodes
+    from navwm.eval.episodes import DEFAULT_EPISODES, goal_visibility, load_episodes
     from navwm.eval.memory import MemoryConfig
     from navwm.eval.planner import PlannerConfig
     from navwm.eval.rollout import RolloutConfig, load_episode_data, start_rollout, step, summarize
@@ -90,11 +96,11 @@ def main() -> None:
                 from navwm.model.critic import GoalDistanceCritic
 
                 readers[reading] = ("near", float(noise), GoalDistanceCritic.from_pretrained(kind.split("=", 1)[1]).eval())
-            elif kind in ("model", "bearing", "range") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()) \
+            elif kind in ("model", "bearing", "range", "inview", "outview") and not noise or kind == "true" and (not noise or noise.replace(".", "", 1).isdigit()) \
                     or kind in ("gain", "floor") and noise.replace(".", "", 1).isdigit() and float(noise) > 0:  # fmt: skip
                 readers[reading] = (kind, float(noise or 0.0), None)
             else:
-                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range, gain:G (G > 0), floor:M (M > 0) or near=DIR:M (M > 0)")
+                raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range, inview, outview, gain:G (G > 0), floor:M (M > 0) or near=DIR:M (M > 0)")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
         for kind, _, reader in readers.values():  # a reader for frames of another size is refused here
@@ -111,7 +117,7 @@ def main() -> None:
         except ValueError:
             raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
         planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal, near_progress=a.near_progress,
-                                approach_radius=a.approach_radius, goal_measure=a.goal_measure)  # fmt: skip
+                                approach_radius=a.approach_radius, goal_measure=a.goal_measure, verify_goal=a.goal_verifier)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         if a.goal_weight is not None or a.goal_trust is not None:
             import dataclasses
@@ -143,10 +149,10 @@ def main() -> None:
                 xy, yaw = to_local(d.goal_pose[None, :2], np.array([d.goal_pose[2]]), pose[:2], float(pose[2]))
                 return xy[0], float(wrap_angle(yaw[0]))
 
-            def logged(enc, goal, d=d, state=state, ep=ep):
+            def logged(enc, goal, spacing=None, verify=False, d=d, state=state, ep=ep):
                 if record is not None:
                     record.append((ep.dataset, ep.traj, ep.goal, *map(float, state["st"].pose)))
-                est = state["read"](enc, goal)  # the checkpoint's reading (with a near reader, near=DIR:M)
+                est = state["read"](enc, goal, spacing=spacing, verify=verify)  # the checkpoint's reading (with a near reader, near=DIR:M)
                 xy, _ = truth(d, state["st"])
                 r = float(np.hypot(*xy))
                 if r >= 1.0:
@@ -155,7 +161,7 @@ def main() -> None:
                                    r, float(np.degrees(np.arctan2(xy[1], xy[0]))), state["st"].steps))  # fmt: skip
                 return est
 
-            def true_estimate(enc, goal, d=d, state=state):
+            def true_estimate(enc, goal, spacing=None, verify=False, d=d, state=state):
                 xy, yaw = truth(d, state["st"])
                 r, b = float(np.hypot(*xy)), float(np.arctan2(xy[1], xy[0]))
                 if sigma:
@@ -168,8 +174,8 @@ def main() -> None:
                 state["st"] = st
                 return d.goal_frame
 
-            def mixed(enc, goal, d=d, state=state, keep=kind):
-                est = logged(enc, goal)  # logged: the model's own reading's errors
+            def mixed(enc, goal, spacing=None, verify=False, d=d, state=state, keep=kind):
+                est = logged(enc, goal, spacing=spacing, verify=verify)  # logged: the model's own reading's errors
                 xy, yaw = truth(d, state["st"])
                 r_true, b_true = float(np.hypot(*xy)) / d.spacing, float(np.arctan2(xy[1], xy[0]))
                 r_est, b_est = float(np.hypot(*est[:2])), float(np.arctan2(est[1], est[0]))
@@ -181,8 +187,8 @@ def main() -> None:
                     return _polar(est, max(r_est, sigma / d.spacing), b_est)
                 return _polar(est, r_est, float(np.clip(sigma * b_est, -np.pi, np.pi)))  # gain:G
 
-            def near(enc, goal, d=d, reader=reader, radius=sigma, base=model_estimate):
-                est = base(enc, goal)
+            def near(enc, goal, spacing=None, verify=False, d=d, reader=reader, radius=sigma, base=model_estimate):
+                est = base(enc, goal, spacing=spacing, verify=verify)
                 if float(np.hypot(*est[:2])) * d.spacing < radius:
                     z = torch.as_tensor(enc.obs_latent).float()
                     g = torch.as_tensor(enc.goal_latent if enc.goal_latent is not None else pr.encode_images(goal)).float()
@@ -191,8 +197,14 @@ def main() -> None:
                     est = np.array([*map(float, out["pose"][0][:3]), est[3]])
                 return est
 
+            def by_view(enc, goal, spacing=None, verify=False, d=d, state=state, keep=kind):
+                est = logged(enc, goal, spacing=spacing, verify=verify)  # logged: the model's own reading's errors
+                seen = goal_visibility(state["st"].pose, d.goal_pose, d.scene.occupancy, d.intrinsics.hfov_deg) == "in_view"
+                return true_estimate(enc, goal) if seen == (keep == "inview") else est
+
             state["read"] = near if kind == "near" else model_estimate
-            pr.estimate_goal = logged if kind in ("model", "near") else mixed if kind in ("bearing", "range", "gain", "floor") else true_estimate
+            pr.estimate_goal = logged if kind in ("model", "near") else mixed if kind in ("bearing", "range", "gain", "floor") \
+                else by_view if kind in ("inview", "outview") else true_estimate  # fmt: skip
             st = start_rollout(d, pr, rc, goal_provider=provider)
             while not st.done:
                 step(st)

@@ -61,8 +61,8 @@ def main() -> None:
     read = {}
     base = pr.estimate_goal
 
-    def logged(enc, goal):
-        read["est"] = base(enc, goal)
+    def logged(enc, goal, spacing=None, verify=False):
+        read["est"] = base(enc, goal, spacing=spacing, verify=verify)
         return read["est"]
 
     pr.estimate_goal = logged

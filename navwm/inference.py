@@ -235,16 +235,43 @@ class Predictor:
         xy = torch.sign(out[:2]) * GOAL_LOG_SCALE * torch.expm1(out[:2].abs())
         return np.array([float(xy[0]), float(xy[1]), float(torch.atan2(out[3], out[2])), float(torch.expm1(out[4].clamp_min(0)))])
 
-    def estimate_goal(self, enc: Encoded, goal) -> np.ndarray:
+    def estimate_goal(self, enc: Encoded, goal, spacing: float | None = None, verify: bool = False) -> np.ndarray:
         """(4,) the goal estimate of `goal_estimate` from the model's goal head, else from the attached
         goal reader (navwm.model.goal_reader: the goal image `goal` (H, W, 3) read against the current
-        frame, both RGB), else from the critic's pose head reading the two frames' latents."""
+        frame, both RGB), else from the critic's pose head reading the two frames' latents. `verify`: the
+        critic's reading of a near goal is combined with the attached goal verifier's
+        (`verified_goal_estimate`; PlannerConfig.verify_goal), `spacing` metres per waypoint unit."""
         if self.has_goal_head:
             return self.goal_estimate(enc)
         if self.goal_reader is not None and enc.obs_image is not None:
             return self.reader_goal_estimate(enc.obs_image, goal)
         g = enc.goal_latent if enc.goal_latent is not None else self.encode_images(goal)  # encoded once per decision
-        return self.critic_goal_estimate(enc.obs_latent, g)
+        if not verify:
+            return self.critic_goal_estimate(enc.obs_latent, g)
+        if self.goal_verifier is None:
+            raise ValueError("verify: no goal verifier attached (a checkpoint folder's goal_verifier/, navwm-train-goal-verifier)")
+        est, p_far = self.critic_goal_reading(enc.obs_latent, g)
+        return self.verified_goal_estimate(enc, goal, est, spacing, p_far)
+
+    def verified_goal_estimate(self, enc: Encoded, goal, critic_estimate: np.ndarray, spacing: float | None = None,
+                               p_far: float | None = None) -> np.ndarray:  # fmt: skip
+        """The critic's reading `critic_estimate` (4,) combined with the goal verifier's (navwm.model.goal_verifier)
+        while the critic puts the goal within the verifier's `near_m` metres and its p_far (`p_far`: "the goal is
+        not on the route ahead of this frame") is at most the verifier's `far_gate`; otherwise the critic's as it
+        is. The verifier warps the current frame by the depth the prior warps by (the depth refiner's where attached)."""
+        from navwm.model.goal_verifier import combine_readings
+
+        v = self.goal_verifier
+        sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
+        if float(np.hypot(*critic_estimate[:2])) * sp >= v.config.near_m:
+            return critic_estimate
+        if v.config.far_gate < 1.0 and (p_far is None or p_far > v.config.far_gate):
+            return critic_estimate
+        depth = enc.warp_depth if enc.warp_depth is not None else enc.prior_depth
+        if depth is None or enc.obs_image is None:
+            raise ValueError("the goal verifier needs the current frame and the current frame's predicted depth (a model with world reasoning's current-frame depth)")
+        reading = v.read(enc.obs_image[:1].float(), self.to_tensor(goal)[:1], depth[:1].float(), self.model.intrinsics)
+        return combine_readings(critic_estimate, reading, sp, v.config.combine)
 
     @torch.no_grad()
     def reader_goal_estimate(self, obs_image: torch.Tensor, goal) -> np.ndarray:
@@ -286,7 +313,8 @@ class Predictor:
 
     @torch.no_grad()
     def predict(self, context, obs, goal=None, spacing: float | None = None, imagine: bool = True, reason: bool = True,
-                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | Callable | None = None) -> Prediction:
+                steps: int | None = None, seed: int = 0, encoded: Encoded | None = None, extra_waypoints: np.ndarray | Callable | None = None,
+                verify_goal: bool = False) -> Prediction:
         """One decision's proposals, imagined frames and reasoning maps (see `Prediction`).
 
         `extra_waypoints` (P, N, 3) spacing units: candidates of the caller's own (the planner's motion
@@ -296,7 +324,8 @@ class Predictor:
         `anchors` keeps the K codebook rows only. Or a function of the proposals, (waypoints (K, N, 3),
         probs (K,)) -> (extra (P, N, 3), extra_probs (P,) or None), for candidates made from them (the
         planner's steered copies of the most probable one, which keep its probability); None probs: the
-        smallest, as above."""
+        smallest, as above. `verify_goal`: the goal estimate of a near goal is the critic's combined with
+        the goal verifier's (`estimate_goal`)."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         t0 = time.perf_counter()
         enc = encoded if encoded is not None else self.encode(context, obs, goal)
@@ -323,7 +352,7 @@ class Predictor:
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
         if goal is not None and self.has_goal_estimate:
-            pred.goal_estimate = self.estimate_goal(enc, goal)
+            pred.goal_estimate = self.estimate_goal(enc, goal, spacing=sp, verify=verify_goal)
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -378,6 +407,7 @@ class Predictor:
     goal_reader = None  # navwm.model.goal_reader.GoalReader, from <checkpoint>/goal_reader/ (attach_planning)
     foresight_weights = None  # navwm.eval.scorers.ForesightWeights, from <checkpoint>/foresight_weights.json
     frame_refiner = None  # navwm.model.frame_refiner.FrameRefiner, from <checkpoint>/frame_refiner/ (attach_planning)
+    goal_verifier = None  # navwm.model.goal_verifier.GoalVerifier, from <checkpoint>/goal_verifier/ (attach_planning)
 
     @property
     def has_trajectory(self) -> bool:
@@ -416,7 +446,8 @@ class Predictor:
         critic (`critic/`), the goal reader (`goal_reader/`), the foresight scorer's weights
         (`foresight_weights.json`), the depth refiner (`depth_refiner/`, navwm.model.depth_refiner:
         the prior then warps by its depth) and the frame refiner (`frame_refiner/`,
-        navwm.model.frame_refiner: the shown frames' detail). Absent files leave them None; present but broken ones raise,
+        navwm.model.frame_refiner: the shown frames' detail) and the goal verifier (`goal_verifier/`,
+        navwm.model.goal_verifier: near goals' pose). Absent files leave them None; present but broken ones raise,
         naming the file."""
         from pathlib import Path
 
@@ -442,6 +473,24 @@ class Predictor:
                 self.attach_frame_refiner(FrameRefiner.from_pretrained(folder / "frame_refiner", map_location=str(self.device)))
             except ValueError as e:
                 raise ValueError(f"{folder / 'frame_refiner'}: {e}") from e
+        if (folder / "goal_verifier").is_dir():
+            from navwm.model.goal_verifier import GoalVerifier
+
+            try:
+                self.attach_goal_verifier(GoalVerifier.from_pretrained(folder / "goal_verifier", map_location=str(self.device)))
+            except ValueError as e:
+                raise ValueError(f"{folder / 'goal_verifier'}: {e}") from e
+        return self
+
+    def attach_goal_verifier(self, verifier) -> "Predictor":
+        """Combine the critic's goal reading with `verifier` (navwm.model.goal_verifier) for goals the critic
+        reads near, or None for the critic's reading alone."""
+        if verifier is not None:
+            s = self.cfg.frames.image_size
+            if verifier.config.image_size != s:
+                raise ValueError(f"the goal verifier reads {verifier.config.image_size} x {verifier.config.image_size} frames, this model {s} x {s}")
+            verifier = verifier.to(self.device).eval()
+        self.goal_verifier = verifier
         return self
 
     def attach_frame_refiner(self, refiner) -> "Predictor":

@@ -197,7 +197,7 @@ def predict_offline(predictor, root: str | os.PathLike, out: str | os.PathLike, 
                 gen = torch.Generator(device=shared.device).manual_seed(cfg.seed + int(i))
                 pred.latents, pred.frames = shared.imagine_frames(enc_s, wp, sp, steps=cfg.steps, generator=gen)
             if needs_goal:
-                pred.goal_estimate = goal_source.estimate_goal(enc if goal_source is predictor else enc_s, item["goal"])
+                pred.goal_estimate = goal_source.estimate_goal(enc if goal_source is predictor else enc_s, item["goal"], spacing=sp)
             if needs_reason:
                 pred.depth, pred.semantic = reasoner.reason_candidates(enc if reasoner is predictor else enc_s, pred.waypoints)
             goal_lat = shared.encode_images(item["goal"])[0] if plans else None

@@ -140,6 +140,13 @@ class PlannerConfig:
     # validation episodes against 23/50, and in the report's loop 0.45 / 0.12 against 0.42 / 0.23 (the
     # forest loses: its critic distances are as unsure as its range), so unset by default.
     near_progress: float | None = None
+    # Read a near goal with the goal verifier too (navwm.model.goal_verifier: the current frame warped by
+    # its predicted depth to candidate goal poses, a learned match against the goal image; the checkpoint's
+    # goal_verifier/): while the critic puts the goal within the verifier's near_m, the estimate combines
+    # both readings. The critic reads a goal in view 15-45 degrees aside as nearly "ahead"; with the
+    # verifier the validation closed loop reached 31/50 against 23/50 (docs/history.md, twentieth stop).
+    # Off by default: a reading costs ~0.7 s at one thread (a 630-pose grid).
+    verify_goal: bool = False
 
     def __post_init__(self):
         if self.near_progress is not None and not (math.isfinite(self.near_progress) and self.near_progress >= 0):
@@ -464,12 +471,16 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     check_goal_image(goal, obs, size)
     weights = cfg.weights if cfg.weights is not None else predictor.foresight_weights
     _require_scorer(predictor, cfg.scorer, weights)
+    if cfg.verify_goal and getattr(predictor, "goal_verifier", None) is None:
+        raise PlannerError("verify_goal: this checkpoint has no goal verifier (its folder's goal_verifier/, navwm-train-goal-verifier)")
     sp = _spacing(predictor, spacing)
     with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         extra = {}
         if cfg.steer or cfg.primitives:
             extra["extra_waypoints"] = functools.partial(_extra_candidates, cfg, predictor.cfg.frames.horizon)
+        if cfg.verify_goal:
+            extra["verify_goal"] = True
         scored = cfg.imagine == "scored" and cfg.arrival is None  # the arrival rule reads every frame
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model and not scored, reason=sc.needs_reasoning,
                                  steps=cfg.steps, seed=cfg.seed, encoded=enc, **extra)  # fmt: skip

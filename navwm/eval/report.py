@@ -162,7 +162,7 @@ def run_suite(args) -> Path:
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
                          steer=args.steer, goal_measure=args.goal_measure, approach_radius=args.approach_radius,
-                         near_goal=args.near_goal, near_progress=args.near_progress)  # fmt: skip
+                         near_goal=args.near_goal, near_progress=args.near_progress, verify_goal=args.goal_verifier)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -462,6 +462,7 @@ def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | Non
         tag = f"NavWM + foresight ({r['scorer']})" + (f", memory {mem}" if mem else "")
         tag += f", no intent term within {r['near_goal']:g} m of the goal estimate" if r.get("near_goal") else ""
         tag += f", progress weight {r['near_progress']:g} there" if r.get("near_goal") and r.get("near_progress") is not None else ""
+        tag += ", goal verifier" if r.get("verify_goal") else ""
         st = {g: _group_stats(r["episodes"], g) for g in GROUPS}
         floor = {"seen": 0.6, "unseen": 0.4}
         both("14 closed loop", f"{tag}: SR >= 0.6 seen, >= 0.4 unseen (single goal)",
@@ -645,6 +646,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                 label += f", no intent term within {r['near_goal']:g} m of the goal estimate"
                 if r.get("near_progress") is not None:
                     label += f", progress weight {r['near_progress']:g} there"
+            if r.get("verify_goal"):
+                label += ", near goals read with the goal verifier too"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -937,6 +940,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--near-progress", type=_near_progress, default=None, metavar="W",
                    help="with --near-goal: the foresight scorer's progress weight within that radius "
                         "(navwm.eval.planner.PlannerConfig.near_progress); default: the checkpoint's weight")
+    p.add_argument("--goal-verifier", action="store_true",
+                   help="the foresight planner reads near goals with the checkpoint's goal verifier too (its goal_verifier/, "
+                        "navwm.eval.planner.PlannerConfig.verify_goal); default off")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -997,15 +1003,18 @@ def _planner_tag(planner: PlannerConfig, memory) -> str:
     tag += f"__goal-{planner.goal_measure}" if planner.goal_measure != "end" else ""
     tag += f"__near{planner.near_goal:g}" if planner.near_goal > 0 else ""
     tag += f"__nearprog{planner.near_progress:g}" if planner.near_goal > 0 and planner.near_progress is not None else ""
+    tag += "__verifier" if planner.verify_goal else ""
     return tag + (f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 else "")
 
 
 def _planner_record(planner: PlannerConfig | None) -> dict:
     """A rollout file's record of the foresight planner's settings (None: not a foresight run)."""
     if planner is None:
-        return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None, "near_goal": None, "near_progress": None}
+        return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None, "near_goal": None, "near_progress": None,
+                "verify_goal": None}
     return {"primitives": [list(q) for q in planner.primitives], "steer": list(planner.steer), "goal_measure": planner.goal_measure,
-            "approach_radius": planner.approach_radius, "near_goal": planner.near_goal, "near_progress": planner.near_progress}
+            "approach_radius": planner.approach_radius, "near_goal": planner.near_goal, "near_progress": planner.near_progress,
+            "verify_goal": planner.verify_goal}
 
 
 def _near_goal(text: str) -> float:
