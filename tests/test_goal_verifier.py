@@ -187,3 +187,19 @@ def test_predictor_combines_near_readings_only(tmp_path, monkeypatch):
     with pytest.raises(PlannerError, match="no goal verifier"):
         plan(pr, ctx, goal, goal, config=PlannerConfig(scorer="intent", verify_goal=True))
     assert polar_poses(torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([0.0])).shape == (1, 3)
+
+
+def test_trainer_refuses_bad_folders_and_values_in_one_line(tmp_path, capsys):
+    from navwm.train.goal_verifier import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "nowhere" in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("navwm-train-goal-verifier: error:")
+    for flag, value, says in (("--steps", "0", "steps must be >= 1"), ("--max-range-m", "0.1", "min_range_m <= max_range_m"),
+                              ("--near", "0", "near_m must be a positive")):
+        with pytest.raises(SystemExit) as e:
+            main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run"), flag, value])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and says in err and len(err.strip().splitlines()) == 1, err

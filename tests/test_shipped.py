@@ -74,3 +74,17 @@ def test_shipped_navwm_imagines_through_its_geometric_prior():
     plain = p.predict(frames[:m], frames[m], frames[m + 1])
     p.attach_frame_refiner(ref)
     assert np.array_equal(plain.latents.numpy(), pred.latents.numpy()) and not np.array_equal(plain.frames, pred.frames)
+
+
+def test_shipped_navwm_goal_verifier_is_opt_in():
+    """Twentieth stop: checkpoints/navwm/goal_verifier/ loads with the folder, and the goal estimate uses it
+    only when asked (PlannerConfig.verify_goal / navwm-eval --goal-verifier)."""
+    p = Predictor.from_pretrained(SHIPPED)
+    assert p.goal_verifier is not None and p.goal_verifier.config.image_size == p.cfg.frames.image_size
+    s, m = p.cfg.frames.image_size, p.cfg.frames.context
+    frames = np.random.default_rng(3).integers(0, 255, (m + 2, s, s, 3), dtype=np.uint8)
+    enc = p.encode(frames[:m], frames[m], frames[m + 1])
+    critic = p.critic_goal_estimate(enc.obs_latent, enc.goal_latent)
+    np.testing.assert_array_equal(p.estimate_goal(enc, frames[m + 1]), critic)
+    est = p.estimate_goal(enc, frames[m + 1], verify=True)
+    assert est.shape == (4,) and np.isfinite(est).all() and est[3] == critic[3]

@@ -42,6 +42,11 @@ from navwm.train.depth_refiner import _cache
 
 METRIC_COLUMNS = ("step", "lr", "loss", "top1", "seconds")
 HALF_FOV_DEG = 45.0  # "in view": the evaluation's goals within the camera's half field of view
+# The uniform negatives: range (m, log-uniform), bearing and goal-yaw-minus-bearing (deg, uniform, +-):
+# a little beyond the default grid of GoalVerifierConfig (0.3-4.7 m, +-60, +-60).
+NEGATIVE_RANGE_M = (0.25, 6.0)
+NEGATIVE_BEARING_DEG = 65.0
+NEGATIVE_YAW_OFFSET_DEG = 75.0
 
 
 @dataclass
@@ -77,7 +82,7 @@ def view_trajectories(data: str, split: str, seed: int = 0) -> list:
     if split in ("train", "val"):
         carve = carve_validation(data, 2, seed)
         names = carve.train if split == "train" else carve.val
-        trajs = [gnm.load_trajectory(d, n) for d, ns in sorted(names.items()) for n in ns]
+        trajs = [gnm.load_trajectory(d, n) for d, ns in names.items() for n in ns]  # the carve's order
     elif split in ("seen", "unseen"):
         trajs = [gnm.load_trajectory(d, n) for d in group_datasets(data, split) for n in gnm.traj_names(d, "test")]
     else:
@@ -118,12 +123,13 @@ def build_cache(predictor, data: str, split: str, count: int, cfg: GoalVerifierT
     return {k: np.asarray(v, np.float32 if k in ("depth",) else None) for k, v in rec.items()}
 
 
-def negatives(true: np.ndarray, n: int, rng: np.random.Generator, grid: GoalVerifierConfig) -> np.ndarray:
+def negatives(true: np.ndarray, n: int, rng: np.random.Generator, grid: GoalVerifierConfig | None = None) -> np.ndarray:
     """(n, 3) hypotheses for one true pose (x, y m, yaw): a third perturbed around it, a third with its
-    bearing pulled towards "ahead" (the critic's failure), a third anywhere on the reading's grid."""
+    bearing pulled towards "ahead" (the critic's failure), a third anywhere a little beyond the reading's
+    default grid (NEGATIVE_*; `grid` is accepted for callers that pass theirs)."""
     r0, b0, y0 = math.hypot(true[0], true[1]), math.atan2(true[1], true[0]), float(true[2])
-    lo, hi = math.log(min(grid.ranges_m) * 0.8), math.log(max(grid.ranges_m) * 1.25)
-    bmax, omax = max(abs(b) for b in grid.bearings_deg) + 5.0, max(abs(o) for o in grid.yaw_offsets_deg) + 15.0
+    lo, hi = math.log(NEGATIVE_RANGE_M[0]), math.log(NEGATIVE_RANGE_M[1])
+    bmax, omax = NEGATIVE_BEARING_DEG, NEGATIVE_YAW_OFFSET_DEG
     out = np.empty((n, 3))
     for i in range(n):
         kind = i % 3
