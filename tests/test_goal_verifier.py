@@ -114,7 +114,7 @@ def test_checkpoint_round_trip_and_broken_folders_are_named(tmp_path):
 def test_negatives_cover_the_three_kinds():
     rng = np.random.default_rng(0)
     true = np.array([1.0, 1.0, 0.5])  # 45 degrees, 1.41 m
-    neg = negatives(true, 30, rng, GoalVerifierConfig())
+    neg = negatives(true, 30, rng)
     assert neg.shape == (30, 3) and np.isfinite(neg).all()
     b = np.degrees(np.arctan2(neg[:, 1], neg[:, 0]))
     pulled = b[1::3]  # the bearing pulled towards ahead: between 0 and the true 45 degrees
@@ -137,7 +137,7 @@ def test_training_learns_to_rank_the_true_warp_first():
     rng = np.random.default_rng(5)
     wins = 0
     for i in range(16):
-        hyp = np.concatenate([test["pose"][i][None], negatives(test["pose"][i], 6, rng, cfg)[0::3]])  # the true pose and perturbed ones
+        hyp = np.concatenate([test["pose"][i][None], negatives(test["pose"][i], 6, rng)[0::3]])  # the true pose and perturbed ones
         f = torch.from_numpy(test["frame"][i : i + 1]).permute(0, 3, 1, 2).float() / 255
         g = torch.from_numpy(test["goal"][i : i + 1]).permute(0, 3, 1, 2).float() / 255
         s = model.scores(f, g, torch.from_numpy(test["depth"][i : i + 1]), torch.tensor(hyp, dtype=torch.float32), _intrinsics())

@@ -144,8 +144,9 @@ class PlannerConfig:
     # its predicted depth to candidate goal poses, a learned match against the goal image; the checkpoint's
     # goal_verifier/): while the critic puts the goal within the verifier's near_m, the estimate combines
     # both readings. The critic reads a goal in view 15-45 degrees aside as nearly "ahead"; with the
-    # verifier the validation closed loop reached 31/50 against 23/50 (docs/history.md, twentieth stop).
-    # Off by default: a reading costs ~0.7 s at one thread (a 630-pose grid).
+    # verifier (circular mean within 3 m) the validation closed loop reached 35/50 against 23/50, the seen
+    # test 15/40 against 17/40, the unseen 13/40 against 6/40 (docs/history.md, twentieth stop).
+    # Off by default: a reading costs 0.6-0.9 s at one thread (a 630-pose grid).
     verify_goal: bool = False
 
     def __post_init__(self):

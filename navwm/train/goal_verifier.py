@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -120,13 +121,13 @@ def build_cache(predictor, data: str, split: str, count: int, cfg: GoalVerifierT
         rec["frame"].append(frame), rec["goal"].append(goal), rec["depth"].append(depth[0].float().cpu().numpy())
         rec["pose"].append([xy[0, 0], xy[0, 1], float(wrap_angle(yaw[0]))]), rec["critic"].append([est[0] * sp, est[1] * sp, est[2]])
         rec["spacing"].append(sp)
-    return {k: np.asarray(v, np.float32 if k in ("depth",) else None) for k, v in rec.items()}
+    return {k: np.asarray(v, np.float32) if k == "depth" else np.asarray(v) for k, v in rec.items()}
 
 
-def negatives(true: np.ndarray, n: int, rng: np.random.Generator, grid: GoalVerifierConfig | None = None) -> np.ndarray:
+def negatives(true: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, 3) hypotheses for one true pose (x, y m, yaw): a third perturbed around it, a third with its
     bearing pulled towards "ahead" (the critic's failure), a third anywhere a little beyond the reading's
-    default grid (NEGATIVE_*; `grid` is accepted for callers that pass theirs)."""
+    default grid (NEGATIVE_*)."""
     r0, b0, y0 = math.hypot(true[0], true[1]), math.atan2(true[1], true[0]), float(true[2])
     lo, hi = math.log(NEGATIVE_RANGE_M[0]), math.log(NEGATIVE_RANGE_M[1])
     bmax, omax = NEGATIVE_BEARING_DEG, NEGATIVE_YAW_OFFSET_DEG
@@ -198,7 +199,7 @@ def train_goal_verifier(train: dict, cfg: GoalVerifierTrainConfig, vcfg: GoalVer
     model.train()
     for step in range(1, cfg.steps + 1):
         idx = rng.integers(0, n, cfg.batch)
-        hyp = torch.from_numpy(np.concatenate([np.concatenate([pose[i][None], negatives(pose[i], cfg.negatives, rng, vcfg)]) for i in idx])).float()
+        hyp = torch.from_numpy(np.concatenate([np.concatenate([pose[i][None], negatives(pose[i], cfg.negatives, rng)]) for i in idx])).float()
         rep = torch.from_numpy(np.repeat(idx, k))
         x = verifier_inputs(frame[rep], goal[rep], depth[rep], hyp, intrinsics)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -252,10 +253,10 @@ def _run(p: argparse.ArgumentParser, a) -> None:
 
     cfg = GoalVerifierTrainConfig(views=a.views, val_views=a.val_views, min_range_m=a.min_range_m, max_range_m=a.max_range_m, steps=a.steps,
                                   batch=a.batch, negatives=a.negatives, lr=a.lr, seed=a.seed)  # fmt: skip
-    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine)
-    pred = Predictor.from_pretrained(a.ckpt, precision="bfloat16" if (a.precision or default_precision()) == "bfloat16" else "float32")
+    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine)  # bad values refused before the checkpoint loads
+    pred = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
     pred.attach_goal_verifier(None)  # the critic's own reading is what the cache compares with
-    vcfg.image_size = pred.cfg.frames.image_size
+    vcfg = dataclasses.replace(vcfg, image_size=pred.cfg.frames.image_size)
     intr = pred.model.intrinsics
     meta = lambda split, count: {"ckpt": str(a.ckpt), "data": str(a.data), "split": split, "count": count, "seed": cfg.seed,  # noqa: E731
                                  "range_m": [cfg.min_range_m, cfg.max_range_m]}  # fmt: skip
