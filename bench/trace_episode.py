@@ -1,7 +1,7 @@
 """One closed-loop episode, decision by decision: where the goal truly is and where it is read (issue 14)
 
     python bench/trace_episode.py EPISODE_ID [--episodes runs/val_episodes.json] [--ckpt checkpoints/navwm]
-        [--near-goal 2] [--near-progress W] [--memory goal,...] [--group seen]
+        [--near-goal 2] [--near-progress W] [--memory goal,...] [--group seen] [--goal-verifier]
 
 Runs the report's closed loop (foresight, execute 2, slide contacts, `imagine="scored"`) on one episode
 of the list and prints, per decision: the step, the goal's true range (m) and bearing (degrees, robot
@@ -34,6 +34,7 @@ def main() -> None:
     p.add_argument("--memory", default="", help="e.g. goal,far_gate=0.1 (navwm-eval --memory)")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
+    p.add_argument("--goal-verifier", action="store_true", help="read near goals with the checkpoint's goal_verifier/ too (PlannerConfig.verify_goal)")
     a = p.parse_args()
 
     import torch
@@ -53,7 +54,8 @@ def main() -> None:
             raise ValueError(f"episode {a.episode!r} is not in {a.episodes or DEFAULT_EPISODES}" + (f" (group {a.group})" if a.group else ""))
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         d = load_episode_data(eps[0], GNMRoot(a.data), pr.cfg.frames.context, with_scene=True)
-        planner = PlannerConfig(scorer="foresight", imagine="scored", near_goal=a.near_goal, near_progress=a.near_progress)
+        planner = PlannerConfig(scorer="foresight", imagine="scored", near_goal=a.near_goal, near_progress=a.near_progress,
+                                verify_goal=a.goal_verifier)  # fmt: skip
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner,
                            memory=MemoryConfig.from_parts(a.memory) if a.memory else None)  # fmt: skip
     except (ValueError, OSError, RuntimeError) as e:

@@ -12,7 +12,7 @@ import torch
 
 from navwm.model.goal_verifier import (GoalVerifier, GoalVerifierConfig, GoalVerifierError, combine_readings, polar_poses,
                                        verifier_inputs)  # fmt: skip
-from navwm.train.goal_verifier import GoalVerifierTrainConfig, bearing_errors, negatives, train_goal_verifier
+from navwm.train.goal_verifier import NEGATIVE_RANGE_M, GoalVerifierTrainConfig, bearing_errors, negative_range, negatives, train_goal_verifier
 
 
 def _intrinsics(s=16, hfov=90.0):
@@ -124,6 +124,14 @@ def test_negatives_cover_the_three_kinds():
         GoalVerifierTrainConfig(steps=0)
     with pytest.raises(ValueError, match="min_range_m"):
         GoalVerifierTrainConfig(min_range_m=3.0, max_range_m=1.0)
+    with pytest.raises(ValueError, match="range_law"):
+        GoalVerifierTrainConfig(range_law="normal")
+    # A grid that reaches farther stretches the uniform negatives with it; the default grid keeps NEGATIVE_RANGE_M.
+    assert negative_range(GoalVerifierConfig()) == NEGATIVE_RANGE_M
+    far = negative_range(GoalVerifierConfig(ranges_m=(0.5, 2.0, 11.5)))
+    assert far == (NEGATIVE_RANGE_M[0], 1.25 * 11.5)
+    r = np.hypot(*negatives(true, 300, np.random.default_rng(1), far)[2::3, :2].T)
+    assert r.min() >= far[0] - 1e-9 and r.max() <= far[1] + 1e-9 and r.max() > NEGATIVE_RANGE_M[1]
 
 
 def test_training_learns_to_rank_the_true_warp_first():
@@ -198,7 +206,8 @@ def test_trainer_refuses_bad_folders_and_values_in_one_line(tmp_path, capsys):
     assert e.value.code == 2 and "nowhere" in err and len(err.strip().splitlines()) == 1
     assert err.startswith("navwm-train-goal-verifier: error:")
     for flag, value, says in (("--steps", "0", "steps must be >= 1"), ("--max-range-m", "0.1", "min_range_m <= max_range_m"),
-                              ("--near", "0", "near_m must be a positive")):
+                              ("--near", "0", "near_m must be a positive"), ("--ranges", "1,far", "--ranges '1,far'"),
+                              ("--ranges", "0,1", "positive ranges")):
         with pytest.raises(SystemExit) as e:
             main(["--ckpt", str(tmp_path / "nowhere"), "--data", str(tmp_path), "--out", str(tmp_path / "run"), flag, value])
         err = capsys.readouterr().err

@@ -76,6 +76,27 @@ def test_approach_views_stand_before_their_goal_with_it_in_the_drawn_bearing(pip
     assert np.abs(bearings).max() <= 50.0 + 1e-6 and (bearings > 10).any() and (bearings < -10).any()  # on both sides, never beyond
     with pytest.raises(ValueError, match="min_range_m"):
         render_approach(trajs, 2, np.random.default_rng(0), 32, min_range_m=2.0, max_range_m=1.0)
+    with pytest.raises(ValueError, match="'lognormal'"):
+        render_approach(trajs, 2, np.random.default_rng(0), 32, range_law="lognormal")
+
+
+def test_far_approach_views_in_log_range_keep_a_free_line_to_their_goal(pipeline):  # noqa: F811
+    """range_law="log" spreads the views' distances in log metres; line_of_sight keeps only views whose straight
+    segment to the goal frame is free in the (inflated) occupancy grid."""
+    _, data, _ = pipeline
+    gnm, ds, trajs = _trajectories(data)
+    v = render_approach(trajs, 12, np.random.default_rng(1), 32, min_range_m=0.3, max_range_m=8.0, range_law="log", line_of_sight=True)
+    assert len(v) > 0
+    ranges = []
+    for i in range(len(v)):
+        tr = trajs[v.traj[i]]
+        scene, _ = scene_and_renderer(tr.meta["scene"]["family"], int(tr.meta["scene"]["seed"]))
+        goal = tr.position[v.t[i]]
+        r = float(np.hypot(*(goal - v.pose[i, :2])))
+        seg = v.pose[i, :2][None] + np.linspace(0, 1, max(2, int(np.ceil(r / 0.05)) + 1))[:, None] * (goal - v.pose[i, :2])[None]  # every 5 cm
+        assert scene.occupancy.is_free(seg).all()
+        ranges.append(r)
+    assert 0.3 - 1e-9 <= min(ranges) and max(ranges) <= 8.0 + 1e-9
 
 
 def test_critic_views_are_encoded_by_the_caches_vae_only(pipeline, tmp_path):  # noqa: F811

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from navwm.model.warp import depth_with_sky, estimate_depth_scale, fill_holes, forward_warp, warp_image
+from navwm.model.warp import depth_with_sky, estimate_depth_scale, fill_holes, forward_warp, forward_warp_poses, warp_image
 from navwm.render import CameraIntrinsics, Renderer
 from navwm.scenes import Material, SceneBuilder
 
@@ -112,6 +112,26 @@ def test_pose_behind_everything_gives_an_empty_view_not_nan():
         forward_warp(torch.rand(1, 3, 32, 32), torch.ones(1, 32, 32), _pose(math.nan, 0.0, 0.0), K)
     with pytest.raises(ValueError, match="depth must be"):
         forward_warp(torch.rand(1, 3, 32, 32), torch.ones(1, 32), _pose(0.0, 0.0, 0.0), K)
+
+
+def test_one_source_many_poses_equals_forward_warp_pose_by_pose():
+    """forward_warp_poses (the goal verifier's path) gives forward_warp's warped * visible and visible at supersample 1,
+    bit for bit, whatever the chunk, with sky, invalid depth and poses that see nothing; bad shapes are named."""
+    g = torch.Generator().manual_seed(3)
+    img = torch.rand(1, 3, 32, 32, generator=g)
+    depth = 0.5 + 4.0 * torch.rand(1, 32, 32, generator=g)
+    depth[0, :6] = math.inf  # sky
+    depth[0, 10, 3:9] = float("nan")  # invalid: not splatted
+    poses = torch.cat([torch.randn(9, 3, generator=g) * torch.tensor([1.0, 1.0, 0.6]), _pose(0.0, 0.0, 0.0), _pose(-20.0, 0.0, 0.0)])
+    ref = forward_warp(img.expand(len(poses), -1, -1, -1), depth.expand(len(poses), -1, -1).contiguous(), poses, K, supersample=1)
+    for chunk in (1, 4, 64):
+        warped, visible = forward_warp_poses(img, depth, poses, K, chunk=chunk)
+        assert torch.equal(visible, ref.visible)
+        assert torch.equal(warped, ref.warped * ref.visible)
+    with pytest.raises(ValueError, match="src .1, C, H, W."):
+        forward_warp_poses(img.expand(2, -1, -1, -1), depth, poses, K)
+    with pytest.raises(ValueError, match="rel_pose must be finite"):
+        forward_warp_poses(img, depth, torch.tensor([[0.0, float("nan"), 0.0]]), K)
 
 
 def test_fill_holes_keeps_visible_pixels_and_fills_the_rest():

@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from navwm.model.folder import load_folder, save_folder, tagged_config_from_dict, tagged_config_json
-from navwm.model.warp import forward_warp
+from navwm.model.warp import forward_warp, forward_warp_poses
 
 GOAL_VERIFIER_TYPE = "navwm-goal-verifier"
 GOAL_VERIFIER_VERSION = 1
@@ -149,10 +149,12 @@ class GoalVerifier(nn.Module):
     @torch.no_grad()
     def scores(self, frame: torch.Tensor, goal: torch.Tensor, depth: torch.Tensor, poses: torch.Tensor, intrinsics) -> torch.Tensor:
         """One frame (1, 3, H, W), its goal (1, 3, H, W), its depth (1, H, W) against poses (G, 3) -> scores (G,)."""
+        warped, vis = forward_warp_poses(frame.float(), depth.float(), poses.float(), intrinsics)  # the points back-projected once
+        g = goal.float()
         out = []
         for idx in torch.split(torch.arange(len(poses)), self.config.chunk):
-            n = len(idx)
-            x = verifier_inputs(frame.expand(n, -1, -1, -1), goal.expand(n, -1, -1, -1), depth.expand(n, -1, -1), poses[idx], intrinsics)
+            w, v = warped[idx] * vis[idx], vis[idx]  # verifier_inputs, one source frame for every hypothesis
+            x = torch.cat([w, v, g.expand(len(idx), -1, -1, -1), (w - g).abs() * v], 1)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu"):
                 out.append(self(x).float())
         return torch.cat(out)

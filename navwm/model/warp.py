@@ -192,6 +192,54 @@ def forward_warp(
     return Warp(warped=warped.to(src.dtype), visible=visible, flow=flow, depth=dz)
 
 
+
+def forward_warp_poses(src: torch.Tensor, depth: torch.Tensor, rel_pose: torch.Tensor, intrinsics: Any, z_tolerance: float = 0.03,
+                       near: float = 0.05, chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """One frame `src` (1, C, H, W) with its z-depth `depth` (1, H, W) warped to many cameras `rel_pose` (P, 3):
+    (warped (P, C, H, W), visible (P, 1, H, W)), the `warped` and `visible` of `forward_warp` with `supersample=1`
+    for each pose (the same z-buffer and tolerance, no flow). The goal verifier's hypotheses share one source,
+    so the points are back-projected once and the poses go through in chunks that stay in cache."""
+    _check_rel_pose(rel_pose)
+    if src.ndim != 4 or src.shape[0] != 1 or depth.ndim != 3 or depth.shape[0] != 1 or not depth.is_floating_point():
+        raise ValueError(f"forward_warp_poses: need src (1, C, H, W) and a float depth (1, h, w), got {tuple(src.shape)}, {tuple(depth.shape)}")
+    if not bool(torch.isfinite(rel_pose).all()):
+        raise ValueError(f"forward_warp_poses: rel_pose must be finite, got {rel_pose.tolist()}")
+    _, c, h, w = src.shape
+    k = as_intrinsics(intrinsics)
+    if (int(round(k.height)), int(round(k.width))) != (h, w):
+        raise ValueError(f"forward_warp_poses: intrinsics are for {k.width:g}x{k.height:g} images, src is {w}x{h}")
+    pts, finite, valid = source_points(depth, k, 1)  # (1, N, 3), (1, N), (1, N)
+    keep = torch.nonzero(valid[0]).squeeze(1)  # (Nv,) only points that can land
+    pts, fin = pts[0, keep], finite[0, keep]  # (Nv, 3), (Nv,)
+    vals = src[0].permute(1, 2, 0).reshape(-1, c)[keep].float()  # (Nv, C)
+    key_far = torch.full_like(pts[:, 2], _FAR_KEY)
+    warped, visible = [], []
+    n = h * w
+    for rp in torch.split(rel_pose.float(), chunk):
+        b = len(rp)
+        rot, t = relative_pose_to_camera(rp)  # (b, 3, 3), (b, 3)
+        shifted = pts[None] - torch.where(fin[None, :, None], t[:, None, :], torch.zeros(1, 1, 3))  # (b, Nv, 3)
+        x_tgt = torch.einsum("bji,bpj->bpi", rot, shifted)
+        zt = x_tgt[..., 2]
+        in_front = torch.where(fin[None], zt > near, zt > 1e-6)
+        zsafe = torch.where(in_front, zt, torch.ones_like(zt))
+        u_t = k.fx * x_tgt[..., 0] / zsafe + k.cx
+        v_t = k.fy * x_tgt[..., 1] / zsafe + k.cy
+        col, row = torch.floor(u_t), torch.floor(v_t)
+        ok = in_front & (col >= 0) & (col < w) & (row >= 0) & (row < h) & torch.isfinite(u_t) & torch.isfinite(v_t)
+        key_z = torch.where(fin[None], zt, key_far[None])
+        pix = (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long() + torch.arange(b)[:, None] * n  # (b, Nv)
+        sel = torch.nonzero(ok.reshape(-1)).squeeze(1)
+        pix_ok, z_ok = pix.reshape(-1)[sel], key_z.reshape(-1)[sel]
+        zmin = torch.full((b * n,), math.inf).scatter_reduce(0, pix_ok, z_ok, reduce="amin", include_self=True)
+        win = torch.nonzero(z_ok <= zmin[pix_ok] * (1.0 + z_tolerance)).squeeze(1)
+        pix_w = pix_ok[win]
+        cnt = torch.zeros(b * n).index_add_(0, pix_w, torch.ones(len(pix_w)))
+        acc = torch.zeros(b * n, c).index_add_(0, pix_w, vals[sel[win] % len(keep)])
+        warped.append((acc / cnt.clamp_min(1.0)[:, None]).reshape(b, h, w, c).permute(0, 3, 1, 2))
+        visible.append((cnt > 0).float().reshape(b, 1, h, w))
+    return torch.cat(warped).to(src.dtype), torch.cat(visible)
+
 def fill_holes(img: torch.Tensor, visible: torch.Tensor, min_size: int = 1) -> torch.Tensor:
     """Pull-push hole filling: img (B, C, H, W), visible (B, 1, H, W) in [0, 1] -> (B, C, H, W).
 

@@ -5,8 +5,11 @@
 
 Data: approach views (navwm.train.views.render_approach: a frame rendered `--min-range`..`--max-range`
 metres from a route frame, on the side the route comes from, turned so that the frame's position lies at a
-bearing within +-60 degrees), `--views` of the TRAIN split's trajectories outside the validation carve of
-whole training scenes and `--val-views` of the carve's (the test splits' for `--evaluate --split seen|unseen`).
+bearing within +-60 degrees; `--range-law log` spreads the distances in log metres, `--line-of-sight` keeps only
+views with a free straight line to the goal), `--views` of the TRAIN split's trajectories outside the validation
+carve of whole training scenes and `--val-views` of the carve's (the test splits' for `--evaluate --split
+seen|unseen`). `--ranges` sets the reading's grid of goal ranges (metres; the uniform negatives reach 1.25x its
+farthest).
 For each: the view, its goal (the route frame), the depth the checkpoint predicts for the view (its depth
 refiner's where it has one: `Predictor.encode`, the frozen model, as at inference), the goal camera's true
 pose in the view's frame, and the critic's reading of the same pair, for comparison. Cached as
@@ -56,6 +59,8 @@ class GoalVerifierTrainConfig:
     val_views: int = 400
     min_range_m: float = 0.3
     max_range_m: float = 5.0
+    range_law: str = "uniform"  # the views' distance to their goal: "uniform" in metres or "log" (render_approach)
+    line_of_sight: bool = False  # only views whose straight segment to the goal is free (render_approach)
     steps: int = 2500
     batch: int = 8
     negatives: int = 23
@@ -67,9 +72,9 @@ class GoalVerifierTrainConfig:
         for name in ("views", "val_views", "steps", "batch", "negatives", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"GoalVerifierTrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 < self.min_range_m <= self.max_range_m or not self.lr > 0:
-            raise ValueError(f"GoalVerifierTrainConfig: need 0 < min_range_m <= max_range_m and lr > 0, got "
-                             f"{self.min_range_m}, {self.max_range_m}, {self.lr}")  # fmt: skip
+        if not 0 < self.min_range_m <= self.max_range_m or not self.lr > 0 or self.range_law not in ("uniform", "log"):
+            raise ValueError(f"GoalVerifierTrainConfig: need 0 < min_range_m <= max_range_m, lr > 0 and range_law uniform or log, got "
+                             f"{self.min_range_m}, {self.max_range_m}, {self.lr}, {self.range_law!r}")  # fmt: skip
 
 
 def view_trajectories(data: str, split: str, seed: int = 0) -> list:
@@ -107,7 +112,8 @@ def build_cache(predictor, data: str, split: str, count: int, cfg: GoalVerifierT
     trajs = view_trajectories(data, split, cfg.seed)
     rng = np.random.default_rng(cfg.seed + {"train": 1, "val": 2, "seen": 3, "unseen": 4}[split])
     s = predictor.cfg.frames.image_size
-    views = render_approach(trajs, max(1, math.ceil(count / len(trajs))), rng, s, min_range_m=cfg.min_range_m, max_range_m=cfg.max_range_m)
+    views = render_approach(trajs, max(1, math.ceil(count / len(trajs))), rng, s, min_range_m=cfg.min_range_m, max_range_m=cfg.max_range_m,
+                            range_law=cfg.range_law, line_of_sight=cfg.line_of_sight)  # fmt: skip
     pick = rng.permutation(len(views))[:count]
     rec: dict[str, list] = {k: [] for k in ("frame", "goal", "depth", "pose", "critic", "spacing")}
     for v in pick:
@@ -124,12 +130,12 @@ def build_cache(predictor, data: str, split: str, count: int, cfg: GoalVerifierT
     return {k: np.asarray(v, np.float32) if k == "depth" else np.asarray(v) for k, v in rec.items()}
 
 
-def negatives(true: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def negatives(true: np.ndarray, n: int, rng: np.random.Generator, range_m: tuple = NEGATIVE_RANGE_M) -> np.ndarray:
     """(n, 3) hypotheses for one true pose (x, y m, yaw): a third perturbed around it, a third with its
     bearing pulled towards "ahead" (the critic's failure), a third anywhere a little beyond the reading's
-    default grid (NEGATIVE_*)."""
+    grid (range log-uniform in `range_m`, NEGATIVE_* otherwise)."""
     r0, b0, y0 = math.hypot(true[0], true[1]), math.atan2(true[1], true[0]), float(true[2])
-    lo, hi = math.log(NEGATIVE_RANGE_M[0]), math.log(NEGATIVE_RANGE_M[1])
+    lo, hi = math.log(range_m[0]), math.log(range_m[1])
     bmax, omax = NEGATIVE_BEARING_DEG, NEGATIVE_YAW_OFFSET_DEG
     out = np.empty((n, 3))
     for i in range(n):
@@ -144,6 +150,11 @@ def negatives(true: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
             y = b + math.radians(rng.uniform(-omax, omax))
         out[i] = (r * math.cos(b), r * math.sin(b), y)
     return out
+
+
+def negative_range(vcfg: GoalVerifierConfig) -> tuple[float, float]:
+    """The uniform negatives' range (m): NEGATIVE_RANGE_M, stretched to 1.25x a grid that reaches farther."""
+    return NEGATIVE_RANGE_M[0], max(NEGATIVE_RANGE_M[1], 1.25 * max(vcfg.ranges_m))
 
 
 def _tensors(cache: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -195,11 +206,12 @@ def train_goal_verifier(train: dict, cfg: GoalVerifierTrainConfig, vcfg: GoalVer
     pose = np.asarray(train["pose"], np.float64)
     n, k = len(pose), cfg.negatives + 1
     bf16 = precision == "bfloat16"
+    span = negative_range(vcfg)
     rows, t0, hist = [], time.perf_counter(), []
     model.train()
     for step in range(1, cfg.steps + 1):
         idx = rng.integers(0, n, cfg.batch)
-        hyp = torch.from_numpy(np.concatenate([np.concatenate([pose[i][None], negatives(pose[i], cfg.negatives, rng)]) for i in idx])).float()
+        hyp = torch.from_numpy(np.concatenate([np.concatenate([pose[i][None], negatives(pose[i], cfg.negatives, rng, span)]) for i in idx])).float()
         rep = torch.from_numpy(np.repeat(idx, k))
         x = verifier_inputs(frame[rep], goal[rep], depth[rep], hyp, intrinsics)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -235,6 +247,9 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
     for name in ("min_range_m", "max_range_m", "lr"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name))
+    p.add_argument("--range-law", default=d.range_law, choices=("uniform", "log"), help="the views' distance to their goal")
+    p.add_argument("--line-of-sight", action="store_true", help="only views whose straight segment to the goal is free")
+    p.add_argument("--ranges", default=None, help="the reading's coarse grid of goal ranges, metres, comma-separated (default: GoalVerifierConfig's)")
     p.add_argument("--channels", type=int, default=GoalVerifierConfig.channels)
     p.add_argument("--near", type=float, default=GoalVerifierConfig.near_m, help="metres: combined with the critic's reading within this")
     p.add_argument("--combine", default=GoalVerifierConfig.combine, choices=("mean", "replace"))
@@ -252,14 +267,23 @@ def _run(p: argparse.ArgumentParser, a) -> None:
     from navwm.inference import Predictor, default_precision
 
     cfg = GoalVerifierTrainConfig(views=a.views, val_views=a.val_views, min_range_m=a.min_range_m, max_range_m=a.max_range_m, steps=a.steps,
-                                  batch=a.batch, negatives=a.negatives, lr=a.lr, seed=a.seed)  # fmt: skip
-    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine)  # bad values refused before the checkpoint loads
+                                  batch=a.batch, negatives=a.negatives, lr=a.lr, seed=a.seed, range_law=a.range_law,
+                                  line_of_sight=a.line_of_sight)  # fmt: skip
+    grid = {}
+    if a.ranges is not None:
+        try:
+            grid["ranges_m"] = tuple(float(v) for v in a.ranges.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"--ranges {a.ranges!r}: metres, comma-separated, e.g. 0.3,0.5,1,2,4") from None
+    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine, **grid)  # bad values refused before the checkpoint loads
     pred = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
     pred.attach_goal_verifier(None)  # the critic's own reading is what the cache compares with
     vcfg = dataclasses.replace(vcfg, image_size=pred.cfg.frames.image_size)
     intr = pred.model.intrinsics
     meta = lambda split, count: {"ckpt": str(a.ckpt), "data": str(a.data), "split": split, "count": count, "seed": cfg.seed,  # noqa: E731
-                                 "range_m": [cfg.min_range_m, cfg.max_range_m]}  # fmt: skip
+                                 "range_m": [cfg.min_range_m, cfg.max_range_m],
+                                 **({"range_law": cfg.range_law} if cfg.range_law != "uniform" else {}),
+                                 **({"line_of_sight": True} if cfg.line_of_sight else {})}  # fmt: skip
     if a.evaluate:
         ver = GoalVerifier.from_pretrained(a.evaluate)
         count = cfg.val_views

@@ -84,21 +84,26 @@ def render_off_route(trajectories: list, per_traj: int, rng: np.random.Generator
 
 def render_approach(trajectories: list, per_traj: int, rng: np.random.Generator, image_size: int, min_range_m: float = APPROACH_RANGE_M[0],
                     max_range_m: float = APPROACH_RANGE_M[1], bearing_deg: float = APPROACH_BEARING_DEG,
-                    progress: str | None = None) -> OffRouteViews:  # fmt: skip
+                    progress: str | None = None, range_law: str = "uniform", line_of_sight: bool = False) -> OffRouteViews:  # fmt: skip
     """`per_traj` approach views of each trajectory (the goal frame's neighbourhood, module docstring):
-    view v stands `min_range_m`..`max_range_m` from route frame t[v]'s position, on the side the route
-    comes from (its direction back from the goal spread by APPROACH_SPREAD), turned so that the goal lies
-    at a bearing uniform in +-`bearing_deg`. A trainer pairs it with route frame t[v] itself (offset 0)."""
-    if per_traj < 1 or image_size < 1 or not 0 < min_range_m <= max_range_m or not 0 <= bearing_deg <= 180:
-        raise ValueError(f"render_approach: need per_traj >= 1, image_size >= 1, 0 < min_range_m <= max_range_m, 0 <= bearing_deg <= 180; "
-                         f"got {per_traj}, {image_size}, {min_range_m}, {max_range_m}, {bearing_deg}")  # fmt: skip
+    view v stands `min_range_m`..`max_range_m` from route frame t[v]'s position (uniform in metres, or in
+    log metres with `range_law="log"`), on the side the route comes from (its direction back from the goal
+    spread by APPROACH_SPREAD), turned so that the goal lies at a bearing uniform in +-`bearing_deg`. With
+    `line_of_sight` the straight segment from the view to the goal stays in free space (the occupancy grid,
+    inflated by the robot: a far view does not look at the goal through a wall). A trainer pairs it with
+    route frame t[v] itself (offset 0)."""
+    if per_traj < 1 or image_size < 1 or not 0 < min_range_m <= max_range_m or not 0 <= bearing_deg <= 180 or range_law not in ("uniform", "log"):
+        raise ValueError(f"render_approach: need per_traj >= 1, image_size >= 1, 0 < min_range_m <= max_range_m, 0 <= bearing_deg <= 180, "
+                         f"range_law uniform or log; got {per_traj}, {image_size}, {min_range_m}, {max_range_m}, {bearing_deg}, {range_law!r}")  # fmt: skip
 
     def pick(tr, free) -> tuple[int, np.ndarray] | None:
         t = int(rng.integers(len(tr)))
-        r = rng.uniform(min_range_m, max_range_m)
+        r = rng.uniform(min_range_m, max_range_m) if range_law == "uniform" else math.exp(rng.uniform(math.log(min_range_m), math.log(max_range_m)))
         back = tr.yaw[t] + math.pi + rng.normal(0.0, APPROACH_SPREAD)  # from the goal towards the view
         xy = tr.position[t] + r * np.array([math.cos(back), math.sin(back)])
         if not free(xy):
+            return None
+        if line_of_sight and not free(xy[None] + np.linspace(0.0, 1.0, max(2, int(math.ceil(r / 0.05)) + 1))[:, None] * (tr.position[t] - xy)[None]):
             return None
         beta = math.radians(rng.uniform(-bearing_deg, bearing_deg))  # the goal's bearing seen from the view
         return t, np.array([xy[0], xy[1], _wrap(back + math.pi - beta)])
@@ -179,7 +184,7 @@ def _render(trajectories: list, per_traj: int, image_size: int, pick, who: str, 
         for _ in range(per_traj * 4):
             if len(picked) == per_traj:
                 break
-            got = pick(tr, lambda xy: bool(scene.occupancy.is_free(xy)))
+            got = pick(tr, lambda xy: bool(np.all(scene.occupancy.is_free(xy))))  # a point, or every point of a segment
             if got is not None:
                 picked.append(got)
         if not picked:
