@@ -107,9 +107,13 @@ def verifier_inputs(frame: torch.Tensor, goal: torch.Tensor, depth: torch.Tensor
     """frame, goal (P, 3, H, W) in [0, 1], depth (P, H, W) the frame's z-depth (m, inf = sky), poses (P, 3)
     hypothesised goal-camera poses (m, rad) -> the verifier's input (P, 10, H, W)."""
     w = forward_warp(frame.float(), depth.float().contiguous(), poses.float(), intrinsics, supersample=1)
-    v = w.visible
-    warped = w.warped * v
-    return torch.cat([warped, v, goal.float(), (warped - goal.float()).abs() * v], 1)
+    return _stack_inputs(w.warped * w.visible, w.visible, goal.float())
+
+
+def _stack_inputs(warped: torch.Tensor, vis: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """[warped; vis; goal; |warped - goal| * vis] (P, 10, H, W) from the masked warp (P, 3, H, W), its visibility
+    (P, 1, H, W) and the goal (P or 1, 3, H, W): the verifier's input layout, in one place."""
+    return torch.cat([warped, vis, goal.expand(len(warped), -1, -1, -1), (warped - goal).abs() * vis], 1)
 
 
 class GoalVerifier(nn.Module):
@@ -153,8 +157,7 @@ class GoalVerifier(nn.Module):
         g = goal.float()
         out = []
         for idx in torch.split(torch.arange(len(poses)), self.config.chunk):
-            w, v = warped[idx] * vis[idx], vis[idx]  # verifier_inputs, one source frame for every hypothesis
-            x = torch.cat([w, v, g.expand(len(idx), -1, -1, -1), (w - g).abs() * v], 1)
+            x = _stack_inputs(warped[idx] * vis[idx], vis[idx], g)  # verifier_inputs, one source frame for every hypothesis
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu"):
                 out.append(self(x).float())
         return torch.cat(out)
