@@ -32,7 +32,7 @@ and prints SR (95 % Wilson), goals in view / not reached, contact steps, and how
 off along the rollouts (median bearing error to goals >= 1 m away, median range ratio read / true), so
 the ceiling of the goal term and the accuracy a goal reader needs are measured before one is trained. Everything else is the
 report's closed loop (execute 2, slide contacts, 1.5 x budget, `imagine="scored"`). Options --memory,
---steer, --primitives, --near-goal, --approach-radius and --goal-measure as in navwm-eval. One process; run one group per core.
+--steer, --primitives, --near-goal, --seek-goal, --approach-radius and --goal-measure as in navwm-eval. One process; run one group per core.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ def main() -> None:
     p.add_argument("--near-progress", type=float, default=None, help="with --near-goal: the progress weight within it (PlannerConfig.near_progress)")
     p.add_argument("--goal-weight", type=float, default=None, help="the foresight weights' goal weight (default: the checkpoint's)")
     p.add_argument("--goal-trust", type=float, default=None, help="ForesightWeights.goal_trust_steps: the goal term only while the critic's steps are at most this")
+    p.add_argument("--seek-goal", type=float, default=0.0, help="metres (navwm-eval --seek-goal: an arc to the goal estimate within it)")
     p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
     p.add_argument("--goal-measure", default="end", choices=("end", "path"), help="navwm-eval --goal-measure")
     p.add_argument("--goal-verifier", action="store_true", help="navwm-eval --goal-verifier: near goals read with the checkpoint's goal_verifier/ too")
@@ -117,7 +118,8 @@ def main() -> None:
         except ValueError:
             raise ValueError(f"--primitives {a.primitives!r}: V:W,... (forward step, turn rad per step)") from None
         planner = PlannerConfig(scorer="foresight", imagine="scored", steer=steer, primitives=prims, near_goal=a.near_goal, near_progress=a.near_progress,
-                                approach_radius=a.approach_radius, goal_measure=a.goal_measure, verify_goal=a.goal_verifier)  # fmt: skip
+                                approach_radius=a.approach_radius, goal_measure=a.goal_measure, verify_goal=a.goal_verifier,
+                                seek_goal=a.seek_goal)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
         if a.goal_weight is not None or a.goal_trust is not None:
             import dataclasses
@@ -219,11 +221,12 @@ def main() -> None:
         other = sum(1 for s, v in zip(ok, views) if s and v != "in_view"), len(views) - views.count("in_view")
         contact = float(np.mean([r["collisions"] / r["steps"] if r["steps"] else 0.0 for r in res]))
         err = np.asarray(errors).reshape(-1, 5)  # bearing error deg, range ratio, true range m, true bearing deg, step
-        out[reading] = {"episodes": [{"id": e.id, "success": bool(r["success"]), "goal_at_start": r.get("goal_at_start")} for e, r in zip(eps, res)],
+        out[reading] = {"episodes": [{"id": e.id, "success": bool(r["success"]), "goal_at_start": r.get("goal_at_start"),
+                                      "seek_picks": r.get("seek_picks", 0)} for e, r in zip(eps, res)],
                         "readings": err.tolist()}  # fmt: skip
         off = f"  reading off by {np.median(err[:, 0]):.1f} deg, range x{np.median(err[:, 1]):.2f} ({len(err)} decisions)" if len(err) else ""
         print(f"{reading:10s} SR {sr:.2f} [{lo:.2f}, {hi:.2f}]  in view {inv[0]}/{inv[1]}  other {other[0]}/{other[1]}  "
-              f"contact steps {100 * contact:.1f} %{off}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+              f"contact steps {100 * contact:.1f} %{off}  seek picks {sum(r.get('seek_picks', 0) for r in res)}  ({time.perf_counter() - t0:.0f} s)", flush=True)
     if a.record_states:
         _save_states(a.record_states, states)
     if a.json:

@@ -322,9 +322,10 @@ class Predictor:
         intent probability of their own; each gets the smallest of the K proposals' (the intent term
         then never favours them), so `probs` no longer sums to 1; `targets` holds their last waypoint, and
         `anchors` keeps the K codebook rows only. Or a function of the proposals, (waypoints (K, N, 3),
-        probs (K,)) -> (extra (P, N, 3), extra_probs (P,) or None), for candidates made from them (the
-        planner's steered copies of the most probable one, which keep its probability); None probs: the
-        smallest, as above. `verify_goal`: the goal estimate of a near goal is the critic's combined with
+        probs (K,), goal_estimate= (4,) or None) -> (extra (P, N, 3), extra_probs (P,) or None), for
+        candidates made from them and from this decision's goal estimate (the planner's steered copies of
+        the most probable one, which keep its probability; its arc to a near goal); None probs: the
+        smallest, as above. P may be 0. `verify_goal`: the goal estimate of a near goal is the critic's combined with
         the goal verifier's (`estimate_goal`)."""
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
         t0 = time.perf_counter()
@@ -333,8 +334,10 @@ class Predictor:
         prop = self.propose(enc, seed)
         wp = prop["waypoints"]  # (1, K, N, 3)
         probs, targets = prop["probs"][0].cpu().numpy(), prop["targets"][0].cpu().numpy()
+        goal_estimate = self.estimate_goal(enc, goal, spacing=sp, verify=verify_goal) if goal is not None and self.has_goal_estimate else None
         if extra_waypoints is not None:
-            extra, extra_p = extra_waypoints(wp[0].cpu().numpy(), probs) if callable(extra_waypoints) else (extra_waypoints, None)
+            extra, extra_p = (extra_waypoints(wp[0].cpu().numpy(), probs, goal_estimate=goal_estimate) if callable(extra_waypoints)
+                              else (extra_waypoints, None))  # fmt: skip
             extra = np.asarray(extra, np.float32)
             if extra.ndim != 3 or extra.shape[1:] != tuple(wp.shape[2:]) or not np.isfinite(extra).all():
                 raise ValueError(f"extra_waypoints must be finite (P, {wp.shape[2]}, {wp.shape[3]}) spacing units, got shape {extra.shape}")
@@ -351,8 +354,7 @@ class Predictor:
             waypoints=wp[0].cpu().numpy(), probs=probs, targets=targets,
             anchors=anchors.cpu().numpy() if anchors is not None else None, spacing=sp,
         )
-        if goal is not None and self.has_goal_estimate:
-            pred.goal_estimate = self.estimate_goal(enc, goal, spacing=sp, verify=verify_goal)
+        pred.goal_estimate = goal_estimate
         t2 = time.perf_counter()
         if imagine and self.model.world_model is not None:
             gen = torch.Generator(device=self.device).manual_seed(int(seed))

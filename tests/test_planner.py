@@ -507,3 +507,88 @@ def test_near_progress_sets_the_progress_weight_within_the_near_goal_radius(tiny
         assert "intent term is dropped" not in far.explanation
     finally:
         tiny.critic = None
+
+
+def test_the_arc_to_the_goal_ends_on_a_reachable_goal_keeps_it_in_view_and_respects_the_robot():
+    """goal_seek_waypoints: n equal steps on the circle tangent to the heading through the goal; on it
+    the goal's bearing from each waypoint shrinks linearly to 0 (it stays in view); steps and turns
+    stay within the robot's limits (a tight arc is driven slower, a far goal along the arc's start);
+    a goal behind is turned to on the spot; bad input names the value."""
+    from navwm.robot.kinematics import KinematicsConfig
+
+    kin, sp, n = KinematicsConfig(), 0.3, 4
+    max_step, max_dyaw = kin.max_step / sp, kin.max_dyaw
+
+    def check(goal, reached):
+        w = P.goal_seek_waypoints(goal, n, sp)[0]
+        path = np.concatenate([np.zeros((1, 3)), w])
+        steps = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
+        turns = np.diff(path[:, 2])
+        assert np.all(steps <= max_step + 1e-9) and np.all(np.abs(turns) <= max_dyaw + 1e-9)
+        kappa = 2 * goal[1] / (goal[0] ** 2 + goal[1] ** 2)
+        centre = np.array([0.0, 1 / kappa])  # every waypoint and the goal on one circle
+        np.testing.assert_allclose(np.linalg.norm(w[:, :2] - centre, axis=1), abs(1 / kappa), atol=1e-9)
+        poses = path[:-1] if reached else path  # (on the goal its bearing is undefined)
+        rel = np.arctan2(goal[1] - poses[:, 1], goal[0] - poses[:, 0]) - poses[:, 2]  # the goal's bearing from each pose
+        rel = np.abs((rel + np.pi) % (2 * np.pi) - np.pi)
+        assert np.all(np.diff(rel) < 0)
+        if reached:
+            np.testing.assert_allclose(rel, rel[0] * (1 - np.arange(n) / n), atol=1e-9)  # linearly to 0
+        if reached:
+            np.testing.assert_allclose(w[-1, :2], goal, atol=1e-9)
+        else:
+            assert np.linalg.norm(w[-1, :2] - goal) > 0.2
+        return steps
+
+    steps = check(np.array([3.0, 2.0]), reached=True)  # 3.6 units, 34 degrees: within 4 steps and the turn rate
+    np.testing.assert_allclose(steps, steps[0])  # equal steps
+    assert np.allclose(check(np.array([10.0, 3.0]), reached=False), max_step, rtol=1e-3)  # far: full steps (chords of arcs) along the start
+    tight = P.goal_seek_waypoints([0.5, 1.0], n, sp)[0]  # 63 degrees at 1.1 units: slower, at the turn rate
+    np.testing.assert_allclose(np.diff(np.concatenate([[0.0], tight[:, 2]])), max_dyaw, atol=1e-9)
+    check(np.array([0.5, 1.0]), reached=False)
+    np.testing.assert_allclose(P.goal_seek_waypoints([4.0, 0.0], n, sp)[0], [[1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0]], atol=1e-12)
+    behind = P.goal_seek_waypoints([-2.0, -1.0], n, sp)[0]
+    np.testing.assert_allclose(behind[:, :2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(behind[:, 2], -max_dyaw * np.arange(1, n + 1), atol=1e-12)  # to the right, the goal's side
+    with pytest.raises(ValueError, match="goal_seek_waypoints.*nan"):
+        P.goal_seek_waypoints([float("nan"), 1.0], n, sp)
+
+
+def test_the_arc_to_a_near_goal_competes_beside_the_proposals_and_wins_where_none_ends(tiny):
+    """PlannerConfig.seek_goal: while the goal estimate lies within it, the arc to the estimate is appended
+    after the proposals and primitives, with the most probable proposal's probability; the goal term picks it when the goal lies where no proposal ends. Beyond the radius nothing is
+    added. Bad radii and the CLI's are refused."""
+    from navwm.model.critic import CriticConfig, GoalDistanceCritic
+
+    img = np.random.default_rng(6).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    ctx = np.stack([img, img])
+    k, n = tiny.cfg.trajectory.num_anchors, tiny.cfg.frames.horizon
+    sp = tiny.cfg.frames.spacing
+    c, h = tiny.encode_images(img).shape[1:3]
+    critic = GoalDistanceCritic(CriticConfig(latent_channels=c, latent_size=h, channels=(8, 8), hidden=8, pose_head=True, pose_scale=1.0))
+    goal = np.array([1.2, -0.9])  # spacing units, 37 degrees to the right
+    with torch.no_grad():  # a critic that always puts the goal there
+        critic.mlp[-1].weight.zero_()
+        critic.mlp[-1].bias.copy_(torch.tensor([1.0, -5.0, *goal, 0.0]))
+    try:
+        tiny.attach_critic(critic)
+        near = float(np.hypot(*goal)) * sp + 0.01
+        r = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal", primitives=((0.0, 0.6),), seek_goal=near))
+        assert r.candidates.shape == (k + 2, n, 3) and r.seek_index == k + 1
+        np.testing.assert_allclose(r.candidates[k + 1], P.goal_seek_waypoints(goal, n, sp)[0], atol=1e-5)
+        assert r.probs[k + 1] == r.probs[:k].max()
+        assert r.index == k + 1
+        far = P.plan(tiny, ctx, img, img, config=P.PlannerConfig(scorer="goal", primitives=((0.0, 0.6),), seek_goal=near - 0.02))
+        assert far.candidates.shape[0] == k + 1 and far.seek_index is None and far.index != k + 1
+    finally:
+        tiny.critic = None
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="seek_goal"):
+            P.PlannerConfig(seek_goal=bad)
+    from navwm.eval.report import build_parser
+
+    base_args = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base_args + ["--seek-goal", "1.5"]).seek_goal == 1.5
+    for bad in ("-1", "x"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(base_args + ["--seek-goal", bad])

@@ -387,3 +387,56 @@ def test_far_gate_asks_the_critic_each_decision_and_carries_the_goal_between_rec
     assert log[2]["fused"][0] < log[0]["fused"][0] - 0.5
     with pytest.raises(PlannerError, match="far_gate"):
         R.run_rollout(data, GoalAheadStub(), cfg)
+
+
+class TrueGoalStub(GoalBehindStub):
+    """GoalBehindStub whose goal estimate is the truth: the episode's goal position in the frame of the
+    rollout's pose (`state` set after start_rollout), in spacing units; it hands the estimate to the
+    planner's own candidates as the Predictor does."""
+
+    state = None
+
+    def predict(self, context, obs, goal=None, spacing=None, imagine=True, reason=True, steps=None, seed=0, encoded=None, extra_waypoints=None):
+        from navwm.geometry import to_local
+
+        pose = self.state.pose
+        xy, _ = to_local(self.state.data.goal_pose[None, :2], np.zeros(1), pose[:2], float(pose[2]))
+        est = np.array([*(xy[0] / SPACING), 0.0, 4.0])
+        p = StraightStub.predict(self, context, obs, goal, spacing, imagine, reason, steps, seed, encoded)
+        if extra_waypoints is not None:
+            extra, ep = extra_waypoints(p.waypoints, p.probs, goal_estimate=est)
+            p.waypoints = np.concatenate([p.waypoints, extra])
+            p.probs = np.concatenate([p.probs, ep if ep is not None else np.full(len(extra), p.probs.min())])
+        p.goal_estimate = est
+        return p
+
+
+def test_the_arc_to_a_near_goal_is_picked_and_executed_beside_the_proposals(scene):
+    """PlannerConfig.seek_goal: a goal 1 m away 25 degrees to the left, which no proposal (straight,
+    and 0.3 rad a step either way) ends on; the arc through the estimate, beside them with the top
+    proposal's probability, ends nearest the goal term's target, is picked and its first waypoint
+    executed, and the goal is reached (within 0.15 m here) no later. The rollout counts those picks."""
+    from navwm.eval.planner import PlannerConfig, goal_seek_waypoints
+
+    b = np.radians(25.0)
+    data = episode(scene, (1.0, 0.0, 0.0), (1.0 + np.cos(b), np.sin(b), 0.0))
+    data = dataclasses.replace(data, start_pose=np.array([1.0, 0.0, 0.0]))  # heading +x: the goal 25 degrees to the left
+    runs = {}
+    for name, seek in (("plain", 0.0), ("seek", 2.0)):
+        stub = TrueGoalStub()
+        st = R.start_rollout(data, stub, R.RolloutConfig(mode="closed_loop", policy="foresight", success_radius=0.15,
+                                                          planner=PlannerConfig(scorer="goal", seek_goal=seek)))  # fmt: skip
+        stub.state = st
+        R.step(st)
+        first = st.decisions_log[0]
+        if seek:
+            assert first["proposals"] == 3 and first["seek"] == 3 and first["index"] == 3
+            want = goal_seek_waypoints(np.array([np.cos(b), np.sin(b)]) / SPACING, 2, SPACING)[0, 0]
+            np.testing.assert_allclose(st.path[1], [1.0 + want[0] * SPACING, want[1] * SPACING, want[2]], atol=1e-9)
+        else:
+            assert first["seek"] is None and first["proposals"] == 3
+        while not st.done:
+            R.step(st)
+        runs[name] = R.summarize(st)
+    assert runs["seek"]["success"] and runs["seek"]["seek_picks"] >= 1 and runs["plain"]["seek_picks"] == 0
+    assert runs["seek"]["steps"] <= runs["plain"]["steps"]

@@ -41,7 +41,7 @@ from navwm.eval import metrics
 from navwm.eval import scorers as scoring
 from navwm.eval.memory import goal_key
 from navwm.eval.scorers import REGISTRY, SCORERS, ForesightWeights, ScoreInputs
-from navwm.robot.kinematics import integrate
+from navwm.robot.kinematics import KinematicsConfig, integrate
 
 IMAGINING_SCORERS = tuple(n for n in SCORERS if REGISTRY[n].needs_world_model)
 # Scorers a CEM sample can take: it has no intent probability and no world-reasoning query of its own.
@@ -148,8 +148,20 @@ class PlannerConfig:
     # test 15/40 against 17/40, the unseen 13/40 against 6/40 (docs/history.md, twentieth stop).
     # Off by default: a reading costs 0.6-0.9 s at one thread (a 630-pose grid).
     verify_goal: bool = False
+    # Metres (0: off): while this decision's goal reading lies within this radius, one more candidate
+    # competes after the steered copies and the primitives: the unicycle arc from the robot, tangent to
+    # its heading, through the goal estimate (`goal_seek_waypoints`), at most a recorded step long and
+    # within the robot's turn rate a step, with the most probable proposal's probability. Why: near the
+    # goal the K proposals end 0.5-1.4 m ahead within +-45 degrees, so the candidate ending nearest a
+    # goal 1 m away 30 degrees aside still ends 0.3-0.5 m from it; the robot passes it at 0.54-0.74 m
+    # (success is 0.5 m) and the goal slides out of view (docs/history.md, twenty-first stop). Along the
+    # arc the goal's bearing halves, so it stays in view. It reads the decision's own reading (before a
+    # memory's fusion).
+    seek_goal: float = 0.0
 
     def __post_init__(self):
+        if not (math.isfinite(self.seek_goal) and self.seek_goal >= 0):
+            raise ValueError(f"PlannerConfig.seek_goal must be a finite number of metres >= 0 (0: off), got {self.seek_goal!r}")
         if self.near_progress is not None and not (math.isfinite(self.near_progress) and self.near_progress >= 0):
             raise ValueError(f"PlannerConfig.near_progress must be a finite weight >= 0 (None: unchanged), got {self.near_progress!r}")
         if not (math.isfinite(self.near_goal) and self.near_goal >= 0):
@@ -248,6 +260,9 @@ class PlanResult:
     stop_after: int | None = None  # waypoints to execute at most (the arrival rule's n*, 1 on the final approach); None: the caller's choice
     # The memory's escape turn (navwm.eval.memory) replaced the chosen candidate: (N, 3) spacing units.
     override: np.ndarray | None = None
+    # The row of the goal-seeking arc among the candidates (PlannerConfig.seek_goal), None when this
+    # decision had none.
+    seek_index: int | None = None
 
     @property
     def waypoints(self) -> np.ndarray:
@@ -478,13 +493,14 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     with count_network_evals(predictor) as cost:
         enc = encoded if encoded is not None else predictor.encode(context, obs, goal)
         extra = {}
-        if cfg.steer or cfg.primitives:
-            extra["extra_waypoints"] = functools.partial(_extra_candidates, cfg, predictor.cfg.frames.horizon)
+        if cfg.steer or cfg.primitives or cfg.seek_goal > 0:
+            extra["extra_waypoints"] = functools.partial(_extra_candidates, cfg, predictor.cfg.frames.horizon, sp)
         if cfg.verify_goal:
             extra["verify_goal"] = True
         scored = cfg.imagine == "scored" and cfg.arrival is None  # the arrival rule reads every frame
         pred = predictor.predict(context, obs, goal, spacing=sp, imagine=sc.needs_world_model and not scored, reason=sc.needs_reasoning,
                                  steps=cfg.steps, seed=cfg.seed, encoded=enc, **extra)  # fmt: skip
+        seek = len(pred.waypoints) - 1 if seeks_goal(cfg, pred.goal_estimate, sp) else None  # read before a memory's fusion
         goal_latent = None
         if sc.needs_world_model:  # (C, h, w), encoded once per decision
             g = getattr(enc, "goal_latent", None)
@@ -539,7 +555,7 @@ def plan(predictor, context, obs, goal, spacing: float | None = None, config: Pl
     return PlanResult(
         planner="foresight", scorer=cfg.scorer, index=idx, scores=scores, candidates=pred.waypoints, probs=pred.probs,
         frames=pred.frames, latents=pred.latents, cost=cost, encoded=enc, prediction=pred, explanation=why, stop_after=stop,
-        override=override,
+        override=override, seek_index=seek,
     )  # fmt: skip
 
 
@@ -572,10 +588,12 @@ def policy_plan(predictor, context, obs, goal, policy: str, spacing: float | Non
 # CEM
 
 
-def _extra_candidates(cfg: PlannerConfig, n: int, waypoints: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _extra_candidates(cfg: PlannerConfig, n: int, spacing: float, waypoints: np.ndarray, probs: np.ndarray,
+                      goal_estimate: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The planner's own candidates after the K proposals (`Predictor.predict`'s extra_waypoints):
     `cfg.steer`'s rotated copies of the most probable proposal, with its probability, then
-    `cfg.primitives`, with the smallest proposal probability."""
+    `cfg.primitives`, with the smallest proposal probability, then (`cfg.seek_goal`, while the goal
+    estimate (4,) lies within it) the arc to the goal, with the most probable proposal's probability."""
     top = int(np.argmax(probs))
     parts, p = [], []
     if cfg.steer:
@@ -585,7 +603,42 @@ def _extra_candidates(cfg: PlannerConfig, n: int, waypoints: np.ndarray, probs: 
         v, w = np.array(cfg.primitives).T
         parts.append(straight_line_waypoints(v, w, n))
         p.append(np.full(len(cfg.primitives), probs.min()))
+    if seeks_goal(cfg, goal_estimate, spacing):
+        parts.append(goal_seek_waypoints(goal_estimate[:2], n, spacing))
+        p.append(probs[top : top + 1])
+    if not parts:
+        return np.zeros((0, n, 3), np.float32), np.zeros(0, probs.dtype)
     return np.concatenate(parts).astype(np.float32), np.concatenate(p)
+
+
+def seeks_goal(cfg: PlannerConfig, goal_estimate: np.ndarray | None, spacing: float) -> bool:
+    """Whether this decision adds the goal-seeking arc (PlannerConfig.seek_goal)."""
+    if cfg.seek_goal <= 0 or goal_estimate is None:
+        return False
+    return float(np.hypot(goal_estimate[0], goal_estimate[1])) * spacing < cfg.seek_goal
+
+
+def goal_seek_waypoints(goal_xy, n: int, spacing: float, kinematics: KinematicsConfig | None = None) -> np.ndarray:
+    """(1, n, 3) waypoints (spacing units, robot frame) of n equal steps along the unicycle arc from the
+    robot, tangent to its heading, through the point `goal_xy` (2,) spacing units: constant curvature
+    kappa = 2 y / (x^2 + y^2), the arc's length |2 atan2(y, x) / kappa| (x for a goal straight ahead).
+    Each step is at most the robot's longest step (`kinematics.max_step`, metres) and turns at most its
+    `max_dyaw` (the robot slows on a tight arc): a goal farther than n such steps is approached along
+    the arc's start. A goal behind the robot (bearing beyond 90 degrees) is turned to on the spot."""
+    kin = kinematics or KinematicsConfig()
+    x, y = (float(v) for v in np.asarray(goal_xy, np.float64).reshape(-1)[:2])
+    d2 = x * x + y * y
+    if not (math.isfinite(d2) and spacing > 0) or n < 1:
+        raise ValueError(f"goal_seek_waypoints needs a finite goal point, spacing > 0 and n >= 1, got {goal_xy!r}, {spacing!r}, {n!r}")
+    if d2 < 1e-12:
+        return np.zeros((1, n, 3))
+    bearing = math.atan2(y, x)
+    if abs(bearing) > math.pi / 2:  # behind: the arc through it loops away first, so turn on the spot towards it
+        return straight_line_waypoints([0.0], [math.copysign(kin.max_dyaw, bearing)], n)
+    kappa = 2.0 * y / d2  # per spacing unit
+    length = abs(2.0 * bearing / kappa) if abs(kappa) > 1e-9 else x  # spacing units
+    step = min(length / n, kin.max_step / spacing, kin.max_dyaw / abs(kappa) if abs(kappa) > 1e-9 else math.inf)
+    return straight_line_waypoints([step], [kappa * step], n)
 
 
 def rotate_waypoints(waypoints: np.ndarray, angles) -> np.ndarray:

@@ -162,7 +162,8 @@ def run_suite(args) -> Path:
     seen = [d for d in data if d.group == "seen"]
     pcfg = PlannerConfig(scorer=args.scorer, steps=args.steps, seed=args.seed, arrival=args.arrival, primitives=args.primitives,
                          steer=args.steer, goal_measure=args.goal_measure, approach_radius=args.approach_radius,
-                         near_goal=args.near_goal, near_progress=args.near_progress, verify_goal=args.goal_verifier)  # fmt: skip
+                         near_goal=args.near_goal, near_progress=args.near_progress, verify_goal=args.goal_verifier,
+                         seek_goal=args.seek_goal)  # fmt: skip
     ccfg = CEMConfig(samples=args.cem_samples, iterations=args.cem_iterations, elites=max(1, args.cem_samples // 5), steps=args.steps,
                      seed=args.seed, scorer=args.cem_scorer or (args.scorer if args.scorer in ("latent", "ssim", "psnr") else "latent"))  # fmt: skip
 
@@ -648,6 +649,8 @@ def build_report(out: str | os.PathLike, lpips: str | None = None, dreamsim: str
                     label += f", progress weight {r['near_progress']:g} there"
             if r.get("verify_goal"):
                 label += ", near goals read with the goal verifier too"
+            if r.get("seek_goal"):
+                label += f", an arc to the goal estimate beside the proposals within {r['seek_goal']:g} m"
             st = [_group_stats(r["episodes"], g) for g in GROUPS]
             cells = [label]
             for s in st:
@@ -940,6 +943,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--near-progress", type=_near_progress, default=None, metavar="W",
                    help="with --near-goal: the foresight scorer's progress weight within that radius "
                         "(navwm.eval.planner.PlannerConfig.near_progress); default: the checkpoint's weight")
+    p.add_argument("--seek-goal", type=_seek_goal, default=0.0, metavar="M",
+                   help="metres: within this distance of the goal estimate an arc from the robot through it competes beside the "
+                        "proposals (navwm.eval.planner.PlannerConfig.seek_goal); default 0 (off)")
     p.add_argument("--goal-verifier", action="store_true",
                    help="the foresight planner reads near goals with the checkpoint's goal verifier too (its goal_verifier/, "
                         "navwm.eval.planner.PlannerConfig.verify_goal); default off")
@@ -1004,6 +1010,7 @@ def _planner_tag(planner: PlannerConfig, memory) -> str:
     tag += f"__near{planner.near_goal:g}" if planner.near_goal > 0 else ""
     tag += f"__nearprog{planner.near_progress:g}" if planner.near_goal > 0 and planner.near_progress is not None else ""
     tag += "__verifier" if planner.verify_goal else ""
+    tag += f"__seek{planner.seek_goal:g}" if planner.seek_goal > 0 else ""
     return tag + (f"__appr{planner.approach_radius:g}" if planner.approach_radius > 0 else "")
 
 
@@ -1011,10 +1018,10 @@ def _planner_record(planner: PlannerConfig | None) -> dict:
     """A rollout file's record of the foresight planner's settings (None: not a foresight run)."""
     if planner is None:
         return {"primitives": [], "steer": [], "goal_measure": None, "approach_radius": None, "near_goal": None, "near_progress": None,
-                "verify_goal": None}
+                "verify_goal": None, "seek_goal": None}
     return {"primitives": [list(q) for q in planner.primitives], "steer": list(planner.steer), "goal_measure": planner.goal_measure,
             "approach_radius": planner.approach_radius, "near_goal": planner.near_goal, "near_progress": planner.near_progress,
-            "verify_goal": planner.verify_goal}
+            "verify_goal": planner.verify_goal, "seek_goal": planner.seek_goal}
 
 
 def _near_goal(text: str) -> float:
@@ -1031,6 +1038,14 @@ def _near_progress(text: str) -> float:
         return PlannerConfig(near_progress=float(text)).near_progress
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"--near-progress {text!r}: {e}") from None
+
+
+def _seek_goal(text: str) -> float:
+    """--seek-goal M -> metres, checked while the arguments are parsed."""
+    try:
+        return PlannerConfig(seek_goal=float(text)).seek_goal
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--seek-goal {text!r}: {e}") from None
 
 
 def _approach_radius(text: str) -> float:

@@ -301,7 +301,8 @@ def step(state: RolloutState) -> RolloutState:
         else:  # CEM imagined only end frames, the raw policies nothing: imagine the executed steps
             imagined = st.predictor.imagine_poses(p.encoded, wp, d.spacing, steps=cfg.planner.steps, seed=cfg.seed + st.decisions)
     st.decisions_log.append({"pose": st.pose.tolist(), "plan_world_xy": full_xy.tolist(), "index": p.index,
-                             "proposals": len(p.candidates) - (_extra_count(st.config.planner) if p.planner == "foresight" else 0),
+                             "proposals": len(p.candidates) - (_extra_count(st.config.planner) + (p.seek_index is not None) if p.planner == "foresight" else 0),
+                             "seek": p.seek_index if p.planner == "foresight" else None,
                              "steered": len(st.config.planner.steer) if p.planner == "foresight" else 0,
                              "explanation": p.explanation, "cost": p.cost.as_dict(), "escape": p.override is not None})  # fmt: skip
     for j in range(k):
@@ -470,6 +471,7 @@ def summarize(st: RolloutState) -> dict:
         # primitives (the candidates past the proposals' K: steered first, then primitives).
         "steer_picks": int(sum(_extra_kind(dl) == "steer" for dl in st.decisions_log)),
         "primitive_picks": int(sum(_extra_kind(dl) == "primitive" for dl in st.decisions_log)),
+        "seek_picks": int(sum(_extra_kind(dl) == "seek" for dl in st.decisions_log)),
         # in_view / beside / hidden (navwm.eval.episodes.goal_visibility); None without the scene.
         "goal_at_start": _goal_at_start(st.data),
     }  # fmt: skip
@@ -489,10 +491,12 @@ def _extra_count(planner: PlannerConfig) -> int:
 
 
 def _extra_kind(dl: dict) -> str | None:
-    """"steer" / "primitive" for a decision won by one of the planner's own candidates, else None."""
+    """"steer" / "primitive" / "seek" for a decision won by one of the planner's own candidates, else None."""
     k = dl.get("proposals")
     if k is None or dl["index"] < k or dl.get("escape"):
         return None
+    if dl.get("seek") is not None and dl["index"] == dl["seek"]:
+        return "seek"
     return "steer" if dl["index"] < k + dl.get("steered", 0) else "primitive"
 
 
