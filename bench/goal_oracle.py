@@ -67,6 +67,7 @@ def main() -> None:
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="write the per-episode outcomes here")
+    p.add_argument("--progress", action="store_true", help="print each episode's outcome as it ends")
     p.add_argument("--record-states", default=None, metavar="NPZ",
                    help="save every decision's state (episode's dataset / trajectory / goal frame, the robot's world pose) of the first "
                         "--reading here: training states for the critic (navwm-train-critic --loop-states), from episodes of the "
@@ -211,6 +212,9 @@ def main() -> None:
             while not st.done:
                 step(st)
             res.append(summarize(st))
+            if a.progress:
+                print(f"  [{reading}] {len(res)}/{len(data)} {d.id}: {'success' if res[-1]['success'] else res[-1]['reason']} "
+                      f"after {res[-1]['steps']} steps ({time.perf_counter() - t0:.0f} s)", flush=True)
         pr.estimate_goal = model_estimate
         pr.attach_goal_reader(shipped_reader)
         ok = [r["success"] for r in res]

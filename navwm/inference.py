@@ -492,6 +492,7 @@ class Predictor:
             if verifier.config.image_size != s:
                 raise ValueError(f"the goal verifier reads {verifier.config.image_size} x {verifier.config.image_size} frames, this model {s} x {s}")
             verifier = verifier.to(self.device).eval()
+            verifier.precision = self.precision  # its CNN runs at the predictor's precision
         self.goal_verifier = verifier
         return self
 

@@ -81,6 +81,41 @@ def test_read_searches_the_grid_then_refines_around_its_best():
     assert out.shape == (3,) and np.isfinite(out).all() and 0.4 < math.hypot(out[0], out[1]) < 1.2
 
 
+def test_scores_run_at_the_verifiers_precision_and_the_predictor_sets_its_own(monkeypatch):
+    """GoalVerifier.precision: float32 scores are the CNN's own float32 outputs on verifier_inputs; bfloat16
+    ones differ from them, by rounding; None takes the CPU's (navwm.inference.default_precision);
+    a Predictor hands its precision to the verifier it attaches; bad values are named."""
+    import navwm.inference as inference
+
+    cfg = GoalVerifierConfig(image_size=16, channels=8, ranges_m=(0.5, 1.0), bearings_deg=(-20.0, 0.0, 20.0), yaw_offsets_deg=(0.0,))
+    torch.manual_seed(0)
+    net = GoalVerifier(cfg, precision="float32")
+    d = _scene(n=1)
+    f = torch.from_numpy(d["frame"]).permute(0, 3, 1, 2).float() / 255
+    g = torch.from_numpy(d["goal"]).permute(0, 3, 1, 2).float() / 255
+    depth, grid = torch.from_numpy(d["depth"]), net.coarse_grid()
+    n = len(grid)
+    with torch.no_grad():
+        want = net(verifier_inputs(f.expand(n, -1, -1, -1), g.expand(n, -1, -1, -1), depth.expand(n, -1, -1), grid, _intrinsics()))
+    got = net.scores(f, g, depth, grid, _intrinsics())
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    net.precision = "bfloat16"
+    low = net.scores(f, g, depth, grid, _intrinsics())
+    assert not torch.equal(low, want)
+    torch.testing.assert_close(low, want, rtol=0, atol=0.2)  # the scores are of order 1
+    for expect in ("bfloat16", "float32"):
+        monkeypatch.setattr(inference, "default_precision", lambda expect=expect: expect)
+        assert GoalVerifier(cfg).precision == expect
+    with pytest.raises(ValueError, match="precision must be.*'half'"):
+        GoalVerifier(cfg, precision="half")
+    from test_frame_refiner import _tiny_predictor
+
+    pr = _tiny_predictor()
+    s = pr.cfg.frames.image_size
+    pr.attach_goal_verifier(GoalVerifier(GoalVerifierConfig(image_size=s, channels=8), precision="bfloat16"))
+    assert pr.goal_verifier.precision == pr.precision
+
+
 def test_combine_readings_means_the_bearings_or_replaces():
     sp = 0.25
     critic = np.array([8.0, 0.0, 0.0, 12.0])  # 2 m straight ahead, in spacing units
@@ -136,21 +171,23 @@ def test_negatives_cover_the_three_kinds():
 
 def test_training_learns_to_rank_the_true_warp_first():
     """Goals are the frames warped to a known pose: after a short training the true pose outscores
-    most perturbed ones on held-out pairs (an untrained net is at chance)."""
-    cfg = GoalVerifierConfig(image_size=16, channels=8)
-    train = _scene(n=48, seed=1)
-    tcfg = GoalVerifierTrainConfig(steps=150, batch=8, negatives=7, lr=3e-3, log_every=150)
-    model = train_goal_verifier(train, tcfg, cfg, _intrinsics())
-    test = _scene(n=16, seed=2)
+    the perturbed ones on most held-out pairs (chance: 1 in 3). At 32 px: at 16 px the last block's
+    GroupNorm normalises one or two values a group, the scores collapse to a constant and a tie
+    ranked the true pose (row 0) first, which is why the win is strict."""
+    cfg = GoalVerifierConfig(image_size=32, channels=8)
+    train = _scene(n=48, s=32, seed=1)
+    tcfg = GoalVerifierTrainConfig(steps=100, batch=8, negatives=7, lr=3e-3, log_every=100)
+    model = train_goal_verifier(train, tcfg, cfg, _intrinsics(32))
+    test = _scene(n=16, s=32, seed=2)
     rng = np.random.default_rng(5)
     wins = 0
     for i in range(16):
         hyp = np.concatenate([test["pose"][i][None], negatives(test["pose"][i], 6, rng)[0::3]])  # the true pose and perturbed ones
         f = torch.from_numpy(test["frame"][i : i + 1]).permute(0, 3, 1, 2).float() / 255
         g = torch.from_numpy(test["goal"][i : i + 1]).permute(0, 3, 1, 2).float() / 255
-        s = model.scores(f, g, torch.from_numpy(test["depth"][i : i + 1]), torch.tensor(hyp, dtype=torch.float32), _intrinsics())
-        wins += int(s.argmax()) == 0
-    assert wins >= 10, f"the true pose ranked first on {wins} / 16 held-out pairs (chance: ~5)"
+        s = model.scores(f, g, torch.from_numpy(test["depth"][i : i + 1]), torch.tensor(hyp, dtype=torch.float32), _intrinsics(32))
+        wins += int(bool((s[0] > s[1:]).all()))
+    assert wins >= 12, f"the true pose ranked strictly first on {wins} / 16 held-out pairs (chance: ~5)"
     e = bearing_errors(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([[1.0, 1.0], [1.0, 0.0]]))
     np.testing.assert_allclose(e, [45.0, 90.0])
 

@@ -117,9 +117,20 @@ def _stack_inputs(warped: torch.Tensor, vis: torch.Tensor, goal: torch.Tensor) -
 
 
 class GoalVerifier(nn.Module):
-    def __init__(self, config: GoalVerifierConfig):
+    def __init__(self, config: GoalVerifierConfig, precision: str | None = None):
         super().__init__()
         self.config = config
+        # The CNN's precision in `scores` on the CPU: "bfloat16" (autocast) or "float32". None: bfloat16
+        # only where the CPU has bfloat16 matrix units (navwm.inference.default_precision); without
+        # them torch emulates it, and a reading cost 56-58 s against 1.1-1.5 s for a float32 plan
+        # (a 2-core EPYC without AVX-512, docs/history.md, twenty-second stop). A Predictor sets its own.
+        if precision is None:
+            from navwm.inference import default_precision
+
+            precision = default_precision()
+        if precision not in ("float32", "bfloat16"):
+            raise ValueError(f"GoalVerifier: precision must be 'float32' or 'bfloat16', got {precision!r}")
+        self.precision = precision
         c = config.channels
 
         def block(i: int, o: int) -> nn.Sequential:
@@ -158,7 +169,7 @@ class GoalVerifier(nn.Module):
         out = []
         for idx in torch.split(torch.arange(len(poses)), self.config.chunk):
             x = _stack_inputs(warped[idx] * vis[idx], vis[idx], g)  # verifier_inputs, one source frame for every hypothesis
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu"):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu" and self.precision == "bfloat16"):
                 out.append(self(x).float())
         return torch.cat(out)
 

@@ -221,7 +221,7 @@ def train_goal_verifier(train: dict, cfg: GoalVerifierTrainConfig, vcfg: GoalVer
         loss.backward()
         opt.step()
         sched.step()
-        hist.append((float(loss.detach()), float((s.argmax(1) == 0).float().mean())))
+        hist.append((float(loss.detach()), float((s[:, 0] > s[:, 1:].amax(1)).float().mean())))  # strictly first: a tie is no win
         if step % cfg.log_every == 0 or step == cfg.steps:
             h = np.asarray(hist[-cfg.log_every :])
             row = {"step": step, "lr": sched.get_last_lr()[0], "loss": float(h[:, 0].mean()), "top1": float(h[:, 1].mean()), "seconds": time.perf_counter() - t0}
