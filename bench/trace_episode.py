@@ -1,7 +1,7 @@
 """One closed-loop episode, decision by decision: where the goal truly is and where it is read (issue 14)
 
     python bench/trace_episode.py EPISODE_ID [--episodes runs/val_episodes.json] [--ckpt checkpoints/navwm]
-        [--near-goal 2] [--near-progress W] [--memory goal,...] [--group seen] [--goal-verifier]
+        [--near-goal 2] [--near-progress W] [--memory goal,...] [--group seen] [--goal-verifier] [--seek-goal M]
 
 Runs the report's closed loop (foresight, execute 2, slide contacts, `imagine="scored"`) on one episode
 of the list and prints, per decision: the step, the goal's true range (m) and bearing (degrees, robot
@@ -35,6 +35,7 @@ def main() -> None:
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--goal-verifier", action="store_true", help="read near goals with the checkpoint's goal_verifier/ too (PlannerConfig.verify_goal)")
+    p.add_argument("--seek-goal", type=float, default=0.0, help="metres (navwm-eval --seek-goal: an arc to the goal estimate within it)")
     a = p.parse_args()
 
     import torch
@@ -55,7 +56,7 @@ def main() -> None:
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         d = load_episode_data(eps[0], GNMRoot(a.data), pr.cfg.frames.context, with_scene=True)
         planner = PlannerConfig(scorer="foresight", imagine="scored", near_goal=a.near_goal, near_progress=a.near_progress,
-                                verify_goal=a.goal_verifier)  # fmt: skip
+                                verify_goal=a.goal_verifier, seek_goal=a.seek_goal)  # fmt: skip
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner,
                            memory=MemoryConfig.from_parts(a.memory) if a.memory else None)  # fmt: skip
     except (ValueError, OSError, RuntimeError) as e:
@@ -83,7 +84,8 @@ def main() -> None:
         e = read.get("est")
         est = f"{np.hypot(*e[:2]) * d.spacing:5.2f} m {math.degrees(math.atan2(e[1], e[0])):6.1f}" if e is not None else "      -       "
         dl = st.decisions_log[-1] if st.decisions_log else {}
-        print(f"step {st.steps:3d}  true {r:5.2f} m {b:6.1f}  read {est}  pick {dl.get('index', '-')}  -> {goal_from(st.pose)[0]:5.2f} m  "
+        kind = "seek" if dl.get("seek") is not None and dl.get("index") == dl["seek"] else dl.get("index", "-")
+        print(f"step {st.steps:3d}  true {r:5.2f} m {b:6.1f}  read {est}  pick {kind}  -> {goal_from(st.pose)[0]:5.2f} m  "
               f"{str(dl.get('explanation', ''))[:100]}")  # fmt: skip
     res = summarize(st)
     print(f"success {res['success']}  final distance {res['final_distance_m']:.2f} m  ({res['reason']})")

@@ -258,8 +258,9 @@ class Predictor:
         """The critic's reading `critic_estimate` (4,) combined with the goal verifier's (navwm.model.goal_verifier)
         while the critic puts the goal within the verifier's `near_m` metres and its p_far (`p_far`: "the goal is
         not on the route ahead of this frame") is at most the verifier's `far_gate`; otherwise the critic's as it
-        is. The verifier warps the current frame by the depth the prior warps by (the depth refiner's where attached)."""
-        from navwm.model.goal_verifier import combine_readings
+        is; and where the verifier's confidence is below its `confidence_gate`, the critic's with its range raised to
+        `near_m`. The verifier warps the current frame by the depth the prior warps by (the depth refiner's where attached)."""
+        from navwm.model.goal_verifier import beyond_verifier, combine_readings
 
         v = self.goal_verifier
         sp = float(spacing if spacing is not None else self.cfg.frames.spacing)
@@ -270,7 +271,9 @@ class Predictor:
         depth = enc.warp_depth if enc.warp_depth is not None else enc.prior_depth
         if depth is None or enc.obs_image is None:
             raise ValueError("the goal verifier needs the current frame and the current frame's predicted depth (a model with world reasoning's current-frame depth)")
-        reading = v.read(enc.obs_image[:1].float(), self.to_tensor(goal)[:1], depth[:1].float(), self.model.intrinsics)
+        reading, confidence = v.reading(enc.obs_image[:1].float(), self.to_tensor(goal)[:1], depth[:1].float(), self.model.intrinsics)
+        if confidence < v.config.confidence_gate:  # not placed on the grid: read as beyond it
+            return beyond_verifier(critic_estimate, v.config.near_m, sp)
         return combine_readings(critic_estimate, reading, sp, v.config.combine)
 
     @torch.no_grad()

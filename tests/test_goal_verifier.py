@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from navwm.model.goal_verifier import (GoalVerifier, GoalVerifierConfig, GoalVerifierError, combine_readings, polar_poses,
+from navwm.model.goal_verifier import (GoalVerifier, GoalVerifierConfig, GoalVerifierError, beyond_verifier, combine_readings, polar_poses,
                                        verifier_inputs)  # fmt: skip
 from navwm.train.goal_verifier import NEGATIVE_RANGE_M, GoalVerifierTrainConfig, bearing_errors, negative_range, negatives, train_goal_verifier
 
@@ -45,6 +45,9 @@ def test_config_and_inputs_refuse_bad_values_by_name():
         GoalVerifierConfig(near_m=0)
     with pytest.raises(ValueError, match="far_gate"):
         GoalVerifierConfig(far_gate=1.5)
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="confidence_gate"):
+            GoalVerifierConfig(confidence_gate=bad)
     with pytest.raises(ValueError, match="multiple of 16"):
         GoalVerifierConfig(image_size=20)
     with pytest.raises(ValueError, match="positive ranges"):
@@ -114,6 +117,40 @@ def test_scores_run_at_the_verifiers_precision_and_the_predictor_sets_its_own(mo
     s = pr.cfg.frames.image_size
     pr.attach_goal_verifier(GoalVerifier(GoalVerifierConfig(image_size=s, channels=8), precision="bfloat16"))
     assert pr.goal_verifier.precision == pr.precision
+
+
+def test_reading_confidence_is_the_coarse_softmax_peak(monkeypatch):
+    """`reading` gives `read`'s pose and the peak of the coarse pass's softmax: 1 / G for a flat score, near 1
+    where one pose of the grid stands out."""
+    cfg = GoalVerifierConfig(image_size=16, channels=8, ranges_m=(0.5, 1.0), bearings_deg=(-20.0, 0.0, 20.0), yaw_offsets_deg=(0.0,))
+    net = GoalVerifier(cfg, precision="float32")
+    d = _scene(n=1)
+    f = torch.from_numpy(d["frame"]).permute(0, 3, 1, 2).float() / 255
+    depth = torch.from_numpy(d["depth"])
+    pose, conf = net.reading(f, f, depth, _intrinsics())
+    np.testing.assert_array_equal(pose, net.read(f, f, depth, _intrinsics()))
+    assert 1 / 6 <= conf <= 1.0
+    grid = net.coarse_grid()
+    peak = torch.zeros(len(grid))
+    peak[4] = 20.0  # one coarse pose far above the rest
+    monkeypatch.setattr(net, "scores", lambda fr, g, dp, poses, k: peak if len(poses) == len(grid) else torch.zeros(len(poses)))
+    pose, conf = net.reading(f, f, depth, _intrinsics())
+    assert conf > 0.999 and math.isclose(math.hypot(pose[0], pose[1]), 1.0 * math.exp(-0.15), rel_tol=1e-5)  # the fine grid's first
+    monkeypatch.setattr(net, "scores", lambda fr, g, dp, poses, k: torch.zeros(len(poses)))
+    assert math.isclose(net.reading(f, f, depth, _intrinsics())[1], 1 / 6, rel_tol=1e-9)
+
+
+def test_beyond_verifier_raises_a_near_range_and_keeps_the_bearing():
+    sp = 0.25
+    c = np.array([2.0, 2.0, 0.3, 7.0])  # 0.71 m at 45 degrees
+    out = beyond_verifier(c, 3.0, sp)
+    assert math.isclose(math.hypot(out[0], out[1]) * sp, 3.0, rel_tol=1e-12)
+    assert math.isclose(math.atan2(out[1], out[0]), math.pi / 4, rel_tol=1e-12) and out[2] == 0.3 and out[3] == 7.0
+    far = np.array([20.0, -4.0, 0.0, 30.0])
+    np.testing.assert_array_equal(beyond_verifier(far, 3.0, sp), far)  # already beyond: unchanged
+    np.testing.assert_allclose(beyond_verifier(np.zeros(4), 3.0, sp)[:2], [12.0, 0.0])  # no bearing at all: straight ahead
+    with pytest.raises(ValueError, match="beyond_verifier"):
+        beyond_verifier(np.array([np.nan, 0, 0, 0]), 3.0, sp)
 
 
 def test_combine_readings_means_the_bearings_or_replaces():
@@ -220,6 +257,16 @@ def test_predictor_combines_near_readings_only(tmp_path, monkeypatch):
     out = pr.estimate_goal(enc, goal, spacing=sp, verify=True)
     np.testing.assert_allclose(out[:2] * sp, [math.cos(math.radians(30)), math.sin(math.radians(30))], atol=1e-6)
     assert out[3] == 6.0
+    # A one-pose grid is always sure of itself (softmax peak 1): a gate below 1 keeps the reading; an unsure
+    # reading (scripted peak 0.02 under a gate of 0.05) is read as beyond the grid, at near_m on the critic's bearing.
+    pr.goal_verifier.config.confidence_gate = 0.05
+    np.testing.assert_allclose(pr.estimate_goal(enc, goal, spacing=sp, verify=True)[:2] * sp, out[:2] * sp, atol=1e-6)
+    real = pr.goal_verifier.reading
+    monkeypatch.setattr(pr.goal_verifier, "reading", lambda *a: (real(*a)[0], 0.02))
+    gated = pr.estimate_goal(enc, goal, spacing=sp, verify=True)
+    np.testing.assert_allclose(gated, [3.0 / sp, 0.0, 0.0, 6.0])
+    monkeypatch.setattr(pr.goal_verifier, "reading", real)
+    pr.goal_verifier.config.confidence_gate = 0.0
     pr.goal_verifier.config.far_gate = 0.3  # a goal the critic does not recognise (p_far 0.5): the critic's reading
     monkeypatch.setattr(pr, "critic_goal_reading", lambda z, g: (near.copy(), 0.5))
     np.testing.assert_array_equal(pr.estimate_goal(enc, goal, spacing=sp, verify=True), near)

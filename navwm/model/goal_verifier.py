@@ -71,6 +71,12 @@ class GoalVerifierConfig:
     # Only while the critic's p_far (its "the goal is not on the route ahead of this frame") is at most this
     # (1: always): a goal hidden behind something is no goal the warp can find.
     far_gate: float = 1.0
+    # Only while the coarse pass's softmax peak (`GoalVerifier.reading`'s confidence) is at least this
+    # (0: always): below it the goal is taken to lie beyond the grid, and the critic's bearing is kept with
+    # its range raised to near_m (`beyond_verifier`). Along fresh validation routes the critic reads 78 % of
+    # goals 8 m or more away within 3 m; the peak tells goals within 3 m from those 5 m or more away with
+    # AUC 0.91 (docs/history.md, twenty-second stop).
+    confidence_gate: float = 0.0
     chunk: int = 512  # hypotheses per forward pass of a reading
 
     def __post_init__(self):
@@ -86,6 +92,8 @@ class GoalVerifierConfig:
                              f"{self.near_m}, {self.refine_range}, {self.chunk}")  # fmt: skip
         if not 0.0 <= self.far_gate <= 1.0:
             raise ValueError(f"GoalVerifierConfig: far_gate must be a probability in [0, 1] (1: always), got {self.far_gate!r}")
+        if not 0.0 <= self.confidence_gate < 1.0:
+            raise ValueError(f"GoalVerifierConfig: confidence_gate must be a probability in [0, 1) (0: off), got {self.confidence_gate!r}")
         if self.combine not in COMBINES:
             raise ValueError(f"GoalVerifierConfig: combine must be one of {COMBINES}, got {self.combine!r}")
 
@@ -177,6 +185,12 @@ class GoalVerifier(nn.Module):
     def read(self, frame: torch.Tensor, goal: torch.Tensor, depth: torch.Tensor, intrinsics) -> np.ndarray:
         """Where the goal camera stands: frame, goal (1, 3, H, W) in [0, 1], depth (1, H, W) metres -> (3,)
         x, y (m, robot frame), yaw (rad). Inputs of another size or with NaN are refused by name."""
+        return self.reading(frame, goal, depth, intrinsics)[0]
+
+    @torch.no_grad()
+    def reading(self, frame: torch.Tensor, goal: torch.Tensor, depth: torch.Tensor, intrinsics) -> tuple[np.ndarray, float]:
+        """`read`'s pose (3,) and its confidence: the peak of the softmax of the coarse pass's scores, how
+        sure the verifier is that the goal stands at one pose of its grid (1 / G where every pose scores alike)."""
         s = self.config.image_size
         if tuple(frame.shape) != (1, 3, s, s) or tuple(goal.shape) != (1, 3, s, s) or tuple(depth.shape) != (1, s, s):
             raise ValueError(f"GoalVerifier.read: need frame and goal (1, 3, {s}, {s}) and depth (1, {s}, {s}), got "
@@ -184,9 +198,11 @@ class GoalVerifier(nn.Module):
         if not bool(torch.isfinite(frame).all() and torch.isfinite(goal).all()) or bool(torch.isnan(depth).any()):
             raise ValueError("GoalVerifier.read: the frame, goal or depth has NaN (or infinite pixel) values")
         grid = self.coarse_grid().to(frame.device)
-        best = grid[int(self.scores(frame, goal, depth, grid, intrinsics).argmax())]
+        coarse = self.scores(frame, goal, depth, grid, intrinsics)
+        best = grid[int(coarse.argmax())]
         fine = self.fine_grid(best).to(frame.device)
-        return fine[int(self.scores(frame, goal, depth, fine, intrinsics).argmax())].cpu().numpy().astype(np.float64)
+        pose = fine[int(self.scores(frame, goal, depth, fine, intrinsics).argmax())].cpu().numpy().astype(np.float64)
+        return pose, float(torch.softmax(coarse.double(), 0).max())
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | os.PathLike, metrics: dict | None = None, dtype: torch.dtype | None = None) -> Path:
@@ -196,6 +212,18 @@ class GoalVerifier(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, map_location: str = "cpu") -> "GoalVerifier":
         return load_folder(path, "goal verifier", GoalVerifierError, lambda d, src: GoalVerifierConfig.from_dict(d, source=src), cls, map_location)
+
+
+def beyond_verifier(critic: np.ndarray, near_m: float, spacing: float) -> np.ndarray:
+    """The critic's reading `critic` (4,) (x, y spacing units, yaw, steps) with its range raised to at least
+    `near_m` metres, the bearing, yaw and steps kept: a goal the verifier could not place on its grid."""
+    c = np.asarray(critic, np.float64).reshape(-1).copy()
+    if c.shape != (4,) or not np.isfinite(c).all() or not (spacing > 0 and near_m > 0):
+        raise ValueError(f"beyond_verifier: need a finite critic reading (4,), near_m > 0 and spacing > 0, got {c}, {near_m}, {spacing}")
+    r, floor = math.hypot(c[0], c[1]), near_m / spacing
+    if r < floor:
+        c[:2] = (c[:2] * (floor / r)) if r > 1e-9 else (floor, 0.0)
+    return c
 
 
 def combine_readings(critic: np.ndarray, verifier: np.ndarray, spacing: float, mode: str = "mean") -> np.ndarray:
