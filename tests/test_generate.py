@@ -163,6 +163,19 @@ def test_shipped_benchmark_spec_is_valid():
     assert "navwm_office" in cfg
 
 
+def test_fresh_validation_spec_holds_new_scenes_of_the_seen_families_only():
+    """scenes/fresh_validation.json: the benchmark's camera, seed and driver, the seen families alone, and
+    scene seeds in neither the benchmark's train nor its test split (nothing of NavWM trained on them)."""
+    root = Path(__file__).resolve().parents[1] / "scenes"
+    bench, fresh = load_spec(root / "benchmark.json"), load_spec(root / "fresh_validation.json")
+    assert (fresh.image, fresh.global_seed, fresh.driver, fresh.recovery_share) == (bench.image, bench.global_seed, bench.driver, bench.recovery_share)
+    assert set(fresh.families) == {n for n, f in bench.families.items() if f.role == "seen"}
+    for name, f in fresh.families.items():
+        b = bench.families[name]
+        assert f.role == "seen" and not f.train_seeds and len(f.test_seeds) >= 3 and f.routes_per_scene == b.routes_per_scene
+        assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), name
+
+
 def test_expert_labels_beside_every_trajectory_and_added_to_older_data(first_run, tmp_path):
     """issue 14's expert labels: every trajectory has expert.npz (the expert's next poses from each
     recorded pose along the drive's plan); data written before them gain them on the next run

@@ -20,7 +20,9 @@ of training scenes outside the validation carve: frames rendered 0.3-5 m from a 
 goal at a bearing within +-60 degrees (navwm.train.views.render_approach), the depth the shipped NavWM
 predicts for them. It is a reader for goals in view and near: `Predictor.estimate_goal` combines it with the
 critic's reading only while the critic puts the goal within `near_m` metres (`combine`: the circular mean of
-the two bearings at the mean range, or the verifier's reading alone).
+the two bearings at the mean range, or the verifier's reading alone), and only while the verifier is sure of its
+reading (`confidence_gate`: the peak of the softmax over its coarse grid); an unsure reading says the goal lies
+beyond the grid, and the critic's bearing is kept at `near_m` (`beyond_verifier`).
 
 Saved as `config.json` (type tag "navwm-goal-verifier") + `model.safetensors` (+ `metrics.json`) in a
 checkpoint's `goal_verifier/` folder.

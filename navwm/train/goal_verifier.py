@@ -253,6 +253,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--channels", type=int, default=GoalVerifierConfig.channels)
     p.add_argument("--near", type=float, default=GoalVerifierConfig.near_m, help="metres: combined with the critic's reading within this")
     p.add_argument("--combine", default=GoalVerifierConfig.combine, choices=("mean", "replace"))
+    p.add_argument("--confidence-gate", type=float, default=0.1,
+                   help="the coarse softmax peak below which a reading counts as beyond the grid (0: off; 0.1 chosen on the fresh "
+                        "validation set, docs/history.md, twenty-second stop)")
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"), help="training; default: bfloat16 where the CPU has bfloat16 units")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
@@ -275,7 +278,7 @@ def _run(p: argparse.ArgumentParser, a) -> None:
             grid["ranges_m"] = tuple(float(v) for v in a.ranges.split(",") if v.strip())
         except ValueError:
             raise ValueError(f"--ranges {a.ranges!r}: metres, comma-separated, e.g. 0.3,0.5,1,2,4") from None
-    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine, **grid)  # bad values refused before the checkpoint loads
+    vcfg = GoalVerifierConfig(channels=a.channels, near_m=a.near, combine=a.combine, confidence_gate=a.confidence_gate, **grid)  # bad values refused before the checkpoint loads
     pred = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
     pred.attach_goal_verifier(None)  # the critic's own reading is what the cache compares with
     vcfg = dataclasses.replace(vcfg, image_size=pred.cfg.frames.image_size)
