@@ -44,7 +44,7 @@ def main() -> None:
     from navwm.eval.episodes import DEFAULT_EPISODES, load_episodes
     from navwm.eval.memory import MemoryConfig
     from navwm.eval.planner import PlannerConfig
-    from navwm.eval.rollout import RolloutConfig, load_episode_data, start_rollout, step, summarize
+    from navwm.eval.rollout import RolloutConfig, _extra_kind, load_episode_data, start_rollout, step, summarize
     from navwm.geometry import to_local
     from navwm.inference import Predictor, default_precision
 
@@ -84,7 +84,7 @@ def main() -> None:
         e = read.get("est")
         est = f"{np.hypot(*e[:2]) * d.spacing:5.2f} m {math.degrees(math.atan2(e[1], e[0])):6.1f}" if e is not None else "      -       "
         dl = st.decisions_log[-1] if st.decisions_log else {}
-        kind = "seek" if dl.get("seek") is not None and dl.get("index") == dl["seek"] else dl.get("index", "-")
+        kind = (_extra_kind(dl) if dl else None) or dl.get("index", "-")  # the planner's own candidates by name
         print(f"step {st.steps:3d}  true {r:5.2f} m {b:6.1f}  read {est}  pick {kind}  -> {goal_from(st.pose)[0]:5.2f} m  "
               f"{str(dl.get('explanation', ''))[:100]}")  # fmt: skip
     res = summarize(st)

@@ -134,11 +134,11 @@ class GoalVerifier(nn.Module):
         # only where the CPU has bfloat16 matrix units (navwm.inference.default_precision); without
         # them torch emulates it, and a reading cost 56-58 s against 1.1-1.5 s for a float32 plan
         # (a 2-core EPYC without AVX-512, docs/history.md, twenty-second stop). A Predictor sets its own.
-        if precision is None:
-            from navwm.inference import default_precision
+        from navwm.inference import PRECISIONS, default_precision
 
+        if precision is None:
             precision = default_precision()
-        if precision not in ("float32", "bfloat16"):
+        if precision not in PRECISIONS:
             raise ValueError(f"GoalVerifier: precision must be 'float32' or 'bfloat16', got {precision!r}")
         self.precision = precision
         c = config.channels
