@@ -65,6 +65,8 @@ def main() -> None:
     p.add_argument("--goal-verifier", action="store_true", help="navwm-eval --goal-verifier: near goals read with the checkpoint's goal_verifier/ too")
     p.add_argument("--verifier-gate", type=float, default=None, metavar="P",
                    help="with --goal-verifier: GoalVerifierConfig.confidence_gate (the coarse softmax peak below which the goal is read as beyond the grid)")
+    p.add_argument("--verifier-near", type=float, default=None, metavar="M",
+                   help="with --goal-verifier: GoalVerifierConfig.near_m (the verifier is consulted while the critic reads the goal within M metres)")
     p.add_argument("--execute", type=int, default=2)
     p.add_argument("--precision", default=None, choices=("float32", "bfloat16"))
     p.add_argument("--threads", type=int, default=1)
@@ -107,12 +109,13 @@ def main() -> None:
                 raise ValueError(f"--reading {reading!r}: model, reader=DIR, true, true:S, bearing, range, inview, outview, gain:G (G > 0), floor:M (M > 0) or near=DIR:M (M > 0)")
         pr = Predictor.from_pretrained(a.ckpt, precision=a.precision or default_precision())
         shipped_reader = pr.goal_reader
-        if a.verifier_gate is not None:
+        if a.verifier_gate is not None or a.verifier_near is not None:
             import dataclasses
 
             if pr.goal_verifier is None or not a.goal_verifier:
-                raise ValueError(f"--verifier-gate needs --goal-verifier and a checkpoint with a goal_verifier/ ({a.ckpt})")
-            pr.goal_verifier.config = dataclasses.replace(pr.goal_verifier.config, confidence_gate=a.verifier_gate)  # validated by the config
+                raise ValueError(f"--verifier-gate / --verifier-near need --goal-verifier and a checkpoint with a goal_verifier/ ({a.ckpt})")
+            over = {k: v for k, v in (("confidence_gate", a.verifier_gate), ("near_m", a.verifier_near)) if v is not None}
+            pr.goal_verifier.config = dataclasses.replace(pr.goal_verifier.config, **over)  # validated by the config
         for kind, _, reader in readers.values():  # a reader for frames of another size is refused here
             if reader is not None and kind != "near":
                 pr.attach_goal_reader(reader)

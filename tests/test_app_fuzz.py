@@ -34,7 +34,7 @@ RSS_GROWTH_MB = 600
 SLIDERS = ("t_slider", "goal_offset", "goal_frame", "k_slider", "steps_slider", "seed_num", "cand_slider", "ro_execute", "timeline",
            "view_step")
 DROPDOWNS = ("root_dd", "dataset_dd", "split_dd", "traj_dd", "goal_dd", "goal_traj_dd", "policy_dd", "scorer_dd", "ro_mode",
-             "ro_memory", "control_dd", "ckpt_dd", "other_dd")
+             "ro_memory", "ro_approach", "control_dd", "ckpt_dd", "other_dd")
 CHECKBOXES = ("frustums_cb", "auto_cb")
 BUTTONS = ("plan_btn", "root_btn", "ro_step_btn", "ro_play_btn", "ro_pause_btn", "ro_reset_btn", "tele_reset", "export_gif",
            "compare_btn")

@@ -280,6 +280,32 @@ def test_the_rollout_memory_menu_reaches_the_rollout(tab):
     ro.request("reset")
 
 
+def test_the_rollout_approach_menu_reaches_the_planner(tab):
+    """Rollout > Approach: "chosen" (the default) plans the next rollout with navwm.eval.planner.CHOSEN_LOOP's
+    settings (without the goal verifier where the checkpoint has none), "plain" without them; changing it resets
+    the rollout."""
+    from navwm.eval.planner import CHOSEN_LOOP
+
+    s = tab
+    ro = s.tabs.rollout
+    ro.request("reset")
+    assert ro.ro_approach.value.startswith("chosen")
+    s._set(ro.ro_mode, value="closed loop (simulator)")
+    has_verifier = s.model.predictor().goal_verifier is not None
+    for name, chosen in ((next(n for n in ro.ro_approach.options if n.startswith("plain")), False),
+                         (next(n for n in ro.ro_approach.options if n.startswith("chosen")), True)):
+        ro.ro_approach.value = name
+        settle(s)
+        assert ro.rollout is None  # the menu resets the rollout
+        ro.ro_step_btn.value = False
+        settle(s)
+        p = ro.rollout.config.planner
+        assert (p.near_goal, p.seek_goal) == ((CHOSEN_LOOP["near_goal"], CHOSEN_LOOP["seek_goal"]) if chosen else (0.0, 0.0))
+        assert p.verify_goal == (chosen and has_verifier) and s.errors == []
+    s._set(ro.ro_mode, value="imagined (paper)")
+    ro.request("reset")
+
+
 def test_the_plan_tab_defaults_to_the_shipped_planners_scorer_where_the_checkpoint_has_it():
     """A checkpoint with its critic and foresight weights plans by `foresight` by default (the scorer the
     report's rollouts use); without them, by the paper's `latent_intent`; a baseline without a world model

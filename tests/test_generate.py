@@ -176,6 +176,19 @@ def test_fresh_validation_spec_holds_new_scenes_of_the_seen_families_only():
         assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), name
 
 
+def test_fresh_unseen_validation_spec_holds_new_scenes_of_the_unseen_family_only():
+    """scenes/fresh_validation_unseen.json: the benchmark's camera, seed and driver, the unseen family alone, with
+    scene seeds outside its test split (the forest is never trained on, so any new seed is fresh)."""
+    root = Path(__file__).resolve().parents[1] / "scenes"
+    bench, fresh = load_spec(root / "benchmark.json"), load_spec(root / "fresh_validation_unseen.json")
+    assert (fresh.image, fresh.global_seed, fresh.driver, fresh.recovery_share) == (bench.image, bench.global_seed, bench.driver, bench.recovery_share)
+    assert set(fresh.families) == {n for n, f in bench.families.items() if f.role == "unseen"}
+    for name, f in fresh.families.items():
+        b = bench.families[name]
+        assert f.role == "unseen" and not f.train_seeds and len(f.test_seeds) >= 3 and f.routes_per_scene == b.routes_per_scene
+        assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), name
+
+
 def test_expert_labels_beside_every_trajectory_and_added_to_older_data(first_run, tmp_path):
     """issue 14's expert labels: every trajectory has expert.npz (the expert's next poses from each
     recorded pose along the drive's plan); data written before them gain them on the next run

@@ -592,3 +592,25 @@ def test_the_arc_to_a_near_goal_competes_beside_the_proposals_and_wins_where_non
     for bad in ("-1", "x"):
         with pytest.raises(SystemExit):
             build_parser().parse_args(base_args + ["--seek-goal", bad])
+
+
+def test_chosen_loop_sets_the_loop_settings_and_leaves_the_verifier_off_without_one(tiny):
+    """navwm.eval.planner.chosen_loop: CHOSEN_LOOP's settings on top of the given config (its scorer and seed kept);
+    a predictor without a goal verifier gets the rest. navwm-eval --chosen-loop sets the same flags and refuses
+    to be combined with them; --memory chosen is CHOSEN_MEMORY."""
+    from navwm.eval.memory import MemoryConfig
+    from navwm.eval.report import build_parser, main
+
+    base_cfg = P.PlannerConfig(scorer="foresight", seed=3)
+    cfg = P.chosen_loop(base_cfg)
+    assert (cfg.near_goal, cfg.verify_goal, cfg.seek_goal) == (P.CHOSEN_LOOP["near_goal"], P.CHOSEN_LOOP["verify_goal"], P.CHOSEN_LOOP["seek_goal"])
+    assert cfg.near_goal > 0 and cfg.seek_goal > 0 and cfg.verify_goal and (cfg.scorer, cfg.seed) == ("foresight", 3)
+    assert base_cfg.near_goal == 0.0  # not changed in place
+    assert tiny.goal_verifier is None
+    bare = P.chosen_loop(base_cfg, tiny)
+    assert not bare.verify_goal and bare.near_goal == cfg.near_goal and bare.seek_goal == cfg.seek_goal
+    base = ["--ckpt", "a=b", "--data", "d", "--out", "o"]
+    assert build_parser().parse_args(base + ["--memory", "chosen"]).memory == MemoryConfig.from_parts(P.CHOSEN_MEMORY)
+    for flag in (["--near-goal", "1"], ["--seek-goal", "1"], ["--goal-verifier"]):
+        with pytest.raises(SystemExit, match="--chosen-loop"):
+            main(base + ["--chosen-loop"] + flag)

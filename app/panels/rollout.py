@@ -30,7 +30,11 @@ from navwm.geometry import to_world
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 CONTROLS = ("policy", "user")
 # What the foresight planner remembers between decisions (navwm.eval.memory), by the menu's name.
-MEMORY = {"off": "", "contacts (bumps + escape turn)": "bumps,escape", "contacts + goal tracking": "goal,bumps,escape"}
+MEMORY = {"off": "", "contacts (bumps + escape turn)": "bumps,escape", "contacts + goal tracking": "goal,bumps,escape",
+          "contacts + map (chosen: bumps, escape turn, route round what was seen)": planning.CHOSEN_MEMORY}
+# How the foresight planner approaches the goal (navwm.eval.planner.CHOSEN_LOOP), by the menu's name: the report's
+# NavWM rows run with the chosen settings.
+APPROACH = {"chosen (near-goal mode, goal verifier, arc to the goal)": True, "plain (the proposals alone)": False}
 VIEWS = {"imagination": "imagined", "reality": "closed_loop"}  # "Views from" -> the rollout mode that makes them
 USER_ACTIONS = {"forward": (1.0, 0.0, 0.0), "left": (0.6, 0.0, 0.35), "right": (0.6, 0.0, -0.35)}
 EXECUTE = (1, 8)
@@ -51,6 +55,9 @@ class RolloutPanel:
             self.ro_memory = gui.add_dropdown("Memory", tuple(MEMORY), initial_value="off",
                                               hint="foresight only: remember where the robot touched something (and turn away when every candidate is blocked), and fuse the goal estimate over the rollout")  # fmt: skip
             self.ro_memory.on_update(cb("rollout-reset", lambda: self.request("reset")))
+            self.ro_approach = gui.add_dropdown("Approach", tuple(APPROACH), initial_value=tuple(APPROACH)[0],
+                                                hint="foresight only: within 2 m of the goal estimate drop the intent term, read a near goal with the goal verifier, and let an arc through the goal compete (the report's settings)")  # fmt: skip
+            self.ro_approach.on_update(cb("rollout-reset", lambda: self.request("reset")))
             self.control_dd = gui.add_dropdown("Control", CONTROLS, initial_value="policy")
             self.control_dd.on_update(cb("control", self._on_control))
             self.views_dd = gui.add_dropdown("Views from", tuple(VIEWS), initial_value="imagination",
@@ -218,13 +225,17 @@ class RolloutPanel:
         mode = ROLLOUT_MODES[s._pick(self.ro_mode, self.modes(s.obs))]
         st = s.tabs.plan.settings()
         data = backends.episode_from_selection(s.obs, s.goal, mode)  # ValueError says why not
+        predictor = None if mode == "replay" else s.model.predictor()
+        planner = planning.PlannerConfig(scorer=st.scorer, top_k=st.top_k, steps=st.steps, seed=st.seed)
+        if APPROACH[s._pick(self.ro_approach, tuple(APPROACH))]:
+            planner = planning.chosen_loop(planner, predictor)  # without a goal verifier, the rest of the settings
         cfg = ro.RolloutConfig(
             mode=mode, policy=st.policy, execute=s._int(self.ro_execute, *EXECUTE), seed=st.seed,
-            planner=planning.PlannerConfig(scorer=st.scorer, top_k=st.top_k, steps=st.steps, seed=st.seed),
+            planner=planner,
             cem=planning.CEMConfig(scorer=st.cem_scorer, steps=st.steps, seed=st.seed),
             memory=MemoryConfig.from_parts(MEMORY[s._pick(self.ro_memory, tuple(MEMORY))]),
         )  # fmt: skip
-        return ro.start_rollout(data, None if mode == "replay" else s.model.predictor(), cfg)
+        return ro.start_rollout(data, predictor, cfg)
 
     def _job(self, ticket: Ticket, user_action=None) -> None:
         s = self.s

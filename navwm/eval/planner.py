@@ -190,6 +190,24 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.intent_weight must be >= 0, got {self.intent_weight}")
 
 
+# The closed loop's chosen approach settings (issue 14): the near-goal mode, the gated goal verifier and the arc to a
+# near goal, with the contact memory and the map of navwm.eval.memory. Chosen on the fresh validation set
+# (scenes/fresh_validation.json: scenes no part of NavWM trained on), never on test; docs/history.md, twenty-second and
+# twenty-third stops, has the measurements. `navwm-eval --chosen-loop`, scripts/eval-report and the explorer's
+# rollout tab read them from here.
+CHOSEN_LOOP = {"near_goal": 2.0, "verify_goal": True, "seek_goal": 2.0}
+CHOSEN_MEMORY = "map,bumps,escape"
+
+
+def chosen_loop(config: PlannerConfig, predictor=None) -> PlannerConfig:
+    """`config` with CHOSEN_LOOP's settings. With a `predictor` that has no goal verifier (a checkpoint without
+    goal_verifier/), the verifier is left off and the rest applies."""
+    settings = dict(CHOSEN_LOOP)
+    if predictor is not None and getattr(predictor, "goal_verifier", None) is None:
+        settings["verify_goal"] = False
+    return dataclasses.replace(config, **settings)
+
+
 @dataclass
 class CEMConfig:
     """The NWM-style cross-entropy-method planner over constant (speed, turn rate) action sequences."""

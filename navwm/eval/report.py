@@ -464,6 +464,7 @@ def targets_section(info: dict, off_g: dict, runs: list[dict], prior: dict | Non
         tag += f", no intent term within {r['near_goal']:g} m of the goal estimate" if r.get("near_goal") else ""
         tag += f", progress weight {r['near_progress']:g} there" if r.get("near_goal") and r.get("near_progress") is not None else ""
         tag += ", goal verifier" if r.get("verify_goal") else ""
+        tag += f", arc to the goal within {r['seek_goal']:g} m" if r.get("seek_goal") else ""
         st = {g: _group_stats(r["episodes"], g) for g in GROUPS}
         floor = {"seen": 0.6, "unseen": 0.4}
         both("14 closed loop", f"{tag}: SR >= 0.6 seen, >= 0.4 unseen (single goal)",
@@ -921,7 +922,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what the foresight planner remembers between decisions (navwm.eval.memory), comma-separated from "
                         "goal (odometry-fused goal tracking), bumps (contact memory), escape (turn in place when every candidate is blocked), "
                         "explore (a penalty on returning to visited places), map (the goal term measures the geodesic distance "
-                        "around the obstacles seen so far); default off")
+                        "around the obstacles seen so far), or chosen (navwm.eval.planner.CHOSEN_MEMORY); default off")
     p.add_argument("--arrival", default=None, type=_arrival, metavar="MIN_SSIM,MIN_GAIN",
                    help="the foresight planner's goal-approach rule (navwm.eval.planner.ArrivalRule), e.g. 0.45,0.1; default off")
     p.add_argument("--primitives", default=(), type=_primitives, metavar="V:W,...",
@@ -949,6 +950,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-verifier", action="store_true",
                    help="the foresight planner reads near goals with the checkpoint's goal verifier too (its goal_verifier/, "
                         "navwm.eval.planner.PlannerConfig.verify_goal); default off")
+    p.add_argument("--chosen-loop", action="store_true",
+                   help="the closed loop's chosen approach settings (navwm.eval.planner.CHOSEN_LOOP: --near-goal 2 --goal-verifier "
+                        "--seek-goal 2, chosen on the fresh validation set); not with those flags")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -968,11 +972,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _memory(text: str):
-    """--memory PARTS -> MemoryConfig (None for ''), checked while the arguments are parsed."""
+    """--memory PARTS -> MemoryConfig (None for ''; 'chosen': navwm.eval.planner.CHOSEN_MEMORY), checked while the
+    arguments are parsed."""
     from navwm.eval.memory import MemoryConfig
+    from navwm.eval.planner import CHOSEN_MEMORY
 
     try:
-        return MemoryConfig.from_parts(text)
+        return MemoryConfig.from_parts(CHOSEN_MEMORY if text.strip() == "chosen" else text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
@@ -1078,6 +1084,13 @@ def main(argv: list[str] | None = None) -> int:
     for s in (s for s in args.compare_scorers.split(",") if s):
         if s not in IMAGINING_SCORERS:
             raise SystemExit(f"navwm-eval: unknown scorer {s!r} in --compare-scorers (choose from {IMAGINING_SCORERS})")
+    if args.chosen_loop:
+        from navwm.eval.planner import CHOSEN_LOOP
+
+        given = [f for f, v in (("--near-goal", args.near_goal), ("--seek-goal", args.seek_goal), ("--goal-verifier", args.goal_verifier)) if v]
+        if given:
+            raise SystemExit(f"navwm-eval: --chosen-loop sets {', '.join(given)} itself (navwm.eval.planner.CHOSEN_LOOP); give one or the other")
+        args.near_goal, args.seek_goal, args.goal_verifier = CHOSEN_LOOP["near_goal"], CHOSEN_LOOP["seek_goal"], CHOSEN_LOOP["verify_goal"]
     from navwm.data.gnm import GNMFormatError
     from navwm.eval.episodes import EpisodeError
     from navwm.model.navwm import CheckpointError
