@@ -58,6 +58,7 @@ def main() -> None:
     p.add_argument("--near-goal", type=float, default=0.0, help="metres (navwm-eval --near-goal: no intent term within this radius of the goal estimate)")
     p.add_argument("--near-progress", type=float, default=None, help="with --near-goal: the progress weight within it (PlannerConfig.near_progress)")
     p.add_argument("--goal-weight", type=float, default=None, help="the foresight weights' goal weight (default: the checkpoint's)")
+    p.add_argument("--safety-weight", type=float, default=None, help="the foresight weights' safety weight (default: the checkpoint's)")
     p.add_argument("--goal-trust", type=float, default=None, help="ForesightWeights.goal_trust_steps: the goal term only while the critic's steps are at most this")
     p.add_argument("--seek-goal", type=float, default=0.0, help="metres (navwm-eval --seek-goal: an arc to the goal estimate within it)")
     p.add_argument("--approach-radius", type=float, default=0.0, help="metres (navwm-eval --approach-radius: one waypoint a decision within it)")
@@ -133,14 +134,14 @@ def main() -> None:
                                 approach_radius=a.approach_radius, goal_measure=a.goal_measure, verify_goal=a.goal_verifier,
                                 seek_goal=a.seek_goal)  # fmt: skip
         memory = MemoryConfig.from_parts(a.memory) if a.memory else None
-        if a.goal_weight is not None or a.goal_trust is not None:
+        if a.goal_weight is not None or a.goal_trust is not None or a.safety_weight is not None:
             import dataclasses
 
             w = pr.foresight_weights
             if w is None:
-                raise ValueError(f"--goal-weight / --goal-trust: {a.ckpt} has no foresight_weights.json to change")
-            planner = dataclasses.replace(planner, weights=dataclasses.replace(
-                w, goal=w.goal if a.goal_weight is None else a.goal_weight, goal_trust_steps=w.goal_trust_steps if a.goal_trust is None else a.goal_trust))
+                raise ValueError(f"--goal-weight / --goal-trust / --safety-weight: {a.ckpt} has no foresight_weights.json to change")
+            over = {k: v for k, v in (("goal", a.goal_weight), ("goal_trust_steps", a.goal_trust), ("safety", a.safety_weight)) if v is not None}
+            planner = dataclasses.replace(planner, weights=dataclasses.replace(w, **over))  # validated by ForesightWeights
         rc = RolloutConfig(mode="closed_loop", policy="foresight", execute=a.execute, planner=planner, memory=memory)
     except (ValueError, OSError, RuntimeError) as e:  # a bad flag, checkpoint, reader or episode list: one line
         raise SystemExit(f"bench/goal_oracle.py: error: {e}") from None
