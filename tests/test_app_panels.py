@@ -267,7 +267,9 @@ def test_the_rollout_memory_menu_reaches_the_rollout(tab):
     ro = s.tabs.rollout
     ro.request("reset")
     s._set(ro.ro_mode, value="closed loop (simulator)")
-    for name, parts in (("contacts (bumps + escape turn)", "bumps+escape"), ("contacts + goal tracking", "goal+bumps+escape"), ("off", None)):
+    chosen = next(n for n in ro.ro_memory.options if n.startswith("contacts (bumps + escape turn"))
+    for name, parts in ((chosen, "bumps+escape"), ("contacts + goal tracking", "goal+bumps+escape"),
+                        ("contacts + map (route round what was seen)", "bumps+escape+map"), ("off", None)):
         ro.ro_memory.value = name
         settle(s)
         assert ro.rollout is None  # the menu resets the rollout

@@ -30,8 +30,8 @@ from navwm.geometry import to_world
 ROLLOUT_MODES = {"imagined (paper)": "imagined", "closed loop (simulator)": "closed_loop", "dataset replay": "replay"}
 CONTROLS = ("policy", "user")
 # What the foresight planner remembers between decisions (navwm.eval.memory), by the menu's name.
-MEMORY = {"off": "", "contacts (bumps + escape turn)": "bumps,escape", "contacts + goal tracking": "goal,bumps,escape",
-          "contacts + map (chosen: bumps, escape turn, route round what was seen)": planning.CHOSEN_MEMORY}
+MEMORY = {"off": "", "contacts (bumps + escape turn: the chosen memory, navwm.eval.planner.CHOSEN_MEMORY)": planning.CHOSEN_MEMORY,
+          "contacts + goal tracking": "goal,bumps,escape", "contacts + map (route round what was seen)": "map,bumps,escape"}
 # How the foresight planner approaches the goal (navwm.eval.planner.CHOSEN_LOOP), by the menu's name: the report's
 # NavWM rows run with the chosen settings.
 APPROACH = {"chosen (near-goal mode, goal verifier, arc to the goal)": True, "plain (the proposals alone)": False}

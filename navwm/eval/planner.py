@@ -191,12 +191,13 @@ class PlannerConfig:
 
 
 # The closed loop's chosen approach settings (issue 14): the near-goal mode, the gated goal verifier and the arc to a
-# near goal, with the contact memory and the map of navwm.eval.memory. Chosen on the fresh validation set
-# (scenes/fresh_validation.json: scenes no part of NavWM trained on), never on test; docs/history.md, twenty-second and
-# twenty-third stops, has the measurements. `navwm-eval --chosen-loop`, scripts/eval-report and the explorer's
-# rollout tab read them from here.
+# near goal; and the chosen episode memory (navwm.eval.memory) for the rows that cut contacts: felt contacts and the
+# escape turn, without the map (its geodesic goal term lost fresh forest episodes, 10 against 13 of 48). Chosen on the
+# fresh validation sets (scenes/fresh_validation.json, fresh_validation_unseen.json: scenes no part of NavWM trained
+# on), never on test; docs/history.md, twenty-second and twenty-third stops, has the measurements. `navwm-eval
+# --chosen-loop` / `--memory chosen`, scripts/eval-report and the explorer's rollout tab read them from here.
 CHOSEN_LOOP = {"near_goal": 2.0, "verify_goal": True, "seek_goal": 2.0}
-CHOSEN_MEMORY = "map,bumps,escape"
+CHOSEN_MEMORY = "bumps,escape"
 
 
 def chosen_loop(config: PlannerConfig, predictor=None) -> PlannerConfig:
