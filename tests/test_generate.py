@@ -163,30 +163,19 @@ def test_shipped_benchmark_spec_is_valid():
     assert "navwm_office" in cfg
 
 
-def test_fresh_validation_spec_holds_new_scenes_of_the_seen_families_only():
-    """scenes/fresh_validation.json: the benchmark's camera, seed and driver, the seen families alone, and
-    scene seeds in neither the benchmark's train nor its test split (nothing of NavWM trained on them)."""
+@pytest.mark.parametrize("name, role", [("fresh_validation.json", "seen"), ("fresh_validation_unseen.json", "unseen")])
+def test_fresh_validation_specs_hold_new_scenes_of_one_role(name, role):
+    """scenes/fresh_validation.json (the seen families) and fresh_validation_unseen.json (the unseen forest): the
+    benchmark's camera, seed and driver, the families of that role alone, and scene seeds in neither the benchmark's
+    train nor its test split (nothing of NavWM trained on them)."""
     root = Path(__file__).resolve().parents[1] / "scenes"
-    bench, fresh = load_spec(root / "benchmark.json"), load_spec(root / "fresh_validation.json")
+    bench, fresh = load_spec(root / "benchmark.json"), load_spec(root / name)
     assert (fresh.image, fresh.global_seed, fresh.driver, fresh.recovery_share) == (bench.image, bench.global_seed, bench.driver, bench.recovery_share)
-    assert set(fresh.families) == {n for n, f in bench.families.items() if f.role == "seen"}
-    for name, f in fresh.families.items():
-        b = bench.families[name]
-        assert f.role == "seen" and not f.train_seeds and len(f.test_seeds) >= 3 and f.routes_per_scene == b.routes_per_scene
-        assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), name
-
-
-def test_fresh_unseen_validation_spec_holds_new_scenes_of_the_unseen_family_only():
-    """scenes/fresh_validation_unseen.json: the benchmark's camera, seed and driver, the unseen family alone, with
-    scene seeds outside its test split (the forest is never trained on, so any new seed is fresh)."""
-    root = Path(__file__).resolve().parents[1] / "scenes"
-    bench, fresh = load_spec(root / "benchmark.json"), load_spec(root / "fresh_validation_unseen.json")
-    assert (fresh.image, fresh.global_seed, fresh.driver, fresh.recovery_share) == (bench.image, bench.global_seed, bench.driver, bench.recovery_share)
-    assert set(fresh.families) == {n for n, f in bench.families.items() if f.role == "unseen"}
-    for name, f in fresh.families.items():
-        b = bench.families[name]
-        assert f.role == "unseen" and not f.train_seeds and len(f.test_seeds) >= 3 and f.routes_per_scene == b.routes_per_scene
-        assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), name
+    assert set(fresh.families) == {n for n, f in bench.families.items() if f.role == role}
+    for family, f in fresh.families.items():
+        b = bench.families[family]
+        assert f.role == role and not f.train_seeds and len(f.test_seeds) >= 3 and f.routes_per_scene == b.routes_per_scene
+        assert not set(f.test_seeds) & (set(b.train_seeds) | set(b.test_seeds)), family
 
 
 def test_expert_labels_beside_every_trajectory_and_added_to_older_data(first_run, tmp_path):
