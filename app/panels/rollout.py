@@ -56,7 +56,7 @@ class RolloutPanel:
                                               hint="foresight only: remember where the robot touched something (and turn away when every candidate is blocked), and fuse the goal estimate over the rollout")  # fmt: skip
             self.ro_memory.on_update(cb("rollout-reset", lambda: self.request("reset")))
             self.ro_approach = gui.add_dropdown("Approach", tuple(APPROACH), initial_value=tuple(APPROACH)[0],
-                                                hint="foresight only: within 2 m of the goal estimate drop the intent term, read a near goal with the goal verifier, and let an arc through the goal compete (the report's settings)")  # fmt: skip
+                                                hint=f"foresight only: within {planning.CHOSEN_LOOP['near_goal']:g} m of the goal estimate drop the intent term, read a near goal with the goal verifier, and within {planning.CHOSEN_LOOP['seek_goal']:g} m let an arc through the goal compete (the report's settings)")  # fmt: skip
             self.ro_approach.on_update(cb("rollout-reset", lambda: self.request("reset")))
             self.control_dd = gui.add_dropdown("Control", CONTROLS, initial_value="policy")
             self.control_dd.on_update(cb("control", self._on_control))
