@@ -45,7 +45,7 @@ from navwm.eval import metrics
 from navwm.eval.episodes import DEFAULT_EPISODES, GROUPS, EpisodeSpec, load_episodes
 from navwm.eval.metrics import NOT_AVAILABLE, fmt
 from navwm.eval.offline import OfflineConfig, load_predictions, predict_offline, score_offline
-from navwm.eval.planner import DEFAULT_SCORER, IMAGINING_SCORERS, CEMConfig, PlannerConfig, cem_plan, plan
+from navwm.eval.planner import CHOSEN_LOOP, CHOSEN_MEMORY, DEFAULT_SCORER, IMAGINING_SCORERS, CEMConfig, PlannerConfig, cem_plan, plan
 from navwm.eval.rollout import EXPERT, MODES, RolloutConfig, load_episode_data, run_rollout
 from navwm.eval.scorers import GOAL_MEASURES
 
@@ -951,8 +951,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the foresight planner reads near goals with the checkpoint's goal verifier too (its goal_verifier/, "
                         "navwm.eval.planner.PlannerConfig.verify_goal); default off")
     p.add_argument("--chosen-loop", action="store_true",
-                   help="the closed loop's chosen approach settings (navwm.eval.planner.CHOSEN_LOOP: --near-goal 2 --goal-verifier "
-                        "--seek-goal 2, chosen on the fresh validation set); not with those flags")
+                   help=f"the closed loop's chosen approach settings (navwm.eval.planner.CHOSEN_LOOP: --near-goal {CHOSEN_LOOP['near_goal']:g} "
+                        f"--seek-goal {CHOSEN_LOOP['seek_goal']:g}{' --goal-verifier' if CHOSEN_LOOP['verify_goal'] else ''}, chosen on the "
+                        "fresh validation sets); not with those flags")
     p.add_argument("--k-values", default="", help="top-k values for the SR-vs-K sweep (seen rollouts), e.g. 1,2,4,8")
     p.add_argument("--execute", type=int, default=1, help="waypoints executed per decision")
     p.add_argument("--budget-factor", type=float, default=1.5, help="step budget = ceil(factor x episode length)")
@@ -975,7 +976,6 @@ def _memory(text: str):
     """--memory PARTS -> MemoryConfig (None for ''; 'chosen': navwm.eval.planner.CHOSEN_MEMORY), checked while the
     arguments are parsed."""
     from navwm.eval.memory import MemoryConfig
-    from navwm.eval.planner import CHOSEN_MEMORY
 
     try:
         return MemoryConfig.from_parts(CHOSEN_MEMORY if text.strip() == "chosen" else text)
@@ -1085,8 +1085,6 @@ def main(argv: list[str] | None = None) -> int:
         if s not in IMAGINING_SCORERS:
             raise SystemExit(f"navwm-eval: unknown scorer {s!r} in --compare-scorers (choose from {IMAGINING_SCORERS})")
     if args.chosen_loop:
-        from navwm.eval.planner import CHOSEN_LOOP
-
         given = [f for f, v in (("--near-goal", args.near_goal), ("--seek-goal", args.seek_goal), ("--goal-verifier", args.goal_verifier)) if v]
         if given:
             raise SystemExit(f"navwm-eval: --chosen-loop sets {', '.join(given)} itself (navwm.eval.planner.CHOSEN_LOOP); give one or the other")
